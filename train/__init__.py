@@ -1,0 +1,1 @@
+"""Training: the train loop and experiment configs."""
