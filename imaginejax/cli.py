@@ -1,0 +1,48 @@
+"""The `imaginejax` command line: one entry point, one sub-command per part of the method.
+
+Each sub-command lives next to the code it drives and registers itself through a
+`register(subparsers)` function; modules are imported lazily so `imaginejax --help` stays fast
+and a missing optional dependency only affects its own sub-command.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# sub-command name -> module defining `register(subparsers)`; the module's parser sets `func`.
+SUBCOMMANDS = {
+    "evaluate": "imaginejax.eval.cli",
+    "submission": "imaginejax.eval.cli_submission",
+    "imagine": "imaginejax.imagine.cli",
+    "train": "train.cli",
+    "demo": "train.demo",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="imaginejax", description=__doc__.splitlines()[0])
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module_name in SUBCOMMANDS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            # A part that is not installed (or not written yet) must not break the others.
+            if exc.name and (exc.name == module_name or module_name.startswith(exc.name + ".")):
+                continue
+            raise
+        module.register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
