@@ -1,0 +1,1 @@
+"""Converters between the original PyTorch DUET / HAMT checkpoints and imaginejax params."""

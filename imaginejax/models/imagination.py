@@ -1,0 +1,179 @@
+"""The imagination encoder and the alignment losses (paper §3.2, eq. 2), shared by DUET and HAMT.
+
+params = {'imagination_type_embedding': {'embedding': (1, H)},
+          'imagination_mlp': {'fc1': {'kernel': (D, 512)}, 'fc2': {'kernel': (512, 512)}, 'fc3': {'kernel': (512, H)}}}
+
+The official code (DUET `BypassImagineEmbeddings` + `AlignWithContrastiveLoss`):
+  1. imagination token = ViT feature + imagination type embedding (no LayerNorm, no dropout);
+  2. for each 'True' imagination whose sub-instruction has >= 1 noun-phrase token, the token is
+     REPLACED by MLP(token) (bias-free 3-layer MLP with input dropout 0.15), and the loss term
+     1 - cos(MLP(token), mean of the text embeddings of the noun-phrase tokens) is added;
+     a 'True' imagination without noun phrases stays unprojected (and unmasked).
+  3. loss = mean of the terms (0 when there are none).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from imaginejax.models import layers
+from imaginejax.models.layers import Params
+
+MLP_INPUT_DROPOUT = 0.15
+INFONCE_TEMPERATURE = 0.007
+COSINE_WEIGHT = 0.5
+
+
+def embed_imaginations(params: Params, imagine_feats: jax.Array) -> jax.Array:
+    """(B, K, H) imagination features -> features + type embedding (the official `'imagine'` mode)."""
+    return imagine_feats + params["imagination_type_embedding"]["embedding"][0]
+
+
+def imagination_mlp(p: Params, x: jax.Array, *, rng: jax.Array | None = None) -> jax.Array:
+    """MLPProjectionHead: Dropout(0.15) -> fc1 -> ReLU -> fc2 -> ReLU -> fc3, all bias-free."""
+    x = layers.dropout(x, MLP_INPUT_DROPOUT, rng)
+    x = jax.nn.relu(layers.dense(p["fc1"], x))
+    x = jax.nn.relu(layers.dense(p["fc2"], x))
+    return layers.dense(p["fc3"], x)
+
+
+def _cosine(a: jax.Array, b: jax.Array, eps: float = 1e-8) -> jax.Array:
+    """torch.nn.functional.cosine_similarity over the last axis."""
+    na = jnp.maximum(jnp.linalg.norm(a, axis=-1), eps)
+    nb = jnp.maximum(jnp.linalg.norm(b, axis=-1), eps)
+    return jnp.sum(a * b, axis=-1) / (na * nb)
+
+
+def noun_phrase_anchors(txt_embeds: jax.Array, np_token_counts: jax.Array) -> jax.Array:
+    """Mean text embedding over every noun-phrase token of each sub-instruction (duplicates counted).
+
+    txt_embeds (B, L, H), np_token_counts (B, K, L) -> (B, K, H); rows with no token are 0.
+    """
+    counts = np_token_counts.astype(txt_embeds.dtype)
+    total = jnp.sum(counts, axis=-1, keepdims=True)
+    summed = jnp.einsum("bkl,blh->bkh", counts, txt_embeds)
+    return summed / jnp.maximum(total, 1.0)
+
+
+def align_imaginations(
+    params: Params,
+    txt_embeds: jax.Array,
+    imagine_embeds: jax.Array,
+    imagine_masks: jax.Array,
+    np_token_counts: jax.Array,
+    *,
+    loss_type: str = "cosine",
+    detach_text: bool = True,
+    project_all: bool = False,
+    temperature: float = INFONCE_TEMPERATURE,
+    rng: jax.Array | None = None,
+) -> tuple[jax.Array, jax.Array]:
+    """The official `'align_with_contrastive_loss'` mode.
+
+    Args:
+      txt_embeds: (B, L, H) language output.
+      imagine_embeds: (B, K, H) output of `embed_imaginations`.
+      imagine_masks: (B, K) bool, flag == 'True'.
+      np_token_counts: (B, K, L) int, how often token l is gathered for imagination k
+        (see `noun_phrase_token_counts`); all-zero rows for 'False' flags.
+      loss_type: 'cosine' (paper eq. 2), 'infonce' (negatives: other items' noun-phrase means)
+        or 'none' (project, no loss).
+      detach_text: stop the gradient into the text (`--fix_lang_inside_cosine_model`, R2R).
+      project_all: project every 'True' imagination, also those without noun phrases
+        (the official code leaves those unprojected).
+    Returns:
+      aligned imagination embeddings (B, K, H) and the scalar loss (unweighted).
+    """
+    has_tokens = (jnp.sum(np_token_counts, axis=-1) > 0) & imagine_masks
+    projected = imagine_masks if project_all else has_tokens
+    b, k, h = imagine_embeds.shape
+    # The original applies dropout per slot in a Python loop; independent masks per slot are the same law.
+    proj = imagination_mlp(params["imagination_mlp"], imagine_embeds, rng=rng)
+    aligned = jnp.where(projected[..., None], proj, imagine_embeds)
+
+    text = jax.lax.stop_gradient(txt_embeds) if detach_text else txt_embeds
+    anchors = noun_phrase_anchors(text, np_token_counts)
+    n_terms = jnp.sum(has_tokens)
+    if loss_type == "none":
+        loss = jnp.zeros((), imagine_embeds.dtype)
+    elif loss_type == "cosine":
+        terms = 1.0 - _cosine(proj, anchors)
+        loss = jnp.sum(jnp.where(has_tokens, terms, 0.0)) / jnp.maximum(n_terms, 1)
+    elif loss_type == "infonce":
+        loss = _infonce_loss(proj, anchors, has_tokens, temperature)
+    else:
+        raise ValueError(f"unknown alignment loss_type {loss_type!r} (cosine | infonce | none)")
+    return aligned, loss
+
+
+def _infonce_loss(
+    proj: jax.Array, anchors: jax.Array, valid: jax.Array, temperature: float
+) -> jax.Array:
+    """CE over cos/τ of each projection against [its anchor] + the anchors of OTHER batch items."""
+    b, k, h = proj.shape
+    p = proj.reshape(b * k, h)
+    a = anchors.reshape(b * k, h)
+    v = valid.reshape(b * k)
+    item = jnp.repeat(jnp.arange(b), k)
+    sims = _cosine(p[:, None, :], a[None, :, :]) / temperature  # (BK, BK)
+    positive = jnp.diagonal(sims)
+    negative_ok = v[None, :] & (item[None, :] != item[:, None])
+    neg = jnp.where(negative_ok, sims, -jnp.inf)
+    logits = jnp.concatenate([positive[:, None], neg], axis=1)
+    ce = -positive + jax.nn.logsumexp(logits, axis=1)
+    return jnp.sum(jnp.where(v, ce, 0.0)) / jnp.maximum(jnp.sum(v), 1)
+
+
+def reverie_token_counts(txt_masks: np.ndarray) -> np.ndarray:
+    """REVERIE: one goal imagination per instruction, aligned to the mean of all valid tokens."""
+    return np.asarray(txt_masks, dtype=np.int32)[:, None, :]
+
+
+def noun_phrase_token_counts(
+    noun_phrase_segs: Sequence[Sequence[Sequence[Sequence[int]]]],
+    flags: Sequence[Sequence[str | bool]],
+    num_tokens: int,
+    num_imaginations: int,
+) -> np.ndarray:
+    """Host-side: (B, K, L) counts of noun-phrase tokens per sub-instruction, 'True' flags only.
+
+    noun_phrase_segs[b][k] is a list of inclusive [start, end] token spans ([CLS] = 0).
+    """
+    counts = np.zeros((len(flags), num_imaginations, num_tokens), np.int32)
+    for b, (segs_b, flags_b) in enumerate(zip(noun_phrase_segs, flags)):
+        for k, (segs, flag) in enumerate(zip(segs_b, flags_b)):
+            if k >= num_imaginations or not _flag_true(flag):
+                continue
+            for start, end in segs:
+                if not (0 <= start <= end < num_tokens):
+                    raise ValueError(
+                        f"item {b}, sub-instruction {k}: noun-phrase span [{start}, {end}] is outside "
+                        f"the {num_tokens} instruction tokens"
+                    )
+                counts[b, k, start : end + 1] += 1
+    return counts
+
+
+def _flag_true(flag: str | bool) -> bool:
+    # The official flags are the strings 'True' / 'False'.
+    if isinstance(flag, str):
+        if flag not in ("True", "False"):
+            raise ValueError(f"imagination flag must be 'True' or 'False', got {flag!r}")
+        return flag == "True"
+    return bool(flag)
+
+
+def init_imagination(rng: jax.Array, feat_size: int, hidden_size: int, mlp_hidden: int = 512) -> Params:
+    """New parameters of VLN-Imagine, HF init N(0, 0.02) as in the official finetuning."""
+    r_type, r1, r2, r3 = jax.random.split(rng, 4)
+    return {
+        "imagination_type_embedding": layers.init_embedding(r_type, 1, hidden_size),
+        "imagination_mlp": {
+            "fc1": layers.init_dense(r1, feat_size, mlp_hidden, bias=False),
+            "fc2": layers.init_dense(r2, mlp_hidden, mlp_hidden, bias=False),
+            "fc3": layers.init_dense(r3, mlp_hidden, hidden_size, bias=False),
+        },
+    }

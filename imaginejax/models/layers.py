@@ -1,0 +1,265 @@
+"""Pure-function building blocks shared by DUET, HAMT and the imagination encoder.
+
+Every function takes a params dict and arrays and returns arrays. Parameter layouts:
+  dense       {'kernel': (in, out), 'bias': (out,)}   ('bias' absent for bias-free layers)
+  layer_norm  {'scale': (d,), 'bias': (d,)}
+  embedding   {'embedding': (n, d)}
+  attention   {'query', 'key', 'value': dense, 'output': dense, 'output_norm': layer_norm}   (BERT)
+  ffn         {'intermediate': dense, 'output': dense, 'output_norm': layer_norm}             (BERT)
+
+Dropout: every function takes an optional `rng`. With `rng=None` the function is deterministic
+(evaluation mode, as `model.eval()` in the original code); with a key, dropout is applied as in
+training. Branching on `rng is None` is Python-level (static), never on array values.
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+
+Params = dict[str, Any]
+
+BERT_LN_EPS = 1e-12
+# The original BERT code adds (1 - mask) * -10000 to the attention scores, not -inf.
+BERT_MASK_VALUE = -10000.0
+
+
+# ----------------------------------------------------------------------------- randomness
+
+
+def split_rng(rng: jax.Array | None, n: int) -> list[jax.Array | None]:
+    """`n` independent keys, or `n` Nones in deterministic mode."""
+    if rng is None:
+        return [None] * n
+    return list(jax.random.split(rng, n))
+
+
+def dropout(x: jax.Array, rate: float, rng: jax.Array | None) -> jax.Array:
+    """Inverted dropout as torch.nn.Dropout; identity when `rng` is None or rate is 0."""
+    if rng is None or rate <= 0.0:
+        return x
+    keep = jax.random.bernoulli(rng, 1.0 - rate, x.shape)
+    return jnp.where(keep, x / (1.0 - rate), jnp.zeros_like(x))
+
+
+# ----------------------------------------------------------------------------- primitives
+
+
+def dense(p: Params, x: jax.Array) -> jax.Array:
+    y = jnp.matmul(x, p["kernel"])
+    if "bias" in p:
+        y = y + p["bias"]
+    return y
+
+
+def layer_norm(p: Params, x: jax.Array, eps: float = BERT_LN_EPS) -> jax.Array:
+    """torch.nn.LayerNorm over the last axis (biased variance)."""
+    mean = jnp.mean(x, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
+    return (x - mean) * jax.lax.rsqrt(var + eps) * p["scale"] + p["bias"]
+
+
+def embed(p: Params, ids: jax.Array) -> jax.Array:
+    return jnp.take(p["embedding"], ids, axis=0)
+
+
+def gelu(x: jax.Array) -> jax.Array:
+    """The exact (erf) GELU that BERT, DUET and HAMT use."""
+    return jax.nn.gelu(x, approximate=False)
+
+
+def extended_attention_mask(mask: jax.Array, dtype=jnp.float32) -> jax.Array:
+    """(B, L) validity mask -> (B, 1, 1, L) additive mask (1 - m) * -10000."""
+    return (1.0 - mask.astype(dtype))[:, None, None, :] * BERT_MASK_VALUE
+
+
+def key_padding_mask(mask: jax.Array, dtype=jnp.float32) -> jax.Array:
+    """(B, L) validity mask -> (B, 1, 1, L) additive mask with -inf on padded keys (torch MHA)."""
+    return jnp.where(mask, 0.0, -jnp.inf).astype(dtype)[:, None, None, :]
+
+
+# ----------------------------------------------------------------------------- attention
+
+
+def split_heads(x: jax.Array, num_heads: int) -> jax.Array:
+    """(B, L, H) -> (B, heads, L, H / heads)."""
+    b, l, h = x.shape
+    return x.reshape(b, l, num_heads, h // num_heads).transpose(0, 2, 1, 3)
+
+
+def merge_heads(x: jax.Array) -> jax.Array:
+    """(B, heads, L, d) -> (B, L, heads * d)."""
+    b, n, l, d = x.shape
+    return x.transpose(0, 2, 1, 3).reshape(b, l, n * d)
+
+
+def attention_probs(
+    q: jax.Array, k: jax.Array, additive_mask: jax.Array | None
+) -> jax.Array:
+    """softmax(q k^T / sqrt(d) + mask) for per-head q (B, n, Lq, d), k (B, n, Lk, d)."""
+    scores = jnp.einsum("bnqd,bnkd->bnqk", q, k) / jnp.sqrt(jnp.asarray(q.shape[-1], q.dtype))
+    if additive_mask is not None:
+        scores = scores + additive_mask
+    return jax.nn.softmax(scores, axis=-1)
+
+
+def multi_head_context(
+    p: Params,
+    x: jax.Array,
+    context: jax.Array,
+    additive_mask: jax.Array | None,
+    num_heads: int,
+    *,
+    attn_dropout: float = 0.0,
+    rng: jax.Array | None = None,
+    kv: tuple[jax.Array, jax.Array] | None = None,
+) -> jax.Array:
+    """BERT self/cross attention core: returns the merged context layer (B, Lq, H).
+
+    `kv` lets a caller pass keys/values already split into heads (they depend only on the
+    context, which DUET keeps fixed through an episode).
+    """
+    q = split_heads(dense(p["query"], x), num_heads)
+    if kv is None:
+        kv = attention_kv(p, context, num_heads)
+    k, v = kv
+    probs = dropout(attention_probs(q, k, additive_mask), attn_dropout, rng)
+    return merge_heads(jnp.einsum("bnqk,bnkd->bnqd", probs, v))
+
+
+def attention_kv(p: Params, context: jax.Array, num_heads: int) -> tuple[jax.Array, jax.Array]:
+    return split_heads(dense(p["key"], context), num_heads), split_heads(
+        dense(p["value"], context), num_heads
+    )
+
+
+def bert_attention(
+    p: Params,
+    x: jax.Array,
+    context: jax.Array,
+    additive_mask: jax.Array | None,
+    num_heads: int,
+    *,
+    hidden_dropout: float = 0.0,
+    attn_dropout: float = 0.0,
+    rng: jax.Array | None = None,
+    eps: float = BERT_LN_EPS,
+    kv: tuple[jax.Array, jax.Array] | None = None,
+) -> jax.Array:
+    """BertAttention / BertXAttention: LN(dense(attn(x, context)) + x), post-LN."""
+    r_attn, r_out = split_rng(rng, 2)
+    ctx = multi_head_context(
+        p, x, context, additive_mask, num_heads, attn_dropout=attn_dropout, rng=r_attn, kv=kv
+    )
+    return layer_norm(p["output_norm"], dropout(dense(p["output"], ctx), hidden_dropout, r_out) + x, eps)
+
+
+def bert_ffn(
+    p: Params,
+    x: jax.Array,
+    *,
+    hidden_dropout: float = 0.0,
+    rng: jax.Array | None = None,
+    eps: float = BERT_LN_EPS,
+) -> jax.Array:
+    """BertIntermediate + BertOutput: LN(dense(gelu(dense(x))) + x)."""
+    h = gelu(dense(p["intermediate"], x))
+    return layer_norm(p["output_norm"], dropout(dense(p["output"], h), hidden_dropout, rng) + x, eps)
+
+
+def bert_layer(
+    p: Params,
+    x: jax.Array,
+    additive_mask: jax.Array | None,
+    num_heads: int,
+    *,
+    hidden_dropout: float = 0.0,
+    attn_dropout: float = 0.0,
+    rng: jax.Array | None = None,
+) -> jax.Array:
+    """One post-LN BERT layer: {'attention': attention, 'ffn': ffn}."""
+    r_att, r_ffn = split_rng(rng, 2)
+    h = bert_attention(
+        p["attention"], x, x, additive_mask, num_heads,
+        hidden_dropout=hidden_dropout, attn_dropout=attn_dropout, rng=r_att,
+    )
+    return bert_ffn(p["ffn"], h, hidden_dropout=hidden_dropout, rng=r_ffn)
+
+
+def bert_encoder(
+    layers: Sequence[Params],
+    x: jax.Array,
+    mask: jax.Array,
+    num_heads: int,
+    *,
+    hidden_dropout: float = 0.0,
+    attn_dropout: float = 0.0,
+    rng: jax.Array | None = None,
+) -> jax.Array:
+    """A stack of BERT layers with the (1 - m) * -10000 mask of a (B, L) validity mask."""
+    additive = extended_attention_mask(mask, x.dtype)
+    for p, r in zip(layers, split_rng(rng, len(layers))):
+        x = bert_layer(
+            p, x, additive, num_heads, hidden_dropout=hidden_dropout, attn_dropout=attn_dropout, rng=r
+        )
+    return x
+
+
+def classification_head(p: Params, x: jax.Array, eps: float = BERT_LN_EPS) -> jax.Array:
+    """ClsPrediction: Linear(H, H) -> ReLU -> LayerNorm -> Linear(H, 1); returns (..., 1)."""
+    h = layer_norm(p["norm"], jax.nn.relu(dense(p["dense"], x)), eps)
+    return dense(p["out"], h)
+
+
+# ----------------------------------------------------------------------------- init
+
+
+def init_dense(rng: jax.Array, d_in: int, d_out: int, *, bias: bool = True, std: float = 0.02) -> Params:
+    p = {"kernel": std * jax.random.normal(rng, (d_in, d_out), jnp.float32)}
+    if bias:
+        p["bias"] = jnp.zeros((d_out,), jnp.float32)
+    return p
+
+
+def init_layer_norm(d: int) -> Params:
+    return {"scale": jnp.ones((d,), jnp.float32), "bias": jnp.zeros((d,), jnp.float32)}
+
+
+def init_embedding(rng: jax.Array, n: int, d: int, std: float = 0.02) -> Params:
+    return {"embedding": std * jax.random.normal(rng, (n, d), jnp.float32)}
+
+
+def init_attention(rng: jax.Array, hidden: int, ctx_dim: int | None = None) -> Params:
+    ctx_dim = hidden if ctx_dim is None else ctx_dim
+    rq, rk, rv, ro = jax.random.split(rng, 4)
+    return {
+        "query": init_dense(rq, hidden, hidden),
+        "key": init_dense(rk, ctx_dim, hidden),
+        "value": init_dense(rv, ctx_dim, hidden),
+        "output": init_dense(ro, hidden, hidden),
+        "output_norm": init_layer_norm(hidden),
+    }
+
+
+def init_ffn(rng: jax.Array, hidden: int, intermediate: int) -> Params:
+    ri, ro = jax.random.split(rng)
+    return {
+        "intermediate": init_dense(ri, hidden, intermediate),
+        "output": init_dense(ro, intermediate, hidden),
+        "output_norm": init_layer_norm(hidden),
+    }
+
+
+def init_bert_layer(rng: jax.Array, hidden: int, intermediate: int) -> Params:
+    ra, rf = jax.random.split(rng)
+    return {"attention": init_attention(ra, hidden), "ffn": init_ffn(rf, hidden, intermediate)}
+
+
+def init_classification_head(rng: jax.Array, d_in: int, hidden: int) -> Params:
+    r1, r2 = jax.random.split(rng)
+    return {
+        "dense": init_dense(r1, d_in, hidden),
+        "norm": init_layer_norm(hidden),
+        "out": init_dense(r2, hidden, 1),
+    }
