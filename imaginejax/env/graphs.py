@@ -207,6 +207,25 @@ def load_scan_graph(connectivity_dir, scan: str) -> ScanGraph:
         p, q = poses[i], poses[j]
         w = ((p[3] - q[3]) ** 2 + (p[7] - q[7]) ** 2 + (p[11] - q[11]) ** 2) ** 0.5
         weights[i, j] = weights[j, i] = w
+    return scan_graph_from_arrays(scan, viewpoints, positions, adjacency, weights, source_file=path)
+
+
+def scan_graph_from_arrays(scan, viewpoints, positions, adjacency, weights=None, source_file="") -> ScanGraph:
+    """A :class:`ScanGraph` from node arrays (used for synthetic worlds, e.g. the hamt_tiny fixture).
+
+    ``weights`` defaults to the Euclidean distances between ``positions`` on the edges.
+    """
+    viewpoints = tuple(str(v) for v in viewpoints)
+    positions = np.asarray(positions, np.float64)
+    adjacency = np.asarray(adjacency, bool)
+    n = len(viewpoints)
+    if positions.shape != (n, 3) or adjacency.shape != (n, n):
+        raise DataError(f"scan {scan!r}: positions {positions.shape} / adjacency {adjacency.shape} do not fit {n} viewpoints")
+    if len(set(viewpoints)) != n:
+        raise DataError(f"scan {scan!r}: duplicate viewpoint ids")
+    if weights is None:
+        diff = positions[:, None, :] - positions[None, :, :]
+        weights = np.where(adjacency, np.sqrt((diff**2).sum(-1)), 0.0)
     distances = _all_pairs_distances(weights, adjacency)
     return ScanGraph(
         scan=scan,
@@ -215,8 +234,8 @@ def load_scan_graph(connectivity_dir, scan: str) -> ScanGraph:
         positions=positions,
         adjacency=adjacency,
         distances=distances,
-        weights=weights,
-        source_file=path,
+        weights=np.asarray(weights, np.float64),
+        source_file=source_file,
     )
 
 
@@ -316,3 +335,73 @@ def neighbour_candidate(graph: ScanGraph, vp: str, nb: str) -> Candidate:
 def candidates(graph: ScanGraph, vp: str) -> list[Candidate]:
     """Candidates of ``vp``: one per graph neighbour, in graph-neighbour (file) order."""
     return [neighbour_candidate(graph, vp, nb) for nb in graph.neighbours(vp)]
+
+
+CANDIDATE_ORDERS = ("mattersim", "viewpoint_id", "graph")
+
+
+@dataclass(frozen=True, eq=False)
+class CandidateTable:
+    """Candidates of every node of one scan, as lists of per-node arrays (host side, float64).
+
+    ``rows[i]`` are the graph rows of node i's candidates in candidate order; ``point_ids[i]`` their
+    pointId (closest of the 36 views); ``headings``/``elevations`` the absolute candidate direction
+    (view angle + relative angle, as DUET's ``normalized_heading``); ``distances`` Euclidean metres.
+    """
+
+    rows: list
+    point_ids: list
+    headings: list
+    elevations: list
+    distances: list
+
+
+def candidate_table(graph: ScanGraph, order: str = "mattersim") -> CandidateTable:
+    """Candidates of every node, vectorised over the edges of the scan.
+
+    order:
+      * ``"mattersim"``: the order DUET/HAMT ``make_candidate`` builds: the 36 views are swept in index
+        order, each view lists its navigable neighbours (horizontal angle within half the HFOV) sorted by
+        sqrt(rel_h^2 + rel_e^2) as MatterSim's ``ViewpointPtrComp``, and a candidate is placed where it
+        first appears.
+      * ``"viewpoint_id"``: sorted by viewpoint id (what the duet_tiny fixture's synthetic env did).
+      * ``"graph"``: graph-neighbour (connectivity-file) order.
+    """
+    if order not in CANDIDATE_ORDERS:
+        raise ValueError(f"candidate order {order!r} is not one of {CANDIDATE_ORDERS}")
+    src, dst = np.nonzero(graph.adjacency)  # row-major: grouped by source, file order inside
+    d = graph.positions[dst] - graph.positions[src]
+    horiz = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
+    h_abs = np.arctan2(d[:, 0], d[:, 1])
+    e_abs = np.arctan2(d[:, 2], horiz)
+    ix = np.arange(NUM_VIEWS)
+    cam_h, cam_e = view_heading(ix)[None, :], view_elevation(ix)[None, :]
+    delta = h_abs[:, None] - cam_h
+    rel_h = np.arctan2(np.sin(delta), np.cos(delta))
+    rel_e = e_abs[:, None] - cam_e
+    ang = np.sqrt(rel_h**2 + rel_e**2)  # (E, 36)
+    pid = np.argmin(ang, axis=1)  # first minimum = strict '<' sweep, earliest view on ties
+    e_idx = np.arange(len(src))
+    heads = cam_h[0, pid] + rel_h[e_idx, pid]
+    elevs = cam_e[0, pid] + rel_e[e_idx, pid]
+    dist = np.sqrt((d**2).sum(-1))
+    if order == "mattersim":
+        navigable = np.cos(delta) >= math.cos(HALF_HFOV)
+        # Every neighbour is navigable from some view (the nearest heading is <= 15 deg away).
+        first = np.argmax(navigable, axis=1)
+        key_in_view = ang[e_idx, first]
+    n = len(graph.viewpoints)
+    starts = np.searchsorted(src, np.arange(n + 1))
+    out = CandidateTable([], [], [], [], [])
+    for i in range(n):
+        sl = np.arange(starts[i], starts[i + 1])
+        if order == "mattersim":
+            sl = sl[np.lexsort((key_in_view[sl], first[sl]))]
+        elif order == "viewpoint_id":
+            sl = sl[np.argsort([graph.viewpoints[j] for j in dst[sl]], kind="stable")]
+        out.rows.append(dst[sl])
+        out.point_ids.append(pid[sl])
+        out.headings.append(heads[sl])
+        out.elevations.append(elevs[sl])
+        out.distances.append(dist[sl])
+    return out
