@@ -1,0 +1,278 @@
+"""DUET's GraphMap as arrays, checked against the duet_tiny fixture (tests/data/reference/duet_tiny).
+
+The map is driven with the recorded observations (candidate lists, panorama outputs, the actions
+taken, the decision logits) on the real graphs of scans 8194nk5LbLH / zsNo4HB9uLZ and must
+reproduce every recorded ``navigation.in.*`` gmap/vp array, ``derived.vp_cand_gmap_idx``, the
+``gmap_vpids`` / ``no_vp_left`` lists, the trajectories (segments incl. the stop-time jump) and
+REVERIE's ``pred_objid``. All three runs share one compiled ``lax.scan`` over the steps.
+"""
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imaginejax.env import graph_map as gm
+from imaginejax.env.graphs import load_graphs, neighbour_candidate, view_elevation, view_heading
+from imaginejax.errors import ConfigError, DataError
+
+RUNS = [("r2r", "teacher", "teacher"), ("r2r", "argmax", "argmax"), ("reverie", "teacher", "reverie.teacher")]
+# one padded shape for all runs -> one compilation
+N_MAX, C_PAD, V_PAD, T_PAD = 12, 6, 40, 5
+FLOAT_TOL = 1e-5
+
+EXACT_KEYS = ["gmap_step_ids", "gmap_masks", "gmap_visited_masks", "vp_masks", "vp_nav_masks"]
+FLOAT_KEYS = ["gmap_img_embeds", "gmap_pos_fts", "gmap_pair_dists", "vp_pos_fts"]
+
+
+@pytest.fixture(scope="module")
+def fixture(data_dir):
+    ref = data_dir / "reference" / "duet_tiny"
+    with open(ref / "episodes.json") as f:
+        episodes = json.load(f)
+    arrays = dict(np.load(ref / "inputs_outputs.npz"))
+    graphs = load_graphs(data_dir / "connectivity", ["8194nk5LbLH", "zsNo4HB9uLZ"])
+    return episodes, arrays, graphs
+
+
+def _softmax0(logits):
+    x = logits.astype(np.float32)
+    m = x.max(1, keepdims=True)
+    e = np.exp(x - m)
+    return (e[:, 0] / e.sum(1)).astype(np.float32)
+
+
+def _build_run(episodes, arrays, graphs, task, run, prefix_run):
+    """Per-step inputs of the replay (host side), padded to (T_PAD, B, ...)."""
+    items = episodes[task]["items"]
+    rec = episodes[task]["runs"][run]
+    B = len(items)
+    tables = gm.build_episode_tables(graphs, [it["scan"] for it in items], [it["path"][0] for it in items])
+    pano_calls = [c for c in rec["calls"] if c["mode"] == "panorama"]
+    nav_calls = [c for c in rec["calls"] if c["mode"] == "navigation"]
+    T = len(nav_calls)
+    H = arrays[pano_calls[0]["prefix"] + ".out.pano_embeds"].shape[-1]
+    x = {
+        "t": np.arange(T_PAD, dtype=np.int32),
+        "cur": np.zeros((T_PAD, B), np.int32),
+        "cands": np.full((T_PAD, B, C_PAD), -1, np.int32),
+        "active": np.zeros((T_PAD, B), bool),
+        "heading": np.zeros((T_PAD, B), np.float32),
+        "elevation": np.zeros((T_PAD, B), np.float32),
+        "pano": np.zeros((T_PAD, B, V_PAD, H), np.float32),
+        "pano_masks": np.zeros((T_PAD, B, V_PAD), bool),
+        "nav_types": np.zeros((T_PAD, B, V_PAD), np.int32),
+        "action": np.zeros((T_PAD, B), np.int32),
+        "stop_prob": np.zeros((T_PAD, B), np.float32),
+        "og": np.full((T_PAD, B), -1, np.int32),
+    }
+    # agent pose: reset heading of the episode, elevation 0; after a move, the view through which
+    # the previous node of the path saw the target (make_equiv_action + scanvp_cands pointId)
+    cur = [it["path"][0] for it in items]
+    heading = [float(it["heading"]) for it in items]
+    elevation = [0.0] * B
+    n_moves = [0] * B
+    for t in range(T):
+        pano, nav = pano_calls[t], nav_calls[t]
+        assert pano["step"] == nav["step"] == t
+        x["cur"][t] = gm.encode_viewpoints(tables, [[v] for v in cur], 1)[:, 0]
+        x["cands"][t] = gm.encode_viewpoints(tables, pano["cand_vpids"], C_PAD)
+        x["active"][t] = rec["active_per_step"][t]
+        x["heading"][t], x["elevation"][t] = heading, elevation
+        pe = arrays[pano["prefix"] + ".out.pano_embeds"]
+        x["pano"][t, :, : pe.shape[1]] = pe
+        x["pano_masks"][t, :, : pe.shape[1]] = arrays[pano["prefix"] + ".out.pano_masks"]
+        x["nav_types"][t, :, : pe.shape[1]] = arrays[pano["prefix"] + ".in.nav_types"]
+        x["stop_prob"][t] = _softmax0(arrays[nav["prefix"] + ".out.fused_logits"])
+        if task == "reverie":
+            obj_logits = arrays[nav["prefix"] + ".out.obj_logits"]
+            view_lens = arrays[pano["prefix"] + ".in.view_lens"]
+            for b in range(B):
+                objs = pano["obj_ids"][b]
+                if objs:
+                    x["og"][t, b] = objs[int(np.argmax(obj_logits[b, view_lens[b] + 1 :]))]
+        for b in range(B):
+            vp = rec["env_actions_per_step"][t][b]
+            if vp is None:
+                continue
+            # the policy's action is an index into gmap_vpids
+            x["action"][t, b] = nav["gmap_vpids"][b].index(vp)
+            n_moves[b] += 1
+            seg = rec["trajectories"][b]["path"][n_moves[b]]
+            prev = seg[-2] if len(seg) > 1 else cur[b]
+            g = graphs[items[b]["scan"]]
+            pid = neighbour_candidate(g, prev, vp).point_id
+            heading[b], elevation[b] = float(view_heading(pid)), float(view_elevation(pid))
+            cur[b] = vp
+    return tables, x, T
+
+
+def _body(positions, state, x):
+    state = gm.update_graph(state, positions, x["cur"], x["cands"], x["active"])
+    state = gm.update_node_embeds(state, x["t"], x["pano"], x["pano_masks"], x["active"])
+    nav = gm.navigation_inputs(state, x["heading"], x["elevation"], x["pano"], x["pano_masks"], x["nav_types"])
+    state = gm.record_stop_scores(state, x["t"], x["stop_prob"], x["active"], og=x["og"])
+    moving = x["active"] & (x["action"] > 0)
+    _, move_ids, _ = gm.path_to(state, gm.action_slots(nav, x["action"]))
+    just_ended = x["active"] & ~moving
+    stop_slot, _, stop_og, found = gm.best_stop_node(state)
+    _, jump_ids, _ = gm.path_to(state, stop_slot)
+    out = dict(nav)
+    out["move_ids"] = jnp.where(moving[:, None], move_ids, -1)
+    out["jump_ids"] = jnp.where((just_ended & found)[:, None], jump_ids, -1)
+    out["stop_og"] = jnp.where(just_ended, stop_og, -1)
+    out["ended_now"] = just_ended
+    return state, out
+
+
+@jax.jit
+def _replay(positions, x):
+    B = positions.shape[0]
+    state = gm.init_graph_map(B, N_MAX, x["pano"].shape[-1], C_PAD)
+    return jax.lax.scan(lambda s, xt: _body(positions, s, xt), state, x)
+
+
+@pytest.fixture(scope="module")
+def replays(fixture):
+    episodes, arrays, graphs = fixture
+    out = {}
+    for task, run, prefix_run in RUNS:
+        tables, x, T = _build_run(episodes, arrays, graphs, task, run, prefix_run)
+        state, ys = _replay(jnp.asarray(tables.positions), {k: jnp.asarray(v) for k, v in x.items()})
+        out[prefix_run] = (tables, x, T, state, jax.tree_util.tree_map(np.asarray, ys))
+    return out
+
+
+@pytest.mark.parametrize("task,run,prefix_run", RUNS)
+def test_navigation_inputs_match_fixture(fixture, replays, task, run, prefix_run):
+    episodes, arrays, _ = fixture
+    rec = episodes[task]["runs"][run]
+    tables, x, T, state, ys = replays[prefix_run]
+    gm.check_capacity(state)
+    nav_calls = [c for c in rec["calls"] if c["mode"] == "navigation"]
+    keys = EXACT_KEYS + (["vp_obj_masks"] if task == "reverie" else [])
+    worst = {}
+    for t, call in enumerate(nav_calls):
+        p = call["prefix"]
+        n = arrays[p + ".in.gmap_masks"].shape[1]
+        v = arrays[p + ".in.vp_masks"].shape[1]
+        step = {k: val[t] for k, val in ys.items()}
+        assert gm.gmap_vpids(tables, step) == call["gmap_vpids"], f"{p}: gmap_vpids"
+        assert step["no_vp_left"].tolist() == call["no_vp_left"], f"{p}: no_vp_left"
+        for k in keys:
+            mine = step[k][:, :n] if k.startswith("gmap") else step[k][:, :v]
+            np.testing.assert_array_equal(mine, arrays[f"{p}.in.{k}"], err_msg=f"{p}.in.{k}")
+        np.testing.assert_array_equal(
+            step["vp_cand_gmap_idx"][:, :v], arrays[p + ".derived.vp_cand_gmap_idx"], err_msg=p + ".derived.vp_cand_gmap_idx"
+        )
+        for k in FLOAT_KEYS:
+            ref = arrays[f"{p}.in.{k}"]
+            mine = {"gmap_pair_dists": step[k][:, :n, :n], "vp_pos_fts": step[k][:, :v]}.get(k, step[k][:, :n])
+            assert mine.shape == ref.shape, (p, k, mine.shape, ref.shape)
+            diff = float(np.abs(mine - ref).max())
+            worst[k] = max(worst.get(k, 0.0), diff)
+            assert diff <= FLOAT_TOL, f"{p}.in.{k}: max |diff| {diff:.3g} > {FLOAT_TOL}"
+        # beyond the recorded width everything is padding
+        assert not step["gmap_masks"][:, n:].any() and not step["gmap_step_ids"][:, n:].any()
+        assert not step["gmap_pair_dists"][:, n:].any() and not step["gmap_pos_fts"][:, n:].any()
+        assert not step["gmap_img_embeds"][:, n:].any()
+    print(f"\n{prefix_run}: {T} steps, max |diff| " + ", ".join(f"{k} {d:.2e}" for k, d in worst.items()))
+
+
+@pytest.mark.parametrize("task,run,prefix_run", RUNS)
+def test_trajectories_and_stop_jump_match_fixture(fixture, replays, task, run, prefix_run):
+    episodes, _, _ = fixture
+    rec = episodes[task]["runs"][run]
+    tables, x, T, state, ys = replays[prefix_run]
+    # per step: the move segment, then (when the episode ends at that step) the stop-time jump
+    segments = []
+    for t in range(T):
+        segments += [ys["move_ids"][t], ys["jump_ids"][t]]
+    traj = gm.trajectory_segments(tables, segments)
+    assert traj == [r["path"] for r in rec["trajectories"]]
+    if task == "reverie":
+        pred = ys["stop_og"].max(0)  # -1 where None; each item ends once
+        got = [None if int(o) < 0 else int(o) for o in pred]
+        assert got == [r["pred_objid"] for r in rec["trajectories"]]
+        assert ys["ended_now"].sum(0).tolist() == [1, 1, 1]
+
+
+def test_node_embeds_are_masked_means_and_running_means(fixture, replays):
+    """Independent check of the embedding bookkeeping in float64 on the teacher run."""
+    episodes, arrays, _ = fixture
+    tables, x, T, state, ys = replays["teacher"]
+    rec = episodes["r2r"]["runs"]["teacher"]
+    pano_calls = [c for c in rec["calls"] if c["mode"] == "panorama"]
+    b = 1  # zsNo4HB9uLZ item: candidates seen repeatedly before being visited
+    sums, counts, visited = {}, {}, set()
+    for t in range(T):
+        if not rec["active_per_step"][t][b]:
+            continue
+        cur = tables.viewpoints[b][x["cur"][t, b]]
+        visited.add(cur)
+        pe = arrays[pano_calls[t]["prefix"] + ".out.pano_embeds"][b].astype(np.float64)
+        m = arrays[pano_calls[t]["prefix"] + ".out.pano_masks"][b]
+        sums[cur], counts[cur] = pe[m].mean(0), 1
+        for j, vp in enumerate(pano_calls[t]["cand_vpids"][b]):
+            if vp not in visited:
+                sums[vp] = sums.get(vp, 0.0) + pe[j]
+                counts[vp] = counts.get(vp, 0) + 1
+        row = gm.gmap_vpids(tables, {k: v[t] for k, v in ys.items()})[b]
+        for g, vp in enumerate(row[1:], start=1):
+            np.testing.assert_allclose(ys["gmap_img_embeds"][t, b, g], sums[vp] / counts[vp], atol=FLOAT_TOL, rtol=0)
+    assert max(counts.values()) >= 2  # a running mean over several sightings was exercised
+
+
+def test_update_graph_jits_standalone_and_skips_inactive(fixture):
+    _, _, graphs = fixture
+    g = graphs["8194nk5LbLH"]
+    start = "6776097c17ed4b93aee61704eb32f06c"
+    tables = gm.build_episode_tables(graphs, ["8194nk5LbLH"] * 2, [start] * 2)
+    nbs = g.neighbours(start)
+    cands = gm.encode_viewpoints(tables, [nbs, nbs], 4)
+    cur = tables.start_ids
+    state = gm.init_graph_map(2, 8, 4, 4)
+    state = jax.jit(gm.update_graph)(state, tables.positions, cur, cands, np.array([True, False]))
+    assert state.num_nodes.tolist() == [1 + len(nbs), 0]
+    assert state.node_ids[0, : 1 + len(nbs)].tolist() == [g.row(start)] + [g.row(v) for v in nbs]
+    # edge lengths = graph weights; candidate pairs relaxed through the start node
+    for j, v in enumerate(nbs, start=1):
+        assert abs(float(state.dist[0, 0, j]) - g.weights[g.row(start), g.row(v)]) < 1e-5
+    assert abs(float(state.dist[0, 1, 2]) - (g.distance(nbs[0], start) + g.distance(start, nbs[1]))) < 1e-5
+    assert int(state.pivot[0, 1, 2]) == 0 and int(state.pivot[0, 0, 1]) == -1
+    assert bool(state.visited[0, 0]) and not bool(state.visited[0, 1:].any())
+    # from the current node: a direct edge is a 1-hop path, the node itself an empty one
+    _, ids, length = gm.path_to(state, jnp.array([2, 0]))
+    assert length.tolist() == [1, 0]
+    assert ids[0, 0] == g.row(nbs[1]) and (ids[0, 1:] == -1).all() and (ids[1] == -1).all()
+
+
+def test_overflow_is_reported(fixture):
+    _, _, graphs = fixture
+    start = "6776097c17ed4b93aee61704eb32f06c"
+    tables = gm.build_episode_tables(graphs, ["8194nk5LbLH"], [start])
+    nbs = graphs["8194nk5LbLH"].neighbours(start)
+    state = gm.init_graph_map(1, 3, 4, len(nbs))
+    state = gm.update_graph(state, tables.positions, tables.start_ids, gm.encode_viewpoints(tables, [nbs], len(nbs)), np.array([True]))
+    assert int(state.num_nodes[0]) == 3 and (np.asarray(state.cand_slots[0]) == -1).sum() == len(nbs) - 2
+    with pytest.raises(ConfigError, match="n_max=3"):
+        gm.check_capacity(state)
+
+
+def test_bad_input_errors(fixture):
+    _, _, graphs = fixture
+    with pytest.raises(DataError, match="no navigation graph loaded for scan 'nope'"):
+        gm.build_episode_tables(graphs, ["nope"], ["x"])
+    with pytest.raises(DataError, match="'not-a-vp'"):
+        gm.build_episode_tables(graphs, ["8194nk5LbLH"], ["not-a-vp"])
+    tables = gm.build_episode_tables(graphs, ["8194nk5LbLH"], ["6776097c17ed4b93aee61704eb32f06c"])
+    with pytest.raises(DataError, match="item 0, entry 1: viewpoint 'zzz'"):
+        gm.encode_viewpoints(tables, [["6776097c17ed4b93aee61704eb32f06c", "zzz"]], 4)
+    with pytest.raises(ConfigError, match="width 1"):
+        gm.encode_viewpoints(tables, [["6776097c17ed4b93aee61704eb32f06c"] * 2], 1)
+    state = gm.init_graph_map(1, 4, 4, 3)
+    with pytest.raises(ConfigError, match="max_cands=3"):
+        gm.update_graph(state, tables.positions, tables.start_ids, np.full((1, 5), -1), np.array([True]))
+    with pytest.raises(ConfigError, match="n_max must be >= 1"):
+        gm.init_graph_map(1, 0, 4, 3)
