@@ -409,9 +409,11 @@ class _Evaluator:
         if self.official:
             require_all = True
         seen: dict[str, Prediction] = {}
-        for p in predictions:
+        for p in predictions:  # record-level id errors first, then completeness
             if p.instr_id in seen:
                 raise DataError(f"{p.where()}: duplicate instruction id (also record {seen[p.instr_id].record})")
+            if p.instr_id not in self.gt:
+                raise DataError(f"{p.where()}: unknown instruction id (not an evaluated {self.task} episode)")
             seen[p.instr_id] = p
         if require_all:
             missing = [i for i in self.gt if i not in seen]
