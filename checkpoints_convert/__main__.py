@@ -1,0 +1,153 @@
+"""`python -m checkpoints_convert` (also the `imaginejax-convert` console script).
+
+  import        original PyTorch DUET / HAMT checkpoint -> imaginejax model dir (Orbax + config.json)
+  export        imaginejax model dir -> original PyTorch layout (loadable by the original code)
+  check-fixture replay a reference fixture (duet_tiny / hamt_tiny format) and compare every output
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import sys
+import time
+
+from imaginejax.errors import ImagineJaxError
+
+
+def _detect_model(path: pathlib.Path, forced: str | None) -> str:
+    if forced:
+        return forced
+    from checkpoints_convert import torch_io
+
+    sd = torch_io.split_agent_checkpoint(torch_io.load_torch_file(path), path=path)["vln_bert"]
+    if any(k.startswith("global_encoder.") for k in sd):
+        return "duet"
+    if any(k.startswith("hist_embeddings.") for k in sd):
+        return "hamt"
+    raise ImagineJaxError(f"{path}: neither a DUET (global_encoder.*) nor a HAMT (hist_embeddings.*) checkpoint")
+
+
+def _heads_from_config_json(path: pathlib.Path) -> int | None:
+    cfg = path.parent / "config.json"
+    if cfg.is_file():
+        try:
+            return json.loads(cfg.read_text()).get("num_attention_heads")
+        except json.JSONDecodeError:
+            return None
+    return None
+
+
+def cmd_import(args) -> int:
+    from imaginejax.checkpoint import save_model, tree_to_numpy
+
+    src = pathlib.Path(args.checkpoint)
+    model = _detect_model(src, args.model)
+    heads = args.num_heads or _heads_from_config_json(src)
+    t0 = time.time()
+    if model == "duet":
+        from checkpoints_convert.duet import import_duet_checkpoint
+
+        params, critic, config = import_duet_checkpoint(src, num_heads=heads, og_head_path=args.og_head)
+    else:
+        from checkpoints_convert.hamt import import_hamt_checkpoint
+
+        params, critic, config = import_hamt_checkpoint(src, num_heads=heads)
+    out = save_model(args.out, tree_to_numpy(params), model=model, config=dataclasses.asdict(config),
+                     critic=None if critic is None else tree_to_numpy(critic), source=str(src),
+                     overwrite=args.overwrite)
+    import jax
+
+    n = sum(x.size for x in jax.tree_util.tree_leaves(params))
+    print(f"{model}: {n:,} parameters ({len(jax.tree_util.tree_leaves(params))} tensors) -> {out} "
+          f"[{time.time() - t0:.1f} s]")
+    print(json.dumps(dataclasses.asdict(config), sort_keys=True))
+    return 0
+
+
+def cmd_export(args) -> int:
+    from imaginejax.checkpoint import load_model
+
+    params, critic, meta = load_model(args.model_dir)
+    if meta["model"] == "duet":
+        from checkpoints_convert.duet import export_duet_checkpoint
+        from imaginejax.models.duet import DuetConfig
+
+        export_duet_checkpoint(args.out, params, DuetConfig.from_dict(meta["config"]), critic)
+    elif meta["model"] == "hamt":
+        from checkpoints_convert import hamt
+
+        hamt.export_hamt_checkpoint(params, critic, hamt.config_from_dict(meta["config"]), args.out)
+    else:
+        raise ImagineJaxError(f"{args.model_dir}: unknown model kind {meta['model']!r}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_check_fixture(args) -> int:
+    d = pathlib.Path(args.fixture_dir)
+    cfg = d / "config.json"
+    kind = None
+    if cfg.is_file():
+        text = cfg.read_text()
+        kind = "hamt" if ("hist_enc_pano" in text or "num_h_pano_layers" in text or "hamt" in text.lower()[:200]) else None
+    from checkpoints_convert.duet_fixture import is_duet_fixture
+
+    t0 = time.time()
+    if kind != "hamt" and is_duet_fixture(d):
+        from checkpoints_convert.duet_fixture import replay_duet_fixture
+
+        results = replay_duet_fixture(d, num_heads=args.num_heads)
+    else:
+        from checkpoints_convert.hamt_fixture import replay_hamt_fixture
+
+        results = replay_hamt_fixture(d)
+    for r in results:
+        if args.verbose or not r.ok:
+            print(r.line())
+    bad = [r for r in results if not r.ok]
+    worst = max((r.max_abs_diff for r in results), default=0.0)
+    print(f"{d}: {len(results)} outputs compared, {len(bad)} failed, max |diff| {worst:.3e} "
+          f"(tolerance 1e-4, masks and -inf patterns exact) [{time.time() - t0:.1f} s]")
+    return 1 if bad or not results else 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m checkpoints_convert", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    q = sub.add_parser("import", help="PyTorch checkpoint -> imaginejax model directory")
+    q.add_argument("checkpoint", help="original checkpoint file (e.g. best_val_unseen)")
+    q.add_argument("--out", required=True, help="output model directory")
+    q.add_argument("--model", choices=("duet", "hamt"), help="default: detected from the tensor names")
+    q.add_argument("--num-heads", type=int, help="attention heads (default: config.json beside the "
+                   "checkpoint, else hidden/64 for hidden >= 256)")
+    q.add_argument("--og-head", help="extra state dict merged in (e.g. a REVERIE og_head)")
+    q.add_argument("--overwrite", action="store_true")
+    q.set_defaults(func=cmd_import)
+
+    e = sub.add_parser("export", help="imaginejax model directory -> original PyTorch layout")
+    e.add_argument("model_dir")
+    e.add_argument("--out", required=True, help="output checkpoint file")
+    e.set_defaults(func=cmd_export)
+
+    c = sub.add_parser("check-fixture", help="replay a reference fixture and compare every output")
+    c.add_argument("fixture_dir")
+    c.add_argument("--num-heads", type=int)
+    c.add_argument("-v", "--verbose", action="store_true", help="print every comparison, not only failures")
+    c.set_defaults(func=cmd_check_fixture)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ImagineJaxError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

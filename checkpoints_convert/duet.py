@@ -1,0 +1,219 @@
+"""DUET / DUET-Imagine (R2R and REVERIE) checkpoints <-> imaginejax params.
+
+`duet_rules(config)` is the declarative table (torch name -> params path + transform);
+`infer_duet_config(sd)` reads the model configuration off the tensor shapes;
+`import_duet_checkpoint` / `export_duet_checkpoint` convert whole agent checkpoints.
+"""
+from __future__ import annotations
+
+import os
+import re
+from typing import Mapping
+
+import numpy as np
+
+from checkpoints_convert import table as T
+from checkpoints_convert import torch_io
+from imaginejax.errors import CheckpointError
+from imaginejax.models.duet import DuetConfig
+
+# Tensors of the LAD late-fusion branch (branch `aperinch-imagine-reverie-LAD-fusion`).
+LAD_PREFIXES = ("node_dis_reg_head.", "global_distsap_head.")
+
+
+def duet_rules(config: DuetConfig) -> list[T.Rule]:
+    h, i = config.hidden_size, config.intermediate_size
+    rules: list[T.Rule] = [
+        *T.embedding("embeddings.word_embeddings", ("text_embeddings", "word"), config.vocab_size, h),
+        *T.embedding("embeddings.position_embeddings", ("text_embeddings", "position"), config.max_position_embeddings, h),
+        *T.embedding("embeddings.token_type_embeddings", ("text_embeddings", "token_type"), config.type_vocab_size, h),
+        *T.layer_norm("embeddings.LayerNorm", ("text_embeddings", "norm"), h),
+    ]
+    for n in range(config.num_l_layers):
+        rules += T.bert_layer(f"lang_encoder.layer.{n}", ("text_encoder", n), h, i)
+
+    pe = ("panorama_embeddings",)
+    rules += [
+        *T.linear("img_embeddings.img_linear", pe + ("img_linear",), config.image_feat_size, h),
+        *T.layer_norm("img_embeddings.img_layer_norm", pe + ("img_norm",), h),
+        *T.linear("img_embeddings.loc_linear", pe + ("loc_linear",), config.angle_feat_size + 3, h),
+        *T.layer_norm("img_embeddings.loc_layer_norm", pe + ("loc_norm",), h),
+        *T.embedding("img_embeddings.nav_type_embedding", pe + ("nav_type",), 3, h),
+        *T.layer_norm("img_embeddings.layer_norm", pe + ("norm",), h),
+    ]
+    if config.separate_object_linear:
+        rules += [
+            *T.linear("img_embeddings.obj_linear", pe + ("obj_linear",), config.obj_feat_size, h),
+            *T.layer_norm("img_embeddings.obj_layer_norm", pe + ("obj_norm",), h),
+        ]
+    for n in range(config.num_pano_layers):
+        src, dst = f"img_embeddings.pano_encoder.layers.{n}", ("panorama_encoder", "layers", n)
+        rules += [
+            *T.torch_mha(f"{src}.self_attn", dst + ("self_attn",), h),
+            *T.linear(f"{src}.linear1", dst + ("linear1",), h, i),
+            *T.linear(f"{src}.linear2", dst + ("linear2",), i, h),
+            *T.layer_norm(f"{src}.norm1", dst + ("norm1",), h),
+            *T.layer_norm(f"{src}.norm2", dst + ("norm2",), h),
+        ]
+    rules += T.layer_norm("img_embeddings.pano_encoder.norm", ("panorama_encoder", "norm"), h)
+
+    def x_layers(src_enc: str, dst_enc: tuple) -> list[T.Rule]:
+        out = []
+        for n in range(config.num_x_layers):
+            src, dst = f"{src_enc}.encoder.x_layers.{n}", dst_enc + ("layers", n)
+            out += T.bert_attention(f"{src}.visual_attention.att", f"{src}.visual_attention.output",
+                                    dst + ("cross_attention",), h)
+            out += T.bert_attention(f"{src}.visn_self_att.self", f"{src}.visn_self_att.output",
+                                    dst + ("self_attention",), h)
+            out += T.bert_ffn(f"{src}.visn_inter", f"{src}.visn_output", dst + ("ffn",), h, i)
+        return out
+
+    rules += [
+        *T.linear("local_encoder.vp_pos_embeddings.0", ("local_encoder", "vp_pos_linear"), 2 * config.angle_feat_size + 6, h),
+        *T.layer_norm("local_encoder.vp_pos_embeddings.1", ("local_encoder", "vp_pos_norm"), h),
+        *x_layers("local_encoder", ("local_encoder",)),
+        *T.linear("global_encoder.gmap_pos_embeddings.0", ("global_encoder", "gmap_pos_linear"), config.angle_feat_size + 3, h),
+        *T.layer_norm("global_encoder.gmap_pos_embeddings.1", ("global_encoder", "gmap_pos_norm"), h),
+        *T.embedding("global_encoder.gmap_step_embeddings", ("global_encoder", "gmap_step"), config.max_action_steps, h),
+        *x_layers("global_encoder", ("global_encoder",)),
+        *T.classification_head("global_sap_head", ("global_action_head",), h, h),
+        *T.classification_head("local_sap_head", ("local_action_head",), h, h),
+    ]
+    if config.graph_sprels:
+        rules += T.linear("global_encoder.sprel_linear", ("global_encoder", "sprel"), 1, 1)
+    if config.fusion == "dynamic":
+        rules += T.classification_head("sap_fuse_linear", ("fusion_gate",), 2 * h, h)
+    if config.object_head:
+        rules += T.classification_head("og_head", ("object_head",), h, h)
+    if config.use_imagination:
+        f = config.imagination_feat_size
+        m = config.imagination_mlp_hidden
+        rules += [
+            *T.embedding("imagine_embeddings.type_embedding", ("imagination_type_embedding",), 1, h),
+            *T.linear("contrastive_alignment_model.image_proj.fc1", ("imagination_mlp", "fc1"), f, m, bias=False),
+            *T.linear("contrastive_alignment_model.image_proj.fc2", ("imagination_mlp", "fc2"), m, m, bias=False),
+            *T.linear("contrastive_alignment_model.image_proj.fc3", ("imagination_mlp", "fc3"), m, h, bias=False),
+        ]
+    return rules
+
+
+def critic_rules(hidden: int, inner: int) -> list[T.Rule]:
+    """Critic `state2value` = Seq(Linear(H, 512), ReLU, Dropout, Linear(512, 1))."""
+    return [
+        *T.linear("state2value.0", ("hidden",), hidden, inner),
+        *T.linear("state2value.3", ("value",), inner, 1),
+    ]
+
+
+def _count_layers(sd: Mapping[str, np.ndarray], pattern: str) -> int:
+    rx = re.compile(pattern)
+    idx = {int(m.group(1)) for k in sd for m in [rx.match(k)] if m}
+    if idx and idx != set(range(max(idx) + 1)):
+        raise CheckpointError(f"layer indices of {pattern!r} are not contiguous: {sorted(idx)}")
+    return len(idx)
+
+
+def _shape(sd, key, where):
+    if key not in sd:
+        raise CheckpointError(f"{where}: cannot infer the DUET config: tensor {key!r} is missing")
+    return tuple(sd[key].shape)
+
+
+def infer_duet_config(sd: Mapping[str, np.ndarray], *, num_heads: int | None = None,
+                      where: str = "checkpoint", **overrides) -> DuetConfig:
+    """Model configuration from tensor shapes (prefix-free state dict)."""
+    vocab, hidden = _shape(sd, "embeddings.word_embeddings.weight", where)
+    inter = _shape(sd, "lang_encoder.layer.0.intermediate.dense.weight", where)[0] if \
+        "lang_encoder.layer.0.intermediate.dense.weight" in sd else _shape(
+            sd, "img_embeddings.pano_encoder.layers.0.linear1.weight", where)[0]
+    if num_heads is None:
+        # bert-base-style models use 64-d heads; smaller hidden sizes are ambiguous.
+        if hidden >= 256 and hidden % 64 == 0:
+            num_heads = hidden // 64
+        else:
+            raise CheckpointError(
+                f"{where}: cannot infer the number of attention heads of a hidden-{hidden} model from tensor "
+                "shapes; pass num_heads (CLI: --num-heads, or a config.json next to the checkpoint)"
+            )
+    has_imag = "imagine_embeddings.type_embedding.weight" in sd
+    obj_feat = 0
+    if "og_head.net.0.weight" in sd:
+        obj_feat = (_shape(sd, "img_embeddings.obj_linear.weight", where)[1]
+                    if "img_embeddings.obj_linear.weight" in sd
+                    else _shape(sd, "img_embeddings.img_linear.weight", where)[1])
+    cfg = dict(
+        hidden_size=hidden,
+        num_attention_heads=num_heads,
+        intermediate_size=inter,
+        num_l_layers=_count_layers(sd, r"lang_encoder\.layer\.(\d+)\."),
+        num_pano_layers=_count_layers(sd, r"img_embeddings\.pano_encoder\.layers\.(\d+)\."),
+        num_x_layers=_count_layers(sd, r"global_encoder\.encoder\.x_layers\.(\d+)\."),
+        vocab_size=vocab,
+        max_position_embeddings=_shape(sd, "embeddings.position_embeddings.weight", where)[0],
+        type_vocab_size=_shape(sd, "embeddings.token_type_embeddings.weight", where)[0],
+        image_feat_size=_shape(sd, "img_embeddings.img_linear.weight", where)[1],
+        angle_feat_size=_shape(sd, "img_embeddings.loc_linear.weight", where)[1] - 3,
+        obj_feat_size=obj_feat,
+        max_action_steps=_shape(sd, "global_encoder.gmap_step_embeddings.weight", where)[0],
+        graph_sprels="global_encoder.sprel_linear.weight" in sd,
+        fusion="dynamic" if "sap_fuse_linear.net.0.weight" in sd else "avg",
+        use_imagination=has_imag,
+        imagination_feat_size=(_shape(sd, "contrastive_alignment_model.image_proj.fc1.weight", where)[1]
+                               if has_imag else hidden),
+        imagination_mlp_hidden=(_shape(sd, "contrastive_alignment_model.image_proj.fc1.weight", where)[0]
+                                if has_imag else 512),
+    )
+    cfg.update(overrides)
+    return DuetConfig(**cfg)
+
+
+def convert_duet_state_dict(
+    sd: Mapping[str, np.ndarray], *, num_heads: int | None = None, where: str = "checkpoint",
+    allow_lad: bool = False, **overrides,
+) -> tuple[dict, DuetConfig]:
+    """Prefix-free numpy state dict -> (params, config). Strict: one error for every problem."""
+    lad = sorted(k for k in sd if k.startswith(LAD_PREFIXES))
+    if lad and not allow_lad:
+        raise CheckpointError(
+            f"{where}: this is a LAD late-fusion checkpoint ({len(lad)} tensors under "
+            f"{', '.join(LAD_PREFIXES)}); the LAD branch is not supported yet. Tensors: {lad[:4]} ..."
+        )
+    sd = {k: v for k, v in sd.items() if not k.startswith(LAD_PREFIXES)}
+    config = infer_duet_config(sd, num_heads=num_heads, where=where, **overrides)
+    params = T.import_tensors(sd, duet_rules(config), what=where)
+    return params, config
+
+
+def import_duet_checkpoint(path: str | os.PathLike, *, num_heads: int | None = None,
+                           og_head_path: str | os.PathLike | None = None, **overrides):
+    """Original agent checkpoint file -> (params, critic_params or None, config).
+
+    `og_head_path`: extra tensors (e.g. the fixture's `reverie_og_head.pt`) merged in before conversion.
+    """
+    parts = torch_io.split_agent_checkpoint(torch_io.load_torch_file(path), path=path)
+    sd = dict(parts["vln_bert"])
+    if og_head_path is not None:
+        extra = torch_io.split_agent_checkpoint(torch_io.load_torch_file(og_head_path), path=og_head_path)
+        sd.update(extra["vln_bert"])
+    params, config = convert_duet_state_dict(sd, num_heads=num_heads, where=str(path), **overrides)
+    critic = None
+    if parts["critic"]:
+        csd = parts["critic"]
+        inner, hidden = _shape(csd, "state2value.0.weight", f"{path} [critic]")
+        critic = T.import_tensors(csd, critic_rules(hidden, inner), what=f"{path} [critic]")
+    return params, critic, config
+
+
+def export_duet_state_dict(params, config: DuetConfig) -> dict[str, np.ndarray]:
+    return T.export_tensors(params, duet_rules(config))
+
+
+def export_duet_checkpoint(path: str | os.PathLike, params, config: DuetConfig, critic=None, *, epoch: int = 0) -> None:
+    """Write the original `Seq2SeqAgent.save` layout (`vln_bert.` keys), loadable by the PyTorch code."""
+    model_sd = export_duet_state_dict(params, config)
+    critic_sd = None
+    if critic is not None:
+        inner = np.asarray(critic["hidden"]["kernel"]).shape[1]
+        hidden = np.asarray(critic["hidden"]["kernel"]).shape[0]
+        critic_sd = T.export_tensors(critic, critic_rules(hidden, inner))
+    torch_io.save_agent_checkpoint(path, model_sd, critic_sd, epoch=epoch)

@@ -1,0 +1,209 @@
+"""Replay a DUET-Imagine reference fixture (the duet_tiny format) through the JAX functions.
+
+A fixture directory holds `state_dict.pt` (original agent layout), `inputs_outputs.npz` with every
+recorded model call named `<run>.<cc>.<mode>.<in|out|derived>.<name>`, optionally
+`reverie_og_head.pt` (object-grounding head tensors for the REVERIE runs), `config.json` (for the
+number of attention heads) and `episodes.json` (python-list inputs). Each call is replayed in
+isolation from its recorded inputs; the per-episode tensors a call references (text, imaginations,
+the panorama of the same step) are the recorded outputs of the earlier calls of the same run.
+Nothing here depends on the particular fixture: sizes, runs and call order are read from the files.
+"""
+from __future__ import annotations
+
+import json
+import pathlib
+import re
+from collections import OrderedDict
+
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from checkpoints_convert.compare import Comparison, compare
+from checkpoints_convert.duet import import_duet_checkpoint
+from imaginejax.errors import CheckpointError
+from imaginejax.models import duet, imagination
+
+# Compiled once per (config, shapes); faster than op-by-op dispatch even with a few shapes per run.
+_language = jax.jit(duet.encode_language, static_argnums=3)
+_imagine = jax.jit(imagination.embed_imaginations)
+_align = jax.jit(imagination.align_imaginations, static_argnames=("project_all",))
+_panorama = jax.jit(duet.encode_panorama, static_argnums=5)
+_context = jax.jit(duet.episode_context)
+_navigate = jax.jit(duet.navigate, static_argnames=("config",))
+
+KEY = re.compile(r"^(?P<run>.+)\.(?P<cc>\d+)\.(?P<mode>[a-z_]+)\.(?P<kind>in|out|derived)\.(?P<name>.+)$")
+
+
+def is_duet_fixture(fixture_dir) -> bool:
+    d = pathlib.Path(fixture_dir)
+    if not (d / "inputs_outputs.npz").is_file():
+        return False
+    with np.load(d / "inputs_outputs.npz") as z:
+        return any(".panorama." in k or ".navigation." in k for k in z.files)
+
+
+def _calls(npz) -> "OrderedDict[str, list[tuple[int, str, dict]]]":
+    runs: OrderedDict[str, dict[int, tuple[str, dict]]] = OrderedDict()
+    for key in npz.files:
+        m = KEY.match(key)
+        if not m:
+            raise CheckpointError(f"inputs_outputs.npz: unexpected array name {key!r}")
+        run, cc, mode = m["run"], int(m["cc"]), m["mode"]
+        call = runs.setdefault(run, {}).setdefault(cc, (mode, {"in": {}, "out": {}, "derived": {}}))
+        if call[0] != mode:
+            raise CheckpointError(f"inputs_outputs.npz: call {run}.{cc:02d} has two modes ({call[0]}, {mode})")
+        call[1][m["kind"]][m["name"]] = npz[key]
+    return OrderedDict((run, [(cc, mode, arrs) for cc, (mode, arrs) in sorted(calls.items())])
+                       for run, calls in runs.items())
+
+
+def _num_heads(d: pathlib.Path, override: int | None) -> int | None:
+    if override is not None:
+        return override
+    cfg = d / "config.json"
+    if cfg.is_file():
+        return json.loads(cfg.read_text()).get("num_attention_heads")
+    return None
+
+
+def _ce_sum(logits: np.ndarray, targets: np.ndarray, ignore: int = -100) -> float:
+    """torch CrossEntropyLoss(ignore_index=-100, reduction='sum') on (B, C) logits with -inf entries."""
+    total = 0.0
+    for row, t in zip(logits.astype(np.float64), targets):
+        if t == ignore:
+            continue
+        finite = row[np.isfinite(row)]
+        m = finite.max()
+        total += float(m + np.log(np.sum(np.exp(finite - m))) - row[t])
+    return total
+
+
+def replay_duet_fixture(fixture_dir, *, num_heads: int | None = None) -> list[Comparison]:
+    d = pathlib.Path(fixture_dir)
+    npz_path = d / "inputs_outputs.npz"
+    if not npz_path.is_file():
+        raise CheckpointError(f"{d}: no inputs_outputs.npz")
+    heads = _num_heads(d, num_heads)
+    r2r_params, _, r2r_cfg = import_duet_checkpoint(d / "state_dict.pt", num_heads=heads)
+    og = d / "reverie_og_head.pt"
+    reverie = None
+    results: list[Comparison] = []
+    with np.load(npz_path) as npz:
+        runs = _calls(npz)
+    episodes = json.loads((d / "episodes.json").read_text()) if (d / "episodes.json").is_file() else None
+
+    for run, calls in runs.items():
+        uses_objects = any(mode == "panorama" and "obj_img_fts" in a["in"] for _, mode, a in calls)
+        if uses_objects:
+            if reverie is None:
+                if not og.is_file():
+                    raise CheckpointError(f"{d}: run {run!r} has object inputs but there is no reverie_og_head.pt")
+                p, _, c = import_duet_checkpoint(d / "state_dict.pt", num_heads=heads, og_head_path=og)
+                reverie = (p, c)
+            params, cfg = reverie
+        else:
+            params, cfg = r2r_params, r2r_cfg
+        results += _replay_run(run, calls, params, cfg, episodes)
+    return results
+
+
+def _replay_run(run, calls, params, cfg: duet.DuetConfig, episodes) -> list[Comparison]:
+    out: list[Comparison] = []
+    text = text_masks = imag = imag_masks = pano = None
+
+    def check(prefix, name, ours, arrays):
+        if name in arrays:
+            out.append(compare(f"{prefix}.{name}", ours, arrays[name]))
+
+    for cc, mode, a in calls:
+        prefix = f"{run}.{cc:02d}.{mode}"
+        i, o, dv = a["in"], a["out"], a["derived"]
+        if mode == "language":
+            ours = _language(params, jnp.asarray(i["txt_ids"]), jnp.asarray(i["txt_masks"]), cfg)
+            check(prefix + ".out", "txt_embeds", ours, o)
+            text, text_masks = o["txt_embeds"], i["txt_masks"]
+        elif mode == "imagine":
+            ours = _imagine(params, jnp.asarray(i["imagine_feats"]))
+            check(prefix + ".out", "imagine_embeds", ours, o)
+        elif mode == "align_with_contrastive_loss":
+            counts = dv["np_token_counts"]
+            aligned, loss = _align(
+                params, jnp.asarray(text), jnp.asarray(i["align_imagine_embeds"]),
+                jnp.asarray(i["imagine_masks"]), jnp.asarray(counts),
+                project_all=cfg.project_all_imaginations,
+            )
+            check(prefix + ".out", "aligned_imagine_embeds", aligned, o)
+            check(prefix + ".out", "loss", loss, o)
+            if "projected" in dv:
+                projected = (counts.sum(-1) > 0) & i["imagine_masks"]
+                out.append(compare(f"{prefix}.derived.projected", projected, dv["projected"]))
+            ep_counts = _episode_token_counts(episodes, run, cc, counts.shape)
+            if ep_counts is not None:
+                out.append(compare(f"{prefix}.derived.np_token_counts(from episodes.json)", ep_counts, counts))
+            imag, imag_masks = o["aligned_imagine_embeds"], i["imagine_masks"]
+        elif mode == "panorama":
+            emb, masks = _panorama(
+                params, jnp.asarray(i["view_img_fts"]), jnp.asarray(i["loc_fts"]),
+                jnp.asarray(i["nav_types"]), jnp.asarray(i["view_lens"]), cfg,
+                obj_img_fts=jnp.asarray(i["obj_img_fts"]) if "obj_img_fts" in i else None,
+                obj_lens=jnp.asarray(i["obj_lens"]) if "obj_lens" in i else None,
+            )
+            check(prefix + ".out", "pano_embeds", emb, o)
+            check(prefix + ".out", "pano_masks", masks, o)
+            pano = o["pano_embeds"]
+        elif mode == "navigation":
+            if text is None or pano is None:
+                raise CheckpointError(f"{prefix}: navigation call before its language / panorama call")
+            ctx = _context(
+                jnp.asarray(text), jnp.asarray(text_masks),
+                None if imag is None else jnp.asarray(imag),
+                None if imag_masks is None else jnp.asarray(imag_masks),
+            )
+            b, _, h = pano.shape
+            vp_img = np.concatenate([np.zeros((b, 1, h), pano.dtype), pano], axis=1)
+            res = _navigate(
+                params, ctx,
+                gmap_img_embeds=jnp.asarray(i["gmap_img_embeds"]), gmap_step_ids=jnp.asarray(i["gmap_step_ids"]),
+                gmap_pos_fts=jnp.asarray(i["gmap_pos_fts"]), gmap_masks=jnp.asarray(i["gmap_masks"]),
+                gmap_pair_dists=jnp.asarray(i["gmap_pair_dists"]),
+                gmap_visited_masks=jnp.asarray(i["gmap_visited_masks"]),
+                vp_img_embeds=jnp.asarray(vp_img), vp_pos_fts=jnp.asarray(i["vp_pos_fts"]),
+                vp_masks=jnp.asarray(i["vp_masks"]), vp_nav_masks=jnp.asarray(i["vp_nav_masks"]),
+                vp_cand_gmap_idx=jnp.asarray(dv["vp_cand_gmap_idx"]),
+                vp_obj_masks=jnp.asarray(i["vp_obj_masks"]) if "vp_obj_masks" in i else None,
+                config=cfg,
+            )
+            for name in ("gmap_embeds", "vp_embeds", "global_logits", "local_logits", "fused_logits", "obj_logits"):
+                if name in o:
+                    if name not in res:
+                        out.append(Comparison(f"{prefix}.out.{name}", float("inf"), False, shape_ok=False))
+                    else:
+                        check(prefix + ".out", name, res[name], o)
+            logits = np.asarray(duet.decision_logits(res, cfg))
+            if "nav_targets" in dv and "nav_ce_sum" in dv:
+                out.append(compare(f"{prefix}.derived.nav_ce_sum", np.float32(_ce_sum(logits, dv["nav_targets"])),
+                                   dv["nav_ce_sum"]))
+            if "obj_targets" in dv and "obj_ce_sum" in dv and "obj_logits" in res:
+                out.append(compare(f"{prefix}.derived.obj_ce_sum",
+                                   np.float32(_ce_sum(np.asarray(res["obj_logits"]), dv["obj_targets"])),
+                                   dv["obj_ce_sum"]))
+        else:
+            raise CheckpointError(f"{prefix}: unknown mode {mode!r}")
+    return out
+
+
+def _episode_token_counts(episodes, run, cc, shape):
+    """Rebuild the noun-phrase token counts from episodes.json's python inputs (R2R runs only)."""
+    if episodes is None:
+        return None
+    task, _, run_name = run.rpartition(".")
+    task = task or "r2r"
+    try:
+        call = episodes[task]["runs"][run_name]["calls"][cc]
+        segs, flags = call["noun_phrase_segs"], call["sub_instr_imag_flag"]
+    except (KeyError, IndexError, TypeError):
+        return None
+    b, k, length = shape
+    return imagination.noun_phrase_token_counts(segs, flags, length, k)

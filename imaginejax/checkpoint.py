@@ -1,0 +1,79 @@
+"""Model checkpoints in imaginejax's own format: an Orbax params tree plus a JSON model config.
+
+Layout of a converted / trained model directory:
+  DIR/config.json    {"model": "duet" | "hamt", "config": {...dataclass fields...}, "source": ...}
+  DIR/params/        Orbax checkpoint of the params pytree
+  DIR/critic/        Orbax checkpoint of the critic params (optional)
+Orbax writes into a temporary directory and renames it when complete, so a killed save never
+leaves a half-written checkpoint that looks finished.
+"""
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import tempfile
+from typing import Any
+
+import numpy as np
+
+from imaginejax.errors import CheckpointError
+
+
+def _checkpointer():
+    import orbax.checkpoint as ocp
+
+    return ocp.StandardCheckpointer()
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=1, sort_keys=True)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def save_model(directory: str | os.PathLike, params: Any, *, model: str, config: dict,
+               critic: Any = None, source: str | None = None, overwrite: bool = False) -> pathlib.Path:
+    directory = pathlib.Path(directory).absolute()
+    if directory.exists() and any(directory.iterdir()) and not overwrite:
+        raise CheckpointError(f"{directory}: output directory exists and is not empty (use --overwrite)")
+    directory.mkdir(parents=True, exist_ok=True)
+    ck = _checkpointer()
+    for name, tree in (("params", params), ("critic", critic)):
+        if tree is None:
+            continue
+        ck.save(directory / name, tree, force=overwrite)
+    ck.wait_until_finished()
+    write_json_atomic(directory / "config.json", {"model": model, "config": config, "source": source})
+    return directory
+
+
+def load_model(directory: str | os.PathLike) -> tuple[Any, Any, dict]:
+    """-> (params, critic or None, {"model", "config", "source"}); arrays come back as numpy/jax arrays."""
+    directory = pathlib.Path(directory).absolute()
+    cfg_path = directory / "config.json"
+    if not cfg_path.is_file():
+        raise CheckpointError(f"{directory}: not an imaginejax model directory (no config.json)")
+    try:
+        meta = json.loads(cfg_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{cfg_path}: malformed JSON: {exc}") from exc
+    if not (directory / "params").is_dir():
+        raise CheckpointError(f"{directory}: no params/ checkpoint")
+    ck = _checkpointer()
+    params = ck.restore(directory / "params")
+    critic = ck.restore(directory / "critic") if (directory / "critic").is_dir() else None
+    return params, critic, meta
+
+
+def tree_to_numpy(tree: Any) -> Any:
+    import jax
+
+    return jax.tree_util.tree_map(np.asarray, tree)

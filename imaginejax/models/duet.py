@@ -1,0 +1,443 @@
+"""DUET-Imagine (Chen et al. 2022 + Perincherry et al. 2025) as pure functions.
+
+The original `GlocalTextPathNavCMT.forward(mode, batch)` has one function per mode here:
+  'language'                     -> `encode_language`   (imaginejax.models.text_encoder)
+  'imagine'                      -> `embed_imaginations` (imaginejax.models.imagination)
+  'align_with_contrastive_loss'  -> `align_imaginations` (imaginejax.models.imagination)
+  'panorama'                     -> `encode_panorama`
+  'navigation'                   -> `navigate` (coarse-scale GraphMap encoder, fine-scale local
+                                     encoder, dynamic fusion, action + object heads)
+
+Params (nested dicts, see imaginejax.models.layers for leaf layouts):
+  text_embeddings, text_encoder                      the language BERT
+  panorama_embeddings {img_linear, img_norm, loc_linear, loc_norm, nav_type, norm, [obj_linear, obj_norm]}
+  panorama_encoder {layers: [{norm1, self_attn{query,key,value,out}, norm2, linear1, linear2}], norm}
+  local_encoder  {vp_pos_linear, vp_pos_norm, layers: [cross_modal_layer]}       fine scale
+  global_encoder {gmap_pos_linear, gmap_pos_norm, gmap_step, sprel, layers: [...]}  coarse scale
+    cross_modal_layer = {cross_attention, self_attention: attention, ffn}
+  global_action_head, local_action_head, fusion_gate, [object_head]   ClsPrediction heads
+  imagination_type_embedding, imagination_mlp                         the VLN-Imagine parts
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from imaginejax.errors import ConfigError
+from imaginejax.models import imagination, layers, text_encoder
+from imaginejax.models.layers import Params
+
+PANO_LN_EPS = 1e-5  # torch.nn.LayerNorm default inside the DETR-style panorama encoder layers
+
+
+@dataclasses.dataclass(frozen=True)
+class DuetConfig:
+    hidden_size: int = 768
+    num_attention_heads: int = 12
+    intermediate_size: int = 3072
+    num_l_layers: int = 9
+    num_pano_layers: int = 2
+    num_x_layers: int = 4
+    vocab_size: int = 30522
+    max_position_embeddings: int = 512
+    type_vocab_size: int = 2
+    image_feat_size: int = 768
+    angle_feat_size: int = 4
+    obj_feat_size: int = 0          # 0: R2R; > 0: REVERIE (object tokens + object-grounding head)
+    max_action_steps: int = 100     # rows of the GraphMap step embedding
+    layer_norm_eps: float = 1e-12
+    hidden_dropout_prob: float = 0.1
+    attention_probs_dropout_prob: float = 0.1
+    graph_sprels: bool = True
+    fusion: str = "dynamic"         # dynamic | avg | global | local
+    # VLN-Imagine
+    use_imagination: bool = True
+    imagination_feat_size: int = 768   # must equal hidden_size (type embedding is added to it)
+    imagination_mlp_hidden: int = 512
+    project_all_imaginations: bool = False
+    has_object_head: bool | None = None   # default: obj_feat_size > 0
+
+    def __post_init__(self):
+        if self.hidden_size % self.num_attention_heads:
+            raise ConfigError(
+                f"hidden_size {self.hidden_size} is not divisible by num_attention_heads {self.num_attention_heads}"
+            )
+        if self.fusion not in ("dynamic", "avg", "global", "local"):
+            raise ConfigError(f"fusion must be dynamic | avg | global | local, got {self.fusion!r}")
+        if self.use_imagination and self.imagination_feat_size != self.hidden_size:
+            raise ConfigError(
+                "imagination_feat_size must equal hidden_size: the official model adds a hidden-size type "
+                f"embedding to the raw imagination feature (got {self.imagination_feat_size} vs {self.hidden_size})"
+            )
+
+    @property
+    def object_head(self) -> bool:
+        return self.obj_feat_size > 0 if self.has_object_head is None else self.has_object_head
+
+    @property
+    def separate_object_linear(self) -> bool:
+        # The original creates obj_linear only when obj_feat_size > 0 and != image_feat_size.
+        return self.obj_feat_size > 0 and self.obj_feat_size != self.image_feat_size
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "DuetConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ConfigError(f"unknown DuetConfig field(s): {unknown}")
+        return cls(**d)
+
+    @classmethod
+    def tiny(cls, **overrides) -> "DuetConfig":
+        """The duet_tiny fixture's configuration (H64, 4 heads, 2/1/2 layers, image features 32)."""
+        base = dict(
+            hidden_size=64, num_attention_heads=4, intermediate_size=128, num_l_layers=2,
+            num_pano_layers=1, num_x_layers=2, vocab_size=1000, image_feat_size=32,
+            imagination_feat_size=64,
+        )
+        base.update(overrides)
+        return cls(**base)
+
+
+def _drop(config: DuetConfig) -> dict[str, float]:
+    return dict(hidden_dropout=config.hidden_dropout_prob, attn_dropout=config.attention_probs_dropout_prob)
+
+
+# ----------------------------------------------------------------------------- language
+
+
+def encode_language(
+    params: Params, txt_ids: jax.Array, txt_masks: jax.Array, config: DuetConfig, *, rng=None
+) -> jax.Array:
+    """'language' mode: (B, L) ids -> (B, L, H)."""
+    return text_encoder.encode_text(
+        params, txt_ids, txt_masks, num_heads=config.num_attention_heads, rng=rng, **_drop(config)
+    )
+
+
+# ----------------------------------------------------------------------------- panorama
+
+
+def _pano_encoder_layer(p: Params, x: jax.Array, key_mask: jax.Array, config: DuetConfig, rng) -> jax.Array:
+    """DETR TransformerEncoderLayer, normalize_before=True: x += MHA(LN1 x); x += W2 gelu(W1 LN2 x)."""
+    r_attn, r1, r_ffn, r2 = layers.split_rng(rng, 4)
+    h = layers.layer_norm(p["norm1"], x, PANO_LN_EPS)
+    att = p["self_attn"]
+    ctx = layers.multi_head_context(
+        att, h, h, key_mask, config.num_attention_heads,
+        attn_dropout=config.hidden_dropout_prob, rng=r_attn,
+    )
+    x = x + layers.dropout(layers.dense(att["out"], ctx), config.hidden_dropout_prob, r1)
+    h = layers.layer_norm(p["norm2"], x, PANO_LN_EPS)
+    h = layers.dense(p["linear2"], layers.dropout(layers.gelu(layers.dense(p["linear1"], h)), config.hidden_dropout_prob, r_ffn))
+    return x + layers.dropout(h, config.hidden_dropout_prob, r2)
+
+
+def _gather_views_and_objects(view_embeds, view_lens, obj_embeds, obj_lens, width):
+    """Per item cat(view[:view_len], obj[:obj_len]) zero-padded to `width` (REVERIE token order)."""
+    pos = jnp.arange(width)[None, :]                                   # (1, V)
+    vl = view_lens[:, None]
+    ol = obj_lens[:, None]
+    is_view = pos < vl
+    is_obj = (pos >= vl) & (pos < vl + ol)
+    vi = jnp.clip(pos, 0, view_embeds.shape[1] - 1)
+    oi = jnp.clip(pos - vl, 0, obj_embeds.shape[1] - 1)
+    v = jnp.take_along_axis(view_embeds, jnp.broadcast_to(vi, view_lens.shape + (width,))[..., None], axis=1)
+    o = jnp.take_along_axis(obj_embeds, jnp.broadcast_to(oi, obj_lens.shape + (width,))[..., None], axis=1)
+    return jnp.where(is_view[..., None], v, jnp.where(is_obj[..., None], o, 0.0))
+
+
+def encode_panorama(
+    params: Params,
+    view_img_fts: jax.Array,
+    loc_fts: jax.Array,
+    nav_types: jax.Array,
+    view_lens: jax.Array,
+    config: DuetConfig,
+    *,
+    obj_img_fts: jax.Array | None = None,
+    obj_lens: jax.Array | None = None,
+    rng=None,
+) -> tuple[jax.Array, jax.Array]:
+    """'panorama' mode: the views (+ objects) at the current viewpoint -> (pano_embeds, pano_masks).
+
+    view_img_fts (B, Vv, D) [candidate views, then other views], loc_fts (B, V, angle+3),
+    nav_types (B, V) (0 other view / pad, 1 candidate, 2 object), view_lens (B,);
+    REVERIE: obj_img_fts (B, Vo, D_obj), obj_lens (B,). V = loc_fts.shape[1].
+    Dropout of the view features (`drop_env`, feat_dropout) is the caller's (the agent's) job.
+    """
+    p = params["panorama_embeddings"]
+    width = loc_fts.shape[1]
+    img = layers.layer_norm(p["img_norm"], layers.dense(p["img_linear"], view_img_fts))
+    if obj_img_fts is not None:
+        if config.separate_object_linear:
+            obj = layers.layer_norm(p["obj_norm"], layers.dense(p["obj_linear"], obj_img_fts))
+        else:
+            obj = layers.layer_norm(p["img_norm"], layers.dense(p["img_linear"], obj_img_fts))
+        img = _gather_views_and_objects(img, view_lens, obj, obj_lens, width)
+        lens = view_lens + obj_lens
+    else:
+        # R2R: padded view rows are LN(img_linear(0)) = LN(bias), exactly as the original.
+        if img.shape[1] != width:
+            raise ValueError(f"view_img_fts has {img.shape[1]} views but loc_fts {width}")
+        lens = view_lens
+    x = (
+        img
+        + layers.layer_norm(p["loc_norm"], layers.dense(p["loc_linear"], loc_fts))
+        + layers.embed(p["nav_type"], nav_types)
+        + params["text_embeddings"]["token_type"]["embedding"][1]   # the text table's row 1, reused
+    )
+    r_emb, r_enc = layers.split_rng(rng, 2)
+    x = layers.dropout(layers.layer_norm(p["norm"], x), config.hidden_dropout_prob, r_emb)
+    pano_masks = jnp.arange(width)[None, :] < lens[:, None]
+    key_mask = layers.key_padding_mask(pano_masks, x.dtype)
+    enc = params["panorama_encoder"]
+    for lp, r in zip(enc["layers"], layers.split_rng(r_enc, len(enc["layers"]))):
+        x = _pano_encoder_layer(lp, x, key_mask, config, r)
+    x = layers.layer_norm(enc["norm"], x, config.layer_norm_eps)
+    return x, pano_masks
+
+
+# ----------------------------------------------------------------------------- cross-modal encoders
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeContext:
+    """What every navigation step attends to: text + imagination tokens (fixed through an episode)."""
+
+    tokens: jax.Array      # (B, L + K, H) cat(txt_embeds, aligned imagine_embeds)
+    additive_mask: jax.Array  # (B, 1, 1, L + K)
+
+
+jax.tree_util.register_dataclass(EpisodeContext, data_fields=["tokens", "additive_mask"], meta_fields=[])
+
+
+def episode_context(
+    txt_embeds: jax.Array,
+    txt_masks: jax.Array,
+    imagine_embeds: jax.Array | None = None,
+    imagine_masks: jax.Array | None = None,
+) -> EpisodeContext:
+    """The cross-attention context of BOTH encoders: cat(text, imaginations) (concat_imagine_with='language')."""
+    if imagine_embeds is not None:
+        tokens = jnp.concatenate([txt_embeds, imagine_embeds], axis=1)
+        mask = jnp.concatenate([txt_masks, imagine_masks], axis=1)
+    else:
+        tokens, mask = txt_embeds, txt_masks
+    return EpisodeContext(tokens, layers.extended_attention_mask(mask, txt_embeds.dtype))
+
+
+def _cross_modal_layer(p, visn, ctx: EpisodeContext, visn_mask, config: DuetConfig, rng):
+    """GraphLXRTXLayer with use_lang2visn_attn=False: only the visual stream is updated."""
+    r1, r2, r3 = layers.split_rng(rng, 3)
+    h = layers.bert_attention(p["cross_attention"], visn, ctx.tokens, ctx.additive_mask,
+                              config.num_attention_heads, rng=r1, **_drop(config))
+    h = layers.bert_attention(p["self_attention"], h, h, visn_mask,
+                              config.num_attention_heads, rng=r2, **_drop(config))
+    return layers.bert_ffn(p["ffn"], h, hidden_dropout=config.hidden_dropout_prob, rng=r3)
+
+
+def _cross_modal_encoder(layer_params, visn, ctx, visn_mask, config, rng):
+    for p, r in zip(layer_params, layers.split_rng(rng, len(layer_params))):
+        visn = _cross_modal_layer(p, visn, ctx, visn_mask, config, r)
+    return visn
+
+
+def encode_graph_map(
+    params: Params, ctx: EpisodeContext, gmap_img_embeds, gmap_step_ids, gmap_pos_fts, gmap_masks,
+    gmap_pair_dists, config: DuetConfig, *, rng=None,
+):
+    """Coarse scale: every GraphMap node, with graph spatial relations added to self-attention."""
+    p = params["global_encoder"]
+    x = (
+        gmap_img_embeds
+        + layers.embed(p["gmap_step"], gmap_step_ids)
+        + layers.layer_norm(p["gmap_pos_norm"], layers.dense(p["gmap_pos_linear"], gmap_pos_fts))
+    )
+    mask = layers.extended_attention_mask(gmap_masks, x.dtype)
+    if config.graph_sprels:
+        # sprel_linear(d) = w d + b per node pair (also for [stop] and pads, whose distance is 0).
+        sprels = layers.dense(p["sprel"], gmap_pair_dists[..., None])[..., 0]
+        mask = mask + sprels[:, None]
+    return _cross_modal_encoder(p["layers"], x, ctx, mask, config, rng)
+
+
+def encode_viewpoint(params: Params, ctx: EpisodeContext, vp_img_embeds, vp_pos_fts, vp_masks,
+                     config: DuetConfig, *, rng=None):
+    """Fine scale: [stop] + the panorama tokens of the current viewpoint."""
+    p = params["local_encoder"]
+    x = vp_img_embeds + layers.layer_norm(p["vp_pos_norm"], layers.dense(p["vp_pos_linear"], vp_pos_fts))
+    mask = layers.extended_attention_mask(vp_masks, x.dtype)
+    return _cross_modal_encoder(p["layers"], x, ctx, mask, config, rng)
+
+
+# ----------------------------------------------------------------------------- fusion
+
+
+def fuse_logits(
+    global_logits: jax.Array,
+    local_logits: jax.Array,
+    gmap_masks: jax.Array,
+    gmap_visited_masks: jax.Array,
+    vp_cand_gmap_idx: jax.Array,
+) -> jax.Array:
+    """Dynamic fusion of the fine-scale logits into the GraphMap's action space.
+
+    fused = global; fused[0] += local[0] (stop). Each unvisited map node gets + local[slot] when it
+    is a candidate of the current viewpoint, otherwise + bw, where bw (a backtracking proxy) is the
+    SUM of local logits over candidate slots whose viewpoint is already visited. Visited nodes and
+    pads stay -inf. `vp_cand_gmap_idx` (B, 1+V): gmap index of local slot j's candidate, -1 otherwise.
+    """
+    b, n = global_logits.shape
+    slots = jnp.arange(vp_cand_gmap_idx.shape[1])[None, :]
+    is_cand = (vp_cand_gmap_idx > 0) & (slots > 0)
+    safe_idx = jnp.where(is_cand, vp_cand_gmap_idx, 0)
+    cand_visited = is_cand & jnp.take_along_axis(gmap_visited_masks, safe_idx, axis=1)
+    local_finite = jnp.where(is_cand, local_logits, 0.0)
+    bw = jnp.sum(jnp.where(cand_visited, local_finite, 0.0), axis=1)            # (B,)
+    # one-hot (B, 1+V, N): local slot j -> gmap node
+    onehot = is_cand[..., None] & (safe_idx[..., None] == jnp.arange(n)[None, None, :])
+    node_is_cand = jnp.any(onehot, axis=1)                                        # (B, N)
+    node_cand_logit = jnp.einsum("bj,bjn->bn", local_finite, onehot.astype(local_finite.dtype))
+    add = jnp.where(node_is_cand, node_cand_logit, bw[:, None])
+    node = jnp.arange(n)[None, :]
+    unvisited = gmap_masks & ~gmap_visited_masks & (node > 0)
+    fused = jnp.where(unvisited, global_logits + add, global_logits)
+    stop = global_logits[:, 0] + local_logits[:, 0]
+    return fused.at[:, 0].set(stop)
+
+
+def navigate(
+    params: Params,
+    ctx: EpisodeContext,
+    *,
+    gmap_img_embeds, gmap_step_ids, gmap_pos_fts, gmap_masks, gmap_pair_dists, gmap_visited_masks,
+    vp_img_embeds, vp_pos_fts, vp_masks, vp_nav_masks, vp_cand_gmap_idx,
+    vp_obj_masks=None,
+    config: DuetConfig,
+    rng=None,
+) -> dict[str, jax.Array]:
+    """'navigation' mode: one decision step over the GraphMap (coarse) and the viewpoint (fine)."""
+    r_g, r_l = layers.split_rng(rng, 2)
+    gmap_embeds = encode_graph_map(params, ctx, gmap_img_embeds, gmap_step_ids, gmap_pos_fts, gmap_masks,
+                                   gmap_pair_dists, config, rng=r_g)
+    vp_embeds = encode_viewpoint(params, ctx, vp_img_embeds, vp_pos_fts, vp_masks, config, rng=r_l)
+
+    if config.fusion == "dynamic":
+        gate_in = jnp.concatenate([gmap_embeds[:, 0], vp_embeds[:, 0]], axis=-1)
+        w = jax.nn.sigmoid(layers.classification_head(params["fusion_gate"], gate_in))   # (B, 1)
+    else:
+        w = jnp.full((gmap_embeds.shape[0], 1), 0.5, gmap_embeds.dtype)
+    neg_inf = jnp.array(-jnp.inf, gmap_embeds.dtype)
+    # The fusion weight scales the logits BEFORE masking (pitfall 2).
+    global_logits = layers.classification_head(params["global_action_head"], gmap_embeds)[..., 0] * w
+    global_logits = jnp.where(gmap_visited_masks | ~gmap_masks, neg_inf, global_logits)
+    local_logits = layers.classification_head(params["local_action_head"], vp_embeds)[..., 0] * (1.0 - w)
+    local_logits = jnp.where(vp_nav_masks, local_logits, neg_inf)
+    fused = fuse_logits(global_logits, local_logits, gmap_masks, gmap_visited_masks, vp_cand_gmap_idx)
+    out = {
+        "gmap_embeds": gmap_embeds,
+        "vp_embeds": vp_embeds,
+        "global_logits": global_logits,
+        "local_logits": local_logits,
+        "fused_logits": fused,
+    }
+    if config.object_head and vp_obj_masks is not None:
+        obj = layers.classification_head(params["object_head"], vp_embeds)[..., 0]
+        out["obj_logits"] = jnp.where(vp_obj_masks, obj, neg_inf)
+    return out
+
+
+_DECISION = {"dynamic": "fused_logits", "avg": "fused_logits", "global": "global_logits", "local": "local_logits"}
+
+
+def decision_logits(out: dict[str, jax.Array], config: DuetConfig) -> jax.Array:
+    """The logits the agent decides on: fused (dynamic / avg), global or local."""
+    return out[_DECISION[config.fusion]]
+
+
+# ----------------------------------------------------------------------------- init
+
+
+def _init_cross_modal_layer(rng, config: DuetConfig) -> Params:
+    r1, r2, r3 = jax.random.split(rng, 3)
+    h = config.hidden_size
+    return {
+        "cross_attention": layers.init_attention(r1, h),
+        "self_attention": layers.init_attention(r2, h),
+        "ffn": layers.init_ffn(r3, h, config.intermediate_size),
+    }
+
+
+def init_duet(rng: jax.Array, config: DuetConfig) -> Params:
+    """Random DUET(-Imagine) params with the HF BERT init (N(0, 0.02), zero biases, unit LayerNorm)."""
+    h, i = config.hidden_size, config.intermediate_size
+    keys = iter(jax.random.split(rng, 64))
+    params = text_encoder.init_text_encoder(
+        next(keys), vocab_size=config.vocab_size, hidden_size=h, intermediate_size=i,
+        num_layers=config.num_l_layers, max_position_embeddings=config.max_position_embeddings,
+        type_vocab_size=config.type_vocab_size,
+    )
+    pe = {
+        "img_linear": layers.init_dense(next(keys), config.image_feat_size, h),
+        "img_norm": layers.init_layer_norm(h),
+        "loc_linear": layers.init_dense(next(keys), config.angle_feat_size + 3, h),
+        "loc_norm": layers.init_layer_norm(h),
+        "nav_type": layers.init_embedding(next(keys), 3, h),
+        "norm": layers.init_layer_norm(h),
+    }
+    if config.separate_object_linear:
+        pe["obj_linear"] = layers.init_dense(next(keys), config.obj_feat_size, h)
+        pe["obj_norm"] = layers.init_layer_norm(h)
+    params["panorama_embeddings"] = pe
+
+    def pano_layer(r):
+        ra, r1, r2, r3 = jax.random.split(r, 4)
+        att = layers.init_attention(ra, h)
+        return {
+            "norm1": layers.init_layer_norm(h),
+            "self_attn": {"query": att["query"], "key": att["key"], "value": att["value"], "out": att["output"]},
+            "norm2": layers.init_layer_norm(h),
+            "linear1": layers.init_dense(r1, h, i),
+            "linear2": layers.init_dense(r2, i, h),
+        }
+
+    params["panorama_encoder"] = {
+        "layers": [pano_layer(k) for k in jax.random.split(next(keys), config.num_pano_layers)],
+        "norm": layers.init_layer_norm(h),
+    }
+    params["local_encoder"] = {
+        "vp_pos_linear": layers.init_dense(next(keys), 2 * config.angle_feat_size + 6, h),
+        "vp_pos_norm": layers.init_layer_norm(h),
+        "layers": [_init_cross_modal_layer(k, config) for k in jax.random.split(next(keys), config.num_x_layers)],
+    }
+    params["global_encoder"] = {
+        "gmap_pos_linear": layers.init_dense(next(keys), config.angle_feat_size + 3, h),
+        "gmap_pos_norm": layers.init_layer_norm(h),
+        "gmap_step": layers.init_embedding(next(keys), config.max_action_steps, h),
+        "sprel": layers.init_dense(next(keys), 1, 1),
+        "layers": [_init_cross_modal_layer(k, config) for k in jax.random.split(next(keys), config.num_x_layers)],
+    }
+    params["global_action_head"] = layers.init_classification_head(next(keys), h, h)
+    params["local_action_head"] = layers.init_classification_head(next(keys), h, h)
+    if config.fusion == "dynamic":
+        params["fusion_gate"] = layers.init_classification_head(next(keys), 2 * h, h)
+    if config.object_head:
+        params["object_head"] = layers.init_classification_head(next(keys), h, h)
+    if config.use_imagination:
+        params.update(imagination.init_imagination(
+            next(keys), config.imagination_feat_size, h, config.imagination_mlp_hidden))
+    return params
+
+
+def init_critic(rng: jax.Array, hidden_size: int = 768, inner: int = 512) -> Params:
+    """The agent's critic (unused by DUET's IL training, kept for checkpoint round trips)."""
+    r1, r2 = jax.random.split(rng)
+    return {"hidden": layers.init_dense(r1, hidden_size, inner), "value": layers.init_dense(r2, inner, 1)}
