@@ -1,5 +1,6 @@
 """Three-stage AdamW schedule: stage boundaries, frozen base, parity with torch AdamW, and identical
 results under jit, a sharded batch, shard_map + pmean and pmap (4 forced host CPU devices)."""
+import functools
 import math
 
 import jax
@@ -336,6 +337,34 @@ def test_matches_torch_adamw(jit_step, jit_update, chunk, max_grad_norm):
                                        err_msg=f"end to end, iteration {i + 1}, {name}")
 
 
+def test_weight_decay_bit_identical_to_torch_at_paper_rates(jit_update):
+    # Zero gradients isolate the decoupled decay p *= 1 - lr * wd. At the paper's rates the float32
+    # factor matters: at lr 1e-6 it rounds to 1.0, so torch (and this) leave the parameter unchanged.
+    config = ThreeStageConfig(iters=3, lr=1e-5, stage1_fraction=1 / 3, stage2_fraction=2 / 3)
+    opt, update = jit_update(config)
+    params = jax.tree.map(jnp.asarray, toy_params())
+    state = opt.init(params)
+    zeros = jax.tree.map(jnp.zeros_like, params)
+    torch_params = {n: torch.nn.Parameter(torch.tensor(np.asarray(a))) for n, a in _named_leaves(params).items()}
+    for iteration in (1, 2, 3):
+        lrs = effective_learning_rates(config, iteration)
+        params, state = update(params, state, zeros)
+        for name, tp in torch_params.items():
+            lr = lrs[_group_of(name)]
+            if lr == 0.0:  # frozen: torch has no gradient and skips the parameter
+                continue
+            opt_t = torch.optim.AdamW([tp], lr=lr)  # a fresh state: zero moments give a zero Adam step
+            tp.grad = torch.zeros_like(tp)
+            opt_t.step()
+        for name, got in _named_leaves(params).items():
+            assert np.asarray(got).tobytes() == torch_params[name].detach().numpy().tobytes(), (iteration, name)
+    # 1e-4 and 5e-5 decay the new parts; 1e-6 (base in stage 2, all in stage 3) changes nothing.
+    base0 = _named_leaves(jax.tree.map(jnp.asarray, toy_params()))
+    after = _named_leaves(params)
+    assert all(np.array_equal(after[n], base0[n]) for n in after if _group_of(n) == BASE)
+    assert all(not np.array_equal(after[n], base0[n]) for n in after if _group_of(n) != BASE)
+
+
 def test_clipping_is_active_in_parity_run():
     # The (None, 0.5) parity case only checks clipping if the gradient norm exceeds 0.5 there.
     params = jax.tree.map(jnp.asarray, toy_params())
@@ -351,11 +380,14 @@ PAR_CONFIG = ThreeStageConfig(iters=8, lr=1e-3, max_grad_norm=1.0)  # stages: 1-
 
 
 def _run(step, params, state, batches, place_batch=lambda b: b):
-    losses = []
-    for batch in batches:
+    """Runs every iteration; returns (params, state, losses, (params, state) at the end of stage 1)."""
+    losses, snapshot = [], None
+    for i, batch in enumerate(batches):
         params, state, loss = step(params, state, place_batch(batch))
         losses.append(float(np.asarray(loss).reshape(-1)[0]))
-    return params, state, losses
+        if i + 1 == stage_boundaries(PAR_CONFIG)[0]:
+            snapshot = jax.tree.map(np.asarray, (params, state))
+    return params, state, losses, snapshot
 
 
 @pytest.fixture(scope="module")
@@ -406,23 +438,23 @@ def parallel_runs():
         return jax.tree.map(lambda a: jnp.broadcast_to(a, (N_DEV,) + a.shape), tree)
 
     pstep = jax.pmap(step_pmean, axis_name="data")
-    p_params, p_state, p_losses = _run(
+    p_params, p_state, p_losses, p_snapshot = _run(
         pstep, stack(params0), stack(opt.init(params0)), batches,
         lambda b: jax.tree.map(lambda a: a.reshape((N_DEV, -1) + a.shape[1:]), b))
     for tree in (p_params, p_state):  # every replica must agree exactly
         for leaf in jax.tree.leaves(tree):
             leaf = np.asarray(leaf)
             assert all(np.array_equal(leaf[0], leaf[d]) for d in range(1, N_DEV))
-    runs["pmap"] = (jax.tree.map(lambda a: a[0], p_params), jax.tree.map(lambda a: a[0], p_state),
-                    p_losses)
+    first = functools.partial(jax.tree.map, lambda a: a[0])
+    runs["pmap"] = (first(p_params), first(p_state), p_losses, first(p_snapshot))
     runs["params0"] = params0
     return runs
 
 
 @pytest.mark.parametrize("mode", ["sharded", "shard_map", "pmap"])
 def test_parallel_modes_match_jit(parallel_runs, mode):
-    ref_params, ref_state, ref_losses = parallel_runs["jit"]
-    params, state, losses = parallel_runs[mode]
+    ref_params, ref_state, ref_losses, _ = parallel_runs["jit"]
+    params, state, losses, _ = parallel_runs[mode]
     # Not bit-identical: a batch split over devices sums the loss mean in another order (float32 ulps).
     np.testing.assert_allclose(losses, ref_losses, rtol=1e-6, atol=0)
     for (name, want), got in zip(_named_leaves(ref_params).items(), jax.tree.leaves(params)):
@@ -432,7 +464,6 @@ def test_parallel_modes_match_jit(parallel_runs, mode):
                                      jax.tree.leaves(getattr(state, moments))):
             np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=0, atol=1e-7,
                                        err_msg=f"{moments} {name}")
-    # The frozen stage (iterations 1-2) left no trace in the base's Adam count under any mode.
     assert int(state.step) == PAR_CONFIG.iters
     assert {g: int(c) for g, c in state.count.items()} == {IMAGINATION_MLP: 8, IMAGINATION_TYPE_EMBEDDING: 8,
                                                            BASE: 6}
@@ -441,3 +472,17 @@ def test_parallel_modes_match_jit(parallel_runs, mode):
 def test_sharded_state_follows_parameter_sharding(parallel_runs):
     for sharding in (parallel_runs["sharded_init_mu_sharding"], *parallel_runs["sharded_final_shardings"]):
         assert isinstance(sharding, NamedSharding) and sharding.spec == P(None, "data"), sharding
+
+
+@pytest.mark.parametrize("mode", ["jit", "sharded", "shard_map", "pmap"])
+def test_parallel_modes_keep_base_frozen_in_stage1(parallel_runs, mode):
+    params, state = parallel_runs[mode][3]
+    before = _named_leaves(jax.tree.map(np.asarray, parallel_runs["params0"]))
+    after, mu, nu = _named_leaves(params), _named_leaves(state.mu), _named_leaves(state.nu)
+    for name in after:
+        if _group_of(name) == BASE:
+            assert after[name].tobytes() == before[name].tobytes(), name
+            assert not np.any(mu[name]) and not np.any(nu[name]), name
+        else:
+            assert not np.array_equal(after[name], before[name]), name
+    assert int(state.count[BASE]) == 0 and int(state.count[IMAGINATION_MLP]) == stage_boundaries(PAR_CONFIG)[0]

@@ -191,13 +191,25 @@ def _traced_stage(config: ThreeStageConfig, step: jax.Array) -> jax.Array:
     return jnp.where(step < end1, 1, jnp.where(step < end2, 2, 3)).astype(jnp.int32)
 
 
-def _traced_learning_rates(config: ThreeStageConfig, stage: jax.Array) -> dict[str, jax.Array]:
+def _stage_table(config: ThreeStageConfig, values) -> dict[str, jax.Array]:
+    """Per group, a float32 array over stages 1..3 of `values(lr)`, computed on the host in float64.
+
+    torch forms the scalars `lr` and `1 - lr * wd` as Python floats and rounds them to float32 only
+    when they meet the float32 tensor; the table does the same. (So at lr 1e-6, wd 0.01 the decay
+    factor 1 - 1e-8 rounds to exactly 1.0 in float32: torch's decay is a no-op there, and here too.)
+    """
     per_stage = [_multipliers(config, s) for s in (1, 2, 3)]
-    out = {}
-    for group in GROUPS:
-        values = jnp.asarray([config.lr * m[group] for m in per_stage], jnp.float32)
-        out[group] = values[stage - 1]
-    return out
+    return {g: jnp.asarray([values(config.lr * m[g]) for m in per_stage], jnp.float32) for g in GROUPS}
+
+
+def _traced_learning_rates(config: ThreeStageConfig, stage: jax.Array) -> dict[str, jax.Array]:
+    table = _stage_table(config, lambda lr: lr)
+    return {g: table[g][stage - 1] for g in GROUPS}
+
+
+def _traced_decay_factors(config: ThreeStageConfig, stage: jax.Array) -> dict[str, jax.Array]:
+    table = _stage_table(config, lambda lr: 1.0 - lr * config.weight_decay)
+    return {g: table[g][stage - 1] for g in GROUPS}
 
 
 def _traced_trainable(stage: jax.Array) -> dict[str, jax.Array]:
@@ -276,7 +288,11 @@ def three_stage_adamw(config: ThreeStageConfig) -> optax.GradientTransformation:
     (apply with `optax.apply_updates`). `update` needs `params` (decoupled weight decay)."""
     if not isinstance(config, ThreeStageConfig):
         raise ConfigError(f"three_stage_adamw needs a ThreeStageConfig, got {type(config).__name__}")
-    b1, b2, eps, wd = config.b1, config.b2, config.eps, config.weight_decay
+    b1, b2, eps = config.b1, config.b2, config.eps
+    # 1 - beta**count as -expm1(count * log(beta)): float32 `1 - 0.999**1` would be off by 1.3e-5
+    # relative (0.999 is not exact in float32); torch forms it in float64.
+    log_b1 = math.log(b1) if b1 > 0.0 else -math.inf
+    log_b2 = math.log(b2) if b2 > 0.0 else -math.inf
 
     def init(params):
         _assign(config, parameter_names(params))  # fail early on bad coverage
@@ -300,6 +316,7 @@ def three_stage_adamw(config: ThreeStageConfig) -> optax.GradientTransformation:
 
         stage = _traced_stage(config, state.step)
         lrs = _traced_learning_rates(config, stage)
+        decay_factors = _traced_decay_factors(config, stage)
         group_trainable = _traced_trainable(stage)
         # A leaf "has a gradient" (torch: grad is not None) when its group trains and it is not one
         # of the parameters the original never feeds a gradient to.
@@ -321,14 +338,17 @@ def three_stage_adamw(config: ThreeStageConfig) -> optax.GradientTransformation:
             lr = lrs[group]
             # A frozen group's count may still be 0: keep the (discarded) arithmetic finite.
             c = jnp.maximum(count[group], 1).astype(jnp.float32)
+            bias_correction1 = -jnp.expm1(c * jnp.float32(log_b1))
+            bias_correction2 = -jnp.expm1(c * jnp.float32(log_b2))
             g32 = grad.astype(jnp.float32) * clip_scale
             m32, v32, p32 = m.astype(jnp.float32), v.astype(jnp.float32), p.astype(jnp.float32)
             m_new = m32 + (1.0 - b1) * (g32 - m32)  # torch exp_avg.lerp_(grad, 1 - beta1)
             v_new = b2 * v32 + (1.0 - b2) * g32 * g32
-            step_size = lr / (1.0 - b1 ** c)
-            denom = jnp.sqrt(v_new) / jnp.sqrt(1.0 - b2 ** c) + eps
+            step_size = lr / bias_correction1
+            denom = jnp.sqrt(v_new) / jnp.sqrt(bias_correction2) + eps
             # torch: p.mul_(1 - lr * wd), then p.addcdiv_(exp_avg, denom, value=-step_size).
-            p_new = p32 * (1.0 - lr * wd) - step_size * (m_new / denom)
+            p_new = p32 * decay_factors[group] - step_size * (m_new / denom)
+            # p + (p_new - p) gives back p_new exactly whenever the two are within a factor 2.
             u = (p_new - p32).astype(p.dtype)
             # -0.0 is the one additive identity that leaves every float bit-identical (even -0.0).
             new_updates.append(jnp.where(h, u, jnp.full_like(u, -0.0)))
