@@ -101,6 +101,11 @@ def test_reverie_shortest_path_agent(reverie):
     res = reverie.evaluate(shortest_path_predictions(reverie))
     for key in ("sr", "oracle_sr", "spl", "rgs", "rgspl", "spl_official"):
         assert res.summary[key] == 100.0, key
+    official = ReverieEvaluator(reverie.gt.values(), reverie.graphs, official=True)
+    res = official.evaluate(shortest_path_predictions(official))
+    assert res.official_summary == {"length": pytest.approx(res.summary["lengths"]), "nav_error": 0.0,
+                                    "success_rate": 1.0, "oracle success_rate": 1.0, "spl": 1.0,
+                                    "rgs": 1.0, "rgspl": 1.0}
     stay = [Prediction(g.instr_id, g.path[:1], 0, 0, True) for g in reverie.gt.values()]
     res = reverie.evaluate(stay)
     assert res.summary["sr"] == 0.0 and res.summary["rgs"] == 0.0 and res.summary["lengths"] == 0.0

@@ -144,6 +144,7 @@ def test_reverie_scores_by_hand():
     assert s["success"] == 0.0 and s["oracle_success"] == 1.0
     assert s["rgs"] == 1.0 and s["rgspl"] == pytest.approx(4.0 / 6.0)
     assert s["spl"] == 0.0 and s["spl_official"] == 0.0 and s["rgspl_official"] == pytest.approx(4.0 / 6.0)
+    assert s["nav_error"] == 2.0 and s["oracle_error"] == 0.0  # w.r.t. the gt end (eval_release.py)
     s = M.reverie_episode_scores(d, [0, 1, 2], [0, 1, 2], [1, 2], pred_objid=None, gt_objid=7)
     assert s["success"] == 1.0 and s["spl"] == 1.0 and s["rgs"] == 0.0 and s["rgspl"] == 0.0
 

@@ -63,7 +63,8 @@ def run(args) -> int:
           f"{elapsed:.2f} s")
     print(json.dumps(result.summary, indent=2))
     if result.official_summary is not None:
-        print("official eval.py score_summary:")
+        print("official eval.py score_summary:" if args.task == "r2r" else
+              "official eval_release.py score_summary (+ rgs, rgspl):")
         print(json.dumps(result.official_summary, indent=2))
     if args.per_episode:
         print(f"per-episode metrics written to {args.per_episode}")

@@ -5,8 +5,10 @@ Two modes (EVAL_SPEC §3):
   prediction must match a ground-truth episode; jumps between non-adjacent viewpoints are allowed
   (DUET moves along its map's shortest paths and the distance matrix is used).
 * ``official=True`` (Matterport3DSimulator ``tasks/R2R/eval.py`` / REVERIE ``eval_release.py``):
-  every instruction id of the split must be present (R2R: ``{path_id}_{j}``, j = 0, 1, 2), every
-  move between distinct viewpoints must be a graph edge, TL is accumulated left to right.
+  every instruction id of the split must be present (R2R: ``{path_id}_{j}``, j = 0, 1, 2; REVERIE:
+  every j), every move between distinct viewpoints must be a graph edge (R2R eval.py raises; REVERIE's
+  script does not check, we do, as its leaderboard needs valid moves), TL is accumulated left to
+  right, and the official summary (fractions) is returned as well.
 
 Both modes refuse duplicate ids, unknown ids, unknown viewpoints and a trajectory that does not
 start at the gt start, with a DataError naming the file and the record.
@@ -476,8 +478,8 @@ class ReverieEvaluator(_Evaluator):
         self._goal_rows = {}
         for g in self.gt.values():
             graph = self.graphs[g.scan]
-            # A goal viewpoint that is not a graph node can never be reached; it still counts as a goal
-            # by id, so keep ids and compare by row only for nodes.
+            # Predicted paths only hold graph nodes (anything else is refused), so a goal viewpoint
+            # outside the graph can never be reached and comparing rows equals comparing ids.
             self._goal_rows[g.instr_id] = [graph.index[v] for v in g.goal_viewpoints if v in graph.index]
 
     def prediction_rows(self, pred):
@@ -492,7 +494,8 @@ class ReverieEvaluator(_Evaluator):
                                         official_length=self.official)
 
     def _summaries(self, per_episode):
-        return M.reverie_summary(per_episode), None
+        official = M.reverie_official_summary(per_episode) if self.official else None
+        return M.reverie_summary(per_episode), official
 
     @classmethod
     def from_data_dir(cls, data_dir, split: str, *, official: bool = False, version: str = "v1",

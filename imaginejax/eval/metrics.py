@@ -24,9 +24,11 @@ R2R_EPISODE_KEYS = (
     "nav_error", "oracle_error", "action_steps", "trajectory_steps", "trajectory_lengths",
     "success", "spl", "oracle_success", "DTW", "nDTW", "SDTW", "CLS", "spl_official",
 )
+# DUET's REVERIE keys, then what REVERIE's official eval_release.py adds (errors w.r.t. the gt end, which
+# it records but does not report) and the official-definition SPL / RGSPL.
 REVERIE_EPISODE_KEYS = (
     "action_steps", "trajectory_steps", "trajectory_lengths", "success", "oracle_success", "spl",
-    "rgs", "rgspl", "spl_official", "rgspl_official",
+    "rgs", "rgspl", "nav_error", "oracle_error", "spl_official", "rgspl_official",
 )
 
 
@@ -159,6 +161,8 @@ def reverie_episode_scores(
 
     Success = stopping at a goal viewpoint (one where the target object is visible, ``goal_rows``);
     RGS = ``str(pred_objid) == str(gt_objid)``; RGSPL = RGS x the SPL path-length factor.
+    ``spl_official`` is REVERIE ``eval_release.py``'s sp / max(TL, sp) on success (sp = d(start, gt end));
+    that script has no RGS, ``rgspl_official`` applies the same factor to RGS.
     """
     path = [int(p) for p in path]
     gt_path = [int(g) for g in gt_path]
@@ -179,6 +183,8 @@ def reverie_episode_scores(
     rgs = float(str(pred_objid) == str(gt_objid))
     scores["rgs"] = rgs
     scores["rgspl"] = rgs * factor
+    scores["nav_error"] = float(distances[path[-1], gt_path[-1]])
+    scores["oracle_error"] = float(distances[nearest_index(distances, gt_path[-1], path), gt_path[-1]])
     shortest = float(distances[gt_path[0], gt_path[-1]])
     scores["spl_official"] = official_spl(success, tl, shortest)
     scores["rgspl_official"] = official_spl(rgs, tl, shortest)
@@ -239,4 +245,18 @@ def reverie_summary(metrics: Mapping[str, Sequence[float]]) -> dict[str, float]:
         "rgspl": _mean(metrics["rgspl"]) * 100,
         "spl_official": _mean(metrics["spl_official"]) * 100,
         "rgspl_official": _mean(metrics["rgspl_official"]) * 100,
+    }
+
+
+def reverie_official_summary(metrics: Mapping[str, Sequence[float]]) -> dict[str, float]:
+    """REVERIE ``eval_release.py`` ``score_summary`` (fractions), plus RGS / RGSPL, which it leaves out."""
+    n = len(metrics["success"])
+    return {
+        "length": float(np.average(metrics["trajectory_lengths"])),
+        "nav_error": float(np.average(metrics["nav_error"])),
+        "success_rate": float(sum(metrics["success"])) / n,
+        "oracle success_rate": float(sum(metrics["oracle_success"])) / n,
+        "spl": float(np.average(metrics["spl_official"])),
+        "rgs": float(sum(metrics["rgs"])) / n,
+        "rgspl": float(np.average(metrics["rgspl_official"])),
     }
