@@ -244,3 +244,84 @@ def test_full_val_splits_shortest_path_agent():
     ev = R2REvaluator.from_data_dir(SHARED_DATA, "val_seen")
     res = ev.evaluate(shortest_path_predictions(ev))
     assert len(res.per_episode["instr_id"]) == 1020 and res.summary["sr"] == 100.0 and res.summary["spl"] == 100.0
+
+
+def _reference_scores(sd, path, gt, official):
+    """The original formulas transcribed over networkx distance dicts (DUET _eval_item, cal_dtw,
+    cal_cls; eval.py's left-to-right TL and SPL)."""
+    import numpy as np
+
+    goal = gt[-1]
+    near, near_d = path[0], sd[path[0]][goal]
+    for x in path:
+        if sd[x][goal] < near_d:
+            near, near_d = x, sd[x][goal]
+    s = {"nav_error": sd[path[-1]][goal], "oracle_error": sd[near][goal], "trajectory_steps": len(path) - 1}
+    if official:
+        tl = 0
+        for a, b in zip(path[:-1], path[1:]):
+            tl += sd[a][b]
+    else:
+        tl = np.sum([sd[a][b] for a, b in zip(path[:-1], path[1:])])
+    s["trajectory_lengths"] = tl
+    gl = np.sum([sd[a][b] for a, b in zip(gt[:-1], gt[1:])])
+    s["success"] = float(s["nav_error"] < 3.0)
+    s["oracle_success"] = float(s["oracle_error"] < 3.0)
+    s["spl"] = s["success"] * gl / max(tl, gl, 0.01)
+    m = np.inf * np.ones((len(path) + 1, len(gt) + 1))
+    m[0][0] = 0
+    for i in range(1, len(path) + 1):
+        for j in range(1, len(gt) + 1):
+            m[i][j] = sd[path[i - 1]][gt[j - 1]] + min(m[i - 1][j], m[i][j - 1], m[i - 1][j - 1])
+    s["DTW"] = m[len(path)][len(gt)]
+    s["nDTW"] = np.exp(-s["DTW"] / (3.0 * len(gt)))
+    s["SDTW"] = s["success"] * s["nDTW"]
+    cov = np.mean([np.exp(-np.min([sd[u][v] for v in path]) / 3.0) for u in gt])
+    expected = cov * gl
+    pl = np.sum([sd[a][b] for a, b in zip(path[:-1], path[1:])])
+    s["CLS"] = cov * expected / (expected + np.abs(expected - pl))
+    sp = sd[gt[0]][goal]
+    s["spl_official"] = sp / max(tl, sp) if s["nav_error"] < 3.0 else 0
+    return s
+
+
+@pytest.mark.parametrize("official", [False, True])
+def test_random_walks_against_networkx_transcription(eval_dir, r2r, r2r_official, official):
+    """Random walks (with turns in place) scored by the evaluator and by the original formulas over
+    networkx.all_pairs_dijkstra_path_length of graphs built as load_nav_graphs does: <= 1e-9."""
+    nx = pytest.importorskip("networkx")
+    import random
+
+    ev = r2r_official if official else r2r
+    dists = {}
+    for scan in {g.scan for g in ev.gt.values()}:
+        data = json.loads((eval_dir / "connectivity" / f"{scan}_connectivity.json").read_text())
+        graph = nx.Graph()
+        for it in data:
+            if not it["included"]:
+                continue
+            for j, conn in enumerate(it["unobstructed"]):
+                if conn and data[j]["included"]:
+                    p, q = it["pose"], data[j]["pose"]
+                    w = ((p[3] - q[3]) ** 2 + (p[7] - q[7]) ** 2 + (p[11] - q[11]) ** 2) ** 0.5
+                    graph.add_edge(it["image_id"], data[j]["image_id"], weight=w)
+        dists[scan] = (graph, dict(nx.all_pairs_dijkstra_path_length(graph)))
+    rng = random.Random(0)
+    recs = []
+    for g in ev.gt.values():
+        graph = dists[g.scan][0]
+        vp, steps = g.path[0], [[g.path[0]]]
+        for _ in range(rng.randint(0, 8)):
+            if rng.random() >= 0.15:  # else: turn in place (repeat the viewpoint)
+                vp = rng.choice(sorted(graph.neighbors(vp)))
+            steps.append([vp])
+        recs.append({"instr_id": g.instr_id, "trajectory": steps})
+    res = ev.evaluate(parse_predictions(recs, "random_walks"))
+    n_success = 0
+    for k, instr_id in enumerate(res.per_episode["instr_id"]):
+        g = ev.gt[instr_id]
+        ref = _reference_scores(dists[g.scan][1], sum(recs[k]["trajectory"], []), list(g.path), official)
+        for key, value in ref.items():
+            assert abs(res.per_episode[key][k] - value) <= 1e-9, (instr_id, key)
+        n_success += ref["success"]
+    assert 0 < n_success < len(recs)  # the walks exercise both outcomes
