@@ -21,7 +21,6 @@ import os
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping, Sequence
 
-import numpy as np
 
 from imaginejax.errors import DataError
 from imaginejax.eval import metrics as M
@@ -97,6 +96,13 @@ def _check_str_list(source, k, item, key, min_len=1):
     return value
 
 
+def _heading(source, k, item) -> float:
+    heading = item.get("heading", 0.0)
+    if not is_real_number(heading):
+        raise _record_error(source, k, f"'heading' must be a number, got {heading!r}")
+    return float(heading)
+
+
 def r2r_annotation_file(data_dir, split: str) -> str:
     if split not in R2R_SPLITS:
         raise DataError(f"unknown R2R split {split!r}; expected one of {R2R_SPLITS}")
@@ -129,7 +135,7 @@ def load_r2r_ground_truth(data_dir, split: str, *, official: bool = False) -> li
         instructions = item.get("instructions")
         if not isinstance(instructions, list):
             raise _record_error(source, k, f"'instructions' must be a list (path_id {path_id})")
-        heading = float(item.get("heading", 0.0))
+        heading = _heading(source, k, item)
         if official:
             if len(path) < 2:
                 raise _record_error(
@@ -220,7 +226,7 @@ def load_reverie_ground_truth(
             if instr_id in seen:
                 raise _record_error(source, k, f"duplicate instruction id {instr_id!r} (also record {seen[instr_id]})")
             seen[instr_id] = k
-            out.append(GroundTruth(instr_id, scan, tuple(path), float(item.get("heading", 0.0)),
+            out.append(GroundTruth(instr_id, scan, tuple(path), _heading(source, k, item),
                                    obj_id, tuple(dict.fromkeys(goals)), source))
     return out
 
@@ -247,7 +253,7 @@ class Prediction:
         return f"{self.source}: record {self.record} (instr_id {self.instr_id!r})"
 
 
-def _is_number(x) -> bool:
+def is_real_number(x) -> bool:
     return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
@@ -255,7 +261,7 @@ def _step_format(step) -> str | None:
     """'leaderboard' for a [viewpoint, heading, elevation] row, 'duet' for a viewpoint list."""
     if not isinstance(step, (list, tuple)) or not step:
         return None
-    if len(step) == 3 and isinstance(step[0], str) and _is_number(step[1]) and _is_number(step[2]):
+    if len(step) == 3 and isinstance(step[0], str) and is_real_number(step[1]) and is_real_number(step[2]):
         return LEADERBOARD_FORMAT
     if all(isinstance(v, str) for v in step):
         return DUET_FORMAT
@@ -332,9 +338,6 @@ class EvalResult:
     per_episode: dict[str, list]  # {metric: [value per episode]} in prediction order, plus 'instr_id'
     official_summary: dict[str, float] | None = None  # official eval.py score_summary (R2R official mode)
     format: str = DUET_FORMAT
-
-    def to_json(self) -> dict[str, list]:
-        return self.per_episode
 
 
 class _Evaluator:

@@ -18,8 +18,8 @@ from typing import Mapping, Sequence
 
 from imaginejax.errors import DataError
 from imaginejax.eval.evaluator import (
-    DUET_FORMAT, R2R_INSTRUCTIONS_PER_PATH, Prediction, _is_number, parse_predictions, r2r_annotation_file,
-    read_json, reverie_annotation_file, write_json_atomic)
+    DUET_FORMAT, R2R_INSTRUCTIONS_PER_PATH, Prediction, _heading, is_real_number, parse_predictions,
+    r2r_annotation_file, read_json, reverie_annotation_file, write_json_atomic)
 
 TASKS = ("r2r", "reverie")
 
@@ -64,7 +64,7 @@ def load_submission_episodes(data_dir, task: str, split: str, *, version: str = 
         for instr_id in ids:
             if instr_id in out:
                 raise DataError(f"{source}: record {k}: duplicate instruction id {instr_id!r}")
-            out[instr_id] = SubmissionEpisode(instr_id, scan, path[0], float(item.get("heading", 0.0)), source)
+            out[instr_id] = SubmissionEpisode(instr_id, scan, path[0], _heading(source, k, item), source)
     return out
 
 
@@ -114,7 +114,7 @@ def validate_records(
         prev = None
         for t, row in enumerate(traj):
             if not (isinstance(row, (list, tuple)) and len(row) == 3 and isinstance(row[0], str)
-                    and _is_number(row[1]) and _is_number(row[2])):
+                    and is_real_number(row[1]) and is_real_number(row[2])):
                 hint = (" (a DUET viewpoint-list trajectory? convert it with `imaginejax submission write`)"
                         if isinstance(row, list) and row and all(isinstance(v, str) for v in row) else "")
                 raise DataError(f"{where}: trajectory entry {t} is not [viewpoint, heading, elevation]: "
