@@ -196,6 +196,7 @@ def test_cli_evaluate(tmp_path, eval_dir, r2r, capsys):
                    "--data-dir", str(eval_dir), "--per-episode", str(out)])
     printed = capsys.readouterr().out
     assert rc == 0 and '"sr": 100.0' in printed and '"spl": 100.0' in printed
+    assert "Env name: val_unseen, action_steps: " in printed and ", sr: 100.00, oracle_sr: 100.00" in printed
     per = json.loads(out.read_text())
     expected_keys = {"instr_id", "nav_error", "oracle_error", "success", "oracle_success", "spl",
                      "trajectory_lengths", "trajectory_steps", "action_steps", "DTW", "nDTW", "SDTW", "CLS",

@@ -61,6 +61,8 @@ def run(args) -> int:
     mode = "official" if args.official else "DUET/HAMT"
     print(f"{args.task} {args.split}: {len(preds)} episodes ({result.format} format, {mode} rules), "
           f"{elapsed:.2f} s")
+    # DUET's validation log line, then the full-precision values
+    print(f"Env name: {args.split}" + "".join(f", {k}: {v:.2f}" for k, v in result.summary.items()))
     print(json.dumps(result.summary, indent=2))
     if result.official_summary is not None:
         print("official eval.py score_summary:" if args.task == "r2r" else
