@@ -22,6 +22,12 @@ RUNS = [("r2r", "teacher", "teacher"), ("r2r", "argmax", "argmax"), ("reverie", 
 N_MAX, C_PAD, V_PAD, T_PAD = 12, 6, 40, 5
 FLOAT_TOL = 1e-5
 
+# shapes of the random-exploration test, reused by the small tests so they hit the same compilations
+RB, RN, RC, RH = 3, 56, 8, 4
+_update_graph, _update_node_embeds = jax.jit(gm.update_graph), jax.jit(gm.update_node_embeds)
+_navigation_inputs, _record_stop_scores = jax.jit(gm.navigation_inputs), jax.jit(gm.record_stop_scores)
+_path_to, _best_stop_node = jax.jit(gm.path_to), jax.jit(gm.best_stop_node)
+
 EXACT_KEYS = ["gmap_step_ids", "gmap_masks", "gmap_visited_masks", "vp_masks", "vp_nav_masks"]
 FLOAT_KEYS = ["gmap_img_embeds", "gmap_pos_fts", "gmap_pair_dists", "vp_pos_fts"]
 
@@ -228,13 +234,13 @@ def test_update_graph_jits_standalone_and_skips_inactive(fixture):
     _, _, graphs = fixture
     g = graphs["8194nk5LbLH"]
     start = "6776097c17ed4b93aee61704eb32f06c"
-    tables = gm.build_episode_tables(graphs, ["8194nk5LbLH"] * 2, [start] * 2)
+    tables = gm.build_episode_tables(graphs, ["8194nk5LbLH"] * RB, [start] * RB, pad_to=53)
     nbs = g.neighbours(start)
-    cands = gm.encode_viewpoints(tables, [nbs, nbs], 4)
-    cur = tables.start_ids
-    state = gm.init_graph_map(2, 8, 4, 4)
-    state = jax.jit(gm.update_graph)(state, tables.positions, cur, cands, np.array([True, False]))
-    assert state.num_nodes.tolist() == [1 + len(nbs), 0]
+    cands = gm.encode_viewpoints(tables, [nbs] * RB, RC)
+    state = gm.init_graph_map(RB, RN, RH, RC)
+    active = np.array([True] + [False] * (RB - 1))
+    state = _update_graph(state, tables.positions, tables.start_ids, cands, active)
+    assert state.num_nodes.tolist() == [1 + len(nbs)] + [0] * (RB - 1)
     assert state.node_ids[0, : 1 + len(nbs)].tolist() == [g.row(start)] + [g.row(v) for v in nbs]
     # edge lengths = graph weights; candidate pairs relaxed through the start node
     for j, v in enumerate(nbs, start=1):
@@ -243,9 +249,9 @@ def test_update_graph_jits_standalone_and_skips_inactive(fixture):
     assert int(state.pivot[0, 1, 2]) == 0 and int(state.pivot[0, 0, 1]) == -1
     assert bool(state.visited[0, 0]) and not bool(state.visited[0, 1:].any())
     # from the current node: a direct edge is a 1-hop path, the node itself an empty one
-    _, ids, length = gm.path_to(state, jnp.array([2, 0]))
-    assert length.tolist() == [1, 0]
-    assert ids[0, 0] == g.row(nbs[1]) and (ids[0, 1:] == -1).all() and (ids[1] == -1).all()
+    _, ids, length = _path_to(state, jnp.array([2] + [0] * (RB - 1)))
+    assert length.tolist() == [1] + [0] * (RB - 1)
+    assert ids[0, 0] == g.row(nbs[1]) and (ids[0, 1:] == -1).all() and (ids[1:] == -1).all()
 
 
 def test_overflow_is_reported(fixture):
@@ -254,7 +260,7 @@ def test_overflow_is_reported(fixture):
     tables = gm.build_episode_tables(graphs, ["8194nk5LbLH"], [start])
     nbs = graphs["8194nk5LbLH"].neighbours(start)
     state = gm.init_graph_map(1, 3, 4, len(nbs))
-    state = gm.update_graph(state, tables.positions, tables.start_ids, gm.encode_viewpoints(tables, [nbs], len(nbs)), np.array([True]))
+    state = jax.jit(gm.update_graph)(state, tables.positions, tables.start_ids, gm.encode_viewpoints(tables, [nbs], len(nbs)), np.array([True]))
     assert int(state.num_nodes[0]) == 3 and (np.asarray(state.cand_slots[0]) == -1).sum() == len(nbs) - 2
     with pytest.raises(ConfigError, match="n_max=3"):
         gm.check_capacity(state)
@@ -276,3 +282,166 @@ def test_bad_input_errors(fixture):
         gm.update_graph(state, tables.positions, tables.start_ids, np.full((1, 5), -1), np.array([True]))
     with pytest.raises(ConfigError, match="n_max must be >= 1"):
         gm.init_graph_map(1, 0, 4, 3)
+
+
+# ------------------------------------------------------------------------------------------------
+# Long random explorations against a plain-Python map written from the original's semantics
+# (dict insertion order, FloydGraph with defaultdict(95959595) / "" pivots, strict '<' and '>').
+
+
+class _RefFloyd:
+    def __init__(self):
+        from collections import defaultdict
+
+        self.dis = defaultdict(lambda: defaultdict(lambda: gm.UNKNOWN_DIST))
+        self.point = defaultdict(lambda: defaultdict(lambda: ""))
+        self.visited = set()
+
+    def distance(self, x, y):
+        return 0 if x == y else self.dis[x][y]
+
+    def add_edge(self, x, y, d):
+        if d < self.dis[x][y]:
+            self.dis[x][y] = self.dis[y][x] = d
+            self.point[x][y] = self.point[y][x] = ""
+
+    def update(self, k):
+        for x in self.dis:
+            for y in self.dis:
+                if x != y and self.dis[x][k] + self.dis[k][y] < self.dis[x][y]:
+                    self.dis[x][y] = self.dis[y][x] = self.dis[x][k] + self.dis[k][y]
+                    self.point[x][y] = self.point[y][x] = k
+        self.visited.add(k)
+
+    def path(self, x, y):
+        if x == y:
+            return []
+        k = self.point[x][y]
+        return [y] if k == "" else self.path(x, k) + self.path(k, y)
+
+
+class _RefMap:
+    def __init__(self, start):
+        self.start, self.pos, self.graph = start, {}, _RefFloyd()
+        self.stop = {}
+
+    def update_graph(self, vp, pos, cands):
+        self.pos[vp] = pos[vp]
+        for c in cands:
+            self.pos[c] = pos[c]
+            self.graph.add_edge(vp, c, float(np.sqrt(((pos[c] - pos[vp]) ** 2).sum())))
+        self.graph.update(vp)
+
+    def gmap_vpids(self):
+        vis = [k for k in self.pos if k in self.graph.visited]
+        return [None] + vis + [k for k in self.pos if k not in self.graph.visited]
+
+    def pos_fts(self, cur, vps, heading, elevation):
+        rows = []
+        for vp in vps:
+            if vp is None:
+                rows.append([0.0, 0.0, 0, 0, 0])
+                continue
+            a, b = self.pos[cur], self.pos[vp]
+            dx, dy, dz = b - a
+            xy, xyz = max(np.hypot(dx, dy), 1e-8), max(np.sqrt(dx * dx + dy * dy + dz * dz), 1e-8)
+            h = np.arcsin(dx / xy)
+            h = (np.pi - h if b[1] < a[1] else h) - heading
+            e = np.arcsin(dz / xyz) - elevation
+            rows.append([h, e, xyz / 30, self.graph.distance(cur, vp) / 30, len(self.graph.path(cur, vp)) / 10])
+        r = np.array(rows, np.float64)
+        ang = r[:, :2].astype(np.float32)
+        return np.concatenate([np.stack([np.sin(ang[:, 0]), np.cos(ang[:, 0]), np.sin(ang[:, 1]), np.cos(ang[:, 1])], 1), r[:, 2:]], 1)
+
+    def best_stop(self):
+        node, score = None, -float("inf")
+        for k, v in self.stop.items():
+            if v > score:
+                node, score = k, v
+        return node
+
+
+def test_long_random_explorations_match_python_reference(fixture):
+    _, _, graphs = fixture
+    rng = np.random.default_rng(0)
+    scans = ["zsNo4HB9uLZ", "zsNo4HB9uLZ", "8194nk5LbLH"]
+    starts = [graphs[s].viewpoints[int(rng.integers(len(graphs[s])))] for s in scans]
+    B, N, C, T, H = RB, RN, RC, 15, RH
+    V = C + 2
+    tables = gm.build_episode_tables(graphs, scans, starts, pad_to=53)
+    # the reference works on the same (start-relative) float32 positions, in float64
+    pos = [{vp: tables.positions[b, i].astype(np.float64) for i, vp in enumerate(tables.viewpoints[b])} for b in range(B)]
+    refs = [_RefMap(s) for s in starts]
+    cur = list(starts)
+    ended = [False] * B
+    cands = [None] * B
+    step_graph, step_embeds, step_nav, step_stop = _update_graph, _update_node_embeds, _navigation_inputs, _record_stop_scores
+    step_path, step_best = _path_to, _best_stop_node
+    state = gm.init_graph_map(B, N, H, C)
+    n_multi_hop = n_ties = 0
+    for t in range(T):
+        active = np.array([not e for e in ended])
+        for b in range(B):
+            if active[b]:  # an ended item keeps its last observation
+                nbs = graphs[scans[b]].neighbours(cur[b])
+                cands[b] = [nbs[i] for i in rng.permutation(len(nbs))]  # any candidate order
+                refs[b].update_graph(cur[b], pos[b], cands[b])
+        heading = rng.uniform(-np.pi, 2 * np.pi, B).astype(np.float32)
+        elevation = rng.uniform(-0.6, 0.6, B).astype(np.float32)
+        pano = rng.standard_normal((B, V, H)).astype(np.float32)
+        masks = np.ones((B, V), bool)
+        nav_types = np.zeros((B, V), np.int32)
+        for b in range(B):
+            nav_types[b, : len(cands[b])] = 1
+        cur_ids = gm.encode_viewpoints(tables, [[v] for v in cur], 1)[:, 0]
+        state = step_graph(state, tables.positions, cur_ids, gm.encode_viewpoints(tables, cands, C), active)
+        state = step_embeds(state, t, pano, masks, active)
+        nav = jax.tree_util.tree_map(np.asarray, step_nav(state, heading, elevation, pano, masks, nav_types))
+        got_vpids = gm.gmap_vpids(tables, nav)
+        # coarse stop probabilities so that ties (first recorded wins) happen
+        probs = rng.choice([0.25, 0.5], B).astype(np.float32)
+        state = step_stop(state, t, probs, active)
+        actions = np.zeros(B, np.int32)
+        for b in range(B):
+            ref = refs[b]
+            want = ref.gmap_vpids()
+            assert got_vpids[b] == want, (t, b)
+            n = len(want)
+            pd = np.array([[0.0 if 0 in (i, j) or i == j else ref.graph.distance(want[i], want[j]) for j in range(n)] for i in range(n)])
+            np.testing.assert_allclose(nav["gmap_pair_dists"][b, :n, :n], pd, atol=FLOAT_TOL, rtol=0)
+            np.testing.assert_allclose(nav["gmap_pos_fts"][b, 1:n], ref.pos_fts(cur[b], want[1:], heading[b], elevation[b]), atol=FLOAT_TOL, rtol=0)
+            cand_fts = ref.pos_fts(cur[b], cands[b], heading[b], elevation[b])
+            np.testing.assert_allclose(nav["vp_pos_fts"][b, 1 : 1 + len(cands[b]), 7:], cand_fts, atol=FLOAT_TOL, rtol=0)
+            assert nav["vp_cand_gmap_idx"][b, 1 : 1 + len(cands[b])].tolist() == [want.index(c) for c in cands[b]]
+            if not active[b]:
+                continue
+            ref.stop[cur[b]] = float(probs[b])
+            unvisited = [g for g, vp in enumerate(want) if g > 0 and vp not in ref.graph.visited]
+            assert bool(nav["no_vp_left"][b]) == (not unvisited)
+            if unvisited and t < T - 1 and rng.random() > 0.1:
+                actions[b] = rng.choice(unvisited)  # often a node far away: a multi-hop teleport
+        _, move_ids, move_len = step_path(state, gm.action_slots(nav, actions))
+        stop_slot, stop_id, _, _ = step_best(state)
+        _, jump_ids, _ = step_path(state, stop_slot)
+        for b in range(B):
+            if not active[b]:
+                continue
+            ref = refs[b]
+            if actions[b] > 0:
+                target = got_vpids[b][actions[b]]
+                want_path = ref.graph.path(cur[b], target)
+                assert gm.decode_viewpoints(tables, move_ids)[b][: int(move_len[b])] == want_path
+                assert all(v is None for v in gm.decode_viewpoints(tables, move_ids)[b][int(move_len[b]) :])
+                n_multi_hop += len(want_path) > 1
+                cur[b] = target
+            else:
+                best = ref.best_stop()
+                n_ties += sum(v == ref.stop[best] for v in ref.stop.values()) > 1
+                assert tables.viewpoints[b][int(stop_id[b])] == best
+                assert [v for v in gm.decode_viewpoints(tables, jump_ids)[b] if v] == ref.graph.path(cur[b], best)
+                ended[b] = True
+        if all(ended):
+            break
+    gm.check_capacity(state)
+    print(f"\nrandom explorations: {t + 1} steps, {n_multi_hop} multi-hop moves, {n_ties} stop ties, nodes {np.asarray(state.num_nodes).tolist()}")
+    assert n_multi_hop >= 3 and n_ties >= 1, (n_multi_hop, n_ties)
