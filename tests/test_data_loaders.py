@@ -231,3 +231,27 @@ def test_imagination_arrays_match_duet_fixture():
     np.testing.assert_array_equal(m, z["teacher.02.align_with_contrastive_loss.in.imagine_masks"])
     with pytest.raises(DataError, match="item 0 has 1 imaginations for 2 'True' flags"):
         F.imagination_arrays(flags, [rows[0][:1]] + rows[1:])
+
+
+SHARED = pathlib.Path("/work/shared/data")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not SHARED.is_dir(), reason="needs the full annotation files of /work/shared/data")
+def test_full_splits_counts():
+    """Split sizes of EVAL_SPEC §3.2 / shared/data/README, every path on the graphs, flags aligned."""
+    gs = G.load_graphs(SHARED / "connectivity")
+    sizes = {"train": 14025, "val_seen": 1020, "val_unseen": 2349, "test": 4173}
+    for split, n in sizes.items():
+        eps = R.load_r2r(SHARED / "R2R" / f"R2R_{split}.json")
+        assert len(eps) == n
+        R.check_episodes_on_graphs(eps, gs)
+    for split, (n_sub, n_true) in {"val_seen": (3775, 3055), "val_unseen": (8481, 6857)}.items():
+        fg = R.load_fgr2r(SHARED / "FGR2R" / f"FGR2R_{split}.json")
+        fg = R.attach_imagine_flags(fg, R.load_imagine_flags(SHARED / "R2R-Imagine" / f"generated_flags_{split}.json"))
+        assert sum(len(e.sub_instructions) for e in fg) == n_sub and sum(e.num_imaginations for e in fg) == n_true
+    obj2vps = RV.load_obj2vps(SHARED / "REVERIE" / "BBoxes.json")
+    for split, n in {"val_seen": 1423, "val_unseen": 3521}.items():
+        eps = RV.load_reverie(SHARED / "REVERIE" / "data_v1" / f"REVERIE_{split}.json", obj2vps)
+        assert len(eps) == n and all(e.path[-1] in e.goal_viewpoints for e in eps)
+        R.check_episodes_on_graphs(eps, gs)

@@ -156,17 +156,21 @@ def load_fgr2r(path, max_instructions: int | None = DEFAULT_MAX_INSTRUCTIONS, *,
             subs = ast.literal_eval(raw)
         except (ValueError, SyntaxError) as e:
             raise DataError(f"{path}: record {k} (path_id {path_id}) new_instructions is not a Python literal ({e})") from None
-        n_instr = len(rec["instructions"])
-        if not isinstance(subs, list) or len(subs) != n_instr:
-            raise DataError(f"{path}: record {k} (path_id {path_id}) new_instructions has "
-                            f"{len(subs) if isinstance(subs, list) else 'no'} entries for {n_instr} instructions")
+        # FG-R2R may segment fewer instructions than the record has (val_seen path 757 has 4
+        # instructions, 3 segmented); a missing segmentation is an error only for a loaded instruction.
+        if not isinstance(subs, list):
+            raise DataError(f"{path}: record {k} (path_id {path_id}) new_instructions is not a list")
         chunks = rec.get("chunk_view")
-        if chunks is not None and (not isinstance(chunks, list) or len(chunks) != n_instr):
-            raise DataError(f"{path}: record {k} (path_id {path_id}) chunk_view does not have one entry per instruction")
+        if chunks is not None and (not isinstance(chunks, list) or len(chunks) != len(subs)):
+            raise DataError(f"{path}: record {k} (path_id {path_id}) chunk_view does not have one entry per "
+                            f"segmented instruction ({len(subs)})")
         by_record[str(path_id)] = (k, subs, chunks, len(rec["path"]))
     out = []
     for e in base:
         k, subs, chunks, n_vps = by_record[str(e.path_id)]
+        if e.instr_index >= len(subs):
+            raise DataError(f"{path}: record {k} ({e.instr_id}) has no sub-instructions in new_instructions "
+                            f"(it segments {len(subs)} instructions)")
         sub = subs[e.instr_index]
         if not isinstance(sub, list) or not all(isinstance(s, list) and all(isinstance(w, str) for w in s) for s in sub):
             raise DataError(f"{path}: record {k} ({e.instr_id}) sub-instructions must be lists of token strings")
