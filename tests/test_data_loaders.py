@@ -255,3 +255,11 @@ def test_full_splits_counts():
         eps = RV.load_reverie(SHARED / "REVERIE" / "data_v1" / f"REVERIE_{split}.json", obj2vps)
         assert len(eps) == n and all(e.path[-1] in e.goal_viewpoints for e in eps)
         R.check_episodes_on_graphs(eps, gs)
+
+
+def test_fgr2r_record_with_unsegmented_fourth_instruction():
+    """val_seen path 757: 4 instructions, FG-R2R segments 3; j < 3 loads, j = 3 is an error naming it."""
+    eps = R.load_fgr2r(EX / "FGR2R_val_seen.json")
+    assert [e.instr_id for e in eps] == ["757_0", "757_1", "757_2"] and all(e.sub_instructions for e in eps)
+    with pytest.raises(DataError, match=r"FGR2R_val_seen.json: record 0 \(757_3\) has no sub-instructions"):
+        R.load_fgr2r(EX / "FGR2R_val_seen.json", max_instructions=None)
