@@ -26,7 +26,7 @@ FLOAT_TOL = 1e-5
 RB, RN, RC, RH = 3, 56, 8, 4
 _update_graph, _update_node_embeds = jax.jit(gm.update_graph), jax.jit(gm.update_node_embeds)
 _navigation_inputs, _record_stop_scores = jax.jit(gm.navigation_inputs), jax.jit(gm.record_stop_scores)
-_path_to, _best_stop_node = jax.jit(gm.path_to), jax.jit(gm.best_stop_node)
+_path_to, _act = jax.jit(gm.path_to), jax.jit(gm.act)
 
 EXACT_KEYS = ["gmap_step_ids", "gmap_masks", "gmap_visited_masks", "vp_masks", "vp_nav_masks"]
 FLOAT_KEYS = ["gmap_img_embeds", "gmap_pos_fts", "gmap_pair_dists", "vp_pos_fts"]
@@ -119,16 +119,9 @@ def _body(positions, state, x):
     state = gm.update_node_embeds(state, x["t"], x["pano"], x["pano_masks"], x["active"])
     nav = gm.navigation_inputs(state, x["heading"], x["elevation"], x["pano"], x["pano_masks"], x["nav_types"])
     state = gm.record_stop_scores(state, x["t"], x["stop_prob"], x["active"], og=x["og"])
-    moving = x["active"] & (x["action"] > 0)
-    _, move_ids, _ = gm.path_to(state, gm.action_slots(nav, x["action"]))
-    just_ended = x["active"] & ~moving
-    stop_slot, _, stop_og, found = gm.best_stop_node(state)
-    _, jump_ids, _ = gm.path_to(state, stop_slot)
-    out = dict(nav)
-    out["move_ids"] = jnp.where(moving[:, None], move_ids, -1)
-    out["jump_ids"] = jnp.where((just_ended & found)[:, None], jump_ids, -1)
-    out["stop_og"] = jnp.where(just_ended, stop_og, -1)
-    out["ended_now"] = just_ended
+    # the fixture's stops are all "real" stops (goal / argmax 0): they all take the jump
+    out = gm.act(state, nav, x["action"], x["action"] <= 0, x["active"])
+    out.update(nav)
     return state, out
 
 
@@ -201,7 +194,15 @@ def test_trajectories_and_stop_jump_match_fixture(fixture, replays, task, run, p
         pred = ys["stop_og"].max(0)  # -1 where None; each item ends once
         got = [None if int(o) < 0 else int(o) for o in pred]
         assert got == [r["pred_objid"] for r in rec["trajectories"]]
-        assert ys["ended_now"].sum(0).tolist() == [1, 1, 1]
+    assert ys["ended"].sum(0).tolist() == [1] * len(rec["trajectories"])
+    # the env sets the new heading from the view through which prev_ids saw target_ids
+    for t in range(T):
+        for b, vp in enumerate(rec["env_actions_per_step"][t]):
+            want = None if vp is None else vp
+            got = int(ys["target_ids"][t, b])
+            assert (None if got < 0 else tables.viewpoints[b][got]) == want
+            if vp is not None:
+                assert ys["move_ids"][t, b, int(ys["move_len"][t, b]) - 1] == ys["target_ids"][t, b]
 
 
 def test_node_embeds_are_masked_means_and_running_means(fixture, replays):
@@ -376,7 +377,6 @@ def test_long_random_explorations_match_python_reference(fixture):
     ended = [False] * B
     cands = [None] * B
     step_graph, step_embeds, step_nav, step_stop = _update_graph, _update_node_embeds, _navigation_inputs, _record_stop_scores
-    step_path, step_best = _path_to, _best_stop_node
     state = gm.init_graph_map(B, N, H, C)
     n_multi_hop = n_ties = 0
     for t in range(T):
@@ -420,9 +420,8 @@ def test_long_random_explorations_match_python_reference(fixture):
             assert bool(nav["no_vp_left"][b]) == (not unvisited)
             if unvisited and t < T - 1 and rng.random() > 0.1:
                 actions[b] = rng.choice(unvisited)  # often a node far away: a multi-hop teleport
-        _, move_ids, move_len = step_path(state, gm.action_slots(nav, actions))
-        stop_slot, stop_id, _, _ = step_best(state)
-        _, jump_ids, _ = step_path(state, stop_slot)
+        res = jax.tree_util.tree_map(np.asarray, _act(state, nav, actions, active & (actions == 0), active))
+        move_ids, move_len, jump_ids, stop_id = res["move_ids"], res["move_len"], res["jump_ids"], res["stop_ids"]
         for b in range(B):
             if not active[b]:
                 continue
@@ -431,6 +430,8 @@ def test_long_random_explorations_match_python_reference(fixture):
                 target = got_vpids[b][actions[b]]
                 want_path = ref.graph.path(cur[b], target)
                 assert gm.decode_viewpoints(tables, move_ids)[b][: int(move_len[b])] == want_path
+                prev = want_path[-2] if len(want_path) > 1 else cur[b]
+                assert tables.viewpoints[b][int(res["prev_ids"][b])] == prev
                 assert all(v is None for v in gm.decode_viewpoints(tables, move_ids)[b][int(move_len[b]) :])
                 n_multi_hop += len(want_path) > 1
                 cur[b] = target
@@ -440,8 +441,35 @@ def test_long_random_explorations_match_python_reference(fixture):
                 assert tables.viewpoints[b][int(stop_id[b])] == best
                 assert [v for v in gm.decode_viewpoints(tables, jump_ids)[b] if v] == ref.graph.path(cur[b], best)
                 ended[b] = True
+            assert bool(res["ended"][b]) == ended[b]
         if all(ended):
             break
     gm.check_capacity(state)
     print(f"\nrandom explorations: {t + 1} steps, {n_multi_hop} multi-hop moves, {n_ties} stop ties, nodes {np.asarray(state.num_nodes).tolist()}")
     assert n_multi_hop >= 3 and n_ties >= 1, (n_multi_hop, n_ties)
+
+
+def test_gradients_flow_from_gmap_embeds_into_panorama_embeds(fixture):
+    """The original keeps autograd through the node embeddings (the IL loss trains the panorama
+    encoder through gmap_img_embeds); the integer while-loops must not block jax.grad."""
+    _, _, graphs = fixture
+    start = "6776097c17ed4b93aee61704eb32f06c"
+    tables = gm.build_episode_tables(graphs, ["8194nk5LbLH"], [start])
+    nbs = graphs["8194nk5LbLH"].neighbours(start)
+    cands = gm.encode_viewpoints(tables, [nbs], len(nbs))
+    n_tok = len(nbs) + 3
+
+    def f(pano):
+        s = gm.init_graph_map(1, 8, 2, len(nbs))
+        s = gm.update_graph(s, tables.positions, tables.start_ids, cands, jnp.array([True]))
+        masks = jnp.ones((1, n_tok), bool)
+        s = gm.update_node_embeds(s, 0, pano, masks, jnp.array([True]))
+        nav = gm.navigation_inputs(s, jnp.zeros(1), jnp.zeros(1), pano, masks, jnp.zeros((1, n_tok), jnp.int32))
+        return nav["gmap_img_embeds"].sum() + nav["gmap_pos_fts"].sum()
+
+    grad = np.asarray(jax.jit(jax.grad(f))(jnp.ones((1, n_tok, 2))))
+    # every token feeds the start node's mean (1/n); candidate token j also is node j's embedding
+    want = np.full((n_tok,), 1.0 / n_tok, np.float32)
+    want[: len(nbs)] += 1.0
+    np.testing.assert_allclose(grad[0, :, 0], want, rtol=1e-6)
+    np.testing.assert_allclose(grad[0, :, 1], want, rtol=1e-6)

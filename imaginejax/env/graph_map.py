@@ -457,6 +457,51 @@ def action_slots(nav_inputs: dict, gmap_action) -> jax.Array:
     return jnp.take_along_axis(nav_inputs["gmap_slots"], jnp.maximum(g, 0)[:, None], 1)[:, 0]
 
 
+def act(state: GraphMapState, nav_inputs: dict, gmap_action, stop, active, max_len: int | None = None) -> dict:
+    """The end of a rollout step, after :func:`record_stop_scores` (``make_equiv_action`` + the
+    stop-time jump of ``GMapNavAgent.rollout``).
+
+    gmap_action (B,) int: the chosen index into gmap; stop (B,) bool: the items that stop now
+    (``a_t_stop``, ``no_vp_left`` or the last step; they get the jump to the best stop node);
+    active (B,) bool: not ended before this step. An active item that neither stops nor picks a
+    node (action 0 in ``sample`` mode: ``nav_vpids[0]`` is None) ends without the jump, as there.
+
+    Returns (B, ...) arrays: ``move_ids``/``move_len``: the path segment to the chosen node (node
+    ids, -1 padded; all -1 when not moving); ``target_ids``: the new viewpoint (-1 when not moving);
+    ``prev_ids``: the node the target is entered from (the path's second-last node, else the
+    current one), whose candidate view of the target sets the new heading; ``jump_ids``/``jump_len``:
+    the stop-time jump segment (empty when the best stop node is the current one);
+    ``stop_ids``/``stop_og``: the best stop node and its REVERIE object (-1 when not stopping);
+    ``ended``: the items that end at this step.
+    """
+    active = jnp.asarray(active, bool)
+    stop = jnp.asarray(stop, bool) & active
+    g = jnp.asarray(gmap_action, jnp.int32)
+    moving = active & ~stop & (g > 0)
+    _, move_ids, move_len = path_to(state, action_slots(nav_inputs, g), max_len)
+    move_ids = jnp.where(moving[:, None], move_ids, -1)
+    move_len = jnp.where(moving, move_len, 0)
+    last = jnp.maximum(move_len - 1, 0)[:, None]
+    target = jnp.take_along_axis(move_ids, last, 1)[:, 0]
+    before = jnp.take_along_axis(move_ids, jnp.maximum(move_len - 2, 0)[:, None], 1)[:, 0]
+    cur_ids = jnp.take_along_axis(state.node_ids, state.cur[:, None], 1)[:, 0]
+    prev = jnp.where(move_len > 1, before, cur_ids)
+    stop_slot, stop_id, stop_og, found = best_stop_node(state)
+    _, jump_ids, jump_len = path_to(state, stop_slot, max_len)
+    jump = stop & found
+    return {
+        "move_ids": move_ids,
+        "move_len": move_len,
+        "target_ids": jnp.where(moving, target, -1),
+        "prev_ids": jnp.where(moving, prev, -1),
+        "jump_ids": jnp.where(jump[:, None], jump_ids, -1),
+        "jump_len": jnp.where(jump, jump_len, 0),
+        "stop_ids": jnp.where(jump, stop_id, -1),
+        "stop_og": jnp.where(jump, stop_og, -1),
+        "ended": active & ~moving,
+    }
+
+
 # ------------------------------------------------------------------------------ host-side glue
 
 
