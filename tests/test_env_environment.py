@@ -280,3 +280,26 @@ def test_rollout_under_lax_scan_and_bad_moves(duet):
         world.encode("nope", g.viewpoints[0])
     with pytest.raises(DataError, match="not-a-vp"):
         world.encode("8194nk5LbLH", "not-a-vp")
+
+
+def test_encode_episodes_and_camera_angles(duet):
+    world = duet["world"]
+    items = duet["episodes"]["r2r"]["items"]
+
+    class Ep:  # the fields encode_episodes reads (an imaginejax.data.r2r.Episode has them)
+        def __init__(self, it, path=None):
+            self.scan, self.path, self.heading = it["scan"], tuple(path or it["path"]), it["heading"]
+            self.instr_id, self.source = it["instr_id"], "episodes.json"
+
+    scans, starts, heads, gt = E.encode_episodes(world, [Ep(it) for it in items])
+    assert gt.shape == (3, max(len(it["path"]) for it in items))
+    for b, it in enumerate(items):
+        assert [world.viewpoint(scans[b], r) for r in gt[b] if r >= 0] == it["path"]
+        assert world.viewpoint(scans[b], starts[b]) == it["path"][0]
+    st = E.reset(world.arrays, scans, starts, heads)
+    h, e = E.camera_angles(st)
+    # 1.968 rad -> 120 deg, 1.245 -> 60 deg, 0.245 -> 0 deg; horizon
+    np.testing.assert_allclose(np.asarray(h), np.radians([120, 60, 0]), atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(e), [0, 0, 0])
+    with pytest.raises(DataError, match="episodes.json: record 1000_0: .*'bogus'"):
+        E.encode_episodes(world, [Ep(items[0], path=[items[0]["path"][0], "bogus"])])

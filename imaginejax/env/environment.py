@@ -207,6 +207,38 @@ def move_to(world: WorldArrays, state: EnvState, target, via) -> EnvState:
     )
 
 
+def camera_angles(state: EnvState):
+    """(heading, elevation) in radians of the current discretized view (the base view)."""
+    v = state.view_index
+    return ((v % G.VIEWS_PER_LEVEL).astype(jnp.float32) * G.VIEW_STEP,
+            (v // G.VIEWS_PER_LEVEL - 1).astype(jnp.float32) * G.VIEW_STEP)
+
+
+def encode_episodes(world: World, episodes, max_path_len: int | None = None):
+    """Host-side: (scan idx (B,), start rows (B,), headings (B,), gt path rows (B, T) padded with -1).
+
+    Unknown scans / viewpoints raise DataError naming the episode's file and instr_id.
+    """
+    scans, starts, heads, paths = [], [], [], []
+    for e in episodes:
+        try:
+            rows = [world.encode(e.scan, vp) for vp in e.path]
+        except DataError as err:
+            raise DataError(f"{getattr(e, 'source', '')}: record {e.instr_id}: {err}") from None
+        scans.append(rows[0][0])
+        starts.append(rows[0][1])
+        heads.append(e.heading)
+        paths.append([r for _, r in rows])
+    T = max(len(p) for p in paths) if max_path_len is None else max_path_len
+    gt = np.full((len(paths), T), -1, np.int32)
+    for b, p in enumerate(paths):
+        if len(p) > T:
+            raise DataError(f"{episodes[b].source}: record {episodes[b].instr_id}: path of {len(p)} viewpoints "
+                            f"exceeds max_path_len={T}")
+        gt[b, : len(p)] = p
+    return (np.asarray(scans, np.int32), np.asarray(starts, np.int32), np.asarray(heads, np.float32), gt)
+
+
 # ----------------------------------------------------------------------------------------------
 # Observations
 
