@@ -180,6 +180,14 @@ def test_groups_cover_every_parameter_exactly_once():
     with pytest.raises(ConfigError, match="match no group"):
         three_stage_adamw(ThreeStageConfig(base_pattern=r"^head/")).init(params)
 
+    opt = three_stage_adamw(ThreeStageConfig())
+    state = opt.init(params)
+    with pytest.raises(ConfigError, match="needs params"):
+        opt.update(params, state)
+    fewer = {k: v for k, v in params.items() if k != "head"}
+    with pytest.raises(ConfigError, match="params has another tree structure"):
+        opt.update(params, state, fewer)
+
 
 # ----------------------------------------------------------------------------------------------------
 # Frozen base through stage 1, then a fresh Adam count for it in stage 2.
@@ -250,7 +258,7 @@ def torch_reference(config, log_every, batches):
     # Three groups, all starting at lr; torch defaults betas (0.9, 0.999), eps 1e-8, weight_decay 0.01.
     opt = torch.optim.AdamW([{"params": groups[g]} for g in GROUPS], lr=config.lr)
     lr = config.lr
-    history, grads, it = [], [], 0
+    history, grads, norms, it = [], [], [], 0
     for idx in range(0, config.iters, log_every):
         if idx < config.stage1_fraction * config.iters:
             trainable, lrs = {IMAGINATION_MLP, IMAGINATION_TYPE_EMBEDDING}, (10 * lr, 10 * lr, None)
@@ -270,13 +278,13 @@ def torch_reference(config, log_every, batches):
             loss.backward()
             # Raw gradients before clipping; None where torch has none (frozen parameters).
             grads.append({n: (None if p.grad is None else p.grad.numpy().copy()) for n, p in named.items()})
-            torch.nn.utils.clip_grad_norm_([p for p in named.values()], config.max_grad_norm)
+            norms.append(float(torch.nn.utils.clip_grad_norm_(list(named.values()), config.max_grad_norm)))
             opt.step()
             history.append({n: p.detach().numpy().copy() for n, p in named.items()})
             it += 1
     state = {n: {k: (v.detach().numpy().copy() if torch.is_tensor(v) else v)
                  for k, v in opt.state[p].items()} for n, p in named.items()}
-    return history, grads, state
+    return history, grads, norms, state
 
 
 @pytest.fixture(scope="module")
@@ -296,7 +304,10 @@ def jit_update():
 def test_matches_torch_adamw(jit_step, jit_update, chunk, max_grad_norm):
     config = ThreeStageConfig(iters=12, lr=1e-3, chunk=chunk, max_grad_norm=max_grad_norm)
     batches = toy_batches(config.iters)
-    ref_history, ref_grads, ref_state = torch_reference(config, chunk or 1, batches)
+    ref_history, ref_grads, ref_norms, ref_state = torch_reference(config, chunk or 1, batches)
+    # max norm 0.5 clips at every step; 40 clips at some steps (norm ~51 at iteration 8) and not others.
+    clipped = [n > max_grad_norm for n in ref_norms]
+    assert all(clipped) if max_grad_norm < 1 else (any(clipped) and not all(clipped))
     treedef = jax.tree.structure(toy_params())
     stage1 = stage_boundaries(config)[0]
 
@@ -365,13 +376,6 @@ def test_weight_decay_bit_identical_to_torch_at_paper_rates(jit_update):
     assert all(not np.array_equal(after[n], base0[n]) for n in after if _group_of(n) != BASE)
 
 
-def test_clipping_is_active_in_parity_run():
-    # The (None, 0.5) parity case only checks clipping if the gradient norm exceeds 0.5 there.
-    params = jax.tree.map(jnp.asarray, toy_params())
-    norms = [float(optax.tree.norm(jax.grad(toy_loss)(params, b))) for b in toy_batches(3)]
-    assert min(norms) > 0.5 and max(norms) < 40.0
-
-
 # ----------------------------------------------------------------------------------------------------
 # Same results under jit, jit with a sharded batch (and a sharded parameter), shard_map + pmean, pmap.
 
@@ -429,7 +433,7 @@ def parallel_runs():
 
     # (c) shard_map, each device its slice of the batch, gradients averaged with pmean.
     smap = jax.jit(jax.shard_map(step_pmean, mesh=mesh, in_specs=(P(), P(), P("data")),
-                                 out_specs=(P(), P(), P()), check_vma=False))
+                                 out_specs=(P(), P(), P())))  # default check_vma=True
     runs["shard_map"] = _run(smap, params0, opt.init(params0), batches,
                              lambda b: jax.device_put(b, NamedSharding(mesh, P("data"))))
 

@@ -265,13 +265,18 @@ def _assign(config: ThreeStageConfig, names: list[str]) -> tuple[list[str], list
     if unmatched or multiple:
         lines = []
         if unmatched:
-            lines.append(f"{len(unmatched)} parameter(s) match no group: {', '.join(unmatched)}")
+            lines.append(f"{len(unmatched)} parameter(s) match no group: {_first(unmatched)}")
         if multiple:
-            lines.append(f"{len(multiple)} parameter(s) match several groups: {', '.join(multiple)}")
+            lines.append(f"{len(multiple)} parameter(s) match several groups: {_first(multiple)}")
         raise ConfigError("three-stage parameter groups must cover every parameter exactly once; "
                           + "; ".join(lines) + f"; patterns: {config.group_patterns()}")
     never_trained = [any(rx.search(name) for rx in never) for name in names]
     return groups, never_trained
+
+
+def _first(names: list[str], limit: int = 20) -> str:
+    shown = ", ".join(names[:limit])
+    return shown + (f", ... ({len(names) - limit} more)" if len(names) > limit else "")
 
 
 def group_labels(config: ThreeStageConfig, params) -> dict | list | tuple:
@@ -296,19 +301,22 @@ def three_stage_adamw(config: ThreeStageConfig) -> optax.GradientTransformation:
 
     def init(params):
         _assign(config, parameter_names(params))  # fail early on bad coverage
-        zeros = jax.tree.map(jnp.zeros_like, params)
+        # zeros_like keeps each parameter's sharding when called outside jit.
         return ThreeStageState(
             step=jnp.zeros([], jnp.int32),
             count={g: jnp.zeros([], jnp.int32) for g in GROUPS},
-            mu=zeros,
+            mu=jax.tree.map(jnp.zeros_like, params),
             nu=jax.tree.map(jnp.zeros_like, params))
 
     def update(updates, state, params=None):
         if params is None:
             raise ConfigError("three_stage_adamw.update needs params (decoupled weight decay)")
-        names = parameter_names(updates)
-        groups, never_trained = _assign(config, names)
         treedef = jax.tree.structure(updates)
+        for what, tree in (("params", params), ("state.mu", state.mu), ("state.nu", state.nu)):
+            if jax.tree.structure(tree) != treedef:
+                raise ConfigError(f"three_stage_adamw.update: {what} has another tree structure than the "
+                                  f"gradients ({jax.tree.structure(tree)} vs {treedef})")
+        groups, never_trained = _assign(config, parameter_names(updates))
         grads = treedef.flatten_up_to(updates)
         ps = treedef.flatten_up_to(params)
         mus = treedef.flatten_up_to(state.mu)
