@@ -204,3 +204,21 @@ def test_all_90_scans_load_in_seconds():
     assert sum(int(g.adjacency.sum()) // 2 for g in gs.values()) == 21468
     assert all(np.isfinite(g.distances).all() for g in gs.values())  # each scan one component
     assert elapsed < 30, elapsed
+
+
+def test_candidate_relative_angles(graphs):
+    g = graphs["zsNo4HB9uLZ"]
+    vp = g.viewpoints[0]
+    for c in G.candidates(g, vp):
+        h, e = c.relative(c.point_id)
+        # the squared angular distance separates into heading and elevation, so the pointId view is the
+        # nearest heading step and the nearest elevation level (up to the +-30 deg rows)
+        assert abs(h) <= math.radians(15) + 1e-12
+        assert abs(e) <= math.radians(15) + 1e-12 or abs(c.elevation) > math.radians(45)
+        np.testing.assert_allclose(c.angle_feature(0), G.angle_feature(c.heading, c.elevation + math.radians(30)))
+        src, dst = g.positions[g.index[vp]], g.positions[g.index[c.viewpoint]]
+        assert c.distance == pytest.approx(float(np.linalg.norm(dst - src)))
+        # absolute direction is the displacement's heading atan2(dx, dy) and elevation
+        d = dst - src
+        assert math.cos(c.heading - math.atan2(d[0], d[1])) == pytest.approx(1.0)
+        assert c.elevation == pytest.approx(math.atan2(d[2], math.hypot(d[0], d[1])))

@@ -379,6 +379,15 @@ def observe_hamt(world: WorldArrays, view_feats, state: EnvState, angle_feat_siz
     return HamtObservation(img, ang, nav, masks, lens, view_ids, cand_ang, pano, pano_ang, hist, cands)
 
 
+def observe(world: WorldArrays, view_feats, state: EnvState, model: str = "duet", angle_feat_size: int = 4):
+    """The observation of ``model`` ("duet" or "hamt"); ``model`` is static under jit."""
+    if model == "duet":
+        return observe_duet(world, view_feats, state, angle_feat_size)
+    if model == "hamt":
+        return observe_hamt(world, view_feats, state, angle_feat_size)
+    raise ValueError(f"observe: unknown model {model!r} (expected 'duet' or 'hamt')")
+
+
 # ----------------------------------------------------------------------------------------------
 # Host-side checks (cannot raise under jit)
 

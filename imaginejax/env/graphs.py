@@ -307,12 +307,13 @@ class Candidate:
     distance: float  # Euclidean distance to the neighbour (metres)
     angular_distance: float  # sqrt(rel_h^2 + rel_e^2) from the point_id view
 
+    def relative(self, base_view: int) -> tuple[float, float]:
+        """(heading, elevation) relative to ``base_view``, as DUET's candidate 'heading' / 'elevation'."""
+        return self.heading - float(view_heading(base_view)), self.elevation - float(view_elevation(base_view))
+
     def angle_feature(self, base_view: int, angle_feat_size: int = 4) -> np.ndarray:
-        return angle_feature(
-            self.heading - float(view_heading(base_view)),
-            self.elevation - float(view_elevation(base_view)),
-            angle_feat_size,
-        )
+        """DUET's candidate angle feature (elevation relative to the base view)."""
+        return angle_feature(*self.relative(base_view), angle_feat_size)
 
 
 def neighbour_candidate(graph: ScanGraph, vp: str, nb: str) -> Candidate:
