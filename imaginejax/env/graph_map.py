@@ -15,11 +15,18 @@ Layout of the device map (one episode; the public functions take a leading batch
 The rollout calls, per step ``t`` (as ``GMapNavAgent.rollout``): :func:`update_graph` (after reset
 and after every move, with the new observation), :func:`update_node_embeds` (after the panorama
 encoder), :func:`navigation_inputs` (the ``'navigation'`` batch), :func:`record_stop_scores`
-(softmax of the decision logits at [stop]), then :func:`path_to` for the chosen node and, when an
-episode ends, :func:`best_stop_node` + :func:`path_to` for the stop-time jump.
+(softmax of the decision logits at [stop]), then :func:`act`: the path segment to the chosen node
+(``graph.path``, teleporting through the explored graph), the node the target is entered from (the
+env turns the agent to that node's candidate view of the target) and, for items that stop, the
+jump to the visited node with the best stop probability (:func:`best_stop_node` + :func:`path_to`).
+``hops`` caches ``len(FloydGraph.path(x, y))`` for all pairs; it is recomputed from ``pivot`` by
+``update_graph``, the only function that changes the graph.
+
+Note: the [stop] row of ``gmap_pos_fts`` is ``[0, 1, 0, 1, 0, 0, 0]`` (the original appends angles
+[0, 0] and takes their sin/cos), as recorded in the duet_tiny fixture; pad rows are zeros.
 
 Host glue (numpy): :func:`build_episode_tables`, :func:`encode_viewpoints`,
-:func:`decode_viewpoints`, :func:`check_capacity`, :func:`trajectory_segments`.
+:func:`decode_viewpoints`, :func:`gmap_vpids`, :func:`check_capacity`, :func:`trajectory_segments`.
 
 Overflow: when an episode sees more than ``n_max`` distinct viewpoints the extra nodes are dropped
 and ``overflow`` is set; :func:`check_capacity` turns that into a ConfigError on the host (a
@@ -56,6 +63,7 @@ class GraphMapState(NamedTuple):
     embed_count: jax.Array  # (N,) float32 node_embeds[vp][1]
     dist: jax.Array  # (N, N) float32 FloydGraph._dis (UNKNOWN_DIST default)
     pivot: jax.Array  # (N, N) int32 FloydGraph._point (-1 == "")
+    hops: jax.Array  # (N, N) int32 len(FloydGraph.path(x, y)), refreshed by update_graph
     stop_scores: jax.Array  # (N,) float32 node_stop_scores[vp]['stop'] (-inf: never current)
     stop_order: jax.Array  # (N,) int32 step at which the node got its first stop score (-1 none)
     stop_og: jax.Array  # (N,) int32 REVERIE node_stop_scores[vp]['og'] (-1: None)
@@ -78,6 +86,7 @@ def _init_one(n_max: int, hidden: int, max_cands: int) -> GraphMapState:
         embed_count=jnp.zeros((n_max,), jnp.float32),
         dist=jnp.full((n_max, n_max), UNKNOWN_DIST, jnp.float32),
         pivot=jnp.full((n_max, n_max), -1, jnp.int32),
+        hops=jnp.where(jnp.eye(n_max, dtype=bool), 0, 1).astype(jnp.int32),
         stop_scores=jnp.full((n_max,), -jnp.inf, jnp.float32),
         stop_order=jnp.full((n_max,), -1, jnp.int32),
         stop_og=jnp.full((n_max,), -1, jnp.int32),
@@ -161,6 +170,7 @@ def _update_graph_one(state, positions_table, cur_id, cand_ids, active):
         visited=visited,
         dist=dist,
         pivot=pivot,
+        hops=_hops_one(pivot),
         cur=jnp.where(cur_ok, cur_slot, state.cur).astype(jnp.int32),
         cand_slots=cand_slot,
         overflow=overflow | ~cur_ok,
@@ -319,9 +329,8 @@ def path_to(state: GraphMapState, target_slots, max_len: int | None = None):
     target_slots = jnp.asarray(target_slots, jnp.int32)
 
     def one(s, tgt):
-        hops = _hops_one(s.pivot)
         tgt = jnp.where(tgt >= 0, tgt, s.cur)
-        slots, length = _path_one(s.pivot, hops, s.cur, tgt, max_len)
+        slots, length = _path_one(s.pivot, s.hops, s.cur, tgt, max_len)
         ids = jnp.where(slots >= 0, s.node_ids[jnp.maximum(slots, 0)], -1)
         return slots, ids, length
 
@@ -387,8 +396,7 @@ def _nav_inputs_one(state, heading, elevation, pano_embeds, pano_masks, nav_type
     # gmap index of every slot (inverse permutation)
     gmap_index_of_slot = jnp.zeros((n_max,), jnp.int32).at[order].set(slots + 1)
 
-    hops = _hops_one(state.pivot)
-    hops_row = hops[state.cur]
+    hops_row = state.hops[state.cur]
     pos = _rel_pos_fts(state, hops_row, state.cur, gs, heading, elevation)
     stop_row = jnp.array([0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0], jnp.float32)  # rel_angles [0, 0]
     gmap_pos_fts = jnp.where(gvalid[:, None], pos, 0.0).at[0].set(stop_row)
