@@ -263,3 +263,24 @@ def test_fgr2r_record_with_unsegmented_fourth_instruction():
     assert [e.instr_id for e in eps] == ["757_0", "757_1", "757_2"] and all(e.sub_instructions for e in eps)
     with pytest.raises(DataError, match=r"FGR2R_val_seen.json: record 0 \(757_3\) has no sub-instructions"):
         R.load_fgr2r(EX / "FGR2R_val_seen.json", max_instructions=None)
+
+
+def test_split_loaders_on_a_data_folder(tmp_path):
+    """The shared/data folder layout, built from the excerpts."""
+    for sub, src, dst in [("R2R", "R2R_val_unseen.json", "R2R_val_unseen.json"),
+                          ("FGR2R", "FGR2R_val_unseen.json", "FGR2R_val_unseen.json"),
+                          ("R2R-Imagine", "generated_flags_val_unseen.json", "generated_flags_val_unseen.json"),
+                          ("REVERIE/data_v1", "REVERIE_v1_val_unseen.json", "REVERIE_val_unseen.json"),
+                          ("REVERIE", "BBoxes.json", "BBoxes.json")]:
+        (tmp_path / sub).mkdir(parents=True, exist_ok=True)
+        shutil.copy(EX / src, tmp_path / sub / dst)
+    plain = R.load_r2r_split(tmp_path, "val_unseen")
+    assert len(plain) == 12 and plain[0].sub_instructions is None
+    full = R.load_r2r_split(tmp_path, "val_unseen", imagine_flags=True)
+    assert all(len(e.imagine_flags) == len(e.sub_instructions) for e in full)
+    rv = RV.load_reverie_split(tmp_path, "val_unseen")
+    assert len(rv) == 9 and all(e.goal_viewpoints for e in rv)
+    with pytest.raises(DataError, match="REVERIE_val_seen.json"):
+        RV.load_reverie_split(tmp_path, "val_seen")
+    with pytest.raises(DataError, match="version"):
+        RV.load_reverie_split(tmp_path, "val_unseen", version="v3")

@@ -249,3 +249,22 @@ def required_viewpoints(episodes: Iterable[Episode], graphs) -> list[tuple[str, 
             raise DataError(f"unknown scan {s!r}: no navigation graph")
         out.extend((s, vp) for vp in graphs[s].viewpoints)
     return out
+
+
+def load_r2r_split(data_dir, split: str, *, fine_grained: bool = False, imagine_flags: bool = False,
+                   tokenize: bool = False, max_instr_len: int | None = None,
+                   max_instructions: int | None = DEFAULT_MAX_INSTRUCTIONS) -> list[Episode]:
+    """Episodes of ``split`` from a data folder laid out like ``shared/data``:
+    ``R2R/R2R_<split>.json``, ``FGR2R/FGR2R_<split>.json`` (``fine_grained`` or ``imagine_flags``) and
+    ``R2R-Imagine/generated_flags_<split>.json`` (``imagine_flags``)."""
+    d = os.fspath(data_dir)
+    if fine_grained or imagine_flags:
+        eps = load_fgr2r(os.path.join(d, "FGR2R", f"FGR2R_{split}.json"), max_instructions)
+    else:
+        eps = load_r2r(os.path.join(d, "R2R", f"R2R_{split}.json"), max_instructions)
+    if imagine_flags:
+        flags_file = os.path.join(d, "R2R-Imagine", f"generated_flags_{split}.json")
+        eps = attach_imagine_flags(eps, load_imagine_flags(flags_file), flags_file)
+    if tokenize:
+        eps = encode_instructions(eps, max_instr_len)
+    return eps

@@ -92,3 +92,16 @@ def with_goals(episodes, obj2vps, bbox_file: str = "BBoxes.json") -> list[Episod
             raise DataError(f"{bbox_file}: object {e.obj_id} of scan {e.scan} (episode {e.instr_id}) has no goal viewpoint")
         out.append(replace(e, goal_viewpoints=goals))
     return out
+
+
+def load_reverie_split(data_dir, split: str, version: str = "v1", *, tokenize: bool = False,
+                       max_instr_len: int | None = None, obj2vps=None) -> list[Episode]:
+    """Episodes of ``split`` from ``<data_dir>/REVERIE/data_<version>/REVERIE_<split>.json`` with goals from
+    ``<data_dir>/REVERIE/BBoxes.json`` (or the given ``obj2vps``)."""
+    if version not in ("v1", "v2"):
+        raise DataError(f"REVERIE version must be 'v1' or 'v2', got {version!r}")
+    d = os.path.join(os.fspath(data_dir), "REVERIE")
+    if obj2vps is None:
+        obj2vps = load_obj2vps(os.path.join(d, "BBoxes.json"))
+    return load_reverie(os.path.join(d, f"data_{version}", f"REVERIE_{split}.json"), obj2vps,
+                        tokenize=tokenize, max_instr_len=max_instr_len)
