@@ -336,6 +336,8 @@ def test_matches_torch_adamw(jit_step, jit_update, chunk, max_grad_norm):
         np.testing.assert_allclose(np.asarray(nu[name]), torch_state["exp_avg_sq"], rtol=0, atol=1e-6,
                                    err_msg=name)
     assert max_diff < 1e-6
+    # The stage comes from the step in the state: one compilation serves all three stages.
+    assert update._cache_size() == 1
 
     # 2. End to end with JAX's own gradients of the same loss: the parameter trajectory agrees too.
     opt, step = jit_step(config)
@@ -490,3 +492,32 @@ def test_parallel_modes_keep_base_frozen_in_stage1(parallel_runs, mode):
         else:
             assert not np.array_equal(after[name], before[name]), name
     assert int(state.count[BASE]) == 0 and int(state.count[IMAGINATION_MLP]) == stage_boundaries(PAR_CONFIG)[0]
+
+
+def test_vmap_over_sweep_axis_matches_separate_runs(jit_step):
+    # Sweeps train several seeds at once with vmap over a leading axis; the step count is per member.
+    config = ThreeStageConfig(iters=4, lr=1e-3, max_grad_norm=1.0)
+    opt, step = jit_step(config)
+    members = [jax.tree.map(jnp.asarray, toy_params(seed=s)) for s in (11, 12)]
+    batches = toy_batches(config.iters, seed=5)
+    separate = []
+    for params in members:
+        state = opt.init(params)
+        for batch in batches:
+            params, state, _ = step(params, state, batch)
+        separate.append((params, state))
+
+    def member_step(params, state, batch):
+        loss, grads = jax.value_and_grad(toy_loss)(params, batch)
+        updates, state = opt.update(grads, state, params)
+        return optax.apply_updates(params, updates), state
+
+    vstep = jax.jit(jax.vmap(member_step, in_axes=(0, 0, None)))
+    params = jax.tree.map(lambda *a: jnp.stack(a), *members)
+    state = jax.vmap(opt.init)(params)
+    for batch in batches:
+        params, state = vstep(params, state, batch)
+    for i, (want_params, want_state) in enumerate(separate):
+        for got, want in zip(jax.tree.leaves((params, state)), jax.tree.leaves((want_params, want_state))):
+            np.testing.assert_allclose(np.asarray(got)[i], np.asarray(want), rtol=0, atol=1e-6)
+    assert [int(c) for c in state.count[BASE]] == [3, 3]  # stage 1 is iteration 1 of 4
