@@ -2,7 +2,6 @@
 import heapq
 import json
 import math
-import os
 import pathlib
 import time
 
