@@ -7,6 +7,7 @@ reproduce every recorded ``navigation.in.*`` gmap/vp array, ``derived.vp_cand_gm
 REVERIE's ``pred_objid``. All three runs share one compiled ``lax.scan`` over the steps.
 """
 import json
+import re
 
 import jax
 import jax.numpy as jnp
@@ -165,6 +166,9 @@ def test_navigation_inputs_match_fixture(fixture, replays, task, run, prefix_run
         np.testing.assert_array_equal(
             step["vp_cand_gmap_idx"][:, :v], arrays[p + ".derived.vp_cand_gmap_idx"], err_msg=p + ".derived.vp_cand_gmap_idx"
         )
+        pano_key = re.search(r"zeros\(B,1,H\), ([\w.]+)\]", call["inputs_stored_elsewhere"]["vp_img_embeds"]).group(1)
+        pano = arrays[pano_key]
+        np.testing.assert_array_equal(step["vp_img_embeds"][:, :v], np.concatenate([np.zeros_like(pano[:, :1]), pano], 1))
         for k in FLOAT_KEYS:
             ref = arrays[f"{p}.in.{k}"]
             mine = {"gmap_pair_dists": step[k][:, :n, :n], "vp_pos_fts": step[k][:, :v]}.get(k, step[k][:, :n])

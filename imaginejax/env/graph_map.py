@@ -183,8 +183,10 @@ def update_graph(state: GraphMapState, positions_table, cur_ids, cand_ids, activ
 
     positions_table (B, V, 3) float32: position of every viewpoint id of the item's scan
     (:func:`build_episode_tables`); cur_ids (B,) int: the observed viewpoint; cand_ids (B, C) int:
-    its candidates in ``ob['candidate']`` order, -1 padded (C must equal the map's ``max_cands``);
-    active (B,) bool.
+    its candidates in ``ob['candidate']`` order, distinct, -1 padded (C must equal the map's
+    ``max_cands``); active (B,) bool. With ``environment.py``:
+    ``update_graph(m, world.positions[env.scan], env.node, cands.nodes, ~env.ended)`` (absolute
+    positions also reproduce duet_tiny within 3e-6; start-relative ones are a little closer).
     """
     if cand_ids.shape[-1] != state.cand_slots.shape[-1]:
         raise ConfigError(
