@@ -9,8 +9,9 @@ bert-base-uncased encoding `[CLS] ... [SEP]` ([CLS] = index 0), the convention o
   window the official data were built with (HAMT `r2r/data_utils.py`, `find_best_segment`): punctuation
   tokens are dropped from the instruction, a window as long as the sub-instruction slides over the rest
   ([CLS]/[SEP] included), each window is scored with fuzzywuzzy's `fuzz.ratio` of the space-joined
-  tokens, and the first window with the highest score wins. Spans may overlap; they are not forced to
-  be monotone (the official data were not).
+  tokens, and the first window with the highest score wins. Spans may overlap and a window may take
+  in [CLS] or [SEP] (6 of 3,775 val_seen spans, 9 of 8,481 val_unseen); nothing forces them to be
+  monotone (the official data were built the same way).
 * **REVERIE**: the whole instruction is one sub-instruction, span `[1, n - 2]` (everything but
   [CLS]/[SEP]).
 * **New text** (`rule_based_segment`): a documented rule-based segmenter, see its docstring.
