@@ -33,6 +33,24 @@ _panorama = jax.jit(duet.encode_panorama, static_argnums=5)
 _context = jax.jit(duet.episode_context)
 _navigate = jax.jit(duet.navigate, static_argnames=("config",))
 
+BUCKET = 16
+
+
+def _pad_to(x: np.ndarray, axis: int, size: int, value=0) -> np.ndarray:
+    """Pad `axis` of x up to `size` (padded slots are masked, so valid outputs are unchanged)."""
+    pad = size - x.shape[axis]
+    if pad <= 0:
+        return x
+    widths = [(0, 0)] * x.ndim
+    widths[axis] = (0, pad)
+    return np.pad(x, widths, constant_values=value)
+
+
+def _bucket(n: int) -> int:
+    # Replaying many calls of slightly different sizes: pad to a few sizes so each compiles once.
+    return -(-n // BUCKET) * BUCKET
+
+
 KEY = re.compile(r"^(?P<run>.+)\.(?P<cc>\d+)\.(?P<mode>[a-z_]+)\.(?P<kind>in|out|derived)\.(?P<name>.+)$")
 
 
@@ -144,12 +162,20 @@ def _replay_run(run, calls, params, cfg: duet.DuetConfig, episodes) -> list[Comp
                 out.append(compare(f"{prefix}.derived.np_token_counts(from episodes.json)", ep_counts, counts))
             imag, imag_masks = o["aligned_imagine_embeds"], i["imagine_masks"]
         elif mode == "panorama":
+            width = i["loc_fts"].shape[1]
+            vw = _bucket(width)
+            views = i["view_img_fts"]
+            objects = "obj_img_fts" in i
+            # R2R pads views and locations together; REVERIE gathers views + objects into loc width.
+            views = _pad_to(views, 1, vw if not objects else _bucket(views.shape[1]))
             emb, masks = _panorama(
-                params, jnp.asarray(i["view_img_fts"]), jnp.asarray(i["loc_fts"]),
-                jnp.asarray(i["nav_types"]), jnp.asarray(i["view_lens"]), cfg,
-                obj_img_fts=jnp.asarray(i["obj_img_fts"]) if "obj_img_fts" in i else None,
+                params, jnp.asarray(views), jnp.asarray(_pad_to(i["loc_fts"], 1, vw)),
+                jnp.asarray(_pad_to(i["nav_types"], 1, vw)), jnp.asarray(i["view_lens"]), cfg,
+                obj_img_fts=jnp.asarray(_pad_to(i["obj_img_fts"], 1, _bucket(i["obj_img_fts"].shape[1])))
+                if objects else None,
                 obj_lens=jnp.asarray(i["obj_lens"]) if "obj_lens" in i else None,
             )
+            emb, masks = np.asarray(emb)[:, :width], np.asarray(masks)[:, :width]
             check(prefix + ".out", "pano_embeds", emb, o)
             check(prefix + ".out", "pano_masks", masks, o)
             pano = o["pano_embeds"]
@@ -163,18 +189,22 @@ def _replay_run(run, calls, params, cfg: duet.DuetConfig, episodes) -> list[Comp
             )
             b, _, h = pano.shape
             vp_img = np.concatenate([np.zeros((b, 1, h), pano.dtype), pano], axis=1)
+            n_nodes, n_vp = i["gmap_masks"].shape[1], i["vp_masks"].shape[1]
+            gn, vn = _bucket(n_nodes), _bucket(n_vp)
+            g = {k: _pad_to(i[k], 1, gn) for k in ("gmap_img_embeds", "gmap_step_ids", "gmap_pos_fts",
+                                                    "gmap_masks", "gmap_visited_masks")}
+            g["gmap_pair_dists"] = _pad_to(_pad_to(i["gmap_pair_dists"], 1, gn), 2, gn)
+            v = {k: _pad_to(i[k], 1, vn) for k in ("vp_pos_fts", "vp_masks", "vp_nav_masks")}
             res = _navigate(
-                params, ctx,
-                gmap_img_embeds=jnp.asarray(i["gmap_img_embeds"]), gmap_step_ids=jnp.asarray(i["gmap_step_ids"]),
-                gmap_pos_fts=jnp.asarray(i["gmap_pos_fts"]), gmap_masks=jnp.asarray(i["gmap_masks"]),
-                gmap_pair_dists=jnp.asarray(i["gmap_pair_dists"]),
-                gmap_visited_masks=jnp.asarray(i["gmap_visited_masks"]),
-                vp_img_embeds=jnp.asarray(vp_img), vp_pos_fts=jnp.asarray(i["vp_pos_fts"]),
-                vp_masks=jnp.asarray(i["vp_masks"]), vp_nav_masks=jnp.asarray(i["vp_nav_masks"]),
-                vp_cand_gmap_idx=jnp.asarray(dv["vp_cand_gmap_idx"]),
-                vp_obj_masks=jnp.asarray(i["vp_obj_masks"]) if "vp_obj_masks" in i else None,
+                params, ctx, **{k: jnp.asarray(x) for k, x in g.items()},
+                vp_img_embeds=jnp.asarray(_pad_to(vp_img, 1, vn)), **{k: jnp.asarray(x) for k, x in v.items()},
+                vp_cand_gmap_idx=jnp.asarray(_pad_to(dv["vp_cand_gmap_idx"], 1, vn, value=-1)),
+                vp_obj_masks=jnp.asarray(_pad_to(i["vp_obj_masks"], 1, vn)) if "vp_obj_masks" in i else None,
                 config=cfg,
             )
+            crop = {"gmap_embeds": n_nodes, "global_logits": n_nodes, "fused_logits": n_nodes,
+                    "vp_embeds": n_vp, "local_logits": n_vp, "obj_logits": n_vp}
+            res = {k: np.asarray(x)[:, :crop[k]] for k, x in res.items()}
             for name in ("gmap_embeds", "vp_embeds", "global_logits", "local_logits", "fused_logits", "obj_logits"):
                 if name in o:
                     if name not in res:
