@@ -477,3 +477,88 @@ def test_gradients_flow_from_gmap_embeds_into_panorama_embeds(fixture):
     want[: len(nbs)] += 1.0
     np.testing.assert_allclose(grad[0, :, 0], want, rtol=1e-6)
     np.testing.assert_allclose(grad[0, :, 1], want, rtol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------------
+# The rollout without the model, in one compiled lax.scan: environment.py gives the observations
+# (candidates, nav_types, view_lens) and executes the map's moves; the model's outputs (panorama
+# embeddings, decision logits) and the chosen actions are the recorded ones.
+
+
+@pytest.fixture(scope="module")
+def env_replays(fixture):
+    from imaginejax.env import environment as E
+
+    episodes, arrays, graphs = fixture
+    world = E.build_world(graphs, candidate_order="viewpoint_id")  # the fixture's env sorted candidates
+    W = world.arrays
+    feats = jnp.zeros((len(world.feature_keys), 36, 1), jnp.float32)  # view features are not needed
+    n_views = E.observe_duet(W, feats, E.reset(W, [0], [0], [0.0])).nav_types.shape[-1]
+    C = world.max_candidates
+
+    def body(carry, x):
+        m, st, heading, elevation, moved = carry
+        active = ~st.ended
+        o = E.observe_duet(W, feats, st)
+        pano_masks = jnp.arange(n_views)[None, :] < o.view_lens[:, None]
+        m = gm.update_graph(m, W.positions[st.scan], st.node, o.candidates.nodes, active)
+        m = gm.update_node_embeds(m, x["t"], x["pano"], pano_masks, active)
+        # gmap/vp position features use the continuous heading: the episode's until the first move
+        nav = gm.navigation_inputs(m, heading, elevation, x["pano"], pano_masks, o.nav_types)
+        m = gm.record_stop_scores(m, x["t"], x["stop_prob"], active)
+        out = gm.act(m, nav, x["action"], x["action"] <= 0, active)
+        st = E.move_to(W, st, out["target_ids"], out["prev_ids"])
+        moved = moved | (out["target_ids"] >= 0)
+        cam_h, cam_e = E.camera_angles(st)
+        out.update(nav)
+        out["invalid"] = st.invalid
+        return (m, st, jnp.where(moved, cam_h, heading), jnp.where(moved, cam_e, elevation), moved), out
+
+    @jax.jit
+    def rollout(st, heading, xs):
+        B = heading.shape[0]
+        m = gm.init_graph_map(B, N_MAX, xs["pano"].shape[-1], C)
+        carry = (m, st, heading, jnp.zeros(B, jnp.float32), jnp.zeros(B, bool))
+        return jax.lax.scan(body, carry, xs)
+
+    out = {}
+    for task, run, prefix_run in RUNS[:2]:  # R2R (the env has no REVERIE objects)
+        items = episodes[task]["items"]
+        tables, x, T = _build_run(episodes, arrays, graphs, task, run, prefix_run)
+        enc = [world.encode(it["scan"], it["path"][0]) for it in items]
+        heading = jnp.asarray([it["heading"] for it in items], jnp.float32)
+        st = E.reset(W, [e[0] for e in enc], [e[1] for e in enc], heading)
+        pano = np.zeros(x["pano"].shape[:2] + (n_views, x["pano"].shape[-1]), np.float32)
+        pano[:, :, :V_PAD] = x["pano"]
+        xs = {"t": x["t"], "pano": pano, "stop_prob": x["stop_prob"], "action": x["action"]}
+        (m, st, _, _, _), ys = rollout(st, heading, jax.tree_util.tree_map(jnp.asarray, xs))
+        out[prefix_run] = (tables, T, m, jax.tree_util.tree_map(np.asarray, ys))
+    return out
+
+
+@pytest.mark.slow  # one extra compilation of the env + map scan (~10 s CPU)
+@pytest.mark.parametrize("task,run,prefix_run", RUNS[:2])
+def test_env_and_map_rollout_under_scan_matches_fixture(fixture, env_replays, task, run, prefix_run):
+    episodes, arrays, _ = fixture
+    rec = episodes[task]["runs"][run]
+    tables, T, m, ys = env_replays[prefix_run]
+    gm.check_capacity(m)
+    assert not ys["invalid"].any()
+    for t, call in enumerate(c for c in rec["calls"] if c["mode"] == "navigation"):
+        p = call["prefix"]
+        n = arrays[p + ".in.gmap_masks"].shape[1]
+        v = arrays[p + ".in.vp_masks"].shape[1]
+        step = {k: val[t] for k, val in ys.items()}
+        assert gm.gmap_vpids(tables, step) == call["gmap_vpids"]
+        for k in EXACT_KEYS:
+            mine = step[k][:, :n] if k.startswith("gmap") else step[k][:, :v]
+            np.testing.assert_array_equal(mine, arrays[f"{p}.in.{k}"], err_msg=f"{p}.in.{k}")
+        np.testing.assert_array_equal(step["vp_cand_gmap_idx"][:, :v], arrays[p + ".derived.vp_cand_gmap_idx"])
+        for k in FLOAT_KEYS:
+            ref = arrays[f"{p}.in.{k}"]
+            mine = {"gmap_pair_dists": step[k][:, :n, :n], "vp_pos_fts": step[k][:, :v]}.get(k, step[k][:, :n])
+            np.testing.assert_allclose(mine, ref, atol=FLOAT_TOL, rtol=0, err_msg=f"{p}.in.{k}")
+    segments = []
+    for t in range(T):
+        segments += [ys["move_ids"][t], ys["jump_ids"][t]]
+    assert gm.trajectory_segments(tables, segments) == [r["path"] for r in rec["trajectories"]]
