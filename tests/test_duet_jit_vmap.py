@@ -1,0 +1,136 @@
+"""Every DUET-Imagine function jits and vmaps: fixed shapes + masks, no Python control flow on values."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imaginejax.models import duet, imagination
+
+CFG = duet.DuetConfig.tiny(num_l_layers=1, num_x_layers=1, obj_feat_size=32)
+B, L, K, V, N = 2, 7, 3, 9, 5
+
+
+@pytest.fixture(scope="module")
+def params():
+    return duet.init_duet(jax.random.PRNGKey(0), CFG)
+
+
+def inputs(seed):
+    r = np.random.default_rng(seed)
+    txt_masks = np.arange(L)[None] < np.array([[L], [4]])[:, 0, None]
+    gmap_masks = np.arange(N)[None] < np.array([N, 3])[:, None]
+    visited = np.zeros((B, N), bool)
+    visited[:, 1] = True
+    cand = -np.ones((B, 1 + V), np.int64)
+    cand[:, 1], cand[:, 2] = 2, 1  # slot 2 sees a visited node: the backtracking term
+    vp_nav = np.zeros((B, 1 + V), bool)
+    vp_nav[:, :3] = True
+    return dict(
+        txt_ids=r.integers(103, CFG.vocab_size, (B, L)), txt_masks=txt_masks,
+        imagine_feats=r.standard_normal((B, K, CFG.hidden_size), np.float32),
+        imagine_masks=np.array([[True, False, True], [False, False, False]]),
+        counts=imagination.noun_phrase_token_counts([[[[1, 2]], [], [[3, 3], [3, 4]]], [[], [], []]],
+                                                    [["True", "False", "True"], ["False"] * 3], L, K),
+        view_img_fts=r.standard_normal((B, V, CFG.image_feat_size), np.float32),
+        obj_img_fts=r.standard_normal((B, 2, CFG.obj_feat_size), np.float32),
+        loc_fts=r.standard_normal((B, V, 7), np.float32), nav_types=r.integers(0, 2, (B, V)),
+        view_lens=np.array([V - 2, 5]), obj_lens=np.array([2, 1]),
+        gmap_img_embeds=r.standard_normal((B, N, CFG.hidden_size), np.float32),
+        gmap_step_ids=r.integers(0, 4, (B, N)), gmap_pos_fts=r.standard_normal((B, N, 7), np.float32),
+        gmap_masks=gmap_masks, gmap_pair_dists=np.abs(r.standard_normal((B, N, N), np.float32)),
+        gmap_visited_masks=visited, vp_pos_fts=r.standard_normal((B, 1 + V, 14), np.float32),
+        vp_masks=np.ones((B, 1 + V), bool), vp_nav_masks=vp_nav, vp_cand_gmap_idx=cand,
+        vp_obj_masks=np.arange(1 + V)[None].repeat(B, 0) > V - 2,
+    )
+
+
+def episode(params, x):
+    txt = duet.encode_language(params, x["txt_ids"], x["txt_masks"], CFG)
+    imag = imagination.embed_imaginations(params, x["imagine_feats"])
+    aligned, loss = imagination.align_imaginations(params, txt, imag, x["imagine_masks"], x["counts"])
+    pano, pano_masks = duet.encode_panorama(params, x["view_img_fts"], x["loc_fts"], x["nav_types"],
+                                            x["view_lens"], CFG)
+    ctx = duet.episode_context(txt, x["txt_masks"], aligned, x["imagine_masks"])
+    vp_img = jnp.concatenate([jnp.zeros_like(pano[:, :1]), pano], axis=1)
+    nav = duet.navigate(params, ctx, **{k: x[k] for k in (
+        "gmap_img_embeds", "gmap_step_ids", "gmap_pos_fts", "gmap_masks", "gmap_pair_dists",
+        "gmap_visited_masks", "vp_pos_fts", "vp_masks", "vp_nav_masks", "vp_cand_gmap_idx", "vp_obj_masks")},
+        vp_img_embeds=vp_img, config=CFG)
+    obj_pano, obj_masks = duet.encode_panorama(
+        params, x["view_img_fts"], jnp.concatenate([x["loc_fts"], x["loc_fts"][:, :2]], 1),
+        jnp.concatenate([x["nav_types"], jnp.full((B, 2), 2)], 1), x["view_lens"], CFG,
+        obj_img_fts=x["obj_img_fts"], obj_lens=x["obj_lens"])
+    return dict(txt=txt, aligned=aligned, loss=loss, pano=pano, obj_pano=obj_pano, obj_masks=obj_masks, **nav)
+
+
+@pytest.fixture(scope="module")
+def eager(params):
+    return jax.tree_util.tree_map(np.asarray, episode(params, inputs(0)))
+
+
+def test_jit_equals_eager(params, eager):
+    jitted = jax.jit(episode)(params, inputs(0))
+    for k, v in eager.items():
+        np.testing.assert_allclose(np.asarray(jitted[k]), v, atol=1e-5, rtol=0, err_msg=k)
+        assert np.array_equal(np.isneginf(np.asarray(jitted[k])), np.isneginf(v)), k
+
+
+def test_vmap_over_batches_and_over_params(params, eager):
+    stacked = jax.tree_util.tree_map(lambda a, b: np.stack([a, b]), inputs(0), inputs(1))
+    over_inputs = jax.jit(jax.vmap(episode, in_axes=(None, 0)))(params, stacked)
+    for k, v in eager.items():
+        np.testing.assert_allclose(np.asarray(over_inputs[k][0]), v, atol=1e-5, rtol=0, err_msg=k)
+    # vmap over a leading params axis (seed sweeps): the same params twice give the same outputs twice
+    two = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), params)
+    over_params = jax.jit(jax.vmap(episode, in_axes=(0, None)))(two, inputs(0))
+    np.testing.assert_allclose(np.asarray(over_params["fused_logits"][1]), eager["fused_logits"], atol=1e-5, rtol=0)
+
+
+def test_masks_and_fusion_semantics(eager):
+    x = inputs(0)
+    fused, glob, local = eager["fused_logits"], eager["global_logits"], eager["local_logits"]
+    assert np.isneginf(glob[:, 1]).all() and np.isneginf(fused[:, 1]).all()       # visited node
+    assert np.isneginf(glob[1, 3:]).all()                                          # pads of item 1
+    np.testing.assert_allclose(fused[:, 0], glob[:, 0] + local[:, 0], rtol=1e-6)   # stop
+    np.testing.assert_allclose(fused[:, 2], glob[:, 2] + local[:, 1], rtol=1e-6)   # candidate node
+    # a non-candidate unvisited node gets the backtracking sum over visited candidates (slot 2 -> node 1)
+    np.testing.assert_allclose(fused[0, 3], glob[0, 3] + local[0, 2], rtol=1e-6)
+    assert np.isneginf(local[:, 3:]).all()
+    assert np.isneginf(eager["obj_logits"][:, : V - 1]).all()
+    assert eager["obj_masks"].sum(1).tolist() == [V, 6]
+    # the imagination with no noun phrase (item 0, k=1 False flag) stays feature + type embedding
+    assert x["counts"][1].sum() == 0
+
+
+def test_dropout_is_active_only_with_rng(params):
+    x = inputs(0)
+    a = duet.encode_language(params, x["txt_ids"], x["txt_masks"], CFG)
+    b = duet.encode_language(params, x["txt_ids"], x["txt_masks"], CFG, rng=jax.random.PRNGKey(1))
+    c = duet.encode_language(params, x["txt_ids"], x["txt_masks"], CFG, rng=jax.random.PRNGKey(1))
+    assert not np.allclose(a, b) and np.array_equal(b, c)
+
+
+def test_alignment_losses_and_gradients(params):
+    x = inputs(0)
+    txt = duet.encode_language(params, x["txt_ids"], x["txt_masks"], CFG)
+    imag = imagination.embed_imaginations(params, x["imagine_feats"])
+
+    def loss(p, kind, detach):
+        t = duet.encode_language(p, x["txt_ids"], x["txt_masks"], CFG)
+        return imagination.align_imaginations(p, t, imag, x["imagine_masks"], x["counts"],
+                                              loss_type=kind, detach_text=detach)[1]
+
+    cos = float(loss(params, "cosine", True))
+    # by hand: two projected imaginations (item 0, k = 0 and 2)
+    proj = imagination.imagination_mlp(params["imagination_mlp"], imag)
+    anchors = imagination.noun_phrase_anchors(txt, x["counts"])
+    terms = [1 - float(jnp.dot(proj[0, k], anchors[0, k]) / jnp.linalg.norm(proj[0, k]) / jnp.linalg.norm(anchors[0, k]))
+             for k in (0, 2)]
+    assert cos == pytest.approx(np.mean(terms), abs=1e-6)
+    # InfoNCE with no other item carrying imaginations: only the positive -> loss 0
+    assert float(loss(params, "infonce", True)) == pytest.approx(0.0, abs=1e-6)
+    g = jax.grad(lambda p: loss(p, "cosine", True))(params)
+    assert float(jnp.abs(g["imagination_mlp"]["fc1"]["kernel"]).sum()) > 0
+    assert float(jnp.abs(g["text_embeddings"]["word"]["embedding"]).sum()) == 0  # text detached (R2R)
+    g = jax.grad(lambda p: loss(p, "cosine", False))(params)
+    assert float(jnp.abs(g["text_embeddings"]["word"]["embedding"]).sum()) > 0   # not detached (REVERIE)
