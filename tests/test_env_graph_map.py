@@ -7,6 +7,7 @@ reproduce every recorded ``navigation.in.*`` gmap/vp array, ``derived.vp_cand_gm
 REVERIE's ``pred_objid``. All three runs share one compiled ``lax.scan`` over the steps.
 """
 import json
+import pathlib
 import re
 
 import jax
@@ -561,4 +562,75 @@ def test_env_and_map_rollout_under_scan_matches_fixture(fixture, env_replays, ta
     segments = []
     for t in range(T):
         segments += [ys["move_ids"][t], ys["jump_ids"][t]]
+    assert gm.trajectory_segments(tables, segments) == [r["path"] for r in rec["trajectories"]]
+
+
+@pytest.mark.slow  # imports the fixture checkpoint and compiles the navigation model once
+def test_closed_loop_argmax_rollout_with_the_model(fixture):
+    """The model decides: map inputs (padded to N_MAX) -> duet.navigate with the fixture weights ->
+    argmax -> the map's move / stop jump. The argmax run's fused logits and trajectories come back."""
+    from checkpoints_convert.duet import import_duet_checkpoint
+    from imaginejax.models import duet
+
+    episodes, arrays, graphs = fixture
+    ref = pathlib.Path(__file__).parent / "data" / "reference" / "duet_tiny"
+    params, _, cfg = import_duet_checkpoint(ref / "state_dict.pt", num_heads=4)
+    items, rec = episodes["r2r"]["items"], episodes["r2r"]["runs"]["argmax"]
+    tables, x, T = _build_run(episodes, arrays, graphs, "r2r", "argmax", "argmax")
+    a = lambda k: jnp.asarray(arrays[k])  # noqa: E731
+    ctx = duet.episode_context(
+        a("argmax.00.language.out.txt_embeds"), a("argmax.00.language.in.txt_masks"),
+        a("argmax.02.align_with_contrastive_loss.out.aligned_imagine_embeds"),
+        a("argmax.02.align_with_contrastive_loss.in.imagine_masks"),
+    )
+    model_keys = ["gmap_img_embeds", "gmap_step_ids", "gmap_pos_fts", "gmap_masks", "gmap_pair_dists",
+                  "gmap_visited_masks", "vp_img_embeds", "vp_pos_fts", "vp_masks", "vp_nav_masks", "vp_cand_gmap_idx"]
+
+    @jax.jit
+    def map_and_model(m, t, cur_ids, cands, active, heading, elevation, pano, pano_masks, nav_types):
+        m = gm.update_graph(m, tables.positions, cur_ids, cands, active)
+        m = gm.update_node_embeds(m, t, pano, pano_masks, active)
+        nav = gm.navigation_inputs(m, heading, elevation, pano, pano_masks, nav_types)
+        return m, nav, duet.navigate(params, ctx, **{k: nav[k] for k in model_keys}, config=cfg)["fused_logits"]
+
+    @jax.jit
+    def decide(m, t, fused, nav, action, stop, active):
+        m = gm.record_stop_scores(m, t, jax.nn.softmax(fused, -1)[:, 0], active)
+        return m, gm.act(m, nav, action, stop, active)
+
+    pano_calls = [c for c in rec["calls"] if c["mode"] == "panorama"]
+    nav_calls = [c for c in rec["calls"] if c["mode"] == "navigation"]
+    B = len(items)
+    m = gm.init_graph_map(B, N_MAX, x["pano"].shape[-1], C_PAD)
+    active = np.ones(B, bool)
+    cur = [it["path"][0] for it in items]
+    heading = np.array([it["heading"] for it in items], np.float32)
+    elevation = np.zeros(B, np.float32)
+    segments, worst = [], 0.0
+    for t in range(T):
+        cands = gm.encode_viewpoints(tables, pano_calls[t]["cand_vpids"], C_PAD)
+        cur_ids = gm.encode_viewpoints(tables, [[v] for v in cur], 1)[:, 0]
+        m, nav, fused = map_and_model(m, t, cur_ids, cands, active, heading, elevation,
+                                      x["pano"][t], x["pano_masks"][t], x["nav_types"][t])
+        fused = np.asarray(fused)
+        want = arrays[nav_calls[t]["prefix"] + ".out.fused_logits"]
+        n = want.shape[1]
+        np.testing.assert_array_equal(np.isneginf(fused[:, :n]), np.isneginf(want))
+        assert np.isneginf(fused[:, n:]).all()
+        fin = np.isfinite(want)
+        worst = max(worst, float(np.abs(fused[:, :n][fin] - want[fin]).max()))
+        act_t = fused.argmax(1)
+        stop = active & ((act_t == 0) | np.asarray(nav["no_vp_left"]) | (t == 14))
+        m, res = decide(m, t, jnp.asarray(fused), nav, act_t, stop, active)
+        res = jax.tree_util.tree_map(np.asarray, res)
+        segments += [res["move_ids"], res["jump_ids"]]
+        for b in np.flatnonzero(res["target_ids"] >= 0):
+            prev, tgt = (tables.viewpoints[b][int(res[k][b])] for k in ("prev_ids", "target_ids"))
+            pid = neighbour_candidate(graphs[items[b]["scan"]], prev, tgt).point_id
+            heading[b], elevation[b] = float(view_heading(pid)), float(view_elevation(pid))
+            cur[b] = tgt
+        active = active & ~res["ended"]
+        if not active.any():
+            break
+    assert worst <= 1e-4, worst
     assert gm.trajectory_segments(tables, segments) == [r["path"] for r in rec["trajectories"]]
