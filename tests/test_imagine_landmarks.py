@@ -80,3 +80,20 @@ def test_filter_cli(tmp_path, capsys):
     assert rows[0]["instruction_id"] == "5593_0"
     assert rows[0]["instr_segmentation_indices"] == [[1, 3], [5, 10], [11, 20]]
     assert len(rows[0]["noun_phrase_indices"]) == 3
+
+
+def test_filter_cli_reverie_and_new_text(tmp_path):
+    from imaginejax.cli import main
+
+    rev = tmp_path / "REVERIE_val_seen.json"
+    rev.write_text(json.dumps([{"id": "4774_267", "instructions": ["Go to the bathroom and clean the sink",
+                                                                     "Find the vase in the hall"]}]))
+    out = tmp_path / "rev_flags.json"
+    assert main(["imagine", "filter", "--reverie", str(rev), "--out", str(out)]) == 0
+    assert json.loads(out.read_text()) == {"4774_267_0": ["True"], "4774_267_1": ["True"]}
+
+    new = tmp_path / "texts.json"
+    new.write_text(json.dumps({"a_0": "Walk past the sofa, then turn left and wait there."}))
+    out2 = tmp_path / "new_flags.json"
+    assert main(["imagine", "filter", "--instructions", str(new), "--out", str(out2)]) == 0
+    assert json.loads(out2.read_text()) == {"a_0": ["True", "False", "False"]}

@@ -136,6 +136,16 @@ def test_generate_kill_resume_encode_store(world, capsys):
     assert set(feats) == expected_keys
     for instr_id in expected_keys:
         assert feats[instr_id].shape == (world["flags"][instr_id].count("True"), 768)
+    # the training data path reads the store back (imaginejax.data.features)
+    from imaginejax.data.features import ImaginationStore, imagination_arrays
+    ids = sorted(world["flags"])
+    bool_flags = [[f == "True" for f in world["flags"][i]] for i in ids]
+    with ImaginationStore(store, feat_dim=768) as db:
+        got = [db.get(i, sum(fl)) for i, fl in zip(ids, bool_flags)]
+    arrays, masks = imagination_arrays(bool_flags, got)
+    assert masks.tolist() == [fl + [False] * (arrays.shape[1] - len(fl)) for fl in bool_flags]
+    for b, i in enumerate(ids):
+        assert np.array_equal(arrays[b][masks[b]], feats.get(i, np.zeros((0, 768), np.float32)))
     # row j of a key is the j-th "True" sub-instruction's image
     first = items[0]
     params, vcfg = load_vit_weights(world["vit_dir"])
