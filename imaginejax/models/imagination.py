@@ -41,10 +41,12 @@ def imagination_mlp(p: Params, x: jax.Array, *, rng: jax.Array | None = None) ->
 
 
 def _cosine(a: jax.Array, b: jax.Array, eps: float = 1e-8) -> jax.Array:
-    """torch.nn.functional.cosine_similarity over the last axis."""
-    na = jnp.maximum(jnp.linalg.norm(a, axis=-1), eps)
-    nb = jnp.maximum(jnp.linalg.norm(b, axis=-1), eps)
-    return jnp.sum(a * b, axis=-1) / (na * nb)
+    """torch.nn.functional.cosine_similarity over the last axis: a.b / sqrt(max(|a|^2 |b|^2, eps^2)).
+
+    Written without a norm so the gradient stays finite for all-zero rows (masked slots).
+    """
+    denom = jnp.sum(a * a, axis=-1) * jnp.sum(b * b, axis=-1)
+    return jnp.sum(a * b, axis=-1) / jnp.sqrt(jnp.maximum(denom, eps * eps))
 
 
 def noun_phrase_anchors(txt_embeds: jax.Array, np_token_counts: jax.Array) -> jax.Array:
