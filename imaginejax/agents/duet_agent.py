@@ -1,15 +1,372 @@
-"""The DUET-Imagine agent as one compiled program (API skeleton: bodies follow in the next commits).
+"""The DUET-Imagine agent (``GMapNavAgent.rollout`` of VLN-Imagine's DUET) as one compiled program.
 
 Public API (stable; the train loop codes against it):
 
   AgentConfig                 frozen dataclass: max_action_len, ml_weight, cosine_weight, feat_dropout,
-                              expert, n_max (GraphMap node slots), alignment loss options, null_imaginations
-  AgentEnv(world, view_feats) the device-resident world (environment.WorldArrays) + (R, 36, D) view features
+                              expert, n_max (GraphMap node slots), alignment options, null_imaginations
+  AgentEnv(world, view_feats) the device-resident world (environment.WorldArrays) + (R, 36, D) view
+                              features in ``World.feature_keys`` row order (``ViewFeatureStore.table``)
   rollout(params, batch, rng, *, env, model_config, agent_config, mode, train=None, train_ml=None)
-        -> RolloutOutput      mode: 'teacher' | 'argmax' | 'sample'
+        -> RolloutOutput      mode 'teacher' | 'argmax' | 'sample'; a pure function, jit it with
+                              ``jit_rollout`` (static: model_config, agent_config, mode, train, train_ml)
   dagger_loss(params, batch, rng, *, env, model_config, agent_config, sample_batch=None)
         -> (scalar loss, metrics dict)   teacher rollout (ml_weight) + sampled rollout (1.0)
-  trajectories(output, world, batch_meta) -> per item list of viewpoint segments (host)
-  predictions(output, world, batch_meta) -> [{'instr_id', 'trajectory'}] for imaginejax.eval
+  trajectories(output, world, meta) / predictions(output, world, meta)   host-side decoding
+  check_output(output, meta)  ConfigError / DataError for map overflow or impossible moves
+
+One rollout = language + imagine + align once per episode, then ``lax.scan`` over ``max_action_len``
+steps of: observe (env) -> panorama (drop_env on view features in training) -> GraphMap update ->
+navigation inputs -> navigate -> decision logits -> record the stop probability -> targets
+(teacher: next ground-truth viewpoint, 0 at the goal; sample / argmax: the ``spl`` expert) -> action
+(teacher: the target; argmax; sample: categorical) -> act (teleport along the map path, the stop-time
+jump to the visited node with the best stop probability) -> env move. Stopping: argmax 0 (argmax
+mode), at the ground-truth goal (teacher / sample), no unvisited node left, or the last step; a
+sampled 0 away from the goal ends the episode without the jump (as the original, where
+``nav_vpids[0]`` is None).
+
+Losses (as ``GMapNavAgent``): IL = sum over steps of CrossEntropy(ignore -100, reduction sum) of the
+decision logits, times ``train_ml`` / B (B = real items of the batch); plus ``cosine_weight`` x the
+alignment loss, once per rollout (so twice per DAgger iteration).
+
+Not covered: REVERIE (objects in the environment, object-grounding loss), fusion 'local' (a local
+action space), the ``ndtw`` expert.
 """
 from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from imaginejax.agents.batching import AgentBatch, BatchMeta
+from imaginejax.env import environment as E
+from imaginejax.env import graph_map as gm
+from imaginejax.errors import ConfigError, DataError
+from imaginejax.models import duet, imagination, layers
+
+IGNORE_ID = -100
+MODES = ("teacher", "argmax", "sample")
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+    """Run options of the agent (the original's args). Hashable: a static argument under jit."""
+
+    max_action_len: int = 15
+    ml_weight: float = 0.2          # train_ml of the teacher rollout in a DAgger iteration
+    sample_ml_weight: float = 1.0   # train_ml of the sampled rollout
+    cosine_weight: float = 0.5      # weight of the imagination alignment loss (per rollout)
+    feat_dropout: float = 0.4       # drop_env on the view features (training only)
+    expert: str = "spl"             # expert of the sample / argmax targets
+    n_max: int = 64                 # GraphMap node slots per episode (overflow -> ConfigError on the host)
+    align_imaginations: bool = True  # False: raw imagination tokens, no MLP (use_cosine_aux_loss off)
+    alignment_loss: str = "cosine"  # cosine | infonce | none (project, no loss)
+    detach_text: bool = True        # --fix_lang_inside_cosine_model (R2R script: on)
+    null_imaginations: bool = False  # evaluate with every imagination masked out
+
+    def __post_init__(self):
+        if self.max_action_len < 1:
+            raise ConfigError(f"AgentConfig.max_action_len must be >= 1, got {self.max_action_len}")
+        if self.expert != "spl":
+            raise ConfigError(f"AgentConfig.expert must be 'spl' (the ndtw expert is not implemented), got {self.expert!r}")
+        if self.alignment_loss not in ("cosine", "infonce", "none"):
+            raise ConfigError(f"AgentConfig.alignment_loss must be cosine | infonce | none, got {self.alignment_loss!r}")
+        if not 0.0 <= self.feat_dropout < 1.0:
+            raise ConfigError(f"AgentConfig.feat_dropout must be in [0, 1), got {self.feat_dropout}")
+        if self.n_max < 2:
+            raise ConfigError(f"AgentConfig.n_max must be >= 2, got {self.n_max}")
+
+
+class AgentEnv(NamedTuple):
+    """Device-resident environment: world arrays + the (R, 36, D) view-feature table."""
+
+    world: E.WorldArrays
+    view_feats: jax.Array
+
+
+class RolloutOutput(NamedTuple):
+    """Per-step arrays have a leading T = max_action_len axis; N = n_max + 1 gmap entries."""
+
+    logits: jax.Array        # (T, B, N) decision logits (-inf: visited / padding)
+    targets: jax.Array       # (T, B) int32 CE targets (index into gmap, 0 = stop, -100 = ignored)
+    actions: jax.Array       # (T, B) int32 chosen gmap index (meaningful where active)
+    active: jax.Array        # (T, B) bool not ended before the step
+    ce: jax.Array            # (T,) CrossEntropy(reduction sum) over the batch at each step
+    move_ids: jax.Array      # (T, B, n_max) node ids of the move segment, -1 padded
+    jump_ids: jax.Array      # (T, B, n_max) node ids of the stop-time jump segment, -1 padded
+    gmap_vp_ids: jax.Array   # (T, B, N) node id of each gmap entry (-1: stop / padding)
+    final_node: jax.Array    # (B,) node where the env agent ended (before the jump: the jump is bookkeeping)
+    stop_node: jax.Array     # (B,) node of the stop-time jump target (-1: ended without a jump)
+    overflow: jax.Array      # (B,) bool the map ran out of node slots
+    invalid: jax.Array       # (B,) bool the env was asked for an impossible move
+    il_loss: jax.Array       # () sum_t ce_t * train_ml / B
+    align_loss: jax.Array    # () unweighted alignment loss
+    contrastive_loss: jax.Array  # () cosine_weight * align_loss
+    loss: jax.Array          # () il_loss + contrastive_loss
+
+
+def _check_static(model_config: duet.DuetConfig, agent_config: AgentConfig, mode: str) -> None:
+    if mode not in MODES:
+        raise ConfigError(f"rollout mode must be one of {MODES}, got {mode!r}")
+    if model_config.fusion == "local":
+        raise ConfigError("rollout: fusion 'local' (a local action space) is not supported; use dynamic | avg | global")
+    if not isinstance(agent_config, AgentConfig):
+        raise ConfigError(f"agent_config must be an AgentConfig, got {type(agent_config).__name__}")
+
+
+def episode_context(params, batch: AgentBatch, *, model_config: duet.DuetConfig, agent_config: AgentConfig, rng=None):
+    """Language + imagine + align, once per episode: (EpisodeContext, unweighted alignment loss)."""
+    r_lang, r_align = layers.split_rng(rng, 2)
+    txt_masks = jnp.asarray(batch.txt_masks, bool)
+    txt = duet.encode_language(params, jnp.asarray(batch.txt_ids, jnp.int32), txt_masks, model_config, rng=r_lang)
+    if not model_config.use_imagination:
+        return duet.episode_context(txt, txt_masks), jnp.zeros((), txt.dtype)
+    masks = jnp.asarray(batch.imagine_masks, bool)
+    if agent_config.null_imaginations:
+        masks = jnp.zeros_like(masks)
+    imag = imagination.embed_imaginations(params, jnp.asarray(batch.imagine_feats, txt.dtype))
+    if agent_config.align_imaginations:
+        imag, align_loss = imagination.align_imaginations(
+            params, txt, imag, masks, jnp.asarray(batch.np_token_counts),
+            loss_type=agent_config.alignment_loss, detach_text=agent_config.detach_text,
+            project_all=model_config.project_all_imaginations, rng=r_align,
+        )
+    else:
+        align_loss = jnp.zeros((), txt.dtype)
+    return duet.episode_context(txt, txt_masks, imag, masks), align_loss
+
+
+def teacher_targets(nav: dict, t, gt_path, gt_len) -> jax.Array:
+    """``_teacher_action_r4r`` with imitation learning: the gmap index of the next ground-truth
+    viewpoint, 0 on the last ground-truth step (-100 when the viewpoint is not on the map)."""
+    nxt = gt_path[:, jnp.minimum(t + 1, gt_path.shape[1] - 1)]
+    ids = nav["gmap_vp_ids"]
+    g = jnp.arange(ids.shape[1])[None, :]
+    match = (ids == nxt[:, None]) & (nxt[:, None] >= 0) & (g > 0)
+    tgt = jnp.where(match.any(-1), jnp.argmax(match, -1), IGNORE_ID)
+    return jnp.where(t >= gt_len - 1, 0, tgt).astype(jnp.int32)
+
+
+def spl_expert_targets(nav: dict, world: E.WorldArrays, scan, cur, goal) -> jax.Array:
+    """The ``spl`` expert: argmin over unvisited map nodes j > 0 of d(cur, j) + d(j, goal) on the TRUE
+    graph distances (first minimum in gmap order, as the strict '<' loop); 0 at the goal; -100 when
+    no node is left."""
+    ids = nav["gmap_vp_ids"]
+    g = jnp.arange(ids.shape[1])[None, :]
+    ok = (g > 0) & nav["gmap_masks"] & ~nav["gmap_visited_masks"] & (ids >= 0)
+    safe = jnp.maximum(ids, 0)
+    d = world.distances[scan[:, None], cur[:, None], safe] + world.distances[scan[:, None], safe, goal[:, None]]
+    d = jnp.where(ok, d, jnp.inf)
+    tgt = jnp.where(ok.any(-1), jnp.argmin(d, -1), IGNORE_ID)
+    return jnp.where(cur == goal, 0, tgt).astype(jnp.int32)
+
+
+def cross_entropy_sum(logits, targets) -> jax.Array:
+    """torch CrossEntropyLoss(ignore_index=-100, reduction='sum'); -inf logits are allowed (the
+    [stop] entry is always finite, so ignored rows use it as a safe index)."""
+    safe = jnp.where(targets >= 0, targets, 0)
+    lse = jax.nn.logsumexp(logits, -1)
+    picked = jnp.take_along_axis(logits, safe[:, None], -1)[:, 0]
+    return jnp.sum(jnp.where(targets >= 0, lse - picked, 0.0))
+
+
+def rollout(
+    params,
+    batch: AgentBatch,
+    rng,
+    *,
+    env: AgentEnv,
+    model_config: duet.DuetConfig,
+    agent_config: AgentConfig,
+    mode: str,
+    train: bool | None = None,
+    train_ml: float | None = None,
+) -> RolloutOutput:
+    """One batched DUET-Imagine rollout (see the module docstring).
+
+    rng: a PRNG key (required for ``sample`` and when ``train``; may be None otherwise).
+    train: dropout on (model dropouts + drop_env); default: on for teacher / sample, off for argmax.
+    train_ml: the IL weight; default ``agent_config.ml_weight`` for teacher, ``sample_ml_weight``
+      otherwise (the fixture's teacher run used 1.0).
+    """
+    _check_static(model_config, agent_config, mode)
+    train = (mode != "argmax") if train is None else bool(train)
+    if train_ml is None:
+        train_ml = agent_config.ml_weight if mode == "teacher" else agent_config.sample_ml_weight
+    if rng is None and (train or mode == "sample"):
+        raise ConfigError(f"rollout(mode={mode!r}, train={train}) needs a PRNG key")
+    W, view_feats = env.world, env.view_feats
+    T = agent_config.max_action_len
+    item_mask = jnp.asarray(batch.item_mask, bool)
+    B = item_mask.shape[0]
+    scan = jnp.asarray(batch.scan, jnp.int32)
+    gt_path = jnp.asarray(batch.gt_path, jnp.int32)
+    gt_len = jnp.asarray(batch.gt_len, jnp.int32)
+    goal = jnp.take_along_axis(gt_path, jnp.maximum(gt_len - 1, 0)[:, None], 1)[:, 0]
+
+    if rng is None:
+        r_ctx, step_keys = None, jnp.zeros((T, 2), jnp.uint32)
+    else:
+        r_ctx, r_steps = jax.random.split(rng)
+        step_keys = jax.random.split(r_steps, T)
+    ctx, align_loss = episode_context(params, batch, model_config=model_config, agent_config=agent_config,
+                                      rng=r_ctx if train else None)
+
+    heading0 = jnp.asarray(batch.heading, jnp.float32)
+    st = E.reset(W, scan, jnp.asarray(batch.start, jnp.int32), heading0)
+    st = st._replace(ended=~item_mask)
+    n_views = E.observe_duet(W, view_feats, st, model_config.angle_feat_size).nav_types.shape[-1]
+    m = gm.init_graph_map(B, agent_config.n_max, model_config.hidden_size, W.cand_nodes.shape[-1])
+
+    def step(carry, xs):
+        m, st, heading, elevation, moved = carry
+        t, key = xs
+        if rng is None:
+            k_drop = k_pano = k_nav = k_sample = None
+        else:
+            k_drop, k_pano, k_nav, k_sample = jax.random.split(key, 4)
+        if not train:
+            k_drop = k_pano = k_nav = None
+        active = ~st.ended
+        o = E.observe_duet(W, view_feats, st, model_config.angle_feat_size)
+        view_fts = layers.dropout(o.view_img_fts, agent_config.feat_dropout, k_drop)
+        pano, pano_masks = duet.encode_panorama(params, view_fts, o.loc_fts, o.nav_types, o.view_lens,
+                                                model_config, rng=k_pano)
+        m = gm.update_graph(m, W.positions[st.scan], st.node, o.candidates.nodes, active)
+        m = gm.update_node_embeds(m, t, pano, pano_masks, active)
+        # gmap / vp position features use the continuous heading: the episode's until the first move
+        nav = gm.navigation_inputs(m, heading, elevation, pano, pano_masks, o.nav_types)
+        out = duet.navigate(
+            params, ctx,
+            gmap_img_embeds=nav["gmap_img_embeds"], gmap_step_ids=nav["gmap_step_ids"],
+            gmap_pos_fts=nav["gmap_pos_fts"], gmap_masks=nav["gmap_masks"],
+            gmap_pair_dists=nav["gmap_pair_dists"], gmap_visited_masks=nav["gmap_visited_masks"],
+            vp_img_embeds=nav["vp_img_embeds"], vp_pos_fts=nav["vp_pos_fts"], vp_masks=nav["vp_masks"],
+            vp_nav_masks=nav["vp_nav_masks"], vp_cand_gmap_idx=nav["vp_cand_gmap_idx"],
+            config=model_config, rng=k_nav,
+        )
+        logits = duet.decision_logits(out, model_config)
+        stop_prob = jax.lax.stop_gradient(jax.nn.softmax(logits, -1)[:, 0])
+        m = gm.record_stop_scores(m, t, stop_prob, active)
+
+        if mode == "teacher":
+            targets = teacher_targets(nav, t, gt_path, gt_len)
+        else:
+            targets = spl_expert_targets(nav, W, st.scan, st.node, goal)
+        targets = jnp.where(active, targets, IGNORE_ID)
+        ce = cross_entropy_sum(logits, targets)
+
+        if mode == "teacher":
+            actions = targets
+        elif mode == "argmax":
+            actions = jnp.argmax(logits, -1).astype(jnp.int32)
+        else:
+            actions = jax.random.categorical(k_sample, jax.lax.stop_gradient(logits), -1).astype(jnp.int32)
+        actions = jnp.where(active, actions, 0)
+        if mode == "argmax":
+            a_t_stop = actions == 0
+        else:
+            a_t_stop = st.node == goal  # training: stop at the ground-truth goal
+        stop = a_t_stop | nav["no_vp_left"] | (t == T - 1)
+        res = gm.act(m, nav, jnp.maximum(actions, 0), stop, active)
+        st = E.move_to(W, st, res["target_ids"], res["prev_ids"])
+        moved = moved | (res["target_ids"] >= 0)
+        cam_h, cam_e = E.camera_angles(st)
+        heading = jnp.where(moved, cam_h, heading)
+        elevation = jnp.where(moved, cam_e, elevation)
+        ys = {
+            "logits": logits, "targets": targets, "actions": actions, "active": active, "ce": ce,
+            "move_ids": res["move_ids"], "jump_ids": res["jump_ids"], "stop_ids": res["stop_ids"],
+            "gmap_vp_ids": nav["gmap_vp_ids"],
+        }
+        return (m, st, heading, elevation, moved), ys
+
+    carry = (m, st, heading0, jnp.zeros((B,), jnp.float32), jnp.zeros((B,), bool))
+    (m, st, _, _, _), ys = jax.lax.scan(step, carry, (jnp.arange(T, dtype=jnp.int32), step_keys))
+
+    n_items = jnp.maximum(jnp.sum(item_mask), 1).astype(jnp.float32)
+    il_loss = jnp.sum(ys["ce"]) * train_ml / n_items
+    contrastive = agent_config.cosine_weight * align_loss
+    return RolloutOutput(
+        logits=ys["logits"], targets=ys["targets"], actions=ys["actions"], active=ys["active"], ce=ys["ce"],
+        move_ids=ys["move_ids"], jump_ids=ys["jump_ids"], gmap_vp_ids=ys["gmap_vp_ids"],
+        final_node=st.node, stop_node=jnp.max(ys["stop_ids"], 0),
+        overflow=m.overflow, invalid=st.invalid,
+        il_loss=il_loss, align_loss=align_loss, contrastive_loss=contrastive, loss=il_loss + contrastive,
+    )
+
+
+jit_rollout = jax.jit(rollout, static_argnames=("model_config", "agent_config", "mode", "train", "train_ml"))
+
+
+def dagger_loss(
+    params,
+    batch: AgentBatch,
+    rng,
+    *,
+    env: AgentEnv,
+    model_config: duet.DuetConfig,
+    agent_config: AgentConfig,
+    sample_batch: AgentBatch | None = None,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """One DAgger iteration's loss: a teacher rollout (IL weight ``ml_weight``) plus a sampled rollout
+    (``sample_ml_weight``) with dropout on, on the same params. The original resets the env between the
+    two (a new batch): pass it as ``sample_batch``; None reuses ``batch``. Each rollout adds its own
+    ``cosine_weight`` x alignment loss. Differentiable: ``jax.value_and_grad(dagger_loss, has_aux=True)``.
+    """
+    if rng is None:
+        raise ConfigError("dagger_loss needs a PRNG key (dropout and sampling)")
+    r_teacher, r_sample = jax.random.split(rng)
+    kw = dict(env=env, model_config=model_config, agent_config=agent_config, train=True)
+    teacher = rollout(params, batch, r_teacher, mode="teacher", train_ml=agent_config.ml_weight, **kw)
+    sampled = rollout(params, batch if sample_batch is None else sample_batch, r_sample, mode="sample",
+                      train_ml=agent_config.sample_ml_weight, **kw)
+    loss = teacher.loss + sampled.loss
+    metrics = {
+        "loss": loss,
+        "IL_loss": teacher.il_loss + sampled.il_loss,
+        "contrastive_loss": teacher.contrastive_loss + sampled.contrastive_loss,
+        "teacher_IL_loss": teacher.il_loss,
+        "sample_IL_loss": sampled.il_loss,
+        "teacher_steps": jnp.sum(teacher.active),
+        "sample_steps": jnp.sum(sampled.active),
+        "overflow": jnp.any(teacher.overflow) | jnp.any(sampled.overflow),
+        "invalid": jnp.any(teacher.invalid) | jnp.any(sampled.invalid),
+    }
+    return loss, metrics
+
+
+# ------------------------------------------------------------------------------------------ host side
+
+
+def check_output(output: RolloutOutput, meta: BatchMeta, where: str = "rollout") -> None:
+    """Raise on what a compiled program cannot: map overflow (ConfigError) or impossible moves (DataError)."""
+    n = meta.size
+    over = np.flatnonzero(np.asarray(output.overflow)[:n])
+    if len(over):
+        raise ConfigError(f"{where}: episodes {[meta.instr_ids[i] for i in over]} saw more viewpoints than "
+                          f"the GraphMap's n_max={output.move_ids.shape[-1]} slots; raise AgentConfig.n_max")
+    bad = np.flatnonzero(np.asarray(output.invalid)[:n])
+    if len(bad):
+        raise DataError(f"{where}: episodes {[meta.instr_ids[i] for i in bad]} requested a move that is not a "
+                        "graph edge (map and world disagree)")
+
+
+def trajectories(output: RolloutOutput, world: E.World, meta: BatchMeta) -> list[list[list[str]]]:
+    """Per real item, the DUET trajectory: [[start], move segment, ..., stop-time jump segment]."""
+    check_output(output, meta)
+    tables = gm.build_episode_tables(world.graphs, meta.scans, meta.start_vps)
+    n = meta.size
+    move, jump = np.asarray(output.move_ids)[:, :n], np.asarray(output.jump_ids)[:, :n]
+    segments = []
+    for t in range(move.shape[0]):
+        segments += [move[t], jump[t]]
+    return gm.trajectory_segments(tables, segments)
+
+
+def predictions(output: RolloutOutput, world: E.World, meta: BatchMeta) -> list[dict[str, Any]]:
+    """``[{'instr_id', 'trajectory'}]`` in the DUET format of ``imaginejax.eval``."""
+    return [{"instr_id": iid, "trajectory": traj}
+            for iid, traj in zip(meta.instr_ids, trajectories(output, world, meta))]
