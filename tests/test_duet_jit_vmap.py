@@ -134,3 +134,16 @@ def test_alignment_losses_and_gradients(params):
     assert float(jnp.abs(g["text_embeddings"]["word"]["embedding"]).sum()) == 0  # text detached (R2R)
     g = jax.grad(lambda p: loss(p, "cosine", False))(params)
     assert float(jnp.abs(g["text_embeddings"]["word"]["embedding"]).sum()) > 0   # not detached (REVERIE)
+
+
+def test_batch_without_any_imagination(params):
+    """K = 0 (every item's flags all 'False'): the context is the text alone, as the original."""
+    x = inputs(0)
+    txt = duet.encode_language(params, x["txt_ids"], x["txt_masks"], CFG)
+    empty = jnp.zeros((B, 0, CFG.hidden_size))
+    aligned, loss = imagination.align_imaginations(params, txt, imagination.embed_imaginations(params, empty),
+                                                   jnp.zeros((B, 0), bool), jnp.zeros((B, 0, L), jnp.int32))
+    assert aligned.shape == (B, 0, CFG.hidden_size) and float(loss) == 0.0
+    ctx = duet.episode_context(txt, x["txt_masks"], aligned, jnp.zeros((B, 0), bool))
+    ref = duet.episode_context(txt, x["txt_masks"])
+    np.testing.assert_array_equal(np.asarray(ctx.tokens), np.asarray(ref.tokens))
