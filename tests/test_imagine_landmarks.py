@@ -96,4 +96,7 @@ def test_filter_cli_reverie_and_new_text(tmp_path):
     new.write_text(json.dumps({"a_0": "Walk past the sofa, then turn left and wait there."}))
     out2 = tmp_path / "new_flags.json"
     assert main(["imagine", "filter", "--instructions", str(new), "--out", str(out2)]) == 0
-    assert json.loads(out2.read_text()) == {"a_0": ["True", "False", "False"]}
+    # segments: "walk past the sofa" | "then turn left and wait there" (a bare manoeuvre is not split off)
+    assert rule_based_segment("Walk past the sofa, then turn left and wait there.").sub_instructions == [
+        "walk past the sofa", "then turn left and wait there"]
+    assert json.loads(out2.read_text()) == {"a_0": ["True", "False"]}

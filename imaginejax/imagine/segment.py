@@ -197,6 +197,10 @@ def segment_reverie_records(records: list[dict], *, source: str = "REVERIE",
 STEP_VERBS = frozenset("""walk go turn take exit enter stop wait continue head move proceed climb descend pass
 make veer follow cross keep stand go leave travel step bear hang face pause""".split())
 CLAUSE_BREAKS = frozenset(".!?;,")
+# A piece made only of these words ("turn right", "turn around", "stop") is a bare manoeuvre; FG-R2R
+# keeps it with the step that follows ("turn right and go down the hallway"), so no break after it.
+MANOEUVRE_WORDS = frozenset("""turn left right around slightly slight sharp hard go walk stop straight forward ahead
+back then and immediately quickly veer bear make take a u your to""".split())
 
 
 def rule_based_segment(text: str, *, instr_id: str = "new", tokenizer: BertTokenizer | None = None) -> SubInstructions:
@@ -206,7 +210,8 @@ def rule_based_segment(text: str, *, instr_id: str = "new", tokenizer: BertToken
     1. a break after each clause mark `. ! ? ; ,`;
     2. a break before "and" or "then" when the next word (after an optional "then") is a step verb
        (`STEP_VERBS`: walk, go, turn, take, exit, enter, stop, wait, ...), as FG-R2R splits
-       "..., and turn left" / "then go up";
+       "..., and turn left" / "then go up"; but not after a bare manoeuvre (a piece of
+       `MANOEUVRE_WORDS` only: "turn right and go down the hallway" stays one piece, as in FG-R2R);
     3. pieces made only of punctuation are dropped; a piece keeps its leading "and"/"then", as FG-R2R does.
     Spans are exact (computed from word positions, not matched).
     """
@@ -220,7 +225,8 @@ def rule_based_segment(text: str, *, instr_id: str = "new", tokenizer: BertToken
         nxt2 = words[i + 2] if i + 2 < len(words) else ""
         starts_step = (w == "and" and (nxt in STEP_VERBS or (nxt == "then" and nxt2 in STEP_VERBS))) or \
                       (w == "then" and nxt in STEP_VERBS and (i == 0 or words[i - 1] != "and"))
-        if starts_step and pieces[-1]:
+        bare_manoeuvre = all(words[j] in MANOEUVRE_WORDS for j in pieces[-1])
+        if starts_step and pieces[-1] and not bare_manoeuvre:
             pieces.append([])
         pieces[-1].append(i)
         if w in CLAUSE_BREAKS:
