@@ -1,0 +1,232 @@
+"""The attention-pivot analysis (imaginejax.analysis.attention): hand-built models whose attention is known,
+a numpy re-derivation, and equality of the re-implemented x-layer loop with DUET's forward."""
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from imaginejax.analysis import attention as A
+from imaginejax.analysis import recorded as R
+from imaginejax.models import duet, layers
+
+HIDDEN, HEADS = 8, 2
+D_HEAD = HIDDEN // HEADS
+
+
+def _tiny_config(**kw):
+    base = dict(hidden_size=HIDDEN, num_attention_heads=HEADS, intermediate_size=16, num_l_layers=1,
+                num_pano_layers=1, num_x_layers=1, vocab_size=50, image_feat_size=8,
+                imagination_feat_size=HIDDEN, imagination_mlp_hidden=8, max_action_steps=10)
+    base.update(kw)
+    return duet.DuetConfig(**base)
+
+
+def _identity_attention(scale: float):
+    """query = scale * identity, key = identity, no biases: score(q, k) = scale * <x_q, x_k> / sqrt(d)."""
+    eye = jnp.eye(HIDDEN, dtype=jnp.float32)
+    z = jnp.zeros((HIDDEN,), jnp.float32)
+    return {
+        "query": {"kernel": scale * eye, "bias": z},
+        "key": {"kernel": eye, "bias": z},
+        "value": {"kernel": eye, "bias": z},
+        "output": {"kernel": eye, "bias": z},
+        "output_norm": layers.init_layer_norm(HIDDEN),
+    }
+
+
+def _known_layer(rng, config, scale=20.0):
+    p = duet._init_cross_modal_layer(rng, config)
+    p["cross_attention"] = _identity_attention(scale)
+    return p
+
+
+def _e(i):
+    v = np.zeros(HIDDEN, np.float32)
+    v[i] = 1.0
+    return v
+
+
+# ----------------------------------------------------------------------------- hand-built rankings
+
+
+def test_imagination_text_ranking_by_hand():
+    """Imagination k's vector lies on token t's direction in head 0 and on another token's in head 1:
+    the top token of each head is the constructed one, and the sub-instruction mass follows."""
+    config = _tiny_config()
+    layer = _known_layer(jax.random.PRNGKey(0), config)
+    # 6 text tokens (the last padded): token t = e_t for t < HIDDEN; head 0 = dims 0..3, head 1 = dims 4..7.
+    txt = np.stack([_e(0), _e(1), _e(2), _e(4), _e(5), _e(6)])[None]          # (1, 6, 8)
+    txt_masks = np.array([[True, True, True, True, True, False]])
+    # imagination 0: head 0 -> token 1, head 1 -> token 4 ; imagination 1: head 0 -> token 2, head 1 -> token 3
+    imag = np.stack([_e(1) + _e(5), _e(2) + _e(4)])[None]                      # (1, 2, 8)
+    probs = np.asarray(A.imagination_text_attention([layer], jnp.asarray(txt), jnp.asarray(txt_masks),
+                                                    jnp.asarray(imag), config))
+    assert probs.shape == (1, 1, HEADS, 2, 6)
+    np.testing.assert_allclose(probs.sum(-1), 1.0, atol=1e-6)
+    assert np.all(probs[..., 5] < 1e-6)                                         # padded token
+    values, idx, ok = A.top_k(probs, 2, valid=txt_masks[:, None, None, :])
+    assert ok.all()
+    assert idx[0, 0, 0, 0, 0] == 1 and idx[0, 0, 1, 0, 0] == 4                  # imagination 0
+    assert idx[0, 0, 0, 1, 0] == 2 and idx[0, 0, 1, 1, 0] == 3                  # imagination 1
+    # score 20 * 1 / sqrt(4) = 10 on the constructed token, 0 on the other 4 valid tokens
+    expected_top = np.exp(10.0) / (np.exp(10.0) + 4.0)
+    np.testing.assert_allclose(values[..., 0], expected_top, rtol=1e-5)
+
+    # sub-instruction 0 = tokens [1, 2], sub-instruction 1 = tokens [3, 4]
+    spans = A.sub_instruction_token_masks([[[1, 2], [3, 4]]], 6, 2)
+    res = {k: np.asarray(v) for k, v in A.sub_instruction_attention(jnp.asarray(probs), spans, txt_masks).items()}
+    np.testing.assert_allclose(res["chance"], [[2 / 5, 2 / 5]])
+    # head 0: imagination 0 looks at token 1 (inside its span), head 1 at token 4 (outside);
+    # imagination 1: head 0 token 2 (outside), head 1 token 3 (inside).
+    np.testing.assert_allclose(res["mass"][0, 0, 0], [expected_top + (1 - expected_top) / 4,
+                                                       2 * (1 - expected_top) / 4], rtol=1e-5)
+    assert res["lift"][0, 0, 0, 0] > 2.0 and res["lift"][0, 0, 0, 1] < 0.1
+    assert res["lift"][0, 0, 1, 0] < 0.1 and res["lift"][0, 0, 1, 1] > 2.0
+    np.testing.assert_allclose(res["lift"], res["mass"] / res["chance"][None, :, None], rtol=1e-6)
+
+
+def test_imagination_view_ranking_by_hand():
+    """View v is built to point at imagination k: the views ranked for imagination k put v first; padded
+    views get nothing; the layer-0 cross-attention equals a numpy softmax."""
+    config = _tiny_config()
+    layer = _known_layer(jax.random.PRNGKey(1), config)
+    n_txt = 3
+    txt = np.stack([_e(0), _e(4), _e(0) + _e(4)])[None] * 0.0 + 0.01           # near-zero text keys
+    imag = np.stack([_e(1) + _e(6), _e(2) + _e(7)])[None]
+    ctx = duet.episode_context(jnp.asarray(txt), jnp.ones((1, n_txt), bool), jnp.asarray(imag),
+                               jnp.ones((1, 2), bool))
+    # 5 visual tokens: [stop]-like zero, view 1 -> imagination 1, view 2 -> imagination 0 (strong),
+    # view 3 -> imagination 0 (weak), view 4 padded but pointing at imagination 0 strongly
+    visn = np.stack([np.zeros(HIDDEN, np.float32), _e(2) + _e(7), _e(1) + _e(6), 0.3 * (_e(1) + _e(6)),
+                     2 * (_e(1) + _e(6))])[None]
+    visn_masks = np.array([[True, True, True, True, False]])
+    att = A.cross_modal_attention([layer], jnp.asarray(visn), ctx,
+                                  layers.extended_attention_mask(jnp.asarray(visn_masks)), config)
+    # numpy: per head, softmax over context of 20 <v, c> / 2
+    tokens = np.asarray(ctx.tokens)[0]
+    for h in range(HEADS):
+        sl = slice(h * D_HEAD, (h + 1) * D_HEAD)
+        s = 20.0 * visn[0][:, sl] @ tokens[:, sl].T / np.sqrt(D_HEAD)
+        p = np.exp(s - s.max(-1, keepdims=True))
+        p /= p.sum(-1, keepdims=True)
+        np.testing.assert_allclose(np.asarray(att.cross)[0, 0, h], p, rtol=1e-5, atol=1e-7)
+    rel = {k: np.asarray(v) for k, v in A.imagination_view_attention(att, n_txt, visn_masks).items()}
+    assert rel["received"].shape == (1, 1, HEADS, 2, 5)
+    assert np.all(rel["received"][..., 4] == 0.0)                               # padded view
+    np.testing.assert_allclose(rel["share"].sum(-1), 1.0, atol=1e-6)
+    _, idx, _ = A.top_k(rel["share"], 3, valid=visn_masks[:, None, None, :])
+    for h in range(HEADS):
+        assert list(idx[0, 0, h, 0]) == [2, 3, 0]      # imagination 0: strong view, weak view, [stop]
+        assert idx[0, 0, h, 1, 0] == 1                  # imagination 1: view 1
+
+
+def test_imagination_text_attention_matches_numpy_with_random_weights():
+    config = _tiny_config(num_x_layers=2)
+    params = duet.init_duet(jax.random.PRNGKey(2), config)
+    lp = params["local_encoder"]["layers"]
+    rng = np.random.default_rng(0)
+    for p in lp:   # non-zero biases, so the bias path is exercised
+        for name in ("query", "key"):
+            p["cross_attention"][name]["bias"] = jnp.asarray(rng.normal(size=HIDDEN).astype(np.float32))
+            p["cross_attention"][name]["kernel"] = jnp.asarray(rng.normal(size=(HIDDEN, HIDDEN)).astype(np.float32))
+    txt = rng.normal(size=(2, 7, HIDDEN)).astype(np.float32)
+    masks = np.array([[1] * 7, [1] * 4 + [0] * 3], bool)
+    imag = rng.normal(size=(2, 3, HIDDEN)).astype(np.float32)
+    got = np.asarray(A.imagination_text_attention(lp, jnp.asarray(txt), jnp.asarray(masks), jnp.asarray(imag), config))
+    for n, p in enumerate(lp):
+        ca = {k: {kk: np.asarray(vv, np.float64) for kk, vv in ca_.items()}
+              for k, ca_ in p["cross_attention"].items() if k in ("query", "key")}
+        q = imag @ ca["query"]["kernel"] + ca["query"]["bias"]
+        k = txt @ ca["key"]["kernel"] + ca["key"]["bias"]
+        for h in range(HEADS):
+            sl = slice(h * D_HEAD, (h + 1) * D_HEAD)
+            s = np.einsum("bkd,btd->bkt", q[..., sl], k[..., sl]) / np.sqrt(D_HEAD)
+            s = s + (1.0 - masks[:, None, :]) * -10000.0
+            e = np.exp(s - s.max(-1, keepdims=True))
+            np.testing.assert_allclose(got[n, :, h], e / e.sum(-1, keepdims=True), rtol=2e-4, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def test_top_k_ties_invalid_and_errors():
+    s = np.array([[0.1, 0.5, 0.5, 0.9]])
+    v, i, ok = A.top_k(s, 3, valid=np.array([[True, True, True, False]]))
+    assert i.tolist() == [[1, 2, 0]] and ok.all()
+    np.testing.assert_allclose(v, [[0.5, 0.5, 0.1]])
+    v, i, ok = A.top_k(s, 4, valid=np.array([[True, False, False, False]]))
+    assert ok.tolist() == [[True, False, False, False]] and i[0, 0] == 0
+    with pytest.raises(ValueError, match="larger"):
+        A.top_k(s, 5)
+
+
+def test_spans_referents_and_visibility():
+    m = A.sub_instruction_token_masks([[[1, 2], [3, 3]], [[1, 1]]], 5, 3)
+    assert m.shape == (2, 3, 5)
+    assert m[0, 0].tolist() == [False, True, True, False, False] and m[0, 1].tolist() == [False] * 3 + [True, False]
+    assert not m[0, 2].any() and not m[1, 1:].any()
+    with pytest.raises(ValueError, match=r"sub_instr_segs\[0\]\[0\]"):
+        A.sub_instruction_token_masks([[[1, 9]]], 5, 1)
+    path = ["a", "b", "c", "d"]
+    assert A.referent_viewpoints(path, [[1, 2], [2, 4]]) == ["b", "d"]
+    with pytest.raises(ValueError, match="chunk_view"):
+        A.referent_viewpoints(path, [[1, 5]])
+    assert A.even_chunk_view(4, 3) == [[1, 2], [2, 3], [3, 4]]
+    assert A.even_chunk_view(1, 2) == [[1, 1], [1, 1]]
+    assert A.first_visible_step("c", [["a", "b"], ["c"], ["c", "d"]]) == 1
+    assert A.first_visible_step("z", [["a"]]) == -1
+
+
+# ----------------------------------------------------------------------------- equality with DUET's forward
+
+
+@pytest.fixture(scope="module")
+def duet_tiny(reference_dir):
+    pytest.importorskip("torch")
+    from checkpoints_convert.duet import import_duet_checkpoint
+
+    d = reference_dir / "duet_tiny"
+    params, _, config = import_duet_checkpoint(d / "state_dict.pt", num_heads=4)
+    return params, config, R.load_recorded_run(d, "argmax")
+
+
+def test_layer_loop_reproduces_duet_encoders(duet_tiny):
+    params, config, run = duet_tiny
+    ctx = duet.episode_context(jnp.asarray(run.txt_embeds), jnp.asarray(run.txt_masks),
+                               jnp.asarray(run.imagine_embeds), jnp.asarray(run.imagine_masks))
+    for step in run.steps[:2]:
+        i = {k: jnp.asarray(v) for k, v in step.inputs.items()}
+        vp = A.viewpoint_attention(params, ctx, i["vp_img_embeds"], i["vp_pos_fts"], i["vp_masks"], config)
+        ref = duet.encode_viewpoint(params, ctx, i["vp_img_embeds"], i["vp_pos_fts"], i["vp_masks"], config)
+        np.testing.assert_array_equal(np.asarray(vp.output), np.asarray(ref))
+        gm = A.graph_map_attention(params, ctx, i["gmap_img_embeds"], i["gmap_step_ids"], i["gmap_pos_fts"],
+                                   i["gmap_masks"], i["gmap_pair_dists"], config)
+        ref_g = duet.encode_graph_map(params, ctx, i["gmap_img_embeds"], i["gmap_step_ids"], i["gmap_pos_fts"],
+                                      i["gmap_masks"], i["gmap_pair_dists"], config)
+        np.testing.assert_array_equal(np.asarray(gm.output), np.asarray(ref_g))
+        # and the recorded PyTorch outputs (valid tokens) at the project tolerance
+        vm, gmk = step.inputs["vp_masks"], step.inputs["gmap_masks"]
+        np.testing.assert_allclose(np.asarray(vp.output)[vm], step.outputs["vp_embeds"][vm], atol=1e-4)
+        np.testing.assert_allclose(np.asarray(gm.output)[gmk], step.outputs["gmap_embeds"][gmk], atol=1e-4)
+        b, lq = vm.shape
+        lc = ctx.tokens.shape[1]
+        assert vp.cross.shape == (config.num_x_layers, b, config.num_attention_heads, lq, lc)
+        assert vp.self.shape == (config.num_x_layers, b, config.num_attention_heads, lq, lq)
+        np.testing.assert_allclose(np.asarray(vp.cross).sum(-1), 1.0, atol=1e-5)
+        # masked (False-flag) imaginations receive no attention beyond the -10000 mask's exp(-10000) = 0
+        n_txt = run.txt_embeds.shape[1]
+        cross = np.asarray(vp.cross)
+        for bi, ki in zip(*np.nonzero(~run.imagine_masks)):
+            assert np.all(cross[:, bi, :, :, n_txt + ki] == 0.0)
+
+
+def test_layer_loop_jits(duet_tiny):
+    params, config, run = duet_tiny
+    ctx = duet.episode_context(jnp.asarray(run.txt_embeds), jnp.asarray(run.txt_masks),
+                               jnp.asarray(run.imagine_embeds), jnp.asarray(run.imagine_masks))
+    i = {k: jnp.asarray(v) for k, v in run.steps[0].inputs.items()}
+    f = jax.jit(A.viewpoint_attention, static_argnames=("config",))
+    out = f(params, ctx, i["vp_img_embeds"], i["vp_pos_fts"], i["vp_masks"], config=config)
+    ref = duet.encode_viewpoint(params, ctx, i["vp_img_embeds"], i["vp_pos_fts"], i["vp_masks"], config)
+    np.testing.assert_allclose(np.asarray(out.output), np.asarray(ref), atol=1e-5)
