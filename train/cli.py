@@ -1,0 +1,76 @@
+"""`imaginejax train --config NAME [--override k=v ...] [--workdir DIR]`: run or resume an experiment.
+
+The run uses every device (`--devices N` for the first N); a workdir that holds checkpoints is resumed
+from its latest one unless `--no-resume`. Multi-host: start the same command in every process with
+JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID set (or `--distributed` on a cluster JAX
+detects itself); see `imaginejax.parallel.initialize_distributed`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("train", help="train (or resume) an experiment config",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("--config", help="experiment name (see --list)")
+    p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a TrainConfig field, optimizer.<field>, sweep.seeds / sweep.learning_rates or "
+                        "settings.<key>; repeatable (values may also be given space-separated after one flag)",
+                   nargs="+")
+    p.add_argument("--workdir", help="run directory (default: runs/<config>)")
+    p.add_argument("--no-resume", action="store_true", help="refuse to resume; the workdir must hold no checkpoints")
+    p.add_argument("--devices", type=int, default=None, help="use the first N devices (default: all)")
+    p.add_argument("--distributed", action="store_true",
+                   help="initialise jax.distributed from the cluster environment (SLURM, TPU pod, ...)")
+    p.add_argument("--list", action="store_true", help="list the configs with the first line of their docstring")
+    p.set_defaults(func=run)
+
+
+def _flatten(overrides):
+    out = []
+    for group in overrides:
+        out.extend(group if isinstance(group, list) else [group])
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from imaginejax import parallel
+
+    parallel.initialize_distributed(auto_detect=args.distributed)
+
+    from train import configs
+    from train.loop import train
+
+    if args.list:
+        for name, fn in configs.CONFIGS.items():
+            print(f"{name}: {(fn.__doc__ or '').strip().splitlines()[0]}")
+        return 0
+    if not args.config:
+        raise SystemExit("imaginejax train: --config NAME is required (see --list)")
+    experiment = configs.get_experiment(args.config, _flatten(args.override))
+    setup = experiment.setup(experiment)
+    workdir = pathlib.Path(args.workdir or pathlib.Path("runs") / experiment.name)
+    mesh = parallel.data_mesh(args.devices)
+    result = train(experiment.train, loss_fn=setup.loss_fn, data=setup.data, init_params=setup.init_params,
+                   workdir=workdir, eval_fn=setup.eval_fn, mesh=mesh, device_inputs=setup.device_inputs,
+                   sweep=experiment.sweep, resume=not args.no_resume,
+                   model_meta={"experiment": experiment.name, "settings": dict(experiment.settings),
+                               **dict(setup.model_meta or {})})
+    summary = {"config": experiment.name, "workdir": str(result.workdir), "iteration": result.iteration,
+               "best_iteration": result.best_iteration}
+    if result.train_log:
+        summary["train"] = {k: v for k, v in result.train_log[-1].items()
+                            if k not in ("time", "split", "iteration") and not k.endswith("_members")}
+    if result.eval_log:
+        last = result.eval_log[-1]["iteration"]
+        summary["validation"] = {r["split"]: {k: v for k, v in r.items()
+                                              if k not in ("time", "split", "iteration") and not k.endswith("_members")}
+                                 for r in result.eval_log if r["iteration"] == last}
+    if result.members is not None:
+        summary["members"] = result.members
+        summary["mean_std"] = result.summary()
+    print(json.dumps(summary, indent=1, sort_keys=True, ensure_ascii=False))
+    return 0

@@ -1,0 +1,210 @@
+"""Experiment configs: one Python function per experiment, its docstring says how to run it, on what,
+for how long, and what it should give.
+
+A config function returns an `Experiment`: the `TrainConfig` of the loop, free-form `settings` (data
+folders, model size, initial checkpoint, ...), an optional `Sweep`, and `setup(experiment) -> Setup`,
+which builds the loss, the data, the initial parameters and the validation for the loop.
+`get_experiment(name, overrides)` applies command-line overrides:
+
+  iters=2000  seed=1  compute_dtype=bfloat16     TrainConfig fields
+  optimizer.lr=2e-5  optimizer.chunk=2000        ThreeStageConfig fields (optimizer.iters follows iters)
+  sweep.seeds=0,1,2  sweep.learning_rates=1e-5,2e-5
+  settings.num_examples=64 (or num_examples=64)  the experiment's settings
+
+Values are Python literals (`ast.literal_eval`), anything else is taken as a string.
+"""
+from __future__ import annotations
+
+import ast
+import dataclasses
+from typing import Any, Callable, Mapping
+
+from imaginejax.errors import ConfigError
+from imaginejax.optim.three_stage import ThreeStageConfig
+from train.loop import Sweep, TrainConfig
+
+
+@dataclasses.dataclass
+class Setup:
+    """What `train.loop.train` needs besides the config."""
+
+    loss_fn: Callable
+    data: Any
+    init_params: Any
+    eval_fn: Callable | None = None
+    device_inputs: Any = None
+    model_meta: Mapping | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    name: str
+    train: TrainConfig
+    settings: Mapping[str, Any]
+    setup: Callable[["Experiment"], Setup]
+    sweep: Sweep | None = None
+
+
+# ----------------------------------------------------------------------------------------------------
+# Configs
+
+
+def toy() -> Experiment:
+    """The train loop end to end on the toy problem of `train/toy.py` (DUET-Imagine's parameter groups,
+    two shape buckets, dropout, a validation with 'sr'/'spl' names).
+
+    Command:  imaginejax train --config toy --workdir /tmp/toy
+    Hardware: any CPU (the batch of 8 is split over every device: 1, 2, 4 or 8).
+    Runtime:  about 35 s on 2 shared CPU cores with 4 forced host devices, most of it compilation
+              (2 buckets); the steady state is a few hundred it/s.
+    Expected (measured, seed 0, 4 CPU devices): the train loss (mse + 0.1 alignment) is 0.34 over the
+              first window of 20 iterations and 0.19 over the last; val_unseen "sr" (100 / (1 + mse))
+              rises from 74.4 at iteration 50 to 88.7 at 300; checkpoint 300 (latest and best by
+              sr + spl) stays in /tmp/toy/checkpoints.
+    """
+    optimizer = ThreeStageConfig(iters=300, lr=1e-2)
+    return Experiment(
+        name="toy",
+        train=TrainConfig(iters=300, batch_size=8, optimizer=optimizer, log_every=20, eval_every=50,
+                          checkpoint_every=50),
+        settings={"num_examples": 64, "num_val_examples": 24, "data_seed": 1234, "dropout": 0.1},
+        setup=_toy_setup,
+    )
+
+
+def _toy_setup(experiment: Experiment) -> Setup:
+    import functools
+
+    from train import toy as T
+
+    s = experiment.settings
+    examples = T.toy_examples(int(s["num_examples"]) + int(s["num_val_examples"]), seed=int(s["data_seed"]))
+    train_examples, val_examples = examples[:int(s["num_examples"])], examples[int(s["num_examples"]):]
+    return Setup(
+        loss_fn=functools.partial(T.toy_loss, dropout=float(s["dropout"])),
+        data=T.toy_batches(train_examples, experiment.train.batch_size),
+        init_params=T.init_toy,
+        eval_fn=T.toy_eval_fn(val_examples),
+        model_meta={"model": "toy"},
+    )
+
+
+def duet_imagine_r2r() -> Experiment:
+    """DUET-Imagine finetuning on R2R with the three-stage schedule (the paper's R2R result).
+
+    Command:  imaginejax train --config duet_imagine_r2r --workdir runs/duet_imagine_r2r \\
+                --override settings.data_dir=../shared/data settings.init_checkpoint=ckpts/duet_r2r_best
+              (init_checkpoint: the DUET R2R `best_val_unseen` converted with `imaginejax-convert`;
+              the imagination MLP and type embedding it lacks start from N(0, 0.02)).
+    Hardware: one GPU (batch 8), or a mesh of 2, 4 or 8 devices with the batch split over them.
+    Runtime:  100k iterations; not measured yet (the compiled rollout is not merged).
+    Expected: the original's run reports val_unseen SR 71.90 / SPL 60.41 (the released checkpoint,
+              iteration 44000 of stage 2: SR 72.12 / SPL 60.48); the best checkpoint is kept by
+              val_unseen SR + SPL.
+    Schedule: the original's 2000-iteration chunks (stage 1 = iterations 1..26,000, stage 2 to 50,000),
+              lr 1e-5, AdamW wd 0.01, clip 40, ml_weight 0.2, validation every 2000 iterations.
+
+    Status: needs `imaginejax.agents.duet_agent.dagger_loss` / `predictions` and
+    `imaginejax.agents.batching`, which are being written; until they land `setup` stops with a
+    ConfigError naming what is missing.
+    """
+    optimizer = ThreeStageConfig(iters=100_000, lr=1e-5, chunk=2000)
+    return Experiment(
+        name="duet_imagine_r2r",
+        train=TrainConfig(iters=100_000, batch_size=8, optimizer=optimizer, log_every=2000,
+                          eval_every=2000, checkpoint_every=2000),
+        settings={"data_dir": None, "init_checkpoint": None, "ml_weight": 0.2, "cosine_weight": 0.5,
+                  "feat_dropout": 0.4},
+        setup=_duet_setup,
+    )
+
+
+def _duet_setup(experiment: Experiment) -> Setup:
+    missing = []
+    try:
+        from imaginejax.agents import duet_agent
+    except ImportError:
+        duet_agent = None
+    for name in ("dagger_loss", "predictions", "AgentConfig"):
+        if duet_agent is None or not hasattr(duet_agent, name):
+            missing.append(f"imaginejax.agents.duet_agent.{name}")
+    try:
+        from imaginejax.agents import batching  # noqa: F401
+    except ImportError:
+        missing.append("imaginejax.agents.batching")
+    if missing:
+        raise ConfigError(f"config {experiment.name!r} needs {', '.join(missing)}, which is not available "
+                          "in this checkout yet (the compiled DUET-Imagine rollout and its batching)")
+    raise ConfigError(f"config {experiment.name!r}: the DUET agent is available but train.configs does not "
+                      "wire it into the loop yet")
+
+
+CONFIGS: dict[str, Callable[[], Experiment]] = {
+    "toy": toy,
+    "duet_imagine_r2r": duet_imagine_r2r,
+}
+
+
+# ----------------------------------------------------------------------------------------------------
+# Overrides
+
+
+def parse_value(text: str) -> Any:
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def _as_tuple(value):
+    return tuple(value) if isinstance(value, (tuple, list)) else (value,)
+
+
+def apply_overrides(experiment: Experiment, overrides: list[str] | tuple[str, ...]) -> Experiment:
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"optimizer"}
+    opt_fields = {f.name for f in dataclasses.fields(ThreeStageConfig)}
+    train_kw, opt_kw, sweep_kw, settings = {}, {}, {}, dict(experiment.settings)
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not key=value")
+        key, text = item.split("=", 1)
+        key, value = key.strip(), parse_value(text.strip())
+        if key.startswith("optimizer."):
+            name = key[len("optimizer."):]
+            if name not in opt_fields:
+                raise ConfigError(f"override {item!r}: ThreeStageConfig has no field {name!r} "
+                                  f"(fields: {sorted(opt_fields)})")
+            opt_kw[name] = _as_tuple(value) if name == "never_trained_patterns" else value
+        elif key.startswith("sweep."):
+            name = key[len("sweep."):]
+            if name not in ("seeds", "learning_rates"):
+                raise ConfigError(f"override {item!r}: a sweep has seeds and learning_rates")
+            sweep_kw[name] = _as_tuple(value)
+        elif key.startswith("settings.") or (key not in train_fields and key in settings):
+            name = key[len("settings."):] if key.startswith("settings.") else key
+            if name not in settings:
+                raise ConfigError(f"override {item!r}: experiment {experiment.name!r} has no setting {name!r} "
+                                  f"(settings: {sorted(settings)})")
+            settings[name] = value
+        elif key in train_fields:
+            train_kw[key] = _as_tuple(value) if key == "best_metrics" else value
+        else:
+            raise ConfigError(f"override {item!r}: unknown key {key!r}; TrainConfig fields: {sorted(train_fields)}, "
+                              f"'optimizer.<field>', 'sweep.seeds' / 'sweep.learning_rates', settings: "
+                              f"{sorted(settings)}")
+    config = experiment.train
+    iters = train_kw.get("iters", config.iters)
+    optimizer = config.optimizer_config()
+    opt_kw.setdefault("iters", iters)
+    optimizer = dataclasses.replace(optimizer, **opt_kw)
+    config = dataclasses.replace(config, optimizer=optimizer, **train_kw)
+    sweep = experiment.sweep
+    if sweep_kw:
+        sweep = dataclasses.replace(sweep or Sweep(), **sweep_kw)
+    return dataclasses.replace(experiment, train=config, settings=settings, sweep=sweep)
+
+
+def get_experiment(name: str, overrides: list[str] | tuple[str, ...] = ()) -> Experiment:
+    if name not in CONFIGS:
+        raise ConfigError(f"unknown config {name!r}; available: {sorted(CONFIGS)}")
+    return apply_overrides(CONFIGS[name](), overrides)
