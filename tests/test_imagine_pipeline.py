@@ -120,6 +120,16 @@ def test_generate_kill_resume_encode_store(world, capsys):
                  "--out", str(out), "--steps", "2", "--height", "64", "--width", "64", "--device", "cpu",
                  "--no-progress", "--verify"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["generated"] == 0
+    # a lost image is made again; its new manifest line supersedes the old one
+    lost = out / items[1].image_relpath
+    lost.unlink()
+    again = generate_imaginations(items, out, model_dir=world["model_dir"], config=CFG, pipeline=world["pipe"],
+                                  progress=False)
+    assert again["generated"] == 1 and lost.is_file()
+    final = read_manifests(out)
+    assert len(final) == len(items)
+    for r in final.values():
+        assert hashlib.sha256((out / r["image"]).read_bytes()).hexdigest() == r["sha256"]
     # other settings on the same folder are refused
     with pytest.raises(ConfigError, match="other settings"):
         generate_imaginations(items, out, model_dir=world["model_dir"], config=GenerationConfig(
@@ -196,5 +206,16 @@ def test_bad_inputs(world, tmp_path):
     enc = ViTEncoder(params, vcfg, batch_size=2, preprocess=PreprocessConfig(size=32))
     with pytest.raises(DataError, match="have no finished image"):
         build_imagination_store(tmp_path, {"5593_0": ["True"]}, tmp_path / "s.hdf5", enc)
+    # manifests: a corrupt line, and two shards disagreeing about an image
+    mdir = tmp_path / "m"
+    mdir.mkdir()
+    rec = {"instr_id": "1_0", "index": 0, "image": "images/1_0/00.png", "sha256": "a" * 64}
+    (mdir / "manifest.shard0of2.jsonl").write_text(json.dumps(rec) + "\nnot json\n")
+    with pytest.raises(DataError, match=r"manifest.shard0of2.jsonl: line 2 is not a manifest record"):
+        read_manifests(mdir)
+    (mdir / "manifest.shard0of2.jsonl").write_text(json.dumps(rec) + "\n")
+    (mdir / "manifest.shard1of2.jsonl").write_text(json.dumps(dict(rec, sha256="b" * 64)) + "\n")
+    with pytest.raises(DataError, match="1_0 sub-instruction 0 with different images"):
+        read_manifests(mdir)
     with pytest.raises(CheckpointError, match="ViT weights .* do not exist"):
         load_vit_weights(tmp_path / "nothing.safetensors")

@@ -186,24 +186,33 @@ class Manifest:
 
 
 def read_manifests(out_dir: str | Path, *, ignore_torn_tail: bool = True) -> dict[tuple[str, int], dict]:
-    """All records of all shard manifests in `out_dir`, keyed by (instr_id, index)."""
+    """All records of all shard manifests in `out_dir`, keyed by (instr_id, index).
+
+    Within one manifest a later line supersedes an earlier one for the same item (an image that was
+    lost and made again); two shards' manifests that disagree about an item are an error.
+    """
     out_dir = Path(out_dir)
     records: dict[tuple[str, int], dict] = {}
+    origin: dict[tuple[str, int], Path] = {}
     for path in sorted(out_dir.glob(MANIFEST_GLOB)):
         lines = path.read_bytes().split(b"\n")
         torn = lines[-1] != b""
+        mine: dict[tuple[str, int], dict] = {}
         for n, line in enumerate(lines[:-1] if not torn or ignore_torn_tail else lines):
             if not line.strip():
                 continue
             try:
                 rec = json.loads(line)
                 key = (rec["instr_id"], int(rec["index"]))
+                rec["image"], rec["sha256"]
             except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
                 raise DataError(f"{path}: line {n + 1} is not a manifest record: {exc}") from exc
+            mine[key] = rec
+        for key, rec in mine.items():
             if key in records and records[key]["sha256"] != rec["sha256"]:
-                raise DataError(f"{path}: line {n + 1}: {key[0]} sub-instruction {key[1]} recorded twice with "
-                                "different images")
-            records[key] = rec
+                raise DataError(f"{path} and {origin[key]} record {key[0]} sub-instruction {key[1]} with different "
+                                "images")
+            records[key], origin[key] = rec, path
     return records
 
 
