@@ -56,6 +56,9 @@ def fuzz_ratio(a: str, b: str) -> int:
     Levenshtein's ratio is (|a| + |b| - indel distance) / (|a| + |b|), and the indel distance is
     |a| + |b| - 2 * LCS. The LCS length is computed with the bit-parallel algorithm (Allison-Dix /
     Hyyroe), one big-integer step per character of `b`, which keeps the sliding window fast.
+    Checked on 20,000 random pairs against rapidfuzz's `fuzz.ratio`: equal except at exact .5 ties,
+    where rapidfuzz's float rounding differs (38 pairs). Which fuzzywuzzy backend the authors had is
+    unknown; with the pure-Python difflib backend instead, 2 of the 27,641 val/test spans change.
     """
     if not a or not b:
         return 0
