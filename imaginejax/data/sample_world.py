@@ -78,7 +78,8 @@ UNSEEN_SCANS = ("zsNo4HB9uLZ", "x8F5xyUWy9e")
 STOP_WORDS = frozenset(
     "the a an this that these those your you its his her their my our of and to in on at into onto with "
     "by for from up down over under through across toward towards some any each every all another other "
-    "which what".split())
+    "which what past near around behind beside between along outside inside until before after then "
+    "just once again also very".split())
 
 
 
