@@ -182,6 +182,22 @@ def test_feature_shapes_and_rows(world, episodes):
     assert len(nps[e.instr_id]) == len(e.sub_instructions)
 
 
+def test_environment_walks_every_gt_path(world, episodes):
+    from imaginejax.env.environment import encode_episodes
+
+    env, table = world.environment(as_jax=False)
+    assert table.shape == (len(env.feature_keys), 36, world.feat_dim) and table.dtype == np.float32
+    with world.view_store() as views:
+        s, v = env.feature_keys[7].split("_", 1)
+        np.testing.assert_array_equal(table[7], views.get(s, v))
+    for sp in sw.SPLITS:
+        scans, starts, heads, gt = encode_episodes(env, episodes[sp])
+        assert gt.shape[0] == len(episodes[sp]) and (gt[:, 0] == starts).all()
+        for e in episodes[sp]:
+            for a, b in zip(e.path[:-1], e.path[1:]):
+                assert b in env.candidates(e.scan, a), f"{e.instr_id}: {a} -> {b} is not a candidate"
+
+
 def test_bad_artefact_and_bad_options_raise(world, tmp_path):
     with pytest.raises(DataError, match="manifest.json missing"):
         sw.load_sample_world(tmp_path)

@@ -729,6 +729,16 @@ class SampleWorld:
 
         return ImaginationStore(self.imagination_path(split), self.feat_dim)
 
+    def environment(self, *, as_jax: bool = True):
+        """``(env World, view-feature table (K, 36, D) float32)``: ``imaginejax.env.environment.build_world``
+        over every sample scan, and ``ViewFeatureStore.table`` in the world's ``feature_keys`` row order."""
+        from imaginejax.env.environment import build_world
+
+        env = build_world(self.graphs(), as_jax=as_jax)
+        with self.view_store() as views:
+            table = views.table(env.feature_keys)
+        return env, table
+
     def noun_phrases(self, split: str) -> dict[str, list[list[list[int]]]]:
         """``instr_id`` -> per sub-instruction, inclusive BERT-token spans ([CLS] = 0) of its noun phrases."""
         path = self.noun_phrases_path(split)
