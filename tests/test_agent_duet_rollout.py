@@ -1,0 +1,386 @@
+"""The compiled DUET-Imagine rollout against the duet_tiny fixture's R2R `teacher` and `argmax` runs.
+
+Everything here is produced by `imaginejax.agents.duet_agent.rollout` from the fixture's episodes, its
+checkpoint and a view-feature table rebuilt from the recorded observations (the fixture's view features
+are seeded noise, so each viewpoint's (36, D) table is recovered through the environment's slot -> view
+map); no recorded intermediate array is fed in. Checked: teacher targets exactly, per-step CE, IL /
+contrastive / total losses to 1e-4, the decision logits of every step (and their -inf pattern), the
+trajectories (segment lists, incl. the stop-time jump) exactly, the env actions per step. The sampled
+rollout is checked against a float64 host implementation of the `spl` expert and the graph, and the
+DAgger loss for finite, non-zero gradients.
+"""
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from checkpoints_convert.duet import import_duet_checkpoint
+from imaginejax.agents import batching as BT
+from imaginejax.agents import duet_agent as A
+from imaginejax.data.r2r import Episode
+from imaginejax.env import environment as E
+from imaginejax.env.graphs import load_graphs
+from imaginejax.errors import ConfigError, DataError
+
+TOL = 1e-4
+SCANS = ["8194nk5LbLH", "zsNo4HB9uLZ"]
+# batch of 4 for the fixture's 3 episodes: one padded item rides along and must change nothing
+BUCKETS = BT.BucketConfig(batch_size=4, text_lengths=(24, 32), imagination_counts=(4,), max_path_len=8)
+AGENT = A.AgentConfig(n_max=12)
+
+
+@pytest.fixture(scope="module")
+def fx(data_dir):
+    ref = data_dir / "reference" / "duet_tiny"
+    episodes = json.loads((ref / "episodes.json").read_text())["r2r"]
+    z = dict(np.load(ref / "inputs_outputs.npz"))
+    params, _, cfg = import_duet_checkpoint(ref / "state_dict.pt", num_heads=4)
+    graphs = load_graphs(data_dir / "connectivity", SCANS)
+    world = E.build_world(graphs, candidate_order="viewpoint_id")  # the fixture's env sorted candidates
+    items = episodes["items"]
+    table = _rebuild_view_table(world, items, episodes["runs"], z, cfg.image_feat_size)
+    feats = z["teacher.01.imagine.in.imagine_feats"]
+    eps, imags, nps = [], {}, {}
+    for b, it in enumerate(items):
+        flags = tuple(f == "True" for f in it["flags"])
+        eps.append(Episode(it["instr_id"], it["path_id"], it["scan"], tuple(it["path"]), float(it["heading"]),
+                           it["instruction"], int(it["instr_id"].rsplit("_", 1)[1]), source="duet_tiny",
+                           instr_encoding=tuple(it["instr_encoding"]), imagine_flags=flags))
+        imags[it["instr_id"]] = feats[b, [k for k, f in enumerate(flags) if f]]
+        nps[it["instr_id"]] = it["noun_phrase_segs"]
+    batch, meta = BT.make_batch(eps, world, BUCKETS, imaginations=imags, noun_phrase_segs=nps,
+                                imagination_dim=cfg.imagination_feat_size)
+    env = A.AgentEnv(world.arrays, jnp.asarray(table))
+    return dict(episodes=episodes, z=z, params=params, cfg=cfg, graphs=graphs, world=world, env=env,
+                batch=batch, meta=meta, eps=eps, imags=imags, nps=nps)
+
+
+def _rebuild_view_table(world, items, runs, z, dim):
+    """(R, 36, D) view features: slot j of a recorded panorama at viewpoint v shows view view_ids[j] of v.
+    The viewpoint of item b at step t follows from the recorded env actions; the slot -> view map does not
+    depend on the agent's heading, so a reset state at v gives it."""
+    W = world.arrays
+    observe = jax.jit(E.observe_duet)
+    zeros = jnp.zeros((len(world.feature_keys), 36, dim), jnp.float32)
+    table = np.zeros((len(world.feature_keys), 36, dim), np.float32)
+    filled = {}
+    for run in ("teacher", "argmax"):
+        rec = runs[run]
+        cur = [it["path"][0] for it in items]
+        for call in (c for c in rec["calls"] if c["mode"] == "panorama"):
+            t = call["step"]
+            vf = z[call["prefix"] + ".in.view_img_fts"]
+            for b, it in enumerate(items):
+                if not rec["active_per_step"][t][b]:
+                    continue
+                s, n = world.encode(it["scan"], cur[b])
+                o = observe(W, zeros, E.reset(W, [s], [n], [0.0]))
+                L = int(o.view_lens[0])
+                row = int(W.feat_rows[s, n])
+                for j, v in enumerate(np.asarray(o.view_ids[0, :L]).tolist()):
+                    if (row, v) in filled:  # a view seen twice (repeats, revisits) must be one vector
+                        np.testing.assert_array_equal(filled[(row, v)], vf[b, j])
+                    filled[(row, v)] = table[row, v] = vf[b, j]
+            for b, a in enumerate(rec["env_actions_per_step"][t]):
+                if a is not None:
+                    cur[b] = a
+    assert len({r for r, _ in filled}) >= 10
+    return table
+
+
+def _run(fx, mode, batch=None, rng=None, train=False, train_ml=1.0, agent=AGENT):
+    out = A.jit_rollout(fx["params"], fx["batch"] if batch is None else batch, rng, env=fx["env"],
+                        model_config=fx["cfg"], agent_config=agent, mode=mode, train=train, train_ml=train_ml)
+    return jax.tree.map(np.asarray, out)
+
+
+@pytest.fixture(scope="module")
+def teacher(fx):
+    return _run(fx, "teacher")
+
+
+@pytest.fixture(scope="module")
+def argmax(fx):
+    return _run(fx, "argmax")
+
+
+def _check_logits(fx, run, out):
+    rec, z = fx["episodes"]["runs"][run], fx["z"]
+    navs = [c for c in rec["calls"] if c["mode"] == "navigation"]
+    worst = 0.0
+    for t, call in enumerate(navs):
+        ref = z[call["prefix"] + ".out.fused_logits"]
+        n = ref.shape[1]
+        act = np.array(rec["active_per_step"][t])
+        np.testing.assert_array_equal(out.active[t, :3], act)
+        mine = out.logits[t, :3, :n][act]
+        want = ref[act]
+        np.testing.assert_array_equal(np.isfinite(mine), np.isfinite(want), err_msg=f"{call['prefix']} -inf pattern")
+        assert not np.isfinite(out.logits[t, :3, n:][act]).any()  # beyond the recorded width: padding
+        fin = np.isfinite(want)
+        worst = max(worst, float(np.abs(mine[fin] - want[fin]).max()))
+    assert worst <= TOL, worst
+    # after the recorded steps every item has ended
+    assert not out.active[len(navs):].any()
+    return worst
+
+
+@pytest.mark.slow  # one compilation of the whole rollout (~25 s on 2 shared cores)
+def test_teacher_run_targets_losses_and_trajectories(fx, teacher):
+    rec, z = fx["episodes"]["runs"]["teacher"], fx["z"]
+    navs = [c for c in rec["calls"] if c["mode"] == "navigation"]
+    worst_logit = _check_logits(fx, "teacher", teacher)
+    worst_ce = 0.0
+    for t, call in enumerate(navs):
+        np.testing.assert_array_equal(teacher.targets[t, :3], z[call["prefix"] + ".derived.nav_targets"])
+        worst_ce = max(worst_ce, abs(float(teacher.ce[t]) - float(z[call["prefix"] + ".derived.nav_ce_sum"])))
+    assert worst_ce <= TOL, worst_ce
+    assert (teacher.targets[len(navs):] == A.IGNORE_ID).all() and (teacher.targets[:, 3] == A.IGNORE_ID).all()
+    assert (teacher.ce[len(navs):] == 0).all()
+    logs = rec["logs"]
+    assert abs(float(teacher.il_loss) - logs["IL_loss"][0]) <= TOL
+    assert abs(float(teacher.contrastive_loss) - logs["contrastive_loss"][0]) <= TOL
+    assert abs(float(teacher.loss) - rec["total_loss"]) <= TOL
+    assert A.trajectories(teacher, fx["world"], fx["meta"]) == [r["path"] for r in rec["trajectories"]]
+    _check_env_actions(fx, "teacher", teacher)
+    print(f"\nteacher: max |logit diff| {worst_logit:.2e}, max |CE diff| {worst_ce:.2e}, "
+          f"loss {float(teacher.loss):.6f} vs {rec['total_loss']:.6f}")
+
+
+def _check_env_actions(fx, run, out):
+    """The viewpoint the env moved to at each step (None: stop / ended) is the recorded one."""
+    rec, world, meta = fx["episodes"]["runs"][run], fx["world"], fx["meta"]
+    for t, row in enumerate(rec["env_actions_per_step"]):
+        for b, want in enumerate(row):
+            seg = [int(i) for i in out.move_ids[t, b] if i >= 0]
+            got = world.viewpoint(world.scan_index[meta.scans[b]], seg[-1]) if seg else None
+            assert got == want, (run, t, b)
+
+
+@pytest.mark.slow
+def test_argmax_run_trajectories_exactly(fx, argmax):
+    rec = fx["episodes"]["runs"]["argmax"]
+    worst = _check_logits(fx, "argmax", argmax)
+    assert A.trajectories(argmax, fx["world"], fx["meta"]) == [r["path"] for r in rec["trajectories"]]
+    _check_env_actions(fx, "argmax", argmax)
+    preds = A.predictions(argmax, fx["world"], fx["meta"])
+    assert [p["instr_id"] for p in preds] == list(fx["meta"].instr_ids)
+    assert [p["trajectory"] for p in preds] == [r["path"] for r in rec["trajectories"]]
+    # the padded 4th item never acts
+    assert not argmax.active[:, 3].any() and (argmax.move_ids[:, 3] == -1).all() and (argmax.jump_ids[:, 3] == -1).all()
+    print(f"\nargmax: max |logit diff| {worst:.2e}")
+
+
+@pytest.mark.slow
+def test_same_bucket_reuses_the_compilation_and_items_are_independent(fx, argmax):
+    """Another batch of the same bucket (the items in reverse order) runs without recompiling and gives
+    each item the same trajectory as before (no leakage between batch items)."""
+    eps = fx["eps"][::-1]
+    batch, meta = BT.make_batch(eps, fx["world"], BUCKETS, imaginations=fx["imags"], noun_phrase_segs=fx["nps"],
+                                imagination_dim=fx["cfg"].imagination_feat_size)
+    before = A.jit_rollout._cache_size()
+    out = _run(fx, "argmax", batch=batch)
+    assert A.jit_rollout._cache_size() == before
+    want = A.trajectories(argmax, fx["world"], fx["meta"])[::-1]
+    assert A.trajectories(out, fx["world"], meta) == want
+
+
+def _expert_reference(graph, gmap_ids, visited_ok, cur, goal):
+    """_teacher_action_r4r's spl branch in float64 over the viewpoint rows of one item."""
+    if cur == goal:
+        return 0
+    best, best_d = A.IGNORE_ID, float("inf")
+    for j, vp in enumerate(gmap_ids):
+        if j > 0 and vp >= 0 and visited_ok[j]:
+            d = graph.distances[cur, vp] + graph.distances[vp, goal]
+            if d < best_d:
+                best, best_d = j, d
+    return best
+
+
+@pytest.mark.slow
+def test_sampled_rollout_follows_the_spl_expert_and_the_graph(fx):
+    """Sample mode with dropout: targets = the spl expert recomputed on the host from the true graph,
+    every trajectory is a walk on the graph that starts at the start viewpoint, the same key gives the same
+    rollout (no recompilation), and the agent stops at the goal (the training stop rule)."""
+    world, meta, batch = fx["world"], fx["meta"], fx["batch"]
+    key = jax.random.PRNGKey(3)
+    out = _run(fx, "sample", rng=key, train=True)
+    again = _run(fx, "sample", rng=key, train=True)
+    for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(again)):
+        np.testing.assert_array_equal(a, b)
+    n_checked = 0
+    for b in range(meta.size):
+        g = world.graphs[meta.scans[b]]
+        goal = int(batch.gt_path[b, batch.gt_len[b] - 1])
+        cur = int(batch.start[b])
+        visited = {cur}
+        for t in range(AGENT.max_action_len):
+            if not out.active[t, b]:
+                break
+            ids = out.gmap_vp_ids[t, b]
+            logits = out.logits[t, b]
+            # visited nodes are the -inf entries of the decision logits (besides padding)
+            unvisited = [j > 0 and ids[j] >= 0 and np.isfinite(logits[j]) for j in range(len(ids))]
+            assert {int(ids[j]) for j in range(1, len(ids)) if ids[j] >= 0 and not unvisited[j]} == visited
+            assert out.targets[t, b] == _expert_reference(g, ids, unvisited, cur, goal), (b, t)
+            n_checked += 1
+            seg = [int(i) for i in out.move_ids[t, b] if i >= 0]
+            if seg:
+                path = [cur] + seg
+                assert all(g.adjacency[x, y] for x, y in zip(path[:-1], path[1:]))
+                assert cur != goal  # at the goal the training rollout stops
+                cur = seg[-1]
+                visited.add(cur)
+        assert int(out.final_node[b]) == cur
+    assert n_checked >= 3
+    traj = A.trajectories(out, world, meta)
+    for b, tr in enumerate(traj):
+        assert tr[0] == [meta.start_vps[b]]
+    assert float(out.loss) == pytest.approx(float(out.il_loss) + float(out.contrastive_loss), abs=1e-6)
+    assert np.isfinite(out.loss)
+
+
+@pytest.mark.slow  # compiles the gradient of two rollouts
+def test_dagger_loss_gradients(fx):
+    f = jax.jit(jax.value_and_grad(A.dagger_loss, has_aux=True),
+                static_argnames=("model_config", "agent_config"))
+    (loss, metrics), grads = f(fx["params"], fx["batch"], jax.random.PRNGKey(0), env=fx["env"],
+                               model_config=fx["cfg"], agent_config=AGENT)
+    metrics = jax.tree.map(np.asarray, metrics)
+    assert np.isfinite(float(loss))
+    assert float(loss) == pytest.approx(float(metrics["IL_loss"] + metrics["contrastive_loss"]), abs=1e-5)
+    assert float(metrics["IL_loss"]) == pytest.approx(
+        float(metrics["teacher_IL_loss"] + metrics["sample_IL_loss"]), abs=1e-5)
+    assert not metrics["overflow"] and not metrics["invalid"]
+    leaves = jax.tree_util.tree_leaves_with_path(grads)
+    assert all(np.isfinite(np.asarray(g)).all() for _, g in leaves)
+
+    def norm(prefix):
+        return sum(float(jnp.sum(g * g)) for p, g in leaves if jax.tree_util.keystr(p).startswith(prefix))
+
+    # the IL loss trains every part the rollout uses, the alignment loss the imagination MLP
+    for part in ("['imagination_mlp']", "['imagination_type_embedding']", "['text_encoder']",
+                 "['panorama_encoder']", "['global_encoder']", "['local_encoder']", "['fusion_gate']"):
+        assert norm(part) > 0, part
+
+
+# ------------------------------------------------------------------------------------------------ cheap
+
+
+def test_null_imaginations_mask_every_slot(fx):
+    ctx, loss = A.episode_context(fx["params"], fx["batch"], model_config=fx["cfg"],
+                                  agent_config=A.AgentConfig(null_imaginations=True))
+    L = fx["batch"].txt_ids.shape[1]
+    assert float(loss) == 0.0
+    assert (np.asarray(ctx.additive_mask)[:, 0, 0, L:] == -10000.0).all()
+    ctx, loss = A.episode_context(fx["params"], fx["batch"], model_config=fx["cfg"], agent_config=AGENT)
+    assert float(loss) > 0
+    np.testing.assert_array_equal(np.asarray(ctx.additive_mask)[:, 0, 0, L:] == 0, fx["batch"].imagine_masks)
+
+
+def test_bad_config_and_mode(fx):
+    with pytest.raises(ConfigError, match="mode must be one of"):
+        A.rollout(fx["params"], fx["batch"], None, env=fx["env"], model_config=fx["cfg"], agent_config=AGENT, mode="greedy")
+    with pytest.raises(ConfigError, match="needs a PRNG key"):
+        A.rollout(fx["params"], fx["batch"], None, env=fx["env"], model_config=fx["cfg"], agent_config=AGENT, mode="sample")
+    with pytest.raises(ConfigError, match="ndtw"):
+        A.AgentConfig(expert="ndtw")
+    with pytest.raises(ConfigError, match="feat_dropout"):
+        A.AgentConfig(feat_dropout=1.0)
+
+
+@pytest.mark.slow  # uses the teacher rollout
+def test_check_output_names_overflowing_episodes(fx, teacher):
+    bad = teacher._replace(overflow=np.array([False, True, False, False]))
+    with pytest.raises(ConfigError, match="1001_1.*n_max=12"):
+        A.trajectories(bad, fx["world"], fx["meta"])
+    bad = teacher._replace(invalid=np.array([True, False, False, False]))
+    with pytest.raises(DataError, match="1000_0"):
+        A.check_output(bad, fx["meta"])
+
+
+def test_make_batch_layout(fx):
+    batch, meta = fx["batch"], fx["meta"]
+    assert batch.txt_ids.shape == (4, 24) and batch.imagine_feats.shape == (4, 4, 64)
+    assert batch.np_token_counts.shape == (4, 4, 24) and batch.gt_path.shape == (4, 8)
+    assert batch.item_mask.tolist() == [True, True, True, False]
+    assert meta.instr_ids == ("1000_0", "1001_1", "1002_2") and meta.text_len == 24
+    z = fx["z"]
+    ids = z["teacher.00.language.in.txt_ids"]
+    np.testing.assert_array_equal(batch.txt_ids[:3, : ids.shape[1]], ids)
+    assert not batch.txt_ids[:, ids.shape[1]:].any()
+    K = z["teacher.01.imagine.in.imagine_feats"].shape[1]
+    np.testing.assert_array_equal(batch.imagine_feats[:3, :K], z["teacher.01.imagine.in.imagine_feats"])
+    np.testing.assert_array_equal(batch.imagine_masks[:3, :K], z["teacher.02.align_with_contrastive_loss.in.imagine_masks"])
+    counts = z["teacher.02.align_with_contrastive_loss.derived.np_token_counts"]
+    np.testing.assert_array_equal(batch.np_token_counts[:3, :K, : counts.shape[2]], counts)
+    assert batch.gt_len[:3].tolist() == [len(e.path) for e in fx["eps"]]
+
+
+def test_make_batch_errors(fx):
+    world, eps, imags, nps = fx["world"], fx["eps"], fx["imags"], fx["nps"]
+    kw = dict(imaginations=imags, noun_phrase_segs=nps, imagination_dim=64)
+    from dataclasses import replace
+
+    with pytest.raises(ConfigError, match="3 episodes for a batch of 2"):
+        BT.make_batch(eps, world, BT.BucketConfig(batch_size=2, text_lengths=(32,)), **kw)
+    with pytest.raises(ConfigError, match="1000_0.*instruction length 17 exceeds the largest bucket 16"):
+        BT.make_batch(eps, world, BT.BucketConfig(batch_size=4, text_lengths=(16,)), **kw)
+    with pytest.raises(DataError, match="1000_0: no instr_encoding"):
+        BT.make_batch([replace(eps[0], instr_encoding=None)], world, BUCKETS, **kw)
+    with pytest.raises(DataError, match="1001_1: no imagination features for its 2"):
+        BT.make_batch(eps, world, BUCKETS, imaginations={"1000_0": imags["1000_0"]}, noun_phrase_segs=nps, imagination_dim=64)
+    with pytest.raises(DataError, match=r"1000_0: imagination features of shape \(1, 64\)"):
+        BT.make_batch(eps, world, BUCKETS, imaginations=dict(imags, **{"1000_0": imags["1000_0"][:1]}),
+                      noun_phrase_segs=nps, imagination_dim=64)
+    with pytest.raises(DataError, match="1000_0: imagination features have size 64, the model expects 32"):
+        BT.make_batch(eps, world, BUCKETS, imaginations=imags, noun_phrase_segs=nps, imagination_dim=32)
+    with pytest.raises(DataError, match="1001_1: no noun-phrase segments"):
+        BT.make_batch(eps, world, BUCKETS, imaginations=imags, noun_phrase_segs={"1000_0": nps["1000_0"]}, imagination_dim=64)
+    with pytest.raises(DataError, match="span \\[30, 31\\] is outside"):
+        BT.make_batch(eps[:1], world, BUCKETS, imaginations=imags,
+                      noun_phrase_segs={"1000_0": [[[30, 31]], [], []]}, imagination_dim=64)
+    with pytest.raises(DataError, match="1000_0: no imagination flags"):
+        BT.make_batch([replace(eps[0], imagine_flags=None)], world, BUCKETS, **kw)
+    with pytest.raises(DataError, match="unknown scan 'nope'"):
+        BT.make_batch([replace(eps[0], scan="nope")], world, BUCKETS, **kw)
+    with pytest.raises(ConfigError, match="number of sub-instructions 5 exceeds the largest bucket 4"):
+        BT.make_batch([replace(eps[0], imagine_flags=(True,) * 5)], world, BUCKETS,
+                      imaginations={"1000_0": np.zeros((5, 64), np.float32)},
+                      noun_phrase_segs={"1000_0": [[]] * 5}, imagination_dim=64)
+    # without imaginations: every slot masked, no counts
+    batch, _ = BT.make_batch(eps, world, BUCKETS, imagination_dim=64)
+    assert not batch.imagine_masks.any() and not batch.np_token_counts.any()
+    with pytest.raises(ConfigError, match="increasing"):
+        BT.BucketConfig(text_lengths=(64, 32))
+
+
+def test_bucketed_batches_cover_every_episode_once(fx):
+    from dataclasses import replace
+
+    eps = [replace(e, instr_id=f"{e.instr_id}_{k}") for k in range(3) for e in fx["eps"]]
+    buckets = BT.BucketConfig(batch_size=2, text_lengths=(12, 16, 32))
+    groups = BT.bucketed_batches(eps, buckets)
+    assert sorted(e.instr_id for g in groups for e in g) == sorted(e.instr_id for e in eps)
+    assert all(1 <= len(g) <= 2 for g in groups)
+    for g in groups:  # one text bucket per batch
+        assert len({BT.pick_bucket(len(e.instr_encoding), buckets.text_lengths, "n") for e in g}) == 1
+    assert len(groups) == 6  # 3 episodes of 11, 14 and 17 tokens each: three buckets of 2 + 1
+
+
+def test_load_noun_phrase_segments(tmp_path):
+    good = tmp_path / "seg.json"
+    good.write_text(json.dumps([{"instruction_id": "7_0", "instr_segmentation_indices": [[1, 4]],
+                                 "noun_phrase_indices": [[[2, 3]]]}]))
+    assert BT.load_noun_phrase_segments(good) == {"7_0": [[[2, 3]]]}
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps([{"instruction_id": "7_0", "noun_phrase_indices": [[[2]]]}]))
+    with pytest.raises(DataError, match=r"bad.json: record 0 \(7_0\): sub-instruction 0: span \[2\]"):
+        BT.load_noun_phrase_segments(bad)
+    dup = tmp_path / "dup.json"
+    dup.write_text(json.dumps([{"instruction_id": "7_0", "noun_phrase_indices": []}] * 2))
+    with pytest.raises(DataError, match="duplicate instruction_id '7_0'"):
+        BT.load_noun_phrase_segments(dup)
