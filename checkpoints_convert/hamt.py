@@ -331,9 +331,14 @@ def import_hamt_checkpoint(
 
 
 def export_state_dicts(params: Mapping, critic: Mapping | None, config: HAMTConfig):
-    sd = T.export_tensors(params, hamt_rules(config))
-    csd = T.export_tensors(critic, critic_rules(config)) if critic is not None else None
+    sd = _writable(T.export_tensors(params, hamt_rules(config)))
+    csd = _writable(T.export_tensors(critic, critic_rules(config))) if critic is not None else None
     return sd, csd
+
+
+def _writable(sd: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    # A contiguous view of a (read-only) jax buffer can come through unchanged; torch wants owned arrays.
+    return {k: v if v.flags.writeable else v.copy() for k, v in sd.items()}
 
 
 def export_hamt_checkpoint(
