@@ -230,3 +230,73 @@ def test_layer_loop_jits(duet_tiny):
     out = f(params, ctx, i["vp_img_embeds"], i["vp_pos_fts"], i["vp_masks"], config=config)
     ref = duet.encode_viewpoint(params, ctx, i["vp_img_embeds"], i["vp_pos_fts"], i["vp_masks"], config)
     np.testing.assert_allclose(np.asarray(out.output), np.asarray(ref), atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def teacher_pivots(duet_tiny, reference_dir):
+    params, config, _ = duet_tiny
+    run = R.load_recorded_run(reference_dir / "duet_tiny", "teacher")
+    return run, A.analyze_pivots(params, config, run)
+
+
+def test_analyze_pivots_referents_and_view_shares(duet_tiny, teacher_pivots):
+    params, config, _ = duet_tiny
+    run, pv = teacher_pivots
+    im = run.imagine_masks
+    assert np.all(pv.referent_step[~im] == -1)
+    found = 0
+    for b, k in zip(*np.nonzero(pv.referent_step >= 0)):
+        t = pv.referent_step[b, k]
+        path = run.items[b]["path"]
+        ref = A.referent_viewpoints(path, A.even_chunk_view(len(path), len(run.flags[b])))[k]
+        # the referent is the labelled candidate token at step t and no candidate before t
+        assert pv.view_labels[b][k][pv.referent_token[b, k]] == ref
+        assert run.steps[t].vp_cand_vpids[b][pv.referent_token[b, k]] == ref
+        assert all(ref not in s.vp_cand_vpids[b] for s in run.steps[:t])
+        # the stored shares are the fine-scale cross-attention column of imagination k at step t
+        s = {n: jnp.asarray(v) for n, v in run.steps[t].inputs.items()}
+        ctx = duet.episode_context(jnp.asarray(run.txt_embeds), jnp.asarray(run.txt_masks),
+                                   jnp.asarray(run.imagine_embeds), jnp.asarray(im))
+        att = A.viewpoint_attention(params, ctx, s["vp_img_embeds"], s["vp_pos_fts"], s["vp_masks"], config)
+        col = np.asarray(att.cross)[:, b, :, :, run.txt_embeds.shape[1] + k]            # (layers, heads, Lq)
+        col = np.where(run.steps[t].inputs["vp_masks"][b], col, 0.0)
+        w = col.shape[-1]
+        np.testing.assert_allclose(pv.view_share[:, b, :, k, :w], col / col.sum(-1, keepdims=True), rtol=1e-5)
+        found += 1
+    assert found >= 3      # the teacher run sees the referents of several imaginations
+    # sub-instruction mass == sum of the probe over the span
+    for scale in A.SCALES:
+        probs = pv.text_probs[scale]
+        np.testing.assert_allclose(pv.mass[scale], np.einsum("nbhkl,bkl->nbhk", probs, pv.span_masks & run.txt_masks[:, None]),
+                                   rtol=1e-5)
+
+
+def test_pivot_tables_and_cli(teacher_pivots, reference_dir, tmp_path):
+    import argparse
+    import json
+
+    from imaginejax.analysis import cli
+
+    run, pv = teacher_pivots
+    rows = A.pivot_tables(pv, k=2, txt_ids=run.txt_ids)
+    n_valid = int(run.imagine_masks.sum())
+    assert len(rows) == n_valid * pv.text_probs["viewpoint"].shape[0] * pv.text_probs["viewpoint"].shape[2]
+    for r in rows:
+        assert len(r["top_tokens"]) == 2
+        probs = [t["prob"] for t in r["top_tokens"]]
+        assert probs == sorted(probs, reverse=True)
+        assert all(run.txt_masks[r["item"], t["index"]] for t in r["top_tokens"])
+        assert all(t["id"] == run.txt_ids[r["item"], t["index"]] for t in r["top_tokens"])
+        assert ("top_views" in r) == (r["referent_step"] >= 0)
+
+    parser = argparse.ArgumentParser()
+    cli.register(parser.add_subparsers())
+    out = tmp_path / "pivots.json"
+    args = parser.parse_args(["analyze", "attention", "--recording", str(reference_dir / "duet_tiny"),
+                              "--run", "teacher", "--top-k", "2", "--out", str(out)])
+    assert args.func(args) == 0
+    got = json.loads(out.read_text())
+    assert got["run"] == "teacher" and got["rows"] == json.loads(json.dumps(rows))
+    bad = parser.parse_args(["analyze", "attention", "--recording", str(reference_dir / "duet_tiny"),
+                             "--run", "nope", "--out", str(tmp_path / "x.json")])
+    assert bad.func(bad) == 1 and not (tmp_path / "x.json").exists()

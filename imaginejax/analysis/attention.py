@@ -66,6 +66,9 @@ __all__ = [
     "referent_viewpoints",
     "even_chunk_view",
     "first_visible_step",
+    "Pivots",
+    "analyze_pivots",
+    "pivot_tables",
 ]
 
 
@@ -200,7 +203,8 @@ def sub_instruction_attention(probs: jax.Array, span_masks, txt_masks) -> dict[s
     mass = jnp.einsum("nbhkl,bkl->nbhk", probs, span.astype(probs.dtype))
     n_valid = jnp.sum(jnp.asarray(txt_masks), axis=-1).astype(probs.dtype)            # (B,)
     chance = jnp.sum(span, axis=-1).astype(probs.dtype) / jnp.maximum(n_valid, 1.0)[:, None]
-    lift = jnp.where(chance > 0, mass / jnp.where(chance > 0, chance, 1.0), 0.0)
+    c = chance[:, None, :]                                                           # (B, 1, K)
+    lift = jnp.where(c > 0, mass / jnp.where(c > 0, c, 1.0), 0.0)
     return {"mass": mass, "chance": chance, "lift": lift}
 
 
@@ -277,3 +281,146 @@ def first_visible_step(referent: str, visible_per_step: Sequence[Sequence[str]])
         if referent in visible:
             return t
     return -1
+
+
+# ----------------------------------------------------------------------------- whole analysis of a run
+
+SCALES = {"viewpoint": "local_encoder", "graph_map": "global_encoder"}
+
+
+@dataclasses.dataclass
+class Pivots:
+    """The paper's pivot analysis of one recorded (or rolled-out) run, as numpy arrays.
+
+    text_probs[scale]  (layers, B, heads, K, L)  imagination k over the text (``imagination_text_attention``)
+    mass[scale], lift[scale]  (layers, B, heads, K)   on sub-instruction k's own tokens
+    chance             (B, K)     uniform-attention mass of sub-instruction k's span
+    txt_masks, imagine_masks, span_masks   (B, L), (B, K), (B, K, L) the inputs' masks
+    referent_step      (B, K)     first step the referent of sub-instruction k is a candidate view; -1: never
+                                  (or imagination k masked)
+    referent_token     (B, K)     the referent's viewpoint-token index (1 + candidate slot) at that step; -1
+    view_share         (layers, B, heads, K, Lq)  fine-scale ``share`` of imagination k at its referent step
+                                  (0 where referent_step is -1)
+    view_valid         (B, K, Lq) valid viewpoint tokens at that step
+    view_labels        per (b, k): the labels of the viewpoint tokens at that step ('[stop]', candidate vpids,
+                       'view j' for the other views)
+    """
+
+    text_probs: dict
+    mass: dict
+    lift: dict
+    chance: np.ndarray
+    txt_masks: np.ndarray
+    imagine_masks: np.ndarray
+    span_masks: np.ndarray
+    referent_step: np.ndarray
+    referent_token: np.ndarray
+    view_share: np.ndarray
+    view_valid: np.ndarray
+    view_labels: list
+
+
+def _view_labels(cands: Sequence, width: int) -> list[str]:
+    labels = ["[stop]"] + [str(c) for c in cands[1:]]
+    n = len(labels)
+    return labels + [f"view {j - n}" for j in range(n, width)]
+
+
+def analyze_pivots(params: Params, config: duet.DuetConfig, run, chunk_views=None) -> Pivots:
+    """Relations 1 and 2 on a ``recorded.RecordedRun`` (fixture or rollout recording).
+
+    chunk_views: per item FG-R2R ``chunk_view`` (1-based inclusive path spans per sub-instruction); None:
+    ``even_chunk_view`` of the item's ground-truth path (for data without FG-R2R alignment).
+    """
+    if run.imagine_embeds is None:
+        raise ValueError(f"run {run.run!r} has no imaginations: nothing to analyse")
+    txt, tm = jnp.asarray(run.txt_embeds), jnp.asarray(run.txt_masks)
+    imag, im = jnp.asarray(run.imagine_embeds), np.asarray(run.imagine_masks, bool)
+    b, k = im.shape
+    n_txt = txt.shape[1]
+    spans = sub_instruction_token_masks(run.sub_instr_segs, n_txt, k)
+    text_probs, mass, lift = {}, {}, {}
+    chance = None
+    for scale, enc in SCALES.items():
+        probs = imagination_text_attention(params[enc]["layers"], txt, tm, imag, config)
+        rel = sub_instruction_attention(probs, spans, tm)
+        text_probs[scale] = np.asarray(probs)
+        mass[scale], lift[scale] = np.asarray(rel["mass"]), np.asarray(rel["lift"])
+        chance = np.asarray(rel["chance"])
+
+    ctx = duet.episode_context(txt, tm, imag, jnp.asarray(im))
+    visible = [[[c for c in s.vp_cand_vpids[i][1:] if c is not None] for s in run.steps] for i in range(b)]
+    ref_step = np.full((b, k), -1, np.int64)
+    ref_tok = np.full((b, k), -1, np.int64)
+    for i in range(b):
+        path = run.items[i].get("path", []) if i < len(run.items) else []
+        n_sub = len(run.flags[i]) if run.flags is not None else 0
+        if not path or n_sub == 0:
+            continue
+        cv = chunk_views[i] if chunk_views is not None else even_chunk_view(len(path), n_sub)
+        refs = referent_viewpoints(path, cv)
+        for kk, ref in enumerate(refs[:k]):
+            if not im[i, kk]:
+                continue
+            t = first_visible_step(ref, visible[i])
+            if t >= 0:
+                ref_step[i, kk] = t
+                ref_tok[i, kk] = 1 + visible[i][t].index(ref)
+    lq = max(s.inputs["vp_masks"].shape[1] for s in run.steps)
+    n_layers = config.num_x_layers
+    share = np.zeros((n_layers, b, config.num_attention_heads, k, lq), np.float32)
+    valid = np.zeros((b, k, lq), bool)
+    labels: list = [[[] for _ in range(k)] for _ in range(b)]
+    for t in sorted({int(x) for x in ref_step.ravel() if x >= 0}):
+        s = run.steps[t]
+        i_ = {n: jnp.asarray(v) for n, v in s.inputs.items()}
+        att = viewpoint_attention(params, ctx, i_["vp_img_embeds"], i_["vp_pos_fts"], i_["vp_masks"], config)
+        rel = np.asarray(imagination_view_attention(att, n_txt, i_["vp_masks"])["share"])
+        w = rel.shape[-1]
+        for i, kk in zip(*np.nonzero(ref_step == t)):
+            share[:, i, :, kk, :w] = rel[:, i, :, kk]
+            valid[i, kk, :w] = s.inputs["vp_masks"][i]
+            labels[i][kk] = _view_labels(s.vp_cand_vpids[i], w)
+    return Pivots(text_probs, mass, lift, chance, np.asarray(run.txt_masks, bool), im, spans, ref_step, ref_tok, share, valid, labels)
+
+
+def pivot_tables(pivots: Pivots, *, k: int = 3, scale: str = "viewpoint", txt_ids=None) -> list[dict]:
+    """JSON-ready rows, one per (item, imagination, layer, head) of a valid imagination: the mass / lift on
+    its sub-instruction, its top-k text tokens (index, probability, id) and, at its referent step, its
+    top-k viewpoint tokens (index, share, label)."""
+    probs = pivots.text_probs[scale]
+    n_layers, b, heads, kk, n_txt = probs.shape
+    rows = []
+    kt = min(k, n_txt)
+    tv, ti, tok = top_k(probs, kt, valid=pivots.txt_masks[None, :, None, None, :])
+    kv = min(k, pivots.view_share.shape[-1])
+    vv, vi, vok = top_k(pivots.view_share, kv, valid=pivots.view_valid[None, :, None])
+    for i in range(b):
+        for j in range(kk):
+            if not pivots.imagine_masks[i, j]:
+                continue
+            for n in range(n_layers):
+                for h in range(heads):
+                    row = {
+                        "item": i, "imagination": j, "layer": n, "head": h,
+                        "sub_instruction_tokens": np.nonzero(pivots.span_masks[i, j])[0].tolist(),
+                        "mass": float(pivots.mass[scale][n, i, h, j]),
+                        "chance": float(pivots.chance[i, j]),
+                        "lift": float(pivots.lift[scale][n, i, h, j]),
+                        "top_tokens": [
+                            {"index": int(ti[n, i, h, j, r]), "prob": float(tv[n, i, h, j, r]),
+                             **({"id": int(txt_ids[i][int(ti[n, i, h, j, r])])} if txt_ids is not None else {})}
+                            for r in range(kt) if tok[n, i, h, j, r]
+                        ],
+                        "referent_step": int(pivots.referent_step[i, j]),
+                    }
+                    if pivots.referent_step[i, j] >= 0:
+                        labels = pivots.view_labels[i][j]
+                        row["referent_token"] = int(pivots.referent_token[i, j])
+                        row["top_views"] = [
+                            {"index": int(vi[n, i, h, j, r]), "share": float(vv[n, i, h, j, r]),
+                             "label": labels[int(vi[n, i, h, j, r])]}
+                            for r in range(kv) if vok[n, i, h, j, r]
+                        ]
+                    rows.append(row)
+    return rows
