@@ -235,6 +235,16 @@ def test_cli_help():
     assert exc.value.code == 0
 
 
+def test_cli_check_validates_without_writing(world, episodes, capsys):
+    before = {p: p.stat().st_mtime_ns for p in world.root.rglob("*") if p.is_file()}
+    assert sw.main(["--out", str(world.root), "--check"]) == 0
+    out = capsys.readouterr().out
+    assert f"val_unseen: {len(episodes['val_unseen'])} instructions" in out
+    assert f"signal train: imagination closer to its chunk_view views than to random views in " \
+           f"{world.manifest['signal']['train']['win_rate']:.3f}" in out
+    assert before == {p: p.stat().st_mtime_ns for p in world.root.rglob("*") if p.is_file()}
+
+
 def test_cli_select_without_data_dir_is_a_clear_error(tmp_path, capsys):
     assert sw.main(["--out", str(tmp_path / "x"), "--stage", "select"]) == 2
     assert "--data-dir" in capsys.readouterr().err
@@ -257,17 +267,27 @@ def test_feature_stage_rebuilds_identical_stores(world, tmp_path):
     assert filecmp.cmp(world.root / "README.md", root / "README.md", shallow=False)
 
 
+def _spacy_filter_or_skip():
+    pytest.importorskip("spacy")
+    from imaginejax.imagine.landmarks import LandmarkFilter
+
+    filt = LandmarkFilter()
+    try:
+        filt.nlp
+    except ConfigError as e:
+        pytest.skip(f"no spaCy English model: {e}")
+    return filt
+
+
 def test_noun_phrase_spans_match_the_landmark_filter(world):
     """A few stored spans recomputed with the project's filter. If this fails after a change to
     imagine/landmarks.py or imagine/segment.py, rebuild the sample world (see sample_world.py)."""
-    pytest.importorskip("spacy")
-    from imaginejax.imagine.landmarks import LandmarkFilter
     from imaginejax.imagine.segment import segment_fgr2r_records
 
+    filt = _spacy_filter_or_skip()
     records = json.loads(world.fgr2r_path("val_seen").read_text())[:3]
     segs = segment_fgr2r_records(records, source="sample")
     stored = {r["instruction_id"]: r for r in json.loads(world.noun_phrases_path("val_seen").read_text())}
-    filt = LandmarkFilter()
     for s in segs:
         assert [list(x) for x in s.spans] == stored[s.instr_id]["instr_segmentation_indices"]
         assert filt.noun_phrase_spans(s) == stored[s.instr_id]["noun_phrase_indices"]
@@ -276,7 +296,7 @@ def test_noun_phrase_spans_match_the_landmark_filter(world):
 @pytest.mark.slow
 @pytest.mark.skipif(not (SHARED / "REVERIE" / "BBoxes.json").is_file(), reason="needs ../shared/data")
 def test_full_build_reproduces_the_committed_artefact(world, tmp_path):
-    pytest.importorskip("spacy")
+    _spacy_filter_or_skip()
     out = tmp_path / "sample_world"
     sw.build(SHARED, out, world.config, log=lambda *_: None)
     committed = sorted(p.relative_to(world.root) for p in world.root.rglob("*") if p.is_file())

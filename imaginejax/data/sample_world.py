@@ -1039,19 +1039,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--imagination-noise", type=float, default=d.imagination_noise)
     p.add_argument("--lexicon-word-weight", type=float, default=d.lexicon_word_weight)
     p.add_argument("--area-power", type=float, default=d.area_power)
+    p.add_argument("--check", action="store_true",
+                   help="only validate the artefact at --out through the real loaders and print its signal")
     p.add_argument("--use-manifest-config", action="store_true",
                    help="take every option from the artefact's manifest.json (rebuild exactly)")
     args = p.parse_args(argv)
     try:
-        if args.use_manifest_config:
+        if args.check:
+            world = load_sample_world(args.out)
+            m = {"counts": world.validate(), "signal": {sp: signal_measure(world, sp) for sp in SPLITS},
+                 "size": artefact_sizes(world.root)}
+        elif args.use_manifest_config:
             config = load_sample_world(args.out).config
         else:
             config = BuildConfig(tuple(args.seen_scans), tuple(args.unseen_scans), args.unseen_paths_per_scan,
                                  args.heldout_min_paths, args.dim, args.seed, args.view_noise,
                                  args.imagination_scale, args.imagination_noise, args.lexicon_word_weight,
                                  args.area_power)
-        stages = STAGES if args.stage == "all" else (args.stage,)
-        m = build(args.data_dir, args.out, config, stages)
+        if not args.check:
+            stages = STAGES if args.stage == "all" else (args.stage,)
+            m = build(args.data_dir, args.out, config, stages)
     except (DataError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
