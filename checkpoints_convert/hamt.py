@@ -360,3 +360,12 @@ def _unexported(params: Mapping, rules: list[Rule]) -> list[str]:
 
 def config_dict(config: HAMTConfig) -> dict:
     return dataclasses.asdict(config)
+
+
+def config_from_dict(d: Mapping[str, Any]) -> HAMTConfig:
+    """Inverse of `config_dict` (a saved model dir's config); unknown fields are an error."""
+    known = {f.name for f in dataclasses.fields(HAMTConfig)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise ConfigError(f"HAMT config: unknown field(s) {unknown}")
+    return HAMTConfig(**d)
