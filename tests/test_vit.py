@@ -81,7 +81,7 @@ def test_transformers_import_matches_vitmodel(tiny):
     out = np.asarray(jax.jit(lambda p, x: vit_forward_features(p, x, config=TINY))(params, images))
     assert out.shape == ref.shape == (3, TINY.num_patches + 1, TINY.hidden_size)
     assert np.abs(out - ref).max() < 1e-4
-    cls = np.asarray(vit_cls_features(params, images, config=TINY))
+    cls = np.asarray(jax.jit(lambda p, x: vit_cls_features(p, x, config=TINY))(params, images))
     assert np.abs(cls - ref[:, 0]).max() < 1e-4
 
 
@@ -95,7 +95,7 @@ def test_timm_names_import_identically(tiny):
     assert cfg == TINY
     for a, b in zip(jax.tree_util.tree_leaves(p_hf), jax.tree_util.tree_leaves(p_timm)):
         assert np.array_equal(np.asarray(a), np.asarray(b))
-    out = np.asarray(vit_cls_features(p_timm, images, config=TINY))
+    out = np.asarray(jax.jit(lambda p, x: vit_cls_features(p, x, config=TINY))(p_timm, images))
     assert np.abs(out - ref[:, 0]).max() < 1e-4
     # ViTForImageClassification-style "vit." prefix
     prefixed = {"vit." + k: v for k, v in sd.items()}
@@ -130,7 +130,10 @@ def test_bad_state_dicts(tiny):
 
 def test_init_shapes():
     params = init_vit(jax.random.PRNGKey(0), TINY)
-    out = vit_cls_features(params, jnp.zeros((2, 32, 32, 3)), config=TINY)
+    again = init_vit(jax.random.PRNGKey(0), TINY)
+    assert np.array_equal(np.asarray(params["pos_embed"]), np.asarray(again["pos_embed"]))
+    assert params["blocks"][1]["attn"]["qkv"]["kernel"].shape == (48, 144)
+    out = jax.jit(lambda p, x: vit_cls_features(p, x, config=TINY))(params, jnp.zeros((2, 32, 32, 3)))
     assert out.shape == (2, 48) and bool(jnp.all(jnp.isfinite(out)))
 
 

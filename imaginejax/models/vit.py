@@ -82,20 +82,27 @@ def vit_cls_features(params, images: jax.Array, *, config: ViTConfig = VIT_B16) 
 
 
 def init_vit(rng: jax.Array, config: ViTConfig = VIT_B16) -> dict:
-    """Random weights (truncated-normal-like N(0, 0.02)); for tests and shape checks."""
+    """Random weights N(0, 0.02), LayerNorms at identity; for tests and shape checks.
+
+    Drawn on the host with numpy (seeded from the key): one XLA compile per random tensor shape
+    would cost seconds on a CPU for nothing.
+    """
     d, m, p = config.hidden_size, config.mlp_dim, config.patch_size
-    keys = iter(jax.random.split(rng, 4 + 4 * config.num_layers))
+    gen = np.random.default_rng(np.asarray(jax.random.key_data(rng)).ravel().tolist())
+
+    def normal(*shape):
+        return jnp.asarray(0.02 * gen.standard_normal(shape, dtype=np.float32))
 
     def dense_init(din, dout):
-        return {"kernel": 0.02 * jax.random.normal(next(keys), (din, dout)), "bias": jnp.zeros((dout,))}
+        return {"kernel": normal(din, dout), "bias": jnp.zeros((dout,))}
 
     def ln():
         return {"scale": jnp.ones((d,)), "bias": jnp.zeros((d,))}
 
     return {
-        "patch_embed": {"kernel": 0.02 * jax.random.normal(next(keys), (p, p, 3, d)), "bias": jnp.zeros((d,))},
-        "cls_token": 0.02 * jax.random.normal(next(keys), (1, 1, d)),
-        "pos_embed": 0.02 * jax.random.normal(next(keys), (1, config.num_patches + 1, d)),
+        "patch_embed": {"kernel": normal(p, p, 3, d), "bias": jnp.zeros((d,))},
+        "cls_token": normal(1, 1, d),
+        "pos_embed": normal(1, config.num_patches + 1, d),
         "blocks": [{"norm1": ln(), "attn": {"qkv": dense_init(d, 3 * d), "proj": dense_init(d, d)}, "norm2": ln(),
                     "mlp": {"fc1": dense_init(d, m), "fc2": dense_init(m, d)}} for _ in range(config.num_layers)],
         "norm": ln(),
