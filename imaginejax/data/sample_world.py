@@ -83,6 +83,13 @@ STOP_WORDS = frozenset(
 
 
 
+# Motion verbs (FG-R2R lemmas) that name no landmark; the sample world's own list, so that edits to the
+# segmenter's word lists do not silently change the bundled features.
+MOTION_WORDS = frozenset(
+    "walk go turn take exit enter stop wait continue head move proceed climb descend pass make veer follow "
+    "cross keep stand leave travel step bear hang face pause get come reach arrive approach".split())
+
+
 @dataclass(frozen=True)
 class BuildConfig:
     """Every option of the build; written to ``manifest.json`` so a rebuild can reuse it."""
@@ -461,9 +468,8 @@ def stage_annotate(out: Path, config: BuildConfig) -> dict:
 # ------------------------------------------------------------------------------------------------
 def _fg_content_words(words: Sequence[str]) -> list[str]:
     from imaginejax.imagine.landmarks import NOUN_PHRASE_EXCLUDED
-    from imaginejax.imagine.segment import STEP_VERBS
 
-    return content_words(words, NOUN_PHRASE_EXCLUDED, STEP_VERBS)
+    return content_words(words, NOUN_PHRASE_EXCLUDED, MOTION_WORDS)
 
 
 def build_lexicon(records: Sequence[dict], flags: Mapping[str, Sequence[str]], bboxes: Mapping[str, Mapping],
@@ -550,8 +556,6 @@ def stage_lexicon(data_dir: Path, out: Path, config: BuildConfig) -> dict:
 def sub_instruction_words(row: Mapping, fg_words: Sequence[Sequence[str]], *, where: str) -> list[list[str]]:
     """Per sub-instruction, the words the imagination is built from (see the module docstring)."""
     from imaginejax.imagine.landmarks import NOUN_PHRASE_EXCLUDED
-    from imaginejax.imagine.segment import STEP_VERBS
-
     nps = row["noun_phrase_indices"]
     if len(nps) != len(fg_words):
         raise DataError(f"{where}: {len(nps)} noun-phrase lists for {len(fg_words)} FG-R2R sub-instructions")
@@ -563,7 +567,7 @@ def sub_instruction_words(row: Mapping, fg_words: Sequence[Sequence[str]], *, wh
                 raise DataError(f"{where}: sub-instruction {k} noun-phrase span {sp} is outside the {len(tokens)} tokens")
         words = noun_phrase_words(tokens, spans, NOUN_PHRASE_EXCLUDED)
         if not words:
-            words = content_words(fg_words[k], NOUN_PHRASE_EXCLUDED, STEP_VERBS)
+            words = content_words(fg_words[k], NOUN_PHRASE_EXCLUDED, MOTION_WORDS)
         out.append(words)
     return out
 
