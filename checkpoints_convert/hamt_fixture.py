@@ -123,7 +123,8 @@ def _replay_align(call: _Call, params, config) -> float:
     imag = call.inp("align_imagine_embeds")
     counts = hamt.hamt_noun_phrase_token_counts(
         call.inp("noun_phrase_segs"), call.inp("sub_instr_segs"), call.inp("sub_instr_imag_flag"),
-        call.inp("txt_masks"), imag.shape[1], where=f"fixture call {call.prefix}",
+        call.inp("txt_masks"), imag.shape[1], imagine_masks=call.inp("imagine_masks"),
+        where=f"fixture call {call.prefix}",
     )
     aligned, loss = _jitted("align")(params, txt, imag, call.inp("imagine_masks"), counts, config=config)
     call.check("out", "loss", loss)

@@ -250,6 +250,13 @@ def test_init_export_import_round_trip(variant):
     _assert_trees_bit_equal(critic, critic2)
 
 
+def test_config_dict_round_trip(converted):
+    _, _, config = converted
+    assert conv.config_from_dict(conv.config_dict(config)) == config
+    with pytest.raises(ConfigError, match="unknown field"):
+        conv.config_from_dict({**conv.config_dict(config), "num_heads": 4})
+
+
 def test_hf_init_statistics():
     config = hamt.HAMTConfig(**TINY, imagine=True)
     params = hamt.init_hamt(jax.random.PRNGKey(0), config)

@@ -131,6 +131,8 @@ def test_noun_phrase_counts_guard():
         hamt.hamt_noun_phrase_token_counts([[[], []], [[[4, 4]]]], [[[1, 3], [4, 8]], [[1, 4]]], flags, masks, 2)
     with pytest.raises(DataError, match="item 1"):
         hamt.hamt_noun_phrase_token_counts(nps, segs, [["True", "True"], ["True", "False"]], masks, 2)
+    with pytest.raises(DataError, match="imagine_mask is False"):
+        hamt.hamt_noun_phrase_token_counts(nps, segs, flags, masks, 2, imagine_masks=np.array([[1, 0], [1, 0]], bool))
     with pytest.raises(DataError, match="'yes'"):
         hamt.hamt_noun_phrase_token_counts(nps, segs, [["True", "yes"], ["True"]], masks, 2)
 

@@ -361,6 +361,7 @@ def hamt_noun_phrase_token_counts(
     txt_masks: np.ndarray,
     num_imaginations: int,
     *,
+    imagine_masks: np.ndarray | None = None,
     where: str = "alignment inputs",
 ) -> np.ndarray:
     """Host-side (B, I, L) counts of the text tokens each 'True' imagination is aligned to.
@@ -368,7 +369,8 @@ def hamt_noun_phrase_token_counts(
     HAMT's `AlignWithContrastiveLoss` (moonshuo copy): a noun-phrase span [s, e] (inclusive,
     [CLS] = 0) starting at or beyond the batch text length L is skipped, and its end is clipped to
     L - 1. The original's asserts become DataErrors: one flag / segment / noun-phrase list per
-    sub-instruction, spans inside their sub-instruction, gathered tokens valid in `txt_masks`.
+    sub-instruction, spans inside their sub-instruction, gathered tokens valid in `txt_masks`, and
+    (when `imagine_masks` is given) every 'True' imagination valid in `imagine_masks`.
     """
     txt_masks = np.asarray(txt_masks, dtype=bool)
     batch, length = txt_masks.shape
@@ -395,6 +397,8 @@ def hamt_noun_phrase_token_counts(
                     f"{where}, item {b}: sub-instruction {k} is flagged 'True' but there are only "
                     f"{num_imaginations} imagination slots"
                 )
+            if imagine_masks is not None and not bool(np.asarray(imagine_masks)[b, k]):
+                raise DataError(f"{where}, item {b}: sub-instruction {k} is flagged 'True' but its imagine_mask is False")
             seg_start, seg_end = segs_b[k]
             for span in nps_b[k]:
                 start, end = int(span[0]), int(span[1])
@@ -549,7 +553,10 @@ def navigate(
 
 
 def critic(critic_params: Params, state: jax.Array, *, config: HAMTConfig, rng: jax.Array | None = None) -> jax.Array:
-    """Critic.state2value: Linear -> ReLU -> Dropout(args.dropout) -> Linear(512, 1); (B, H) -> (B,)."""
+    """Critic.state2value: Linear -> ReLU -> Dropout(args.dropout) -> Linear(512, 1); (B, H) -> (B,).
+
+    (The original `.squeeze()`s, which also drops the batch axis when B = 1; this always keeps it.)
+    """
     h = layers.dropout(jax.nn.relu(layers.dense(critic_params["hidden"], state)), config.critic_dropout, rng)
     return layers.dense(critic_params["value"], h)[..., 0]
 
