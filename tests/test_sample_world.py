@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from imaginejax.data import sample_world as sw
-from imaginejax.data.features import ImaginationStore, ViewFeatureStore, write_h5_atomic
+from imaginejax.data.features import write_h5_atomic
 from imaginejax.data.r2r import load_r2r_split, required_viewpoints
 from imaginejax.errors import ConfigError, DataError
 

@@ -51,7 +51,6 @@ import hashlib
 import json
 import os
 import re
-import shutil
 import sys
 import tempfile
 from dataclasses import asdict, dataclass, field
