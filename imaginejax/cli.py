@@ -15,6 +15,7 @@ SUBCOMMANDS = {
     "evaluate": "imaginejax.eval.cli",
     "submission": "imaginejax.eval.cli_submission",
     "imagine": "imaginejax.imagine.cli",
+    "analyze": "imaginejax.analysis.cli",
     "train": "train.cli",
     "demo": "train.demo",
 }
