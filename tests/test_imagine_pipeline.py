@@ -110,7 +110,7 @@ def test_generate_kill_resume_encode_store(world, capsys):
     for r in recs:
         data = (out / r["image"]).read_bytes()
         assert hashlib.sha256(data).hexdigest() == r["sha256"] and len(data) == r["bytes"]
-        assert r["steps"] == 2 and r["guidance"] == 5.0 and r["model_id"] == "tiny-sdxl" and len(r["model_sha256"]) == 64
+        assert r["steps"] == 2 and r["guidance"] == 5.0 and r["dtype"] == "float32" and r["model_id"] == "tiny-sdxl" and len(r["model_sha256"]) == 64
         assert r["prompt"].endswith("indoor, house, realistic, real estate") and r["negative"] == DEFAULT_NEGATIVE
     pngs = sorted(p.relative_to(out).as_posix() for p in (out / "images").rglob("*") if p.is_file())
     assert pngs == sorted(r["image"] for r in recs)

@@ -12,7 +12,7 @@ Guarantees:
   its manifest line appended (and fsync'ed). A kill at any point leaves either no record (the image
   is made again on resume, overwriting any orphan atomically) or a complete record of a complete
   file. A torn last manifest line (kill during the append) is dropped on resume. Resuming with other
-  settings (model, prompt, steps, guidance, size, seed) than the records is refused.
+  settings (model, prompt, steps, guidance, size, seed, dtype) than the records is refused.
 * **Sharding**: `--shard i/N` takes the items whose seed % N == i, so job-array members split the
   work without talking to each other and shards stay stable if the input list changes.
 """
@@ -240,10 +240,11 @@ def load_pipeline(model_dir: str | Path, *, device: str = "auto", dtype: str = "
     return pipe
 
 
-def _settings(item: ImaginationItem, config: GenerationConfig, model_id: str, model_hash: str) -> dict:
+def _settings(item: ImaginationItem, config: GenerationConfig, model_id: str, model_hash: str, dtype: str) -> dict:
     return {"instr_id": item.instr_id, "index": item.index, "text": item.text, "prompt": item.prompt,
             "negative": item.negative, "seed": item.seed, "model_id": model_id, "model_sha256": model_hash,
-            "steps": config.steps, "guidance": config.guidance, "height": config.height, "width": config.width}
+            "steps": config.steps, "guidance": config.guidance, "height": config.height, "width": config.width,
+            "dtype": dtype}
 
 
 def _is_finished(out_dir: Path, rec: dict, verify_hash: bool) -> bool:
@@ -266,6 +267,8 @@ def generate_imaginations(items: list[ImaginationItem], out_dir: str | Path, *, 
     if pipeline is None:
         pipeline = load_pipeline(model_dir, device=config.device, dtype=config.dtype)
     model_id, model_hash = model_fingerprint(model_dir)
+    # the compute dtype changes the pixels, so it is part of the recorded settings
+    dtype = str(getattr(pipeline, "dtype", "unknown")).replace("torch.", "")
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest = Manifest(out_dir, shard)
     manifest.repair()
@@ -279,7 +282,7 @@ def generate_imaginations(items: list[ImaginationItem], out_dir: str | Path, *, 
     for it in mine:
         rec = records.get(it.key)
         if rec is not None:
-            want = _settings(it, config, model_id, model_hash)
+            want = _settings(it, config, model_id, model_hash, dtype)
             # The model is identified by its fingerprint; its id (folder name) may change with a move.
             diff = {k: (rec.get(k), v) for k, v in want.items() if k != "model_id" and rec.get(k) != v}
             if diff:
@@ -307,7 +310,7 @@ def generate_imaginations(items: list[ImaginationItem], out_dir: str | Path, *, 
                 image.save(buf, format="PNG")
                 data = buf.getvalue()
                 atomic_write_bytes(out_dir / it.image_relpath, data)
-                rec = _settings(it, config, model_id, model_hash)
+                rec = _settings(it, config, model_id, model_hash, dtype)
                 rec.update(image=it.image_relpath, sha256=hashlib.sha256(data).hexdigest(), bytes=len(data))
                 manifest.append(rec)
                 made += 1
