@@ -17,7 +17,8 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.py"))
 KERNEL = "imaginejax-test-python"
 # Notebooks that take more than 20 s on the 2-core CI machine.
-SLOW = {"01_conversion_and_parity.py", "03_navigation.py", "04_attention_pivots.py"}
+SLOW = {"01_conversion_and_parity.py", "02_data_and_imaginations.py", "03_navigation.py",
+        "04_attention_pivots.py"}
 
 
 @pytest.fixture(scope="module")
