@@ -257,6 +257,14 @@ def test_config_dict_round_trip(converted):
         conv.config_from_dict({**conv.config_dict(config), "num_heads": 4})
 
 
+def test_full_size_table_sizes():
+    """387 NavCMT tensors for HAMT, +4 for HAMT-Imagine (paper), 430 for the non-bypass ablation."""
+    assert len(conv.hamt_rules(hamt.HAMTConfig())) == 387
+    assert len(conv.hamt_rules(hamt.HAMTConfig.imagine_r2r())) == 391
+    assert len(conv.hamt_rules(hamt.HAMTConfig.imagine_r2r(bypass_imag_encoder=False))) == 430
+    assert len(conv.critic_rules(hamt.HAMTConfig())) == 4
+
+
 def test_hf_init_statistics():
     config = hamt.HAMTConfig(**TINY, imagine=True)
     params = hamt.init_hamt(jax.random.PRNGKey(0), config)

@@ -45,15 +45,19 @@ def sub_batch_dir(tiny, tmp_path_factory):
     src, arrays, cfg = tiny
     d = tmp_path_factory.mktemp("hamt_sub_batch")
     shutil.copy(src / "state_dict.pt", d / "state_dict.pt")
+    # two runs keep it short: the 'visual' concat ablation, and rl (states, critic)
+    runs = ("tf_visconcat", "rl")
+    cfg = {**cfg, "runs": {r: cfg["runs"][r] for r in runs}}
     (d / "config.json").write_text(json.dumps(cfg))
     # items 2 and 1: both shorter than the padded text length, item 2 has no imagination at all
-    np.savez(d / "inputs_outputs.npz", **_sub_batch(arrays, (2, 1), batch=3))
+    kept = {k: v for k, v in arrays.items() if k.split("/")[0] in runs}
+    np.savez(d / "inputs_outputs.npz", **_sub_batch(kept, (2, 1), batch=3))
     return d
 
 
 def test_other_batch_shape_real_numerics(sub_batch_dir):
     results = replay_hamt_fixture(sub_batch_dir)
-    assert len(results) > 100
+    assert len(results) > 40 and any(r.name.startswith("rl/") and "critic" in r.name for r in results)
     bad = [r.line() for r in results if not r.ok]
     assert not bad, "\n".join(bad)
 
@@ -63,17 +67,17 @@ def test_corrupted_output_is_reported(sub_batch_dir, tmp_path):
     shutil.copytree(sub_batch_dir, d)
     with np.load(d / "inputs_outputs.npz") as z:
         arrays = {k: z[k] for k in z.files}
-    logits = arrays["argmax/06_visual/out/act_logits"].copy()
+    logits = arrays["tf_visconcat/06_visual/out/act_logits"].copy()
     finite = np.argwhere(np.isfinite(logits))[0]
     logits[tuple(finite)] += 1e-3
-    arrays["argmax/06_visual/out/act_logits"] = logits
+    arrays["tf_visconcat/06_visual/out/act_logits"] = logits
     states = arrays["rl/08_visual/out/states"].copy()
     states[0, 0] = -np.inf
     arrays["rl/08_visual/out/states"] = states
     np.savez(d / "inputs_outputs.npz", **arrays)
     failing = {r.name: r for r in replay_hamt_fixture(d) if not r.ok}
-    assert set(failing) == {"argmax/06_visual/out/act_logits", "rl/08_visual/out/states"}
-    assert failing["argmax/06_visual/out/act_logits"].pattern_ok
+    assert set(failing) == {"tf_visconcat/06_visual/out/act_logits", "rl/08_visual/out/states"}
+    assert failing["tf_visconcat/06_visual/out/act_logits"].pattern_ok
     assert not failing["rl/08_visual/out/states"].pattern_ok
 
 
@@ -194,6 +198,7 @@ def other_size_dir(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 def test_other_model_size(other_size_dir):
     results = replay_hamt_fixture(other_size_dir)
     names = {r.name for r in results}

@@ -161,3 +161,23 @@ def test_config_validation():
         hamt.HAMTConfig(aux_loss_type="contrastive-InfoNCE")
     with pytest.raises(ConfigError, match="multiple"):
         hamt.HAMTConfig(num_attention_heads=7)
+
+
+def test_imagination_encoder_ablation():
+    """Non-bypass encoder: masked imagination slots do not change the valid ones; I < max_imagination_len."""
+    config = hamt.HAMTConfig(hidden_size=16, num_attention_heads=2, intermediate_size=24, vocab_size=10,
+                             image_feat_size=16, num_l_layers=0, num_x_layers=1, num_h_pano_layers=1,
+                             max_action_steps=5, imagine=True, bypass_imag_encoder=False, max_imagination_len=4,
+                             imagine_feat_size=16, mlp_hidden_size=8)
+    params = hamt.init_hamt(jax.random.PRNGKey(0), config)
+    feats = np.random.default_rng(0).normal(size=(2, 3, 16)).astype(np.float32)
+    masks = np.array([[True, False, True], [True, True, False]])
+    out = np.asarray(hamt.embed_imagination(params, feats, masks, config=config))
+    changed = feats.copy()
+    changed[0, 1] += 5.0
+    changed[1, 2] -= 3.0
+    out2 = np.asarray(hamt.embed_imagination(params, changed, masks, config=config))
+    np.testing.assert_allclose(out2[masks], out[masks], atol=1e-5)
+    assert np.abs(out2[~masks] - out[~masks]).max() > 1e-2
+    with pytest.raises(DataError, match="< 4"):
+        hamt.embed_imagination(params, np.zeros((1, 4, 16), np.float32), np.ones((1, 4), bool), config=config)
