@@ -147,3 +147,26 @@ def test_batch_without_any_imagination(params):
     ctx = duet.episode_context(txt, x["txt_masks"], aligned, jnp.zeros((B, 0), bool))
     ref = duet.episode_context(txt, x["txt_masks"])
     np.testing.assert_array_equal(np.asarray(ctx.tokens), np.asarray(ref.tokens))
+
+
+def test_cached_context_keys_values_give_the_same_step(params, eager):
+    """The per-episode K/V cache of the text + imagination context changes nothing but the cost."""
+    x = inputs(0)
+
+    def step(p, cached):
+        txt = duet.encode_language(p, x["txt_ids"], x["txt_masks"], CFG)
+        imag = imagination.embed_imaginations(p, x["imagine_feats"])
+        aligned, _ = imagination.align_imaginations(p, txt, imag, x["imagine_masks"], x["counts"])
+        ctx = duet.episode_context(txt, x["txt_masks"], aligned, x["imagine_masks"])
+        if cached:
+            ctx = duet.cache_context_kv(p, ctx, CFG)
+        pano, _ = duet.encode_panorama(p, x["view_img_fts"], x["loc_fts"], x["nav_types"], x["view_lens"], CFG)
+        vp_img = jnp.concatenate([jnp.zeros_like(pano[:, :1]), pano], axis=1)
+        return duet.navigate(p, ctx, **{k: x[k] for k in (
+            "gmap_img_embeds", "gmap_step_ids", "gmap_pos_fts", "gmap_masks", "gmap_pair_dists",
+            "gmap_visited_masks", "vp_pos_fts", "vp_masks", "vp_nav_masks", "vp_cand_gmap_idx", "vp_obj_masks")},
+            vp_img_embeds=vp_img, config=CFG)
+
+    cached = jax.jit(step, static_argnums=1)(params, True)
+    for k in ("gmap_embeds", "vp_embeds", "fused_logits", "obj_logits"):
+        np.testing.assert_allclose(np.asarray(cached[k]), eager[k], atol=1e-5, rtol=0, err_msg=k)

@@ -210,13 +210,19 @@ def encode_panorama(
 
 @dataclasses.dataclass(frozen=True)
 class EpisodeContext:
-    """What every navigation step attends to: text + imagination tokens (fixed through an episode)."""
+    """What every navigation step attends to: text + imagination tokens (fixed through an episode).
+
+    `kv` optionally caches, per cross-modal layer of each encoder, the cross-attention keys and
+    values of `tokens` (`cache_context_kv`). DUET never updates the text stream, so they are the same
+    at every step; the original recomputes them each step.
+    """
 
     tokens: jax.Array      # (B, L + K, H) cat(txt_embeds, aligned imagine_embeds)
     additive_mask: jax.Array  # (B, 1, 1, L + K)
+    kv: Any = None         # {'global_encoder': [(k, v), ...], 'local_encoder': [...]} or None
 
 
-jax.tree_util.register_dataclass(EpisodeContext, data_fields=["tokens", "additive_mask"], meta_fields=[])
+jax.tree_util.register_dataclass(EpisodeContext, data_fields=["tokens", "additive_mask", "kv"], meta_fields=[])
 
 
 def episode_context(
@@ -234,19 +240,30 @@ def episode_context(
     return EpisodeContext(tokens, layers.extended_attention_mask(mask, txt_embeds.dtype))
 
 
-def _cross_modal_layer(p, visn, ctx: EpisodeContext, visn_mask, config: DuetConfig, rng):
+def cache_context_kv(params: Params, ctx: EpisodeContext, config: DuetConfig) -> EpisodeContext:
+    """Compute the context keys / values of all 2 x num_x_layers cross-attentions once per episode."""
+    kv = {
+        enc: [layers.attention_kv(lp["cross_attention"], ctx.tokens, config.num_attention_heads)
+              for lp in params[enc]["layers"]]
+        for enc in ("global_encoder", "local_encoder")
+    }
+    return EpisodeContext(ctx.tokens, ctx.additive_mask, kv)
+
+
+def _cross_modal_layer(p, visn, ctx: EpisodeContext, visn_mask, config: DuetConfig, rng, kv=None):
     """GraphLXRTXLayer with use_lang2visn_attn=False: only the visual stream is updated."""
     r1, r2, r3 = layers.split_rng(rng, 3)
     h = layers.bert_attention(p["cross_attention"], visn, ctx.tokens, ctx.additive_mask,
-                              config.num_attention_heads, rng=r1, **_drop(config))
+                              config.num_attention_heads, rng=r1, kv=kv, **_drop(config))
     h = layers.bert_attention(p["self_attention"], h, h, visn_mask,
                               config.num_attention_heads, rng=r2, **_drop(config))
     return layers.bert_ffn(p["ffn"], h, hidden_dropout=config.hidden_dropout_prob, rng=r3)
 
 
-def _cross_modal_encoder(layer_params, visn, ctx, visn_mask, config, rng):
-    for p, r in zip(layer_params, layers.split_rng(rng, len(layer_params))):
-        visn = _cross_modal_layer(p, visn, ctx, visn_mask, config, r)
+def _cross_modal_encoder(layer_params, visn, ctx, visn_mask, config, rng, kv=None):
+    kv = kv if kv is not None else [None] * len(layer_params)
+    for p, r, lkv in zip(layer_params, layers.split_rng(rng, len(layer_params)), kv):
+        visn = _cross_modal_layer(p, visn, ctx, visn_mask, config, r, lkv)
     return visn
 
 
@@ -266,7 +283,8 @@ def encode_graph_map(
         # sprel_linear(d) = w d + b per node pair (also for [stop] and pads, whose distance is 0).
         sprels = layers.dense(p["sprel"], gmap_pair_dists[..., None])[..., 0]
         mask = mask + sprels[:, None]
-    return _cross_modal_encoder(p["layers"], x, ctx, mask, config, rng)
+    kv = None if ctx.kv is None else ctx.kv["global_encoder"]
+    return _cross_modal_encoder(p["layers"], x, ctx, mask, config, rng, kv)
 
 
 def encode_viewpoint(params: Params, ctx: EpisodeContext, vp_img_embeds, vp_pos_fts, vp_masks,
@@ -275,7 +293,8 @@ def encode_viewpoint(params: Params, ctx: EpisodeContext, vp_img_embeds, vp_pos_
     p = params["local_encoder"]
     x = vp_img_embeds + layers.layer_norm(p["vp_pos_norm"], layers.dense(p["vp_pos_linear"], vp_pos_fts))
     mask = layers.extended_attention_mask(vp_masks, x.dtype)
-    return _cross_modal_encoder(p["layers"], x, ctx, mask, config, rng)
+    kv = None if ctx.kv is None else ctx.kv["local_encoder"]
+    return _cross_modal_encoder(p["layers"], x, ctx, mask, config, rng, kv)
 
 
 # ----------------------------------------------------------------------------- fusion
