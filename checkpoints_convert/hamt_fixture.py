@@ -196,7 +196,11 @@ def _replay_visual(call: _Call, params, config, imagine_on: bool, pad_to: int | 
 def _replay_critic(call: _Call, critic_params, config) -> None:
     if critic_params is None:
         raise DataError(f"fixture call {call.prefix}: a critic call, but the checkpoint has no critic")
-    call.check("out", "value", _jitted("critic")(critic_params, call.inp("state"), config=config))
+    value = np.asarray(_jitted("critic")(critic_params, call.inp("state"), config=config))
+    key = f"{call.prefix}/out/value"
+    if key in call.arrays and call.arrays[key].ndim == 0 and value.shape == (1,):
+        value = value.reshape(())  # the original `.squeeze()` drops the batch axis when B = 1
+    call.check("out", "value", value)
 
 
 def _imitation_loss(logits_per_step: list[np.ndarray], targets: np.ndarray, train_ml: float) -> float:
