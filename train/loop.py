@@ -24,8 +24,10 @@ checkpoint holds the full train state, so a run killed at any point and resumed 
 checkpoint ends with parameters bit-identical to an uninterrupted run (tests/test_train_resume.py).
 
 Sweeps (`sweep=Sweep(seeds=(0, 1, 2))` or `learning_rates=...`) train several members of the same
-config at once: the train state gets a leading member axis and the step is `jax.vmap`ped over it. A
-seed member has its own initialisation, dropout rng and data order; a learning-rate member scales the
+config at once: the train state gets a leading member axis and the step is `jax.vmap`ped over it, all
+members sharing each batch (so a step keeps one shape per bucket). A seed member has its own
+initialisation and dropout rng, and reads the data in the order of `data_seed` (default: the config's
+seed), so it equals a single run with `seed=member, data_seed=config's`; a learning-rate member scales the
 optimizer's update by lr / config lr, which is exact for AdamW in real arithmetic (the update, weight
 decay included, is linear in the learning rate) and agrees with a separate run at that rate to float32
 rounding. Results are reported as mean ± std over members.
@@ -74,7 +76,8 @@ class TrainConfig:
     other values for them.
 
     iters (*): training iterations. batch_size (*): episodes per iteration (global, over all devices;
-    a multiple of the device count). seed (*): initialisation, dropout rng and data order.
+    a multiple of the device count). seed (*): initialisation, dropout rng and (unless data_seed is set)
+    data order. data_seed (*): the data order's seed (None: seed); sweep members share it.
     compute_dtype (*): 'float32' or 'bfloat16' (forward/backward in bf16, master weights, gradients and
     optimizer in float32). optimizer (*): the three-stage schedule (default ThreeStageConfig(iters=iters)).
     log_every: train records (means over the window). eval_every: validation period (0: only at the
@@ -86,6 +89,7 @@ class TrainConfig:
     iters: int
     batch_size: int
     seed: int = 0
+    data_seed: int | None = None
     compute_dtype: str = "float32"
     optimizer: ThreeStageConfig | None = None
     log_every: int = 100
@@ -104,6 +108,8 @@ class TrainConfig:
             _check_int(name, getattr(self, name), minimum=1)
         for name in ("eval_every", "keep_best", "seed"):
             _check_int(name, getattr(self, name), minimum=0)
+        if self.data_seed is not None:
+            _check_int("data_seed", self.data_seed, minimum=0)
         if self.compute_dtype not in COMPUTE_DTYPES:
             raise ConfigError(f"TrainConfig.compute_dtype must be one of {sorted(COMPUTE_DTYPES)}, "
                               f"got {self.compute_dtype!r}")
@@ -129,7 +135,7 @@ class TrainConfig:
 
 
 # The fields whose values decide the trajectory of the parameters.
-TRAJECTORY_FIELDS = ("iters", "batch_size", "seed", "compute_dtype", "optimizer")
+TRAJECTORY_FIELDS = ("iters", "batch_size", "seed", "data_seed", "compute_dtype", "optimizer")
 
 
 def _check_int(name, value, minimum):
@@ -343,18 +349,18 @@ def default_optimizer(config: ThreeStageConfig) -> optax.GradientTransformation:
 
 @functools.lru_cache(maxsize=32)
 def compiled_train_step(loss_fn: Callable, optimizer: optax.GradientTransformation, compute_dtype: str,
-                        with_device_inputs: bool, sweep: bool, stacked_batches: bool, mesh) -> Callable:
-    """The jitted step: batch split over the mesh's `data` axis (axis 1 when a sweep stacks one batch
-    per member), everything else replicated. Cached, so several runs of one config in a process (a
+                        with_device_inputs: bool, sweep: bool, mesh) -> Callable:
+    """The jitted step: batch split over the mesh's `data` axis (a sweep's members share it),
+    everything else replicated. Cached, so several runs of one config in a process (a
     resume, a 1-device reference) compile once per shape bucket."""
     step = make_train_step(loss_fn, optimizer, compute_dtype=compute_dtype,
                            with_device_inputs=with_device_inputs, scale_updates=sweep)
     n_extra = int(with_device_inputs) + int(sweep)
     if sweep:
-        step = jax.vmap(step, in_axes=(0, 0 if stacked_batches else None, 0)
+        step = jax.vmap(step, in_axes=(0, None, 0)
                         + ((None,) if with_device_inputs else ()) + (0,))
     rep = parallel.replicated(mesh)
-    in_shardings = (rep, parallel.batch_sharding(mesh, 1 if stacked_batches else 0), rep) + (rep,) * n_extra
+    in_shardings = (rep, parallel.batch_sharding(mesh), rep) + (rep,) * n_extra
     # Donating the state halves its memory on accelerators; XLA:CPU cannot donate (it would only warn).
     donate = (0,) if jax.default_backend() != "cpu" else ()
     return jax.jit(step, in_shardings=in_shardings, out_shardings=(rep, rep, rep), donate_argnums=donate)
@@ -431,8 +437,7 @@ def train(config: TrainConfig, *, loss_fn: Callable, data: BucketedBatches, init
     optimizer = optimizer if optimizer is not None else default_optimizer(opt_config)
     members = sweep.members(config) if sweep is not None else None
     seeds = [s for s, _ in members] if members else [config.seed]
-    stack_batches = members is not None and len(set(seeds)) > 1
-    leading = 1 if stack_batches else 0
+    data_seed = config.data_seed if config.data_seed is not None else config.seed
     if config.batch_size % parallel.data_size(mesh):
         raise ConfigError(f"batch_size {config.batch_size} is not divisible by the {parallel.data_size(mesh)} "
                           "devices of the mesh")
@@ -448,7 +453,7 @@ def train(config: TrainConfig, *, loss_fn: Callable, data: BucketedBatches, init
             np.asarray([lr / opt_config.lr for _, lr in members], np.float32), mesh))
     seed_arg = parallel.replicate(np.asarray(seeds if members else seeds[0], np.uint32), mesh)
     step_fn = compiled_train_step(loss_fn, optimizer, config.compute_dtype, device_inputs is not None,
-                                  members is not None, stack_batches, mesh)
+                                  members is not None, mesh)
 
     # -- initial or restored state ----------------------------------------------------------------
     def make_state(seed):
@@ -504,18 +509,21 @@ def train(config: TrainConfig, *, loss_fn: Callable, data: BucketedBatches, init
         progress.update(it, loss=float(np.mean(loss)))
 
     def write_train_record(it):
-        record = {"loss": float(np.mean([np.mean(w[1]) for w in window]))}
+        # window means (and sweep stds) in float64 over the float32 per-iteration values
+        def stacked(name):
+            return np.stack([w[2][name] for w in window if name in w[2]]).astype(np.float64)  # (n,) / (n, M)
+
+        record = {"loss": float(np.mean(np.stack([w[1] for w in window]).astype(np.float64)))}
         extra = {}
         names = sorted({k for w in window for k in w[2]})
         for name in names:
-            values = np.stack([w[2][name] for w in window if name in w[2]])  # (n,) or (n, M)
-            record[name] = float(np.mean(values))
+            record[name] = float(np.mean(stacked(name)))
         if members is not None:
-            per_member = np.mean(np.stack([w[1] for w in window]), axis=0)
+            per_member = np.mean(np.stack([w[1] for w in window]).astype(np.float64), axis=0)
             record["loss_std"] = float(np.std(per_member))
             extra["loss_members"] = per_member.tolist()
             for name in names:
-                per = np.mean(np.stack([w[2][name] for w in window if name in w[2]]), axis=0)
+                per = np.mean(stacked(name), axis=0)
                 record[f"{name}_std"] = float(np.std(per))
                 extra[f"{name}_members"] = per.tolist()
         for group, lr in effective_learning_rates(opt_config, it).items():
@@ -552,9 +560,7 @@ def train(config: TrainConfig, *, loss_fn: Callable, data: BucketedBatches, init
 
     try:
         for it in range(start + 1, config.iters + 1):
-            host = [data.batch(s, it) for s in (seeds if stack_batches else seeds[:1])]
-            host_batch = jax.tree.map(lambda *xs: np.stack(xs), *host) if stack_batches else host[0]
-            batch = parallel.shard_batch(host_batch, mesh, leading)
+            batch = parallel.shard_batch(data.batch(data_seed, it), mesh)
             state, loss, metrics = step_fn(state, batch, seed_arg, *extra_args)
             if pending is not None:
                 finish(pending)
