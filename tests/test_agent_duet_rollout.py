@@ -28,7 +28,9 @@ TOL = 1e-4
 SCANS = ["8194nk5LbLH", "zsNo4HB9uLZ"]
 # batch of 4 for the fixture's 3 episodes: one padded item rides along and must change nothing
 BUCKETS = BT.BucketConfig(batch_size=4, text_lengths=(24, 32), imagination_counts=(4,), max_path_len=8)
-AGENT = A.AgentConfig(n_max=12)
+# the GraphMap can hold every node a 15-step rollout can see in these scans (53: all of zsNo4HB9uLZ)
+N_MAX = 53
+AGENT = A.AgentConfig(n_max=N_MAX)
 
 
 @pytest.fixture(scope="module")
@@ -52,6 +54,7 @@ def fx(data_dir):
         nps[it["instr_id"]] = it["noun_phrase_segs"]
     batch, meta = BT.make_batch(eps, world, BUCKETS, imaginations=imags, noun_phrase_segs=nps,
                                 imagination_dim=cfg.imagination_feat_size)
+    assert A.safe_n_max(world, AGENT.max_action_len) == N_MAX
     env = A.AgentEnv(world.arrays, jnp.asarray(table))
     return dict(episodes=episodes, z=z, params=params, cfg=cfg, graphs=graphs, world=world, env=env,
                 batch=batch, meta=meta, eps=eps, imags=imags, nps=nps)
@@ -174,44 +177,58 @@ def test_argmax_run_trajectories_exactly(fx, argmax):
 
 
 @pytest.mark.slow
-def test_same_bucket_reuses_the_compilation_and_items_are_independent(fx, argmax):
-    """Another batch of the same bucket (the items in reverse order) runs without recompiling and gives
-    each item the same trajectory as before (no leakage between batch items)."""
+def test_same_bucket_reuses_the_compilation_and_items_are_independent(fx, teacher, argmax):
+    """The modes share one compilation; another batch of the same bucket (the items in reverse order)
+    runs without recompiling and gives each item the same trajectory as before (no leakage between
+    batch items)."""
     eps = fx["eps"][::-1]
     batch, meta = BT.make_batch(eps, fx["world"], BUCKETS, imaginations=fx["imags"], noun_phrase_segs=fx["nps"],
                                 imagination_dim=fx["cfg"].imagination_feat_size)
-    before = A.jit_rollout._cache_size()
+    before = A._rollout_jit._cache_size()
     out = _run(fx, "argmax", batch=batch)
-    assert A.jit_rollout._cache_size() == before
+    assert A._rollout_jit._cache_size() == before
     want = A.trajectories(argmax, fx["world"], fx["meta"])[::-1]
     assert A.trajectories(out, fx["world"], meta) == want
 
 
-def _expert_reference(graph, gmap_ids, visited_ok, cur, goal):
-    """_teacher_action_r4r's spl branch in float64 over the viewpoint rows of one item."""
+def _expert_reference(graph, gmap_ids, unvisited, cur, goal, stats):
+    """_teacher_action_r4r's spl branch in float64 over the viewpoint rows of one item; costs within
+    EXPERT_TIE_TOLERANCE of the minimum are ties, resolved to the first in gmap order."""
     if cur == goal:
         return 0
-    best, best_d = A.IGNORE_ID, float("inf")
-    for j, vp in enumerate(gmap_ids):
-        if j > 0 and vp >= 0 and visited_ok[j]:
-            d = graph.distances[cur, vp] + graph.distances[vp, goal]
-            if d < best_d:
-                best, best_d = j, d
-    return best
+    costs = {j: graph.distances[cur, vp] + graph.distances[vp, goal]
+             for j, vp in enumerate(gmap_ids) if j > 0 and vp >= 0 and unvisited[j]}
+    if not costs:
+        return A.IGNORE_ID
+    best = min(costs.values())
+    ties = [j for j, c in costs.items() if c <= best + A.EXPERT_TIE_TOLERANCE]
+    stats["ties"] += len(ties) > 1
+    # no cost close to the tolerance, where float32 rounding could flip the tie decision
+    assert all(c - best > 2 * A.EXPERT_TIE_TOLERANCE for j, c in costs.items() if j not in ties), sorted(c - best for c in costs.values())
+    return ties[0]
 
 
 @pytest.mark.slow
-def test_sampled_rollout_follows_the_spl_expert_and_the_graph(fx):
-    """Sample mode with dropout: targets = the spl expert recomputed on the host from the true graph,
-    every trajectory is a walk on the graph that starts at the start viewpoint, the same key gives the same
-    rollout (no recompilation), and the agent stops at the goal (the training stop rule)."""
+def test_sampled_rollout_follows_the_spl_expert_and_the_graph(fx, teacher):
+    """Sample mode (same compilation as teacher / argmax): targets = the spl expert recomputed on the
+    host from the true graph, every trajectory is a walk on the graph that starts at the start
+    viewpoint, the same key gives the same rollout, and the agent stops at the goal (the training stop
+    rule). Keys 0..7 explore enough to visit several nodes."""
     world, meta, batch = fx["world"], fx["meta"], fx["batch"]
-    key = jax.random.PRNGKey(3)
-    out = _run(fx, "sample", rng=key, train=True)
-    again = _run(fx, "sample", rng=key, train=True)
-    for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(again)):
+    before = A._rollout_jit._cache_size()
+    outs = [_run(fx, "sample", rng=jax.random.PRNGKey(k)) for k in range(8)]
+    assert A._rollout_jit._cache_size() == before
+    again = _run(fx, "sample", rng=jax.random.PRNGKey(0))
+    for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(again)):
         np.testing.assert_array_equal(a, b)
-    n_checked = 0
+    stats = {"checked": 0, "moves": 0, "ties": 0}
+    for out in outs:
+        _check_sampled(world, meta, batch, out, stats)
+    assert stats["checked"] >= 20 and stats["moves"] >= 10 and stats["ties"] >= 1, stats
+    print(f"\nsampled rollouts: {stats}")
+
+
+def _check_sampled(world, meta, batch, out, stats):
     for b in range(meta.size):
         g = world.graphs[meta.scans[b]]
         goal = int(batch.gt_path[b, batch.gt_len[b] - 1])
@@ -225,17 +242,17 @@ def test_sampled_rollout_follows_the_spl_expert_and_the_graph(fx):
             # visited nodes are the -inf entries of the decision logits (besides padding)
             unvisited = [j > 0 and ids[j] >= 0 and np.isfinite(logits[j]) for j in range(len(ids))]
             assert {int(ids[j]) for j in range(1, len(ids)) if ids[j] >= 0 and not unvisited[j]} == visited
-            assert out.targets[t, b] == _expert_reference(g, ids, unvisited, cur, goal), (b, t)
-            n_checked += 1
+            assert out.targets[t, b] == _expert_reference(g, ids, unvisited, cur, goal, stats), (b, t)
+            stats["checked"] += 1
             seg = [int(i) for i in out.move_ids[t, b] if i >= 0]
             if seg:
                 path = [cur] + seg
                 assert all(g.adjacency[x, y] for x, y in zip(path[:-1], path[1:]))
                 assert cur != goal  # at the goal the training rollout stops
+                stats["moves"] += 1
                 cur = seg[-1]
                 visited.add(cur)
         assert int(out.final_node[b]) == cur
-    assert n_checked >= 3
     traj = A.trajectories(out, world, meta)
     for b, tr in enumerate(traj):
         assert tr[0] == [meta.start_vps[b]]
@@ -295,7 +312,7 @@ def test_bad_config_and_mode(fx):
 @pytest.mark.slow  # uses the teacher rollout
 def test_check_output_names_overflowing_episodes(fx, teacher):
     bad = teacher._replace(overflow=np.array([False, True, False, False]))
-    with pytest.raises(ConfigError, match="1001_1.*n_max=12"):
+    with pytest.raises(ConfigError, match="1001_1.*n_max=53"):
         A.trajectories(bad, fx["world"], fx["meta"])
     bad = teacher._replace(invalid=np.array([True, False, False, False]))
     with pytest.raises(DataError, match="1000_0"):

@@ -79,6 +79,18 @@ class AgentConfig:
             raise ConfigError(f"AgentConfig.n_max must be >= 2, got {self.n_max}")
 
 
+def safe_n_max(world: E.World, max_action_len: int = 15) -> int:
+    """GraphMap slots that can never overflow on ``world``: per scan, a rollout observes at most
+    ``max_action_len`` viewpoints, each adding at most its candidates (the start adds itself too), and
+    never more nodes than the scan has."""
+    ncand = np.asarray(world.arrays.num_cands)
+    bound = 0
+    for s, scan in enumerate(world.scans):
+        n = len(world.graphs[scan])
+        bound = max(bound, min(n, 1 + max_action_len * int(ncand[s, :n].max(initial=0))))
+    return max(bound, 2)
+
+
 class AgentEnv(NamedTuple):
     """Device-resident environment: world arrays + the (R, 36, D) view-feature table."""
 
@@ -149,17 +161,28 @@ def teacher_targets(nav: dict, t, gt_path, gt_len) -> jax.Array:
     return jnp.where(t >= gt_len - 1, 0, tgt).astype(jnp.int32)
 
 
+# Expert costs within this many metres of the minimum are ties (see spl_expert_targets).
+EXPERT_TIE_TOLERANCE = 1e-4
+
+
 def spl_expert_targets(nav: dict, world: E.WorldArrays, scan, cur, goal) -> jax.Array:
     """The ``spl`` expert: argmin over unvisited map nodes j > 0 of d(cur, j) + d(j, goal) on the TRUE
-    graph distances (first minimum in gmap order, as the strict '<' loop); 0 at the goal; -100 when
-    no node is left."""
+    graph distances; 0 at the goal; -100 when no node is left.
+
+    Ties go to the first node in gmap order, like the original's strict '<' loop. Every map node on a
+    shortest path to the goal ties at d(cur, goal), so costs within EXPERT_TIE_TOLERANCE (0.1 mm) of
+    the minimum count as equal: the device distances are float32, and the original's float64 sums
+    break such exact ties by rounding noise (which of two shortest-path nodes it picks is then
+    arbitrary; this rule picks the first one)."""
     ids = nav["gmap_vp_ids"]
     g = jnp.arange(ids.shape[1])[None, :]
     ok = (g > 0) & nav["gmap_masks"] & ~nav["gmap_visited_masks"] & (ids >= 0)
     safe = jnp.maximum(ids, 0)
     d = world.distances[scan[:, None], cur[:, None], safe] + world.distances[scan[:, None], safe, goal[:, None]]
     d = jnp.where(ok, d, jnp.inf)
-    tgt = jnp.where(ok.any(-1), jnp.argmin(d, -1), IGNORE_ID)
+    best = jnp.min(d, -1, keepdims=True)
+    tie = ok & (d <= best + EXPERT_TIE_TOLERANCE)
+    tgt = jnp.where(ok.any(-1), jnp.argmax(tie, -1), IGNORE_ID)
     return jnp.where(cur == goal, 0, tgt).astype(jnp.int32)
 
 
@@ -170,6 +193,13 @@ def cross_entropy_sum(logits, targets) -> jax.Array:
     lse = jax.nn.logsumexp(logits, -1)
     picked = jnp.take_along_axis(logits, safe[:, None], -1)[:, 0]
     return jnp.sum(jnp.where(targets >= 0, lse - picked, 0.0))
+
+
+def _defaults(agent_config: AgentConfig, mode: str, train, train_ml):
+    train = (mode != "argmax") if train is None else bool(train)
+    if train_ml is None:
+        train_ml = agent_config.ml_weight if mode == "teacher" else agent_config.sample_ml_weight
+    return train, float(train_ml)
 
 
 def rollout(
@@ -184,21 +214,31 @@ def rollout(
     train: bool | None = None,
     train_ml: float | None = None,
 ) -> RolloutOutput:
-    """One batched DUET-Imagine rollout (see the module docstring).
+    """One batched DUET-Imagine rollout (see the module docstring). Pure and traceable.
 
     rng: a PRNG key (required for ``sample`` and when ``train``; may be None otherwise).
     train: dropout on (model dropouts + drop_env); default: on for teacher / sample, off for argmax.
     train_ml: the IL weight; default ``agent_config.ml_weight`` for teacher, ``sample_ml_weight``
       otherwise (the fixture's teacher run used 1.0).
+    The mode enters the program as a value, so under ``jit_rollout`` the three modes share one
+    compilation per (batch shapes, configs, train).
     """
     _check_static(model_config, agent_config, mode)
-    train = (mode != "argmax") if train is None else bool(train)
-    if train_ml is None:
-        train_ml = agent_config.ml_weight if mode == "teacher" else agent_config.sample_ml_weight
-    if rng is None and (train or mode == "sample"):
-        raise ConfigError(f"rollout(mode={mode!r}, train={train}) needs a PRNG key")
+    train, train_ml = _defaults(agent_config, mode, train, train_ml)
+    if rng is None:
+        if train or mode == "sample":
+            raise ConfigError(f"rollout(mode={mode!r}, train={train}) needs a PRNG key")
+        rng = jax.random.PRNGKey(0)  # unused: no dropout, no sampling
+    return _rollout(params, batch, rng, jnp.int32(MODES.index(mode)), jnp.float32(train_ml), env=env,
+                    model_config=model_config, agent_config=agent_config, train=train)
+
+
+def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentEnv,
+             model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool) -> RolloutOutput:
+    """The rollout with the mode (index into MODES) and the IL weight as traced scalars."""
     W, view_feats = env.world, env.view_feats
     T = agent_config.max_action_len
+    is_teacher, is_argmax = mode_code == 0, mode_code == 1
     item_mask = jnp.asarray(batch.item_mask, bool)
     B = item_mask.shape[0]
     scan = jnp.asarray(batch.scan, jnp.int32)
@@ -206,27 +246,20 @@ def rollout(
     gt_len = jnp.asarray(batch.gt_len, jnp.int32)
     goal = jnp.take_along_axis(gt_path, jnp.maximum(gt_len - 1, 0)[:, None], 1)[:, 0]
 
-    if rng is None:
-        r_ctx, step_keys = None, jnp.zeros((T, 2), jnp.uint32)
-    else:
-        r_ctx, r_steps = jax.random.split(rng)
-        step_keys = jax.random.split(r_steps, T)
+    r_ctx, r_steps = jax.random.split(rng)
+    step_keys = jax.random.split(r_steps, T)
     ctx, align_loss = episode_context(params, batch, model_config=model_config, agent_config=agent_config,
                                       rng=r_ctx if train else None)
 
     heading0 = jnp.asarray(batch.heading, jnp.float32)
     st = E.reset(W, scan, jnp.asarray(batch.start, jnp.int32), heading0)
     st = st._replace(ended=~item_mask)
-    n_views = E.observe_duet(W, view_feats, st, model_config.angle_feat_size).nav_types.shape[-1]
     m = gm.init_graph_map(B, agent_config.n_max, model_config.hidden_size, W.cand_nodes.shape[-1])
 
     def step(carry, xs):
         m, st, heading, elevation, moved = carry
         t, key = xs
-        if rng is None:
-            k_drop = k_pano = k_nav = k_sample = None
-        else:
-            k_drop, k_pano, k_nav, k_sample = jax.random.split(key, 4)
+        k_drop, k_pano, k_nav, k_sample = jax.random.split(key, 4)
         if not train:
             k_drop = k_pano = k_nav = None
         active = ~st.ended
@@ -248,29 +281,23 @@ def rollout(
             config=model_config, rng=k_nav,
         )
         logits = duet.decision_logits(out, model_config)
-        stop_prob = jax.lax.stop_gradient(jax.nn.softmax(logits, -1)[:, 0])
-        m = gm.record_stop_scores(m, t, stop_prob, active)
+        frozen = jax.lax.stop_gradient(logits)
+        m = gm.record_stop_scores(m, t, jax.nn.softmax(frozen, -1)[:, 0], active)
 
-        if mode == "teacher":
-            targets = teacher_targets(nav, t, gt_path, gt_len)
-        else:
-            targets = spl_expert_targets(nav, W, st.scan, st.node, goal)
+        # teacher: the next ground-truth viewpoint; sample / argmax: the spl expert
+        targets = jnp.where(is_teacher, teacher_targets(nav, t, gt_path, gt_len),
+                            spl_expert_targets(nav, W, st.scan, st.node, goal))
         targets = jnp.where(active, targets, IGNORE_ID)
         ce = cross_entropy_sum(logits, targets)
 
-        if mode == "teacher":
-            actions = targets
-        elif mode == "argmax":
-            actions = jnp.argmax(logits, -1).astype(jnp.int32)
-        else:
-            actions = jax.random.categorical(k_sample, jax.lax.stop_gradient(logits), -1).astype(jnp.int32)
-        actions = jnp.where(active, actions, 0)
-        if mode == "argmax":
-            a_t_stop = actions == 0
-        else:
-            a_t_stop = st.node == goal  # training: stop at the ground-truth goal
+        greedy = jnp.argmax(frozen, -1).astype(jnp.int32)
+        sampled = jax.random.categorical(k_sample, frozen, -1).astype(jnp.int32)
+        actions = jnp.where(is_teacher, targets, jnp.where(is_argmax, greedy, sampled))
+        actions = jnp.where(active, jnp.maximum(actions, 0), 0)
+        # argmax (evaluation) stops at action 0; training rollouts stop at the ground-truth goal
+        a_t_stop = jnp.where(is_argmax, actions == 0, st.node == goal)
         stop = a_t_stop | nav["no_vp_left"] | (t == T - 1)
-        res = gm.act(m, nav, jnp.maximum(actions, 0), stop, active)
+        res = gm.act(m, nav, actions, stop, active)
         st = E.move_to(W, st, res["target_ids"], res["prev_ids"])
         moved = moved | (res["target_ids"] >= 0)
         cam_h, cam_e = E.camera_angles(st)
@@ -298,7 +325,49 @@ def rollout(
     )
 
 
-jit_rollout = jax.jit(rollout, static_argnames=("model_config", "agent_config", "mode", "train", "train_ml"))
+_rollout_jit = jax.jit(_rollout, static_argnames=("model_config", "agent_config", "train"))
+
+
+def jit_rollout(params, batch: AgentBatch, rng, *, env: AgentEnv, model_config: duet.DuetConfig,
+                agent_config: AgentConfig, mode: str, train: bool | None = None,
+                train_ml: float | None = None) -> RolloutOutput:
+    """:func:`rollout`, compiled once per (batch shapes, model_config, agent_config, train) for all modes."""
+    _check_static(model_config, agent_config, mode)
+    train, train_ml = _defaults(agent_config, mode, train, train_ml)
+    if rng is None:
+        if train or mode == "sample":
+            raise ConfigError(f"rollout(mode={mode!r}, train={train}) needs a PRNG key")
+        rng = jax.random.PRNGKey(0)
+    return _rollout_jit(params, batch, rng, np.int32(MODES.index(mode)), np.float32(train_ml), env=env,
+                        model_config=model_config, agent_config=agent_config, train=train)
+
+
+def _same_shapes(a: AgentBatch, b: AgentBatch) -> bool:
+    return all(np.shape(x) == np.shape(y) for x, y in zip(a, b))
+
+
+def dagger_rollouts(params, batch: AgentBatch, rng, *, env: AgentEnv, model_config: duet.DuetConfig,
+                    agent_config: AgentConfig, sample_batch: AgentBatch | None = None):
+    """The two rollouts of a DAgger iteration with dropout on: (teacher, sampled) RolloutOutputs.
+
+    When both batches have the same shapes the two rollouts run as ONE vmapped program (one
+    compiled scan body for both); otherwise one after the other.
+    """
+    if rng is None:
+        raise ConfigError("dagger_loss needs a PRNG key (dropout and sampling)")
+    _check_static(model_config, agent_config, "sample")
+    sample_batch = batch if sample_batch is None else sample_batch
+    keys = jax.random.split(rng, 2)
+    codes = jnp.array([MODES.index("teacher"), MODES.index("sample")], jnp.int32)
+    weights = jnp.array([agent_config.ml_weight, agent_config.sample_ml_weight], jnp.float32)
+    kw = dict(env=env, model_config=model_config, agent_config=agent_config, train=True)
+    if _same_shapes(batch, sample_batch):
+        both = jax.tree.map(lambda a, b: jnp.stack([jnp.asarray(a), jnp.asarray(b)]), batch, sample_batch)
+        outs = jax.vmap(lambda bt, k, c, w: _rollout(params, bt, k, c, w, **kw))(both, keys, codes, weights)
+        return jax.tree.map(lambda x: x[0], outs), jax.tree.map(lambda x: x[1], outs)
+    teacher = _rollout(params, batch, keys[0], codes[0], weights[0], **kw)
+    sampled = _rollout(params, sample_batch, keys[1], codes[1], weights[1], **kw)
+    return teacher, sampled
 
 
 def dagger_loss(
@@ -316,13 +385,8 @@ def dagger_loss(
     two (a new batch): pass it as ``sample_batch``; None reuses ``batch``. Each rollout adds its own
     ``cosine_weight`` x alignment loss. Differentiable: ``jax.value_and_grad(dagger_loss, has_aux=True)``.
     """
-    if rng is None:
-        raise ConfigError("dagger_loss needs a PRNG key (dropout and sampling)")
-    r_teacher, r_sample = jax.random.split(rng)
-    kw = dict(env=env, model_config=model_config, agent_config=agent_config, train=True)
-    teacher = rollout(params, batch, r_teacher, mode="teacher", train_ml=agent_config.ml_weight, **kw)
-    sampled = rollout(params, batch if sample_batch is None else sample_batch, r_sample, mode="sample",
-                      train_ml=agent_config.sample_ml_weight, **kw)
+    teacher, sampled = dagger_rollouts(params, batch, rng, env=env, model_config=model_config,
+                                       agent_config=agent_config, sample_batch=sample_batch)
     loss = teacher.loss + sampled.loss
     metrics = {
         "loss": loss,
