@@ -216,6 +216,15 @@ def _imitation_loss(logits_per_step: list[np.ndarray], targets: np.ndarray, trai
     return total * train_ml / targets.shape[1]
 
 
+def _entropy_sum(logits: np.ndarray) -> float:
+    logits = logits.astype(np.float64)
+    m = np.max(logits, axis=1, keepdims=True)
+    logp = logits - (m + np.log(np.sum(np.exp(logits - m), axis=1, keepdims=True)))
+    p = np.exp(logp)
+    # 0 * log 0 = 0 for the -inf (non-navigable) logits, as torch's Categorical
+    return float(-np.sum(p * np.where(p > 0, logp, 0.0)))
+
+
 def _run_calls(arrays: dict[str, np.ndarray], run: str, listed: list[str] | None) -> list[str]:
     found = sorted({k.split("/")[1] for k in arrays if k.startswith(run + "/") and _CALL.match(k.split("/")[1])})
     if listed is None:
@@ -302,6 +311,13 @@ def _run_losses(arrays, run, run_cfg, step_logits, cos_loss, compared) -> list[C
         il = _imitation_loss(step_logits[: targets.shape[0]], targets, float(train_ml))
         if f"{run}/logs/IL_loss" in arrays:
             out.append(compare(f"{run}/logs/IL_loss", np.asarray([il]), arrays[f"{run}/logs/IL_loss"]))
+    key = f"{run}/logs/entropy"
+    if run_cfg.get("feedback") == "sample" and key in arrays:
+        # per sampled step: sum over the batch of Categorical(softmax(logits)).entropy()
+        steps = arrays[key].shape[0]
+        if len(step_logits) < steps:
+            raise DataError(f"fixture run {run!r}: {steps} entropy entries but {len(step_logits)} visual steps")
+        out.append(compare(key, np.asarray([_entropy_sum(x) for x in step_logits[:steps]]), arrays[key]))
     # total = IL + cosine (teacher runs) or cosine alone (evaluation); RL runs need rewards: not replayed.
     if not run_cfg.get("train_rl", False) and f"{run}/total_loss" in arrays and (il is not None or contrastive is not None):
         total = (il or 0.0) + (contrastive or 0.0)

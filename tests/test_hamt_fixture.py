@@ -54,6 +54,7 @@ def test_every_recorded_output_is_compared(results, arrays, fixture_dir):
     assert sorted(k.split("/", 1)[1] for k in extra if "IL_loss" in k) == ["logs/IL_loss"] * 3
     assert len([k for k in extra if "contrastive_loss" in k]) == 4
     assert len([k for k in extra if k.endswith("total_loss")]) == 4
+    assert "rl/logs/entropy" in extra
 
 
 def test_parity_every_call(results):
