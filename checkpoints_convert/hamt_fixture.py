@@ -22,7 +22,6 @@ from checkpoints_convert.compare import Comparison, compare
 from checkpoints_convert.hamt import import_hamt_checkpoint, load_config_json
 from imaginejax.errors import DataError
 from imaginejax.models import hamt
-from imaginejax.models.hamt import HAMTConfig
 from imaginejax.models.imagination import COSINE_WEIGHT
 
 FILES = ("config.json", "state_dict.pt", "inputs_outputs.npz")
@@ -46,11 +45,9 @@ def is_hamt_fixture(fixture_dir: str | pathlib.Path) -> bool:
 # ----------------------------------------------------------------------------- jitted calls
 
 
-_JIT = True
-
-
 @functools.lru_cache(maxsize=None)
-def _compiled(name: str, jit: bool) -> Callable:
+def _jitted(name: str) -> Callable:
+    """The model functions, jitted once (the config is static; one compilation per shape)."""
     fns = {
         "language": functools.partial(hamt.encode_language, return_layers=True),
         "imagine": hamt.embed_imagination,
@@ -60,11 +57,7 @@ def _compiled(name: str, jit: bool) -> Callable:
         "visual": functools.partial(hamt.navigate, return_hooks=True),
         "critic": hamt.critic,
     }
-    return jax.jit(fns[name], static_argnames=("config",)) if jit else fns[name]
-
-
-def _jitted(name: str) -> Callable:
-    return _compiled(name, _JIT)
+    return jax.jit(fns[name], static_argnames=("config",))
 
 
 # ----------------------------------------------------------------------------- replay
