@@ -179,7 +179,13 @@ def to_host(tree: Any) -> Any:
 
 
 def shard_map(f: Callable, *, mesh: Mesh, in_specs, out_specs, **kwargs) -> Callable:
-    """`jax.shard_map` (JAX >= 0.7); on older JAX the experimental one, which had the same arguments."""
+    """`jax.shard_map` (JAX >= 0.7); on older JAX the experimental one, which had the same arguments.
+
+    Gradients inside: with the default `check_vma`, a replicated (`P()`) parameter is device-invariant
+    and the transpose of its implicit broadcast sums the gradient over the axis, so take the mean on the
+    loss (`jax.grad(lambda p: lax.pmean(local_loss(p), 'data'))`), not a `pmean` of the gradient (which
+    would give n times the mean); see tests/test_train_parallel.py.
+    """
     if hasattr(jax, "shard_map"):
         return jax.shard_map(f, mesh=mesh, in_specs=in_specs, out_specs=out_specs, **kwargs)
     from jax.experimental.shard_map import shard_map as legacy  # pragma: no cover - old JAX only
