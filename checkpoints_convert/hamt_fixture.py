@@ -252,6 +252,7 @@ def replay_hamt_fixture(fixture_dir: str | pathlib.Path, *, pad_to: int | None =
     results: list[Comparison] = []
     compared: set[str] = set()
     for run, run_cfg in runs.items():
+        # only the visual step depends on where imaginations are concatenated (one compile per mode)
         run_config = dataclasses.replace(
             config, concat_imagine_with=run_cfg.get("concat_imagine_with", config.concat_imagine_with)
         )
@@ -264,17 +265,17 @@ def replay_hamt_fixture(fixture_dir: str | pathlib.Path, *, pad_to: int | None =
             mode = _CALL.match(prefix.split("/")[1]).group(2)
             call = _Call(arrays, prefix)
             if mode == "language":
-                _replay_language(call, params, run_config)
+                _replay_language(call, params, config)
             elif mode == "imagine":
-                _replay_imagine(call, params, run_config)
+                _replay_imagine(call, params, config)
             elif mode == "align_with_contrastive_loss":
-                cos_loss = _replay_align(call, params, run_config)
+                cos_loss = _replay_align(call, params, config)
             elif mode == "history":
-                _replay_history(call, params, run_config)
+                _replay_history(call, params, config)
             elif mode == "visual":
                 step_logits.append(_replay_visual(call, params, run_config, imagine_on, pad_to))
             elif mode == "critic":
-                _replay_critic(call, critic_params, run_config)
+                _replay_critic(call, critic_params, config)
             else:
                 raise DataError(f"fixture call {prefix}: unknown mode {mode!r}")
             results += call.results
