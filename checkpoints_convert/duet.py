@@ -85,6 +85,18 @@ def duet_rules(config: DuetConfig) -> list[T.Rule]:
         rules += T.classification_head("sap_fuse_linear", ("fusion_gate",), 2 * h, h)
     if config.object_head:
         rules += T.classification_head("og_head", ("object_head",), h, h)
+    if config.lad_fusion:
+        rules += [
+            *T.bert_attention("node_dis_reg_head.cross_attn.att", "node_dis_reg_head.cross_attn.output",
+                              ("lad_head", "cross_attention"), h),
+            # score_net is a bare Sequential (no `.net`), unused by the original's forward
+            *T.linear("node_dis_reg_head.score_net.0", ("lad_head", "score_net", "dense"), h, h),
+            *T.layer_norm("node_dis_reg_head.score_net.2", ("lad_head", "score_net", "norm"), h),
+            *T.linear("node_dis_reg_head.score_net.3", ("lad_head", "score_net", "out"), h, 1),
+            *T.classification_head("node_dis_reg_head.dreamer_fuse_linear", ("lad_head", "fusion_gate"), 2 * h, h),
+            *T.classification_head("node_dis_reg_head.dist_sap_head", ("lad_head", "distance_head"), h, h),
+            *T.classification_head("global_distsap_head", ("lad_node_head",), h, h),
+        ]
     if config.use_imagination:
         f = config.imagination_feat_size
         m = config.imagination_mlp_hidden
@@ -157,6 +169,7 @@ def infer_duet_config(sd: Mapping[str, np.ndarray], *, num_heads: int | None = N
         max_action_steps=_shape(sd, "global_encoder.gmap_step_embeddings.weight", where)[0],
         graph_sprels="global_encoder.sprel_linear.weight" in sd,
         fusion="dynamic" if "sap_fuse_linear.net.0.weight" in sd else "avg",
+        lad_fusion=any(k.startswith(LAD_PREFIXES) for k in sd),
         use_imagination=has_imag,
         imagination_feat_size=(_shape(sd, "contrastive_alignment_model.image_proj.fc1.weight", where)[1]
                                if has_imag else hidden),
@@ -168,17 +181,9 @@ def infer_duet_config(sd: Mapping[str, np.ndarray], *, num_heads: int | None = N
 
 
 def convert_duet_state_dict(
-    sd: Mapping[str, np.ndarray], *, num_heads: int | None = None, where: str = "checkpoint",
-    allow_lad: bool = False, **overrides,
+    sd: Mapping[str, np.ndarray], *, num_heads: int | None = None, where: str = "checkpoint", **overrides,
 ) -> tuple[dict, DuetConfig]:
     """Prefix-free numpy state dict -> (params, config). Strict: one error for every problem."""
-    lad = sorted(k for k in sd if k.startswith(LAD_PREFIXES))
-    if lad and not allow_lad:
-        raise CheckpointError(
-            f"{where}: this is a LAD late-fusion checkpoint ({len(lad)} tensors under "
-            f"{', '.join(LAD_PREFIXES)}); the LAD branch is not supported yet. Tensors: {lad[:4]} ..."
-        )
-    sd = {k: v for k, v in sd.items() if not k.startswith(LAD_PREFIXES)}
     config = infer_duet_config(sd, num_heads=num_heads, where=where, **overrides)
     params = T.import_tensors(sd, duet_rules(config), what=where)
     return params, config

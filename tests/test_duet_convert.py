@@ -76,12 +76,19 @@ def test_full_size_manifest_converts_and_round_trips(manifest, reference_dir, tm
                                                     jax.tree_util.tree_leaves(params2)))
 
 
-def test_lad_checkpoint_is_reported_as_unsupported(reference_dir):
+@pytest.mark.slow
+def test_lad_checkpoint_converts_and_round_trips(reference_dir):
     m = read_manifest(reference_dir / "duet_imagine_lad_r2r_state_dict_keys.tsv")
     shapes = {k[len("vln_bert."):]: s for k, s in m["vln_bert"].items()}
-    sd = {k: np.zeros(s, np.float32) for k, s in shapes.items() if "lang_encoder.layer." not in k or ".layer.0." in k}
-    with pytest.raises(CheckpointError, match="LAD"):
-        conv.convert_duet_state_dict(sd)
+    rng = np.random.default_rng(3)
+    sd = {k: rng.standard_normal(s, dtype=np.float32) for k, s in shapes.items()}
+    params, config = conv.convert_duet_state_dict(sd)
+    assert config.lad_fusion and config.use_imagination
+    import jax
+    assert sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(params)) == sum(
+        int(np.prod(s)) for s in shapes.values())
+    back = conv.export_duet_state_dict(params, config)
+    assert set(back) == set(sd) and all(np.array_equal(back[k], sd[k]) for k in sd)
 
 
 @pytest.fixture(scope="module")

@@ -170,3 +170,29 @@ def test_cached_context_keys_values_give_the_same_step(params, eager):
     cached = jax.jit(step, static_argnums=1)(params, True)
     for k in ("gmap_embeds", "vp_embeds", "fused_logits", "obj_logits"):
         np.testing.assert_allclose(np.asarray(cached[k]), eager[k], atol=1e-5, rtol=0, err_msg=k)
+
+
+def test_lad_late_fusion_adds_masked_node_logits():
+    cfg = duet.DuetConfig.tiny(num_l_layers=1, num_x_layers=1, lad_fusion=True)
+    p = duet.init_duet(jax.random.PRNGKey(2), cfg)
+    x = inputs(0)
+    txt = duet.encode_language(p, x["txt_ids"], x["txt_masks"], cfg)
+    imag = imagination.embed_imaginations(p, x["imagine_feats"])
+    ctx = duet.episode_context(txt, x["txt_masks"], imag, x["imagine_masks"])
+    pano, _ = duet.encode_panorama(p, x["view_img_fts"], x["loc_fts"], x["nav_types"], x["view_lens"], cfg)
+    kw = {k: x[k] for k in ("gmap_img_embeds", "gmap_step_ids", "gmap_pos_fts", "gmap_masks", "gmap_pair_dists",
+                            "gmap_visited_masks", "vp_pos_fts", "vp_masks", "vp_nav_masks", "vp_cand_gmap_idx")}
+    vp_img = jnp.concatenate([jnp.zeros_like(pano[:, :1]), pano], axis=1)
+    out = duet.navigate(p, ctx, **kw, vp_img_embeds=vp_img, imagine_embeds=imag, config=cfg)
+    plain = duet.navigate(p, ctx, **kw, vp_img_embeds=vp_img, config=dataclasses_replace(cfg, lad_fusion=False))
+    lad = duet.lad_logits(p, out["gmap_embeds"], imag, cfg)
+    ok = x["gmap_masks"] & ~x["gmap_visited_masks"]
+    np.testing.assert_allclose(np.asarray(out["fused_logits"])[ok], np.asarray(plain["fused_logits"] + lad)[ok], rtol=1e-5)
+    assert np.array_equal(np.isneginf(np.asarray(out["fused_logits"])), np.isneginf(np.asarray(plain["fused_logits"])))
+    with pytest.raises(ValueError, match="imagine_embeds"):
+        duet.navigate(p, ctx, **kw, vp_img_embeds=vp_img, config=cfg)
+
+
+def dataclasses_replace(cfg, **kw):
+    import dataclasses
+    return dataclasses.replace(cfg, **kw)

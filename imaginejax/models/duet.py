@@ -59,6 +59,9 @@ class DuetConfig:
     imagination_feat_size: int = 768   # must equal hidden_size (type embedding is added to it)
     imagination_mlp_hidden: int = 512
     project_all_imaginations: bool = False
+    # LAD-style late fusion (branch `aperinch-imagine-reverie-LAD-fusion`): a map-node ->
+    # imagination cross-attention head whose logits are added to the fused logits.
+    lad_fusion: bool = False
     has_object_head: bool | None = None   # default: obj_feat_size > 0
 
     def __post_init__(self):
@@ -68,6 +71,8 @@ class DuetConfig:
             )
         if self.fusion not in ("dynamic", "avg", "global", "local"):
             raise ConfigError(f"fusion must be dynamic | avg | global | local, got {self.fusion!r}")
+        if self.lad_fusion and not self.use_imagination:
+            raise ConfigError("lad_fusion needs use_imagination (it attends from map nodes to imaginations)")
         if self.use_imagination and self.imagination_feat_size != self.hidden_size:
             raise ConfigError(
                 "imagination_feat_size must equal hidden_size: the official model adds a hidden-size type "
@@ -340,10 +345,14 @@ def navigate(
     gmap_img_embeds, gmap_step_ids, gmap_pos_fts, gmap_masks, gmap_pair_dists, gmap_visited_masks,
     vp_img_embeds, vp_pos_fts, vp_masks, vp_nav_masks, vp_cand_gmap_idx,
     vp_obj_masks=None,
+    imagine_embeds=None,
     config: DuetConfig,
     rng=None,
 ) -> dict[str, jax.Array]:
-    """'navigation' mode: one decision step over the GraphMap (coarse) and the viewpoint (fine)."""
+    """'navigation' mode: one decision step over the GraphMap (coarse) and the viewpoint (fine).
+
+    `imagine_embeds` (the aligned imagination tokens) is only read by the LAD late-fusion ablation.
+    """
     r_g, r_l = layers.split_rng(rng, 2)
     gmap_embeds = encode_graph_map(params, ctx, gmap_img_embeds, gmap_step_ids, gmap_pos_fts, gmap_masks,
                                    gmap_pair_dists, config, rng=r_g)
@@ -361,6 +370,11 @@ def navigate(
     local_logits = layers.classification_head(params["local_action_head"], vp_embeds)[..., 0] * (1.0 - w)
     local_logits = jnp.where(vp_nav_masks, local_logits, neg_inf)
     fused = fuse_logits(global_logits, local_logits, gmap_masks, gmap_visited_masks, vp_cand_gmap_idx)
+    if config.lad_fusion:
+        if imagine_embeds is None:
+            raise ValueError("navigate: lad_fusion needs imagine_embeds (the aligned imagination tokens)")
+        lad = lad_logits(params, gmap_embeds, imagine_embeds, config)
+        fused = fused + jnp.where(gmap_visited_masks | ~gmap_masks, neg_inf, lad)
     out = {
         "gmap_embeds": gmap_embeds,
         "vp_embeds": vp_embeds,
@@ -372,6 +386,20 @@ def navigate(
         obj = layers.classification_head(params["object_head"], vp_embeds)[..., 0]
         out["obj_logits"] = jnp.where(vp_obj_masks, obj, neg_inf)
     return out
+
+
+def lad_logits(params: Params, gmap_embeds: jax.Array, imagine_embeds: jax.Array, config: DuetConfig) -> jax.Array:
+    """LAD late fusion (the original's `node_dis_reg_head` + `global_distsap_head`), unmasked logits.
+
+    att = BertXAttention(q = map nodes after the coarse encoder, kv = aligned imaginations, NO mask);
+    w2 = sigmoid(dreamer_fuse(cat(g[:, 0], att[:, 0]))); logits = dist_head(att) (1 - w2) + distsap(g) w2.
+    """
+    p = params["lad_head"]
+    att = layers.bert_attention(p["cross_attention"], gmap_embeds, imagine_embeds, None, config.num_attention_heads)
+    w2 = jax.nn.sigmoid(layers.classification_head(p["fusion_gate"], jnp.concatenate([gmap_embeds[:, 0], att[:, 0]], -1)))
+    dist = layers.classification_head(p["distance_head"], att)[..., 0]
+    node = layers.classification_head(params["lad_node_head"], gmap_embeds)[..., 0]
+    return dist * (1.0 - w2) + node * w2
 
 
 _DECISION = {"dynamic": "fused_logits", "avg": "fused_logits", "global": "global_logits", "local": "local_logits"}
@@ -450,6 +478,14 @@ def init_duet(rng: jax.Array, config: DuetConfig) -> Params:
         params["fusion_gate"] = layers.init_classification_head(next(keys), 2 * h, h)
     if config.object_head:
         params["object_head"] = layers.init_classification_head(next(keys), h, h)
+    if config.lad_fusion:
+        params["lad_head"] = {
+            "cross_attention": layers.init_attention(next(keys), h),
+            "score_net": layers.init_classification_head(next(keys), h, h),   # unused by the original too
+            "fusion_gate": layers.init_classification_head(next(keys), 2 * h, h),
+            "distance_head": layers.init_classification_head(next(keys), h, h),
+        }
+        params["lad_node_head"] = layers.init_classification_head(next(keys), h, h)
     if config.use_imagination:
         params.update(imagination.init_imagination(
             next(keys), config.imagination_feat_size, h, config.imagination_mlp_hidden))
