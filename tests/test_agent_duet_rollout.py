@@ -55,7 +55,7 @@ def fx(data_dir):
     batch, meta = BT.make_batch(eps, world, BUCKETS, imaginations=imags, noun_phrase_segs=nps,
                                 imagination_dim=cfg.imagination_feat_size)
     assert A.safe_n_max(world, AGENT.max_action_len) == N_MAX
-    env = A.AgentEnv(world.arrays, jnp.asarray(table))
+    env = A.make_env(world, table, cfg)
     return dict(episodes=episodes, z=z, params=params, cfg=cfg, graphs=graphs, world=world, env=env,
                 batch=batch, meta=meta, eps=eps, imags=imags, nps=nps)
 
@@ -288,13 +288,15 @@ def test_dagger_loss_gradients(fx):
 
 
 def test_null_imaginations_mask_every_slot(fx):
-    ctx, loss = A.episode_context(fx["params"], fx["batch"], model_config=fx["cfg"],
-                                  agent_config=A.AgentConfig(null_imaginations=True))
+    context = jax.jit(A.episode_context, static_argnames=("model_config", "agent_config"))
+    ctx, loss = context(fx["params"], fx["batch"], model_config=fx["cfg"],
+                        agent_config=A.AgentConfig(null_imaginations=True))
     L = fx["batch"].txt_ids.shape[1]
     assert float(loss) == 0.0
     assert (np.asarray(ctx.additive_mask)[:, 0, 0, L:] == -10000.0).all()
-    ctx, loss = A.episode_context(fx["params"], fx["batch"], model_config=fx["cfg"], agent_config=AGENT)
-    assert float(loss) > 0
+    ctx, loss = context(fx["params"], fx["batch"], model_config=fx["cfg"], agent_config=AGENT)
+    # the fixture's alignment loss (align out.loss), from the batch built by make_batch
+    assert abs(float(loss) - float(fx["z"]["teacher.02.align_with_contrastive_loss.out.loss"])) <= TOL
     np.testing.assert_array_equal(np.asarray(ctx.additive_mask)[:, 0, 0, L:] == 0, fx["batch"].imagine_masks)
 
 
@@ -307,6 +309,10 @@ def test_bad_config_and_mode(fx):
         A.AgentConfig(expert="ndtw")
     with pytest.raises(ConfigError, match="feat_dropout"):
         A.AgentConfig(feat_dropout=1.0)
+    with pytest.raises(DataError, match=r"table has shape \(3, 36, 32\), the world needs \(73, 36, D\)"):
+        A.make_env(fx["world"], np.zeros((3, 36, 32), np.float32))
+    with pytest.raises(ConfigError, match="image_feat_size=32"):
+        A.make_env(fx["world"], np.zeros((73, 36, 16), np.float32), fx["cfg"])
 
 
 @pytest.mark.slow  # uses the teacher rollout

@@ -5,7 +5,9 @@ Public API (stable; the train loop codes against it):
   AgentConfig                 frozen dataclass: max_action_len, ml_weight, cosine_weight, feat_dropout,
                               expert, n_max (GraphMap node slots), alignment options, null_imaginations
   AgentEnv(world, view_feats) the device-resident world (environment.WorldArrays) + (R, 36, D) view
-                              features in ``World.feature_keys`` row order (``ViewFeatureStore.table``)
+                              features in ``World.feature_keys`` row order (``ViewFeatureStore.table``);
+                              build it with make_env(world, table, model_config)
+  safe_n_max(world, T)        GraphMap slots that cannot overflow on that world
   rollout(params, batch, rng, *, env, model_config, agent_config, mode, train=None, train_ml=None)
         -> RolloutOutput      mode 'teacher' | 'argmax' | 'sample'; a pure function, jit it with
                               ``jit_rollout`` (static: model_config, agent_config, mode, train, train_ml)
@@ -96,6 +98,20 @@ class AgentEnv(NamedTuple):
 
     world: E.WorldArrays
     view_feats: jax.Array
+
+
+def make_env(world: E.World, view_feats, model_config: duet.DuetConfig | None = None) -> AgentEnv:
+    """An :class:`AgentEnv` from the host world and its feature table (``ViewFeatureStore.table(
+    world.feature_keys)``), checking the table's shape against the world (and the model)."""
+    view_feats = np.asarray(view_feats) if not isinstance(view_feats, jax.Array) else view_feats
+    want = (len(world.feature_keys), E.NUM_VIEWS)
+    if view_feats.ndim != 3 or tuple(view_feats.shape[:2]) != want:
+        raise DataError(f"make_env: the view-feature table has shape {tuple(view_feats.shape)}, the world needs "
+                        f"({want[0]}, {want[1]}, D) rows in World.feature_keys order")
+    if model_config is not None and view_feats.shape[2] != model_config.image_feat_size:
+        raise ConfigError(f"make_env: view features of size {view_feats.shape[2]}, the model expects "
+                          f"image_feat_size={model_config.image_feat_size}")
+    return AgentEnv(world.arrays, jnp.asarray(view_feats, jnp.float32))
 
 
 class RolloutOutput(NamedTuple):
