@@ -326,6 +326,13 @@ def _view_labels(cands: Sequence, width: int) -> list[str]:
     return labels + [f"view {j - n}" for j in range(n, width)]
 
 
+# Compiled once per shape: op-by-op dispatch of the same functions compiles every primitive separately.
+_text_attention_jit = jax.jit(imagination_text_attention, static_argnums=4)
+_sub_instruction_jit = jax.jit(sub_instruction_attention)
+_viewpoint_attention_jit = jax.jit(viewpoint_attention, static_argnums=5)
+_view_attention_jit = jax.jit(imagination_view_attention, static_argnums=1)
+
+
 def analyze_pivots(params: Params, config: duet.DuetConfig, run, chunk_views=None) -> Pivots:
     """Relations 1 and 2 on a ``recorded.RecordedRun`` (fixture or rollout recording).
 
@@ -342,8 +349,8 @@ def analyze_pivots(params: Params, config: duet.DuetConfig, run, chunk_views=Non
     text_probs, mass, lift = {}, {}, {}
     chance = None
     for scale, enc in SCALES.items():
-        probs = imagination_text_attention(params[enc]["layers"], txt, tm, imag, config)
-        rel = sub_instruction_attention(probs, spans, tm)
+        probs = _text_attention_jit(params[enc]["layers"], txt, tm, imag, config)
+        rel = _sub_instruction_jit(probs, jnp.asarray(spans), tm)
         text_probs[scale] = np.asarray(probs)
         mass[scale], lift[scale] = np.asarray(rel["mass"]), np.asarray(rel["lift"])
         chance = np.asarray(rel["chance"])
@@ -374,8 +381,8 @@ def analyze_pivots(params: Params, config: duet.DuetConfig, run, chunk_views=Non
     for t in sorted({int(x) for x in ref_step.ravel() if x >= 0}):
         s = run.steps[t]
         i_ = {n: jnp.asarray(v) for n, v in s.inputs.items()}
-        att = viewpoint_attention(params, ctx, i_["vp_img_embeds"], i_["vp_pos_fts"], i_["vp_masks"], config)
-        rel = np.asarray(imagination_view_attention(att, n_txt, i_["vp_masks"])["share"])
+        att = _viewpoint_attention_jit(params, ctx, i_["vp_img_embeds"], i_["vp_pos_fts"], i_["vp_masks"], config)
+        rel = np.asarray(_view_attention_jit(att, n_txt, i_["vp_masks"])["share"])
         w = rel.shape[-1]
         for i, kk in zip(*np.nonzero(ref_step == t)):
             share[:, i, :, kk, :w] = rel[:, i, :, kk]
