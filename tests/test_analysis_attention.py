@@ -300,3 +300,22 @@ def test_pivot_tables_and_cli(teacher_pivots, reference_dir, tmp_path):
     bad = parser.parse_args(["analyze", "attention", "--recording", str(reference_dir / "duet_tiny"),
                              "--run", "nope", "--out", str(tmp_path / "x.json")])
     assert bad.func(bad) == 1 and not (tmp_path / "x.json").exists()
+
+
+def test_probe_equals_real_attention_of_a_view_equal_to_the_imagination(duet_tiny):
+    """The documented meaning of the probe: a visual token equal to imagination k, in layer 0, puts on the
+    text exactly the probe's distribution (the real cross-attention restricted to the text columns and
+    renormalised)."""
+    params, config, run = duet_tiny
+    txt, tm = jnp.asarray(run.txt_embeds), jnp.asarray(run.txt_masks)
+    imag, im = jnp.asarray(run.imagine_embeds), jnp.asarray(run.imagine_masks)
+    ctx = duet.episode_context(txt, tm, imag, im)
+    n_txt = txt.shape[1]
+    for enc in ("local_encoder", "global_encoder"):
+        lp = params[enc]["layers"]
+        probe = np.asarray(A.imagination_text_attention(lp, txt, tm, imag, config))[0]       # (B, h, K, L)
+        visn_masks = jnp.ones(imag.shape[:2], bool)
+        att = A.cross_modal_attention(lp[:1], imag, ctx, layers.extended_attention_mask(visn_masks), config)
+        real = np.asarray(att.cross)[0][..., :n_txt]                                           # (B, h, K, L)
+        real = real / real.sum(-1, keepdims=True)
+        np.testing.assert_allclose(probe, real, rtol=1e-4, atol=1e-6)
