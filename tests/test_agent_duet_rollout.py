@@ -7,7 +7,8 @@ map); no recorded intermediate array is fed in. Checked: teacher targets exactly
 contrastive / total losses to 1e-4, the decision logits of every step (and their -inf pattern), the
 trajectories (segment lists, incl. the stop-time jump) exactly, the env actions per step. The sampled
 rollout is checked against a float64 host implementation of the `spl` expert and the graph, and the
-DAgger loss for finite, non-zero gradients.
+DAgger loss for finite, non-zero gradients. The REVERIE `teacher` run (objects in the panorama,
+object-grounding loss, pred_objid) is reproduced the same way, with the objects rebuilt too.
 """
 import json
 
@@ -21,7 +22,7 @@ from imaginejax.agents import batching as BT
 from imaginejax.agents import duet_agent as A
 from imaginejax.data.r2r import Episode
 from imaginejax.env import environment as E
-from imaginejax.env.graphs import load_graphs
+from imaginejax.env.graphs import load_graphs, neighbour_candidate, view_elevation, view_heading
 from imaginejax.errors import ConfigError, DataError
 
 TOL = 1e-4
@@ -282,6 +283,124 @@ def test_dagger_loss_gradients(fx):
     for part in ("['imagination_mlp']", "['imagination_type_embedding']", "['text_encoder']",
                  "['panorama_encoder']", "['global_encoder']", "['local_encoder']", "['fusion_gate']"):
         assert norm(part) > 0, part
+
+
+# ------------------------------------------------------------------------------------------------ REVERIE
+
+
+def _rebuild_reverie_env(fx, ep, z):
+    """View features and objects of the REVERIE run. An object's recorded angle feature is relative to
+    the agent's continuous heading / elevation at that step (the episode's heading until the first
+    move, then the view through which the previous node saw the target), so adding that pose back
+    gives the absolute direction; box features [h/480, w/640, area] give the pixel size."""
+    world, graphs = fx["world"], fx["graphs"]
+    W = world.arrays
+    items, rec = ep["items"], ep["runs"]["teacher"]
+    observe = jax.jit(E.observe_duet)
+    zeros = jnp.zeros((len(world.feature_keys), 36, 32), jnp.float32)
+    table = np.zeros((len(world.feature_keys), 36, 32), np.float32)
+    objects = {}
+    cur = [it["path"][0] for it in items]
+    heading, elevation, n_moves = [float(it["heading"]) for it in items], [0.0] * len(items), [0] * len(items)
+    for call in (c for c in rec["calls"] if c["mode"] == "panorama"):
+        t, p = call["step"], call["prefix"]
+        vf, loc = z[p + ".in.view_img_fts"], z[p + ".in.loc_fts"]
+        of, ol = z[p + ".in.obj_img_fts"], z[p + ".in.obj_lens"]
+        for b, it in enumerate(items):
+            if not rec["active_per_step"][t][b]:
+                continue
+            s, n = world.encode(it["scan"], cur[b])
+            o = observe(W, zeros, E.reset(W, [s], [n], [0.0]))
+            L, k = int(o.view_lens[0]), int(ol[b])
+            row = int(W.feat_rows[s, n])
+            table[row, np.asarray(o.view_ids[0, :L])] = vf[b, :L]
+            obj_loc = loc[b, L:L + k].astype(np.float64)
+            objects[world.feature_keys[row]] = dict(
+                feats=of[b, :k], obj_ids=call["obj_ids"][b],
+                headings=np.arctan2(obj_loc[:, 0], obj_loc[:, 1]) + heading[b],
+                elevations=np.arctan2(obj_loc[:, 2], obj_loc[:, 3]) + elevation[b],
+                sizes=np.stack([obj_loc[:, 5] * 640, obj_loc[:, 4] * 480], 1))
+        for b, a in enumerate(rec["env_actions_per_step"][t]):
+            if a is None:
+                continue
+            n_moves[b] += 1
+            seg = rec["trajectories"][b]["path"][n_moves[b]]
+            prev = seg[-2] if len(seg) > 1 else cur[b]
+            pid = neighbour_candidate(graphs[items[b]["scan"]], prev, a).point_id
+            heading[b], elevation[b] = float(view_heading(pid)), float(view_elevation(pid))
+            cur[b] = a
+    assert sum(len(v["obj_ids"]) for v in objects.values()) >= 5
+    return table, objects
+
+
+@pytest.fixture(scope="module")
+def reverie(fx, data_dir):
+    ref = data_dir / "reference" / "duet_tiny"
+    ep = json.loads((ref / "episodes.json").read_text())["reverie"]
+    z = fx["z"]
+    params, _, cfg = import_duet_checkpoint(ref / "state_dict.pt", num_heads=4, og_head_path=ref / "reverie_og_head.pt")
+    table, objects = _rebuild_reverie_env(fx, ep, z)
+    env = A.make_env(fx["world"], table, cfg, objects=A.object_table(fx["world"], objects))
+    feats = z["reverie.teacher.01.imagine.in.imagine_feats"]
+    eps, imags = [], {}
+    for b, it in enumerate(ep["items"]):
+        eps.append(Episode(it["instr_id"], it["path_id"], it["scan"], tuple(it["path"]), float(it["heading"]),
+                           it["instruction"], 0, source="duet_tiny/reverie", instr_encoding=tuple(it["instr_encoding"]),
+                           imagine_flags=(True,), obj_id=it["objId"], goal_viewpoints=tuple(it["end_vps"])))
+        imags[it["instr_id"]] = feats[b]
+    batch, meta = BT.make_batch(eps, fx["world"], BUCKETS, imaginations=imags, imagination_dim=64, task="reverie")
+    agent = A.AgentConfig(n_max=N_MAX, detach_text=False)  # the REVERIE script does not detach the text
+    out = A.jit_rollout(params, batch, None, env=env, model_config=cfg, agent_config=agent, mode="teacher",
+                        train=False, train_ml=1.0)
+    return dict(ep=ep, batch=batch, meta=meta, out=jax.tree.map(np.asarray, out), env=env, cfg=cfg, params=params)
+
+
+@pytest.mark.slow  # its own compilation (objects in the panorama)
+def test_reverie_teacher_run(fx, reverie):
+    rec, z, out, batch = reverie["ep"]["runs"]["teacher"], fx["z"], reverie["out"], reverie["batch"]
+    counts = z["reverie.teacher.02.align_with_contrastive_loss.derived.np_token_counts"]
+    np.testing.assert_array_equal(batch.np_token_counts[:3, :1, : counts.shape[2]], counts)
+    assert not batch.np_token_counts[:, 1:].any()
+    navs = [c for c in rec["calls"] if c["mode"] == "navigation"]
+    worst = 0.0
+    for t, call in enumerate(navs):
+        p = call["prefix"]
+        np.testing.assert_array_equal(out.targets[t, :3], z[p + ".derived.nav_targets"], err_msg=p)
+        np.testing.assert_array_equal(out.obj_targets[t, :3], z[p + ".derived.obj_targets"], err_msg=p)
+        assert abs(float(out.ce[t]) - float(z[p + ".derived.nav_ce_sum"])) <= TOL
+        assert abs(float(out.og_ce[t]) - float(z[p + ".derived.obj_ce_sum"])) <= TOL
+        ref = z[p + ".out.fused_logits"]
+        act = np.array(rec["active_per_step"][t])
+        mine = out.logits[t, :3, : ref.shape[1]][act]
+        np.testing.assert_array_equal(np.isfinite(mine), np.isfinite(ref[act]))
+        fin = np.isfinite(ref[act])
+        worst = max(worst, float(np.abs(mine[fin] - ref[act][fin]).max()))
+    assert worst <= TOL
+    assert (out.obj_targets[: len(navs)] >= 0).sum() >= 3  # the object loss was exercised
+    logs = rec["logs"]
+    assert abs(float(out.il_loss) - logs["IL_loss"][0]) <= TOL
+    assert abs(float(out.og_loss) - logs["OG_loss"][0]) <= TOL
+    assert abs(float(out.contrastive_loss) - logs["contrastive_loss"][0]) <= TOL
+    assert abs(float(out.loss) - rec["total_loss"]) <= TOL
+    preds = A.predictions(out, fx["world"], reverie["meta"], reverie=True)
+    assert [p["trajectory"] for p in preds] == [r["path"] for r in rec["trajectories"]]
+    assert [p["pred_objid"] for p in preds] == [r["pred_objid"] for r in rec["trajectories"]]
+    print(f"\nreverie teacher: max |logit diff| {worst:.2e}, loss {float(out.loss):.6f} vs {rec['total_loss']:.6f}")
+
+
+def test_reverie_needs_objects_head_and_batch_fields(fx):
+    objects = A.object_table(fx["world"], {})
+    env = A.make_env(fx["world"], np.asarray(fx["env"].view_feats), fx["cfg"], objects=objects)
+    with pytest.raises(ConfigError, match="no object-grounding head"):
+        A.rollout(fx["params"], fx["batch"], None, env=env, model_config=fx["cfg"], agent_config=AGENT, mode="argmax")
+    cfg = A.duet.DuetConfig.tiny(obj_feat_size=32)
+    with pytest.raises(ConfigError, match="task='reverie'"):
+        A.rollout(fx["params"], fx["batch"], None, env=env, model_config=cfg, agent_config=AGENT, mode="argmax")
+    with pytest.raises(DataError, match="not viewpoints of the world"):
+        A.object_table(fx["world"], {"nope_x": dict(feats=np.zeros((1, 32)), obj_ids=[1], headings=[0.0],
+                                                    elevations=[0.0], sizes=[[1, 1]])})
+    with pytest.raises(DataError, match="REVERIE episode needs obj_id"):
+        BT.make_batch(fx["eps"][:1], fx["world"], BUCKETS, imagination_dim=64, task="reverie")
 
 
 # ------------------------------------------------------------------------------------------------ cheap

@@ -44,6 +44,9 @@ class AgentBatch(NamedTuple):
     gt_path: np.ndarray  # (B, P) int32 ground-truth path nodes, -1 padded
     gt_len: np.ndarray  # (B,) int32 number of ground-truth viewpoints (the goal is gt_path[gt_len - 1])
     item_mask: np.ndarray  # (B,) bool: a real episode (False: batch padding)
+    # REVERIE only (None for R2R)
+    obj_id: np.ndarray | None = None  # (B,) int32 target object id (-1: padding item)
+    end_vps: np.ndarray | None = None  # (B, G) int32 goal viewpoints (object visible), -1 padded
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,7 @@ class BucketConfig:
     text_lengths: tuple[int, ...] = (48, 64, 96, 128, 192, 256, 512)
     imagination_counts: tuple[int, ...] = (4, 8, 16)
     max_path_len: int = 20
+    max_goal_viewpoints: int = 16  # REVERIE: goal viewpoints per episode
 
     def __post_init__(self):
         if self.batch_size < 1:
@@ -151,8 +155,12 @@ def make_batch(
     imaginations: ImaginationStore | Mapping[str, np.ndarray] | None = None,
     noun_phrase_segs: Mapping[str, list] | None = None,
     imagination_dim: int,
+    task: str = "r2r",
 ) -> tuple[AgentBatch, BatchMeta]:
     """Pad ``episodes`` (at most ``buckets.batch_size``) into one :class:`AgentBatch`.
+
+    task: 'r2r' (noun-phrase anchors per sub-instruction) or 'reverie' (one goal imagination per
+      instruction, anchored to all valid tokens; episodes need ``obj_id`` and ``goal_viewpoints``).
 
     episodes: with ``instr_encoding`` (``imaginejax.data.r2r.encode_instructions``) and, when
       ``imaginations`` is given, ``imagine_flags``.
@@ -163,6 +171,8 @@ def make_batch(
     imagination_dim: the imagination feature size (= the model's hidden size).
     """
     episodes = list(episodes)
+    if task not in ("r2r", "reverie"):
+        raise ConfigError(f"make_batch: task must be 'r2r' or 'reverie', got {task!r}")
     if not episodes:
         raise DataError("make_batch: no episodes")
     B = buckets.batch_size
@@ -197,6 +207,13 @@ def make_batch(
         need = max((len(f) for f in flags if any(f)), default=0)
         K = pick_bucket(max(need, 1), buckets.imagination_counts, "number of sub-instructions")
         imag, imag_masks = imagination_arrays(flags, feats, pad_to=K)
+    if imaginations is not None and task == "reverie":
+        for e, fl in zip(episodes, flags):
+            if len(fl) != 1:
+                raise DataError(f"{_where(e)}: REVERIE has one goal imagination per instruction, got {len(fl)} flags")
+        # the anchor of the single imagination is the mean over every valid token
+        counts = (txt_masks[: len(episodes), None, :] & imag_masks[:, :, None]).astype(np.int32)
+    elif imaginations is not None:
         segs = []
         for e, fl in zip(episodes, flags):
             s = None if noun_phrase_segs is None else noun_phrase_segs.get(e.instr_id)
@@ -220,6 +237,22 @@ def make_batch(
 
     scan, start, heading, gt = E.encode_episodes(world, episodes, buckets.max_path_len)
     gt_len = (gt >= 0).sum(1).astype(np.int32)
+    obj_id = end_vps = None
+    if task == "reverie":
+        obj_id = np.full((B,), -1, np.int32)
+        end_vps = np.full((B, buckets.max_goal_viewpoints), -1, np.int32)
+        for b, e in enumerate(episodes):
+            if e.obj_id is None or not e.goal_viewpoints:
+                raise DataError(f"{_where(e)}: a REVERIE episode needs obj_id and goal_viewpoints")
+            if len(e.goal_viewpoints) > buckets.max_goal_viewpoints:
+                raise ConfigError(f"{_where(e)}: {len(e.goal_viewpoints)} goal viewpoints > "
+                                  f"max_goal_viewpoints={buckets.max_goal_viewpoints}")
+            obj_id[b] = e.obj_id
+            for j, vp in enumerate(e.goal_viewpoints):
+                try:
+                    end_vps[b, j] = world.encode(e.scan, vp)[1]
+                except DataError as err:
+                    raise DataError(f"{_where(e)}: goal viewpoint: {err}") from None
 
     def pad(x, fill=0):
         out = np.full((B,) + x.shape[1:], fill, x.dtype)
@@ -233,7 +266,7 @@ def make_batch(
         imagine_feats=pad(imag.astype(np.float32)), imagine_masks=pad(imag_masks),
         np_token_counts=pad(counts.astype(np.int32)),
         scan=pad(scan), start=pad(start), heading=pad(heading),
-        gt_path=pad(gt, -1), gt_len=pad(gt_len), item_mask=item_mask,
+        gt_path=pad(gt, -1), gt_len=pad(gt_len), item_mask=item_mask, obj_id=obj_id, end_vps=end_vps,
     )
     # a padded item still needs a valid start (row 0 of its scan) to observe something; its goal is itself
     batch.gt_path[len(episodes):, 0] = 0

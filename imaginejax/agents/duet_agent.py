@@ -30,8 +30,12 @@ Losses (as ``GMapNavAgent``): IL = sum over steps of CrossEntropy(ignore -100, r
 decision logits, times ``train_ml`` / B (B = real items of the batch); plus ``cosine_weight`` x the
 alignment loss, once per rollout (so twice per DAgger iteration).
 
-Not covered: REVERIE (objects in the environment, object-grounding loss), fusion 'local' (a local
-action space), the ``ndtw`` expert.
+REVERIE (``AgentEnv.objects`` set, ``make_batch(task='reverie')``): the viewpoint's objects follow the
+views in the panorama, the object-grounding loss (target: the goal object's local slot at a goal
+viewpoint) is added like the IL loss, the spl expert also gives the teacher targets, the training
+stop rule is "at a goal viewpoint", and the object predicted at the stop node is ``pred_objid``.
+
+Not covered: fusion 'local' (a local action space), the ``ndtw`` expert.
 """
 from __future__ import annotations
 
@@ -93,14 +97,66 @@ def safe_n_max(world: E.World, max_action_len: int = 15) -> int:
     return max(bound, 2)
 
 
+class ObjectTable(NamedTuple):
+    """REVERIE objects per feature-table row (viewpoint), M = max objects per viewpoint."""
+
+    feats: jax.Array       # (R, M, D_obj) float32
+    headings: jax.Array    # (R, M) float32 absolute heading of the object (rad)
+    elevations: jax.Array  # (R, M) float32 absolute elevation
+    boxes: jax.Array       # (R, M, 3) float32 [h / 480, w / 640, area] box features
+    obj_ids: jax.Array     # (R, M) int32, -1 padding
+    counts: jax.Array      # (R,) int32
+
+
+def object_table(world: E.World, objects: dict, max_objects: int | None = None) -> ObjectTable:
+    """Host side: ``{"<scan>_<vp>": {'feats': (n, D), 'headings': (n,), 'elevations': (n,),
+    'sizes': (n, 2) as (w, h) pixels, 'obj_ids': (n,)}}`` -> an :class:`ObjectTable` in
+    ``World.feature_keys`` row order; viewpoints without an entry have no objects. ``max_objects``
+    keeps the first ones (the original's train env: 20)."""
+    rows = {k: i for i, k in enumerate(world.feature_keys)}
+    unknown = sorted(set(objects) - set(rows))
+    if unknown:
+        raise DataError(f"object_table: {len(unknown)} key(s) are not viewpoints of the world, first {unknown[0]!r}")
+    dims = {np.asarray(v["feats"]).shape[-1] for v in objects.values() if len(v["obj_ids"])}
+    if len(dims) > 1:
+        raise DataError(f"object_table: object feature sizes differ: {sorted(dims)}")
+    D = dims.pop() if dims else 1
+    n = [min(len(v["obj_ids"]), max_objects or len(v["obj_ids"])) for v in objects.values()]
+    M = max([1] + n)
+    R = len(world.feature_keys)
+    feats = np.zeros((R, M, D), np.float32)
+    heads, elevs = np.zeros((R, M), np.float32), np.zeros((R, M), np.float32)
+    boxes = np.zeros((R, M, 3), np.float32)
+    ids = np.full((R, M), -1, np.int32)
+    counts = np.zeros((R,), np.int32)
+    for key, v in objects.items():
+        r = rows[key]
+        k = min(len(v["obj_ids"]), max_objects or len(v["obj_ids"]))
+        f = np.asarray(v["feats"], np.float32)
+        sizes = np.asarray(v["sizes"], np.float64).reshape(-1, 2)
+        if f.shape[0] != len(v["obj_ids"]) or sizes.shape[0] != len(v["obj_ids"]):
+            raise DataError(f"object_table: {key}: feats / sizes / obj_ids disagree on the number of objects")
+        feats[r, :k] = f[:k]
+        heads[r, :k] = np.asarray(v["headings"])[:k]
+        elevs[r, :k] = np.asarray(v["elevations"])[:k]
+        w, h = sizes[:k, 0], sizes[:k, 1]
+        boxes[r, :k, 0], boxes[r, :k, 1] = h / 480, w / 640
+        boxes[r, :k, 2] = boxes[r, :k, 0] * boxes[r, :k, 1]
+        ids[r, :k] = np.asarray(v["obj_ids"])[:k]
+        counts[r] = k
+    return ObjectTable(*(jnp.asarray(x) for x in (feats, heads, elevs, boxes, ids, counts)))
+
+
 class AgentEnv(NamedTuple):
-    """Device-resident environment: world arrays + the (R, 36, D) view-feature table."""
+    """Device-resident environment: world arrays + the (R, 36, D) view-feature table (+ REVERIE objects)."""
 
     world: E.WorldArrays
     view_feats: jax.Array
+    objects: ObjectTable | None = None
 
 
-def make_env(world: E.World, view_feats, model_config: duet.DuetConfig | None = None) -> AgentEnv:
+def make_env(world: E.World, view_feats, model_config: duet.DuetConfig | None = None,
+             objects: ObjectTable | None = None) -> AgentEnv:
     """An :class:`AgentEnv` from the host world and its feature table (``ViewFeatureStore.table(
     world.feature_keys)``), checking the table's shape against the world (and the model)."""
     view_feats = np.asarray(view_feats) if not isinstance(view_feats, jax.Array) else view_feats
@@ -111,7 +167,9 @@ def make_env(world: E.World, view_feats, model_config: duet.DuetConfig | None = 
     if model_config is not None and view_feats.shape[2] != model_config.image_feat_size:
         raise ConfigError(f"make_env: view features of size {view_feats.shape[2]}, the model expects "
                           f"image_feat_size={model_config.image_feat_size}")
-    return AgentEnv(world.arrays, jnp.asarray(view_feats, jnp.float32))
+    if objects is not None and objects.feats.shape[0] != len(world.feature_keys):
+        raise DataError(f"make_env: the object table has {objects.feats.shape[0]} rows, the world {len(world.feature_keys)}")
+    return AgentEnv(world.arrays, jnp.asarray(view_feats, jnp.float32), objects)
 
 
 class RolloutOutput(NamedTuple):
@@ -129,10 +187,56 @@ class RolloutOutput(NamedTuple):
     stop_node: jax.Array     # (B,) node of the stop-time jump target (-1: ended without a jump)
     overflow: jax.Array      # (B,) bool the map ran out of node slots
     invalid: jax.Array       # (B,) bool the env was asked for an impossible move
+    obj_targets: jax.Array   # (T, B) int32 REVERIE object-grounding targets (index into the 1+V local slots)
+    og_ce: jax.Array         # (T,) object-grounding CrossEntropy sum per step (0 for R2R)
+    pred_objid: jax.Array    # (B,) int32 REVERIE predicted object at the stop node (-1: None / R2R)
     il_loss: jax.Array       # () sum_t ce_t * train_ml / B
+    og_loss: jax.Array       # () sum_t og_ce_t * train_ml / B (REVERIE)
     align_loss: jax.Array    # () unweighted alignment loss
     contrastive_loss: jax.Array  # () cosine_weight * align_loss
-    loss: jax.Array          # () il_loss + contrastive_loss
+    loss: jax.Array          # () il_loss + og_loss + contrastive_loss
+
+
+def _check_reverie(env: AgentEnv, batch: AgentBatch, model_config: duet.DuetConfig) -> None:
+    if env.objects is None:
+        return
+    if not model_config.object_head:
+        raise ConfigError("rollout: the env has objects (REVERIE) but the model has no object-grounding head")
+    if batch.obj_id is None or batch.end_vps is None:
+        raise ConfigError("rollout: the env has objects (REVERIE) but the batch has no obj_id / end_vps "
+                          "(make_batch(..., task='reverie'))")
+
+
+def _observe_objects(objects: ObjectTable, world: E.WorldArrays, st: E.EnvState, o: E.DuetObservation,
+                     heading, elevation, angle_feat_size: int):
+    """REVERIE panorama: views then the viewpoint's objects. Object angle features are relative to the
+    agent's (continuous) heading / elevation. Returns (obj_feats, obj_lens, obj_ids, loc_fts, nav_types)
+    with loc_fts / nav_types over the V_views + M token slots."""
+    rows = world.feat_rows[st.scan, st.node]
+    obj_fts = objects.feats[rows]
+    obj_lens = objects.counts[rows]
+    obj_ids = objects.obj_ids[rows]
+    h = objects.headings[rows] - heading[:, None]
+    e = objects.elevations[rows] - elevation[:, None]
+    ang = jnp.tile(jnp.stack([jnp.sin(h), jnp.cos(h), jnp.sin(e), jnp.cos(e)], -1), (1, 1, angle_feat_size // 4))
+    obj_loc = jnp.concatenate([ang, objects.boxes[rows]], -1)
+    width = o.loc_fts.shape[1] + obj_fts.shape[1]
+    loc = duet._gather_views_and_objects(o.loc_fts, o.view_lens, obj_loc, obj_lens, width)
+    pos = jnp.arange(width)[None, :]
+    vl = o.view_lens[:, None]
+    view_nav = jnp.take_along_axis(o.nav_types, jnp.clip(pos, 0, o.nav_types.shape[1] - 1), 1)
+    nav_types = jnp.where(pos < vl, view_nav, jnp.where(pos < vl + obj_lens[:, None], 2, 0)).astype(jnp.int32)
+    return obj_fts, obj_lens, obj_ids, loc, nav_types
+
+
+def object_targets(cur, end_vps, gt_obj_id, obj_ids, obj_lens, view_lens):
+    """``_teacher_object``: at a goal viewpoint, the local slot view_len + 1 + k of the target object
+    (k its index among the viewpoint's objects), else -100."""
+    at_end = jnp.any((end_vps == cur[:, None]) & (end_vps >= 0), -1)
+    k_ok = (obj_ids == gt_obj_id[:, None]) & (jnp.arange(obj_ids.shape[1])[None, :] < obj_lens[:, None])
+    found = k_ok.any(-1)
+    tgt = view_lens + 1 + jnp.argmax(k_ok, -1)
+    return jnp.where(at_end & found, tgt, IGNORE_ID).astype(jnp.int32)
 
 
 def _check_static(model_config: duet.DuetConfig, agent_config: AgentConfig, mode: str) -> None:
@@ -203,12 +307,15 @@ def spl_expert_targets(nav: dict, world: E.WorldArrays, scan, cur, goal) -> jax.
 
 
 def cross_entropy_sum(logits, targets) -> jax.Array:
-    """torch CrossEntropyLoss(ignore_index=-100, reduction='sum'); -inf logits are allowed (the
-    [stop] entry is always finite, so ignored rows use it as a safe index)."""
-    safe = jnp.where(targets >= 0, targets, 0)
+    """torch CrossEntropyLoss(ignore_index=-100, reduction='sum'); -inf logits are allowed. Ignored rows
+    (which may be all -inf, e.g. no objects) are replaced by zeros first, so neither the value nor the
+    gradient sees a NaN."""
+    keep = targets >= 0
+    logits = jnp.where(keep[:, None], logits, 0.0)
+    safe = jnp.where(keep, targets, 0)
     lse = jax.nn.logsumexp(logits, -1)
     picked = jnp.take_along_axis(logits, safe[:, None], -1)[:, 0]
-    return jnp.sum(jnp.where(targets >= 0, lse - picked, 0.0))
+    return jnp.sum(jnp.where(keep, lse - picked, 0.0))
 
 
 def _defaults(agent_config: AgentConfig, mode: str, train, train_ml):
@@ -240,6 +347,7 @@ def rollout(
     compilation per (batch shapes, configs, train).
     """
     _check_static(model_config, agent_config, mode)
+    _check_reverie(env, batch, model_config)
     train, train_ml = _defaults(agent_config, mode, train, train_ml)
     if rng is None:
         if train or mode == "sample":
@@ -252,7 +360,8 @@ def rollout(
 def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentEnv,
              model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool) -> RolloutOutput:
     """The rollout with the mode (index into MODES) and the IL weight as traced scalars."""
-    W, view_feats = env.world, env.view_feats
+    W, view_feats, objects = env.world, env.view_feats, env.objects
+    reverie = objects is not None
     T = agent_config.max_action_len
     is_teacher, is_argmax = mode_code == 0, mode_code == 1
     item_mask = jnp.asarray(batch.item_mask, bool)
@@ -281,12 +390,21 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
         active = ~st.ended
         o = E.observe_duet(W, view_feats, st, model_config.angle_feat_size)
         view_fts = layers.dropout(o.view_img_fts, agent_config.feat_dropout, k_drop)
-        pano, pano_masks = duet.encode_panorama(params, view_fts, o.loc_fts, o.nav_types, o.view_lens,
-                                                model_config, rng=k_pano)
+        if reverie:
+            k_drop_obj = None if k_drop is None else jax.random.fold_in(k_drop, 1)
+            obj_fts, obj_lens, obj_ids, loc_fts, nav_types = _observe_objects(
+                objects, W, st, o, heading, elevation, model_config.angle_feat_size)
+            obj_fts = layers.dropout(obj_fts, agent_config.feat_dropout, k_drop_obj)  # drop_env on objects too
+            pano, pano_masks = duet.encode_panorama(params, view_fts, loc_fts, nav_types, o.view_lens,
+                                                    model_config, obj_img_fts=obj_fts, obj_lens=obj_lens, rng=k_pano)
+        else:
+            nav_types = o.nav_types
+            pano, pano_masks = duet.encode_panorama(params, view_fts, o.loc_fts, nav_types, o.view_lens,
+                                                    model_config, rng=k_pano)
         m = gm.update_graph(m, W.positions[st.scan], st.node, o.candidates.nodes, active)
         m = gm.update_node_embeds(m, t, pano, pano_masks, active)
         # gmap / vp position features use the continuous heading: the episode's until the first move
-        nav = gm.navigation_inputs(m, heading, elevation, pano, pano_masks, o.nav_types)
+        nav = gm.navigation_inputs(m, heading, elevation, pano, pano_masks, nav_types)
         out = duet.navigate(
             params, ctx,
             gmap_img_embeds=nav["gmap_img_embeds"], gmap_step_ids=nav["gmap_step_ids"],
@@ -294,15 +412,32 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
             gmap_pair_dists=nav["gmap_pair_dists"], gmap_visited_masks=nav["gmap_visited_masks"],
             vp_img_embeds=nav["vp_img_embeds"], vp_pos_fts=nav["vp_pos_fts"], vp_masks=nav["vp_masks"],
             vp_nav_masks=nav["vp_nav_masks"], vp_cand_gmap_idx=nav["vp_cand_gmap_idx"],
+            vp_obj_masks=nav["vp_obj_masks"] if reverie else None,
             config=model_config, rng=k_nav,
         )
         logits = duet.decision_logits(out, model_config)
         frozen = jax.lax.stop_gradient(logits)
-        m = gm.record_stop_scores(m, t, jax.nn.softmax(frozen, -1)[:, 0], active)
-
-        # teacher: the next ground-truth viewpoint; sample / argmax: the spl expert
-        targets = jnp.where(is_teacher, teacher_targets(nav, t, gt_path, gt_len),
-                            spl_expert_targets(nav, W, st.scan, st.node, goal))
+        if reverie:
+            # the predicted object at this node: argmax of the object logits over its objects
+            obj_logits = out["obj_logits"]  # -inf off the object slots 1 + view_len + k
+            k_best = jnp.argmax(jax.lax.stop_gradient(obj_logits), -1) - 1 - o.view_lens
+            k_best = jnp.clip(k_best, 0, obj_ids.shape[1] - 1)
+            og = jnp.where(obj_lens > 0, jnp.take_along_axis(obj_ids, k_best[:, None], 1)[:, 0], -1)
+            m = gm.record_stop_scores(m, t, jax.nn.softmax(frozen, -1)[:, 0], active, og=og)
+            obj_tgt = jnp.where(active, object_targets(st.node, batch.end_vps, batch.obj_id, obj_ids, obj_lens,
+                                                       o.view_lens), IGNORE_ID)
+            og_ce = cross_entropy_sum(obj_logits, obj_tgt)
+            at_goal = jnp.any((batch.end_vps == st.node[:, None]) & (batch.end_vps >= 0), -1)
+            # REVERIE's _teacher_action: the spl expert under teacher forcing too
+            targets = spl_expert_targets(nav, W, st.scan, st.node, goal)
+        else:
+            m = gm.record_stop_scores(m, t, jax.nn.softmax(frozen, -1)[:, 0], active)
+            obj_tgt = jnp.full((B,), IGNORE_ID, jnp.int32)
+            og_ce = jnp.zeros((), logits.dtype)
+            at_goal = st.node == goal
+            # teacher: the next ground-truth viewpoint; sample / argmax: the spl expert
+            targets = jnp.where(is_teacher, teacher_targets(nav, t, gt_path, gt_len),
+                                spl_expert_targets(nav, W, st.scan, st.node, goal))
         targets = jnp.where(active, targets, IGNORE_ID)
         ce = cross_entropy_sum(logits, targets)
 
@@ -311,7 +446,7 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
         actions = jnp.where(is_teacher, targets, jnp.where(is_argmax, greedy, sampled))
         actions = jnp.where(active, jnp.maximum(actions, 0), 0)
         # argmax (evaluation) stops at action 0; training rollouts stop at the ground-truth goal
-        a_t_stop = jnp.where(is_argmax, actions == 0, st.node == goal)
+        a_t_stop = jnp.where(is_argmax, actions == 0, at_goal)
         stop = a_t_stop | nav["no_vp_left"] | (t == T - 1)
         res = gm.act(m, nav, actions, stop, active)
         st = E.move_to(W, st, res["target_ids"], res["prev_ids"])
@@ -322,7 +457,7 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
         ys = {
             "logits": logits, "targets": targets, "actions": actions, "active": active, "ce": ce,
             "move_ids": res["move_ids"], "jump_ids": res["jump_ids"], "stop_ids": res["stop_ids"],
-            "gmap_vp_ids": nav["gmap_vp_ids"],
+            "gmap_vp_ids": nav["gmap_vp_ids"], "obj_targets": obj_tgt, "og_ce": og_ce, "stop_og": res["stop_og"],
         }
         return (m, st, heading, elevation, moved), ys
 
@@ -331,13 +466,16 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
 
     n_items = jnp.maximum(jnp.sum(item_mask), 1).astype(jnp.float32)
     il_loss = jnp.sum(ys["ce"]) * train_ml / n_items
+    og_loss = jnp.sum(ys["og_ce"]) * train_ml / n_items
     contrastive = agent_config.cosine_weight * align_loss
     return RolloutOutput(
         logits=ys["logits"], targets=ys["targets"], actions=ys["actions"], active=ys["active"], ce=ys["ce"],
         move_ids=ys["move_ids"], jump_ids=ys["jump_ids"], gmap_vp_ids=ys["gmap_vp_ids"],
         final_node=st.node, stop_node=jnp.max(ys["stop_ids"], 0),
         overflow=m.overflow, invalid=st.invalid,
-        il_loss=il_loss, align_loss=align_loss, contrastive_loss=contrastive, loss=il_loss + contrastive,
+        obj_targets=ys["obj_targets"], og_ce=ys["og_ce"], pred_objid=jnp.max(ys["stop_og"], 0),
+        il_loss=il_loss, og_loss=og_loss, align_loss=align_loss, contrastive_loss=contrastive,
+        loss=il_loss + og_loss + contrastive,
     )
 
 
@@ -349,6 +487,7 @@ def jit_rollout(params, batch: AgentBatch, rng, *, env: AgentEnv, model_config: 
                 train_ml: float | None = None) -> RolloutOutput:
     """:func:`rollout`, compiled once per (batch shapes, model_config, agent_config, train) for all modes."""
     _check_static(model_config, agent_config, mode)
+    _check_reverie(env, batch, model_config)
     train, train_ml = _defaults(agent_config, mode, train, train_ml)
     if rng is None:
         if train or mode == "sample":
@@ -373,6 +512,8 @@ def dagger_rollouts(params, batch: AgentBatch, rng, *, env: AgentEnv, model_conf
         raise ConfigError("dagger_loss needs a PRNG key (dropout and sampling)")
     _check_static(model_config, agent_config, "sample")
     sample_batch = batch if sample_batch is None else sample_batch
+    _check_reverie(env, batch, model_config)
+    _check_reverie(env, sample_batch, model_config)
     keys = jax.random.split(rng, 2)
     codes = jnp.array([MODES.index("teacher"), MODES.index("sample")], jnp.int32)
     weights = jnp.array([agent_config.ml_weight, agent_config.sample_ml_weight], jnp.float32)
@@ -407,6 +548,7 @@ def dagger_loss(
     metrics = {
         "loss": loss,
         "IL_loss": teacher.il_loss + sampled.il_loss,
+        "OG_loss": teacher.og_loss + sampled.og_loss,
         "contrastive_loss": teacher.contrastive_loss + sampled.contrastive_loss,
         "teacher_IL_loss": teacher.il_loss,
         "sample_IL_loss": sampled.il_loss,
@@ -446,7 +588,12 @@ def trajectories(output: RolloutOutput, world: E.World, meta: BatchMeta) -> list
     return gm.trajectory_segments(tables, segments)
 
 
-def predictions(output: RolloutOutput, world: E.World, meta: BatchMeta) -> list[dict[str, Any]]:
-    """``[{'instr_id', 'trajectory'}]`` in the DUET format of ``imaginejax.eval``."""
-    return [{"instr_id": iid, "trajectory": traj}
-            for iid, traj in zip(meta.instr_ids, trajectories(output, world, meta))]
+def predictions(output: RolloutOutput, world: E.World, meta: BatchMeta, reverie: bool = False) -> list[dict[str, Any]]:
+    """``[{'instr_id', 'trajectory'}]`` in the DUET format of ``imaginejax.eval`` (REVERIE adds
+    ``pred_objid``, None when no object was predicted)."""
+    out = [{"instr_id": iid, "trajectory": traj}
+           for iid, traj in zip(meta.instr_ids, trajectories(output, world, meta))]
+    if reverie:
+        for rec, o in zip(out, np.asarray(output.pred_objid)):
+            rec["pred_objid"] = None if int(o) < 0 else int(o)
+    return out
