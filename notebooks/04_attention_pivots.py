@@ -172,3 +172,26 @@ ax.set_title("per head: fraction of imaginations whose referent view is a top-3 
 ax.legend(fontsize=8)
 fig.tight_layout()
 plt.show()
+
+# %% [markdown]
+# ## The coarse scale: GraphMap nodes attending to each imagination at the referent step
+# The global encoder's tokens are the map nodes (0 = [stop]); the referent viewpoint is a node of the map as
+# soon as it is a candidate.
+
+# %%
+fig, axes = plt.subplots(1, len(seen), figsize=(3.2 * len(seen), 3.4), squeeze=False)
+for ax, (b, k) in zip(axes[0], seen):
+    n = int(pivots.node_valid[b, k].sum())
+    share = pivots.node_share[:, b, :, k, :n].reshape(n_layers * n_heads, n)
+    im = ax.imshow(share, cmap="viridis", vmin=0, aspect="auto")
+    ref = pivots.referent_node[b, k]
+    if ref >= 0:
+        ax.add_patch(plt.Rectangle((ref - 0.5, -0.5), 1, len(head_names), fill=False, ec="red", lw=2))
+    ax.set_xticks(range(n))
+    ax.set_xticklabels([lab[:5] for lab in pivots.node_labels[b][k][:n]], rotation=90, fontsize=7)
+    ax.set_yticks(range(len(head_names)))
+    ax.set_yticklabels(head_names if ax is axes[0, 0] else [], fontsize=7)
+    ax.set_title(f"item {b}, imag. {k}, step {pivots.referent_step[b, k]}", fontsize=9)
+fig.colorbar(im, ax=axes, label="share over map nodes")
+fig.suptitle("GraphMap nodes attending to the imagination (red: the referent node)", fontsize=10)
+plt.show()

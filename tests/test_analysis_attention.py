@@ -212,7 +212,7 @@ def test_layer_loop_reproduces_duet_encoders(duet_tiny):
         b, lq = vm.shape
         lc = ctx.tokens.shape[1]
         assert vp.cross.shape == (config.num_x_layers, b, config.num_attention_heads, lq, lc)
-        assert vp.self.shape == (config.num_x_layers, b, config.num_attention_heads, lq, lq)
+        assert vp.self_attention.shape == (config.num_x_layers, b, config.num_attention_heads, lq, lq)
         np.testing.assert_allclose(np.asarray(vp.cross).sum(-1), 1.0, atol=1e-5)
         # masked (False-flag) imaginations receive no attention beyond the -10000 mask's exp(-10000) = 0
         n_txt = run.txt_embeds.shape[1]
@@ -262,6 +262,15 @@ def test_analyze_pivots_referents_and_view_shares(duet_tiny, teacher_pivots):
         col = np.where(run.steps[t].inputs["vp_masks"][b], col, 0.0)
         w = col.shape[-1]
         np.testing.assert_allclose(pv.view_share[:, b, :, k, :w], col / col.sum(-1, keepdims=True), rtol=1e-5)
+        # coarse scale: the referent is a GraphMap node at step t, and the node shares are its encoder's column
+        assert pv.node_labels[b][k][pv.referent_node[b, k]] == ref
+        g = A.graph_map_attention(params, ctx, s["gmap_img_embeds"], s["gmap_step_ids"], s["gmap_pos_fts"],
+                                  s["gmap_masks"], s["gmap_pair_dists"], config)
+        gcol = np.asarray(g.cross)[:, b, :, :, run.txt_embeds.shape[1] + k]
+        gcol = np.where(run.steps[t].inputs["gmap_masks"][b], gcol, 0.0)
+        n = gcol.shape[-1]
+        np.testing.assert_allclose(pv.node_share[:, b, :, k, :n], gcol / gcol.sum(-1, keepdims=True), rtol=1e-5)
+        assert not pv.node_share[:, b, :, k, n:].any()
         found += 1
     assert found >= 3      # the teacher run sees the referents of several imaginations
     # sub-instruction mass == sum of the probe over the span
@@ -287,7 +296,9 @@ def test_pivot_tables_and_cli(teacher_pivots, reference_dir, tmp_path):
         assert probs == sorted(probs, reverse=True)
         assert all(run.txt_masks[r["item"], t["index"]] for t in r["top_tokens"])
         assert all(t["id"] == run.txt_ids[r["item"], t["index"]] for t in r["top_tokens"])
-        assert ("top_views" in r) == (r["referent_step"] >= 0)
+        assert ("top_views" in r) == (r["referent_step"] >= 0) == ("top_nodes" in r)
+        if "top_nodes" in r:
+            assert len(r["top_nodes"]) == 2 and all(n["label"] for n in r["top_nodes"])
 
     parser = argparse.ArgumentParser()
     cli.register(parser.add_subparsers())

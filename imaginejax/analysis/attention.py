@@ -11,7 +11,7 @@ inspects. Everything returns arrays; the notebook ``notebooks/04_attention_pivot
 Recomputed attention (real, what the model computes)
   ``CrossModalAttention.cross`` (layers, B, heads, Lq, L + K): softmax over the context of the
   cross-attention of every visual query; columns [0, L) are the text tokens, [L, L + K) the imaginations.
-  ``CrossModalAttention.self`` (layers, B, heads, Lq, Lq): the visual self-attention that follows.
+  ``CrossModalAttention.self_attention`` (layers, B, heads, Lq, Lq): the visual self-attention that follows.
   The layer loop is re-implemented here from the shared primitives of ``imaginejax.models.layers``
   (``dense``, ``split_heads``, ``attention_kv``, ``attention_probs``, ``merge_heads``, ``layer_norm``,
   ``bert_ffn``) in evaluation mode; its output equals ``duet.encode_viewpoint`` /
@@ -78,10 +78,10 @@ class CrossModalAttention:
 
     output: jax.Array   # (B, Lq, H) the encoder output (= duet.encode_viewpoint / encode_graph_map)
     cross: jax.Array    # (layers, B, heads, Lq, L + K) visual queries over cat(text, imaginations)
-    self: jax.Array     # (layers, B, heads, Lq, Lq) visual self-attention (after the cross-attention)
+    self_attention: jax.Array  # (layers, B, heads, Lq, Lq) visual self-attention (after the cross-attention)
 
 
-jax.tree_util.register_dataclass(CrossModalAttention, data_fields=["output", "cross", "self"], meta_fields=[])
+jax.tree_util.register_dataclass(CrossModalAttention, data_fields=["output", "cross", "self_attention"], meta_fields=[])
 
 
 def _attention_with_probs(p: Params, x, context, additive_mask, num_heads: int, eps: float):
@@ -304,6 +304,11 @@ class Pivots:
     view_valid         (B, K, Lq) valid viewpoint tokens at that step
     view_labels        per (b, k): the labels of the viewpoint tokens at that step ('[stop]', candidate vpids,
                        'view j' for the other views)
+    node_share         (layers, B, heads, K, N)  the same for the coarse scale: GraphMap nodes attending to
+                       imagination k at its referent step
+    node_valid         (B, K, N) valid map entries at that step
+    referent_node      (B, K)    the referent's GraphMap entry at that step (-1 if it is not a map node)
+    node_labels        per (b, k): '[stop]' and the node viewpoint ids of the map at that step
     """
 
     text_probs: dict
@@ -318,6 +323,10 @@ class Pivots:
     view_share: np.ndarray
     view_valid: np.ndarray
     view_labels: list
+    node_share: np.ndarray
+    node_valid: np.ndarray
+    referent_node: np.ndarray
+    node_labels: list
 
 
 def _view_labels(cands: Sequence, width: int) -> list[str]:
@@ -331,6 +340,7 @@ _text_attention_jit = jax.jit(imagination_text_attention, static_argnums=4)
 _sub_instruction_jit = jax.jit(sub_instruction_attention)
 _viewpoint_attention_jit = jax.jit(viewpoint_attention, static_argnums=5)
 _view_attention_jit = jax.jit(imagination_view_attention, static_argnums=1)
+_graph_map_attention_jit = jax.jit(graph_map_attention, static_argnums=7)
 
 
 def analyze_pivots(params: Params, config: duet.DuetConfig, run, chunk_views=None) -> Pivots:
@@ -378,23 +388,39 @@ def analyze_pivots(params: Params, config: duet.DuetConfig, run, chunk_views=Non
     share = np.zeros((n_layers, b, config.num_attention_heads, k, lq), np.float32)
     valid = np.zeros((b, k, lq), bool)
     labels: list = [[[] for _ in range(k)] for _ in range(b)]
+    n_nodes = max(s.inputs["gmap_masks"].shape[1] for s in run.steps)
+    node_share = np.zeros((n_layers, b, config.num_attention_heads, k, n_nodes), np.float32)
+    node_valid = np.zeros((b, k, n_nodes), bool)
+    ref_node = np.full((b, k), -1, np.int64)
+    node_labels: list = [[[] for _ in range(k)] for _ in range(b)]
     for t in sorted({int(x) for x in ref_step.ravel() if x >= 0}):
         s = run.steps[t]
         i_ = {n: jnp.asarray(v) for n, v in s.inputs.items()}
         att = _viewpoint_attention_jit(params, ctx, i_["vp_img_embeds"], i_["vp_pos_fts"], i_["vp_masks"], config)
         rel = np.asarray(_view_attention_jit(att, n_txt, i_["vp_masks"])["share"])
-        w = rel.shape[-1]
+        g_att = _graph_map_attention_jit(params, ctx, i_["gmap_img_embeds"], i_["gmap_step_ids"], i_["gmap_pos_fts"],
+                                         i_["gmap_masks"], i_["gmap_pair_dists"], config)
+        g_rel = np.asarray(_view_attention_jit(g_att, n_txt, i_["gmap_masks"])["share"])
+        w, n = rel.shape[-1], g_rel.shape[-1]
         for i, kk in zip(*np.nonzero(ref_step == t)):
             share[:, i, :, kk, :w] = rel[:, i, :, kk]
             valid[i, kk, :w] = s.inputs["vp_masks"][i]
             labels[i][kk] = _view_labels(s.vp_cand_vpids[i], w)
-    return Pivots(text_probs, mass, lift, chance, np.asarray(run.txt_masks, bool), im, spans, ref_step, ref_tok, share, valid, labels)
+            node_share[:, i, :, kk, :n] = g_rel[:, i, :, kk]
+            node_valid[i, kk, :n] = s.inputs["gmap_masks"][i]
+            vpids = list(s.gmap_vpids[i]) if i < len(s.gmap_vpids) else []
+            node_labels[i][kk] = ["[stop]" if v is None else str(v) for v in vpids]
+            ref = run.steps[t].vp_cand_vpids[i][ref_tok[i, kk]]
+            if ref in vpids:
+                ref_node[i, kk] = vpids.index(ref)
+    return Pivots(text_probs, mass, lift, chance, np.asarray(run.txt_masks, bool), im, spans, ref_step, ref_tok,
+                  share, valid, labels, node_share, node_valid, ref_node, node_labels)
 
 
 def pivot_tables(pivots: Pivots, *, k: int = 3, scale: str = "viewpoint", txt_ids=None) -> list[dict]:
     """JSON-ready rows, one per (item, imagination, layer, head) of a valid imagination: the mass / lift on
     its sub-instruction, its top-k text tokens (index, probability, id) and, at its referent step, its
-    top-k viewpoint tokens (index, share, label)."""
+    top-k viewpoint tokens and GraphMap nodes (index, share, label)."""
     probs = pivots.text_probs[scale]
     n_layers, b, heads, kk, n_txt = probs.shape
     rows = []
@@ -402,6 +428,8 @@ def pivot_tables(pivots: Pivots, *, k: int = 3, scale: str = "viewpoint", txt_id
     tv, ti, tok = top_k(probs, kt, valid=pivots.txt_masks[None, :, None, None, :])
     kv = min(k, pivots.view_share.shape[-1])
     vv, vi, vok = top_k(pivots.view_share, kv, valid=pivots.view_valid[None, :, None])
+    kn = min(k, pivots.node_share.shape[-1])
+    nv, ni, nok = top_k(pivots.node_share, kn, valid=pivots.node_valid[None, :, None])
     for i in range(b):
         for j in range(kk):
             if not pivots.imagine_masks[i, j]:
@@ -428,6 +456,13 @@ def pivot_tables(pivots: Pivots, *, k: int = 3, scale: str = "viewpoint", txt_id
                             {"index": int(vi[n, i, h, j, r]), "share": float(vv[n, i, h, j, r]),
                              "label": labels[int(vi[n, i, h, j, r])]}
                             for r in range(kv) if vok[n, i, h, j, r]
+                        ]
+                        nlabels = pivots.node_labels[i][j]
+                        row["referent_node"] = int(pivots.referent_node[i, j])
+                        row["top_nodes"] = [
+                            {"index": int(ni[n, i, h, j, r]), "share": float(nv[n, i, h, j, r]),
+                             "label": nlabels[int(ni[n, i, h, j, r])] if int(ni[n, i, h, j, r]) < len(nlabels) else ""}
+                            for r in range(kn) if nok[n, i, h, j, r]
                         ]
                     rows.append(row)
     return rows
