@@ -180,10 +180,11 @@ plt.show()
 
 # %%
 fig, axes = plt.subplots(1, len(seen), figsize=(3.2 * len(seen), 3.4), squeeze=False)
+vmax = max(float(pivots.node_share[:, b, :, k].max()) for b, k in seen)   # one colour scale for every panel
 for ax, (b, k) in zip(axes[0], seen):
     n = int(pivots.node_valid[b, k].sum())
     share = pivots.node_share[:, b, :, k, :n].reshape(n_layers * n_heads, n)
-    im = ax.imshow(share, cmap="viridis", vmin=0, aspect="auto")
+    im = ax.imshow(share, cmap="viridis", vmin=0, vmax=vmax, aspect="auto")
     ref = pivots.referent_node[b, k]
     if ref >= 0:
         ax.add_patch(plt.Rectangle((ref - 0.5, -0.5), 1, len(head_names), fill=False, ec="red", lw=2))
