@@ -332,3 +332,31 @@ def test_config_errors():
         loop.TrainConfig(iters=0, batch_size=8)
     with pytest.raises(ConfigError, match="pair them"):
         loop.Sweep(seeds=(0, 1), learning_rates=(1e-3,)).members(loop.TrainConfig(iters=4, batch_size=8))
+
+
+def test_validation_through_the_evaluator(data, run4, data_dir, tmp_path):
+    from imaginejax.eval.evaluator import R2REvaluator, shortest_path_predictions
+
+    evaluator = R2REvaluator.from_data_dir(data_dir / "eval", "val_unseen")
+    gt = shortest_path_predictions(evaluator)
+    shortest = [{"instr_id": p.instr_id, "trajectory": [[v] for v in p.path]} for p in gt]
+    stay = [{"instr_id": p.instr_id, "trajectory": [[p.path[0]]]} for p in gt]
+    calls = []
+
+    def predict(params, split):
+        assert "imagination_mlp" in params
+        calls.append(split)
+        return shortest if split == "val_unseen" else stay
+
+    eval_fn = loop.evaluator_eval_fn(predict, {"val_unseen": evaluator, "val_seen": evaluator})
+    result = run(data, tmp_path, cfg=config(eval_every=4), eval_fn=eval_fn)
+    assert calls == ["val_unseen", "val_seen"] * 2
+    by_split = {(r["iteration"], r["split"]): r for r in result.eval_log}
+    assert set(by_split) == {(4, "val_unseen"), (4, "val_seen"), (8, "val_unseen"), (8, "val_seen")}
+    assert by_split[(8, "val_unseen")]["sr"] == 100.0 and by_split[(8, "val_unseen")]["spl"] == 100.0
+    assert by_split[(8, "val_seen")]["sr"] < 100.0 and by_split[(8, "val_seen")]["nav_error"] > 0
+    ckpts = TrainCheckpoints(tmp_path / "checkpoints")
+    try:
+        assert ckpts.metrics(8)["score"] == 200.0
+    finally:
+        ckpts.close()
