@@ -167,9 +167,12 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
 
 
 def to_host(tree: Any) -> Any:
-    """Numpy copies of a (replicated or fully addressable) tree, on every process."""
+    """Numpy copies of a tree on every process: a replicated array from this process's own copy (no
+    communication), a sharded multi-process array gathered from all processes."""
     def get(leaf):
         if isinstance(leaf, jax.Array) and not leaf.is_fully_addressable:
+            if leaf.sharding.is_fully_replicated:
+                return np.asarray(leaf.addressable_data(0))
             from jax.experimental import multihost_utils
 
             return np.asarray(multihost_utils.process_allgather(leaf, tiled=True))

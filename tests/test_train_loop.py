@@ -221,27 +221,26 @@ def test_bfloat16_compute_float32_master_weights(data, run4, tmp_path):
 
 
 def test_keeps_latest_and_best_by_sr_plus_spl(data, tmp_path):
-    scores = {2: 10.0, 4: 50.0, 6: 20.0, 8: 30.0, 10: 5.0}
+    scores = {2: 10.0, 4: 50.0, 6: 20.0, 8: 5.0}
 
     def eval_fn(params, iteration):
         assert set(params) == {"encoder", "head", "imagination_mlp", "imagination_type_embedding"}
         s = scores[iteration]
         return {"val_unseen": {"sr": s, "spl": s / 2}, "val_seen": {"sr": 99.0, "spl": 99.0}}
 
-    cfg = config(iters=10, optimizer=ThreeStageConfig(iters=10, lr=1e-2), eval_every=2, checkpoint_every=1,
-                 keep_latest=2, keep_best=1)
+    cfg = config(eval_every=2, checkpoint_every=1, keep_latest=2, keep_best=1)
     result = run(data, tmp_path, cfg=cfg, eval_fn=eval_fn)
     assert result.best_iteration == 4
     ckpts = TrainCheckpoints(tmp_path / "checkpoints")
     try:
-        assert ckpts.iterations() == [4, 9, 10]
+        assert ckpts.iterations() == [4, 7, 8]  # the best + the 2 latest
         assert ckpts.best_iteration() == 4
         assert ckpts.metrics(4)["score"] == 75.0
-        assert ckpts.metrics(10)["val_unseen/sr"] == 5.0
-        assert ckpts.metrics(9) is None
+        assert ckpts.metrics(8)["val_unseen/sr"] == 5.0
+        assert ckpts.metrics(7) is None
         meta = ckpts.restore_meta(4)
         assert meta["iteration"] == 4 and meta["eval"]["val_unseen"]["sr"] == 50.0
-        assert meta["train_config"]["optimizer"]["iters"] == 10
+        assert meta["train_config"]["optimizer"]["iters"] == ITERS
     finally:
         ckpts.close()
     val = [r for r in read_records(tmp_path / "metrics.jsonl") if r["split"] == "val_unseen"]

@@ -81,9 +81,10 @@ def test_sweep_reports_mean_and_std(seed_sweep, singles, tmp_path):
 
 
 def test_learning_rate_members_match_single_runs(problem, tmp_path):
-    lrs = (1e-2, 3e-2)
+    # three members, as the seed sweep, so the vmapped step is the compiled one; the third is not re-run
+    lrs = (1e-2, 3e-2, 2e-3)
     sweep = run(problem, tmp_path / "sweep", sweep=loop.Sweep(learning_rates=lrs))
-    for m, lr in enumerate(lrs):
+    for m, lr in enumerate(lrs[:2]):
         single = run(problem, tmp_path / f"lr{m}", cfg=config(lr=lr))
         for a, b in zip(jax.tree.leaves(sweep.member_params(m)), jax.tree.leaves(single.params)):
             # update = lr_ratio x the update at the config's lr: exact in real arithmetic, float32 rounding here

@@ -485,7 +485,7 @@ def train(config: TrainConfig, *, loss_fn: Callable, data: BucketedBatches, init
             abstract = jax.eval_shape(initial_state)
             abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep), abstract)
             state, _ = checkpoints.restore(latest, abstract)
-        start = int(np.asarray(state.iteration).reshape(-1)[0])
+        start = int(parallel.to_host(state.iteration).reshape(-1)[0])
     except BaseException:
         checkpoints.close()
         raise
@@ -501,8 +501,7 @@ def train(config: TrainConfig, *, loss_fn: Callable, data: BucketedBatches, init
     def finish(item):
         """Host side of an iteration: NaN/Inf check, loss history, progress bar."""
         it, loss, metrics = item
-        loss = np.asarray(loss)
-        metrics = {k: np.asarray(v) for k, v in metrics.items()}
+        loss, metrics = parallel.to_host((loss, metrics))  # replicated: this process's copy
         _check_finite(it, loss, metrics, members)
         losses[it] = loss.tolist()
         window.append((it, loss, metrics))
@@ -591,7 +590,7 @@ def train(config: TrainConfig, *, loss_fn: Callable, data: BucketedBatches, init
         checkpoints.close()
         logger.close()
         progress.close()
-    return TrainResult(state=state, iteration=int(np.asarray(state.iteration).reshape(-1)[0]), losses=losses,
+    return TrainResult(state=state, iteration=int(parallel.to_host(state.iteration).reshape(-1)[0]), losses=losses,
                        train_log=train_log, eval_log=eval_log, best_iteration=best, workdir=workdir,
                        members=members)
 
