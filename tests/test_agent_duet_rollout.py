@@ -214,7 +214,8 @@ def test_sampled_rollout_follows_the_spl_expert_and_the_graph(fx, teacher):
     """Sample mode (same compilation as teacher / argmax): targets = the spl expert recomputed on the
     host from the true graph, every trajectory is a walk on the graph that starts at the start
     viewpoint, the same key gives the same rollout, and the agent stops at the goal (the training stop
-    rule). Keys 0..7 explore enough to visit several nodes."""
+    rule); a sampled 0 away from the goal ends the episode without the stop-time jump. Keys 0..7
+    explore enough to visit several nodes."""
     world, meta, batch = fx["world"], fx["meta"], fx["batch"]
     before = A._rollout_jit._cache_size()
     outs = [_run(fx, "sample", rng=jax.random.PRNGKey(k)) for k in range(8)]
@@ -222,10 +223,11 @@ def test_sampled_rollout_follows_the_spl_expert_and_the_graph(fx, teacher):
     again = _run(fx, "sample", rng=jax.random.PRNGKey(0))
     for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(again)):
         np.testing.assert_array_equal(a, b)
-    stats = {"checked": 0, "moves": 0, "ties": 0}
+    stats = {"checked": 0, "moves": 0, "ties": 0, "stops": 0, "ended_without_jump": 0}
     for out in outs:
         _check_sampled(world, meta, batch, out, stats)
     assert stats["checked"] >= 20 and stats["moves"] >= 10 and stats["ties"] >= 1, stats
+    assert stats["stops"] >= 1 and stats["ended_without_jump"] >= 1, stats
     print(f"\nsampled rollouts: {stats}")
 
 
@@ -246,6 +248,18 @@ def _check_sampled(world, meta, batch, out, stats):
             assert out.targets[t, b] == _expert_reference(g, ids, unvisited, cur, goal, stats), (b, t)
             stats["checked"] += 1
             seg = [int(i) for i in out.move_ids[t, b] if i >= 0]
+            ends = t == AGENT.max_action_len - 1 or not out.active[t + 1, b]
+            if ends:
+                # a real stop (goal, no node left, last step) jumps to the best-stop node; a sampled 0
+                # elsewhere ends the episode without the jump (nav_vpids[0] is None in the original)
+                real_stop = cur == goal or not any(unvisited) or t == AGENT.max_action_len - 1
+                assert not seg
+                if real_stop:
+                    assert out.stop_node[b] >= 0
+                    stats["stops"] += 1
+                else:
+                    assert out.actions[t, b] == 0 and out.stop_node[b] == -1 and (out.jump_ids[t, b] == -1).all()
+                    stats["ended_without_jump"] += 1
             if seg:
                 path = [cur] + seg
                 assert all(g.adjacency[x, y] for x, y in zip(path[:-1], path[1:]))
