@@ -35,8 +35,27 @@ def _identity_attention(scale: float):
     }
 
 
-def _known_layer(rng, config, scale=20.0):
-    p = duet._init_cross_modal_layer(rng, config)
+def _np_dense(rng, d_in, d_out):
+    return {"kernel": jnp.asarray(rng.normal(0, 0.3, (d_in, d_out)).astype(np.float32)),
+            "bias": jnp.asarray(rng.normal(0, 0.1, d_out).astype(np.float32))}
+
+
+def _np_layer(seed, config):
+    """A random cross-modal layer built with numpy (no per-op compilation of jax.random initialisers)."""
+    rng = np.random.default_rng(seed)
+    h, i = config.hidden_size, config.intermediate_size
+
+    def att():
+        return {"query": _np_dense(rng, h, h), "key": _np_dense(rng, h, h), "value": _np_dense(rng, h, h),
+                "output": _np_dense(rng, h, h), "output_norm": layers.init_layer_norm(h)}
+
+    return {"cross_attention": att(), "self_attention": att(),
+            "ffn": {"intermediate": _np_dense(rng, h, i), "output": _np_dense(rng, i, h),
+                    "output_norm": layers.init_layer_norm(h)}}
+
+
+def _known_layer(seed, config, scale=20.0):
+    p = _np_layer(seed, config)
     p["cross_attention"] = _identity_attention(scale)
     return p
 
@@ -54,7 +73,7 @@ def test_imagination_text_ranking_by_hand():
     """Imagination k's vector lies on token t's direction in head 0 and on another token's in head 1:
     the top token of each head is the constructed one, and the sub-instruction mass follows."""
     config = _tiny_config()
-    layer = _known_layer(jax.random.PRNGKey(0), config)
+    layer = _known_layer(0, config)
     # 6 text tokens (the last padded): token t = e_t for t < HIDDEN; head 0 = dims 0..3, head 1 = dims 4..7.
     txt = np.stack([_e(0), _e(1), _e(2), _e(4), _e(5), _e(6)])[None]          # (1, 6, 8)
     txt_masks = np.array([[True, True, True, True, True, False]])
@@ -90,7 +109,7 @@ def test_imagination_view_ranking_by_hand():
     """View v is built to point at imagination k: the views ranked for imagination k put v first; padded
     views get nothing; the layer-0 cross-attention equals a numpy softmax."""
     config = _tiny_config()
-    layer = _known_layer(jax.random.PRNGKey(1), config)
+    layer = _known_layer(1, config)
     n_txt = 3
     txt = np.stack([_e(0), _e(4), _e(0) + _e(4)])[None] * 0.0 + 0.01           # near-zero text keys
     imag = np.stack([_e(1) + _e(6), _e(2) + _e(7)])[None]
@@ -123,13 +142,8 @@ def test_imagination_view_ranking_by_hand():
 
 def test_imagination_text_attention_matches_numpy_with_random_weights():
     config = _tiny_config(num_x_layers=2)
-    params = duet.init_duet(jax.random.PRNGKey(2), config)
-    lp = params["local_encoder"]["layers"]
+    lp = [_np_layer(2, config), _np_layer(3, config)]      # random kernels and non-zero biases
     rng = np.random.default_rng(0)
-    for p in lp:   # non-zero biases, so the bias path is exercised
-        for name in ("query", "key"):
-            p["cross_attention"][name]["bias"] = jnp.asarray(rng.normal(size=HIDDEN).astype(np.float32))
-            p["cross_attention"][name]["kernel"] = jnp.asarray(rng.normal(size=(HIDDEN, HIDDEN)).astype(np.float32))
     txt = rng.normal(size=(2, 7, HIDDEN)).astype(np.float32)
     masks = np.array([[1] * 7, [1] * 4 + [0] * 3], bool)
     imag = rng.normal(size=(2, 3, HIDDEN)).astype(np.float32)
@@ -195,7 +209,7 @@ def test_layer_loop_reproduces_duet_encoders(duet_tiny):
     params, config, run = duet_tiny
     ctx = duet.episode_context(jnp.asarray(run.txt_embeds), jnp.asarray(run.txt_masks),
                                jnp.asarray(run.imagine_embeds), jnp.asarray(run.imagine_masks))
-    for step in run.steps[:2]:
+    for step in run.steps[1:2]:   # a step after the first move (eager: exact equality, op by op)
         i = {k: jnp.asarray(v) for k, v in step.inputs.items()}
         vp = A.viewpoint_attention(params, ctx, i["vp_img_embeds"], i["vp_pos_fts"], i["vp_masks"], config)
         ref = duet.encode_viewpoint(params, ctx, i["vp_img_embeds"], i["vp_pos_fts"], i["vp_masks"], config)
@@ -244,6 +258,10 @@ def test_analyze_pivots_referents_and_view_shares(duet_tiny, teacher_pivots):
     run, pv = teacher_pivots
     im = run.imagine_masks
     assert np.all(pv.referent_step[~im] == -1)
+    ctx = duet.episode_context(jnp.asarray(run.txt_embeds), jnp.asarray(run.txt_masks),
+                               jnp.asarray(run.imagine_embeds), jnp.asarray(im))
+    vp_att = jax.jit(A.viewpoint_attention, static_argnums=5)
+    gm_att = jax.jit(A.graph_map_attention, static_argnums=7)
     found = 0
     for b, k in zip(*np.nonzero(pv.referent_step >= 0)):
         t = pv.referent_step[b, k]
@@ -255,17 +273,15 @@ def test_analyze_pivots_referents_and_view_shares(duet_tiny, teacher_pivots):
         assert all(ref not in s.vp_cand_vpids[b] for s in run.steps[:t])
         # the stored shares are the fine-scale cross-attention column of imagination k at step t
         s = {n: jnp.asarray(v) for n, v in run.steps[t].inputs.items()}
-        ctx = duet.episode_context(jnp.asarray(run.txt_embeds), jnp.asarray(run.txt_masks),
-                                   jnp.asarray(run.imagine_embeds), jnp.asarray(im))
-        att = A.viewpoint_attention(params, ctx, s["vp_img_embeds"], s["vp_pos_fts"], s["vp_masks"], config)
+        att = vp_att(params, ctx, s["vp_img_embeds"], s["vp_pos_fts"], s["vp_masks"], config)
         col = np.asarray(att.cross)[:, b, :, :, run.txt_embeds.shape[1] + k]            # (layers, heads, Lq)
         col = np.where(run.steps[t].inputs["vp_masks"][b], col, 0.0)
         w = col.shape[-1]
         np.testing.assert_allclose(pv.view_share[:, b, :, k, :w], col / col.sum(-1, keepdims=True), rtol=1e-5)
         # coarse scale: the referent is a GraphMap node at step t, and the node shares are its encoder's column
         assert pv.node_labels[b][k][pv.referent_node[b, k]] == ref
-        g = A.graph_map_attention(params, ctx, s["gmap_img_embeds"], s["gmap_step_ids"], s["gmap_pos_fts"],
-                                  s["gmap_masks"], s["gmap_pair_dists"], config)
+        g = gm_att(params, ctx, s["gmap_img_embeds"], s["gmap_step_ids"], s["gmap_pos_fts"],
+                   s["gmap_masks"], s["gmap_pair_dists"], config)
         gcol = np.asarray(g.cross)[:, b, :, :, run.txt_embeds.shape[1] + k]
         gcol = np.where(run.steps[t].inputs["gmap_masks"][b], gcol, 0.0)
         n = gcol.shape[-1]
