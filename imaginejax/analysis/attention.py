@@ -25,7 +25,8 @@ Relation 1, sub-instruction <-> its imagination: ``imagination_text_attention``
       P[l, b, h, k, t] = softmax_t( <W_q^{l,h} imag_k + b_q, W_k^{l,h} txt_t + b_k> / sqrt(d_head)
                                     + (1 - txt_mask_t) * -10000 )
 
-  i.e. the distribution a visual token equal to imagination k would put on the words in layer l, head h.
+  i.e. the distribution a visual token equal to imagination k would put on the words in layer l, head h
+  (in layer 0 exactly its real cross-attention restricted to the text columns and renormalised; tested).
   ``sub_instruction_attention`` sums P over the tokens of sub-instruction k (its inclusive FG-R2R span):
   "how strongly a sub-instruction's tokens are attended by its imagination" (``mass``), and divides by the
   share of valid text tokens the span holds (``lift``: 1 = no preference, > 1 = the imagination prefers
@@ -35,8 +36,15 @@ Relation 2, imagination <-> observation views: ``imagination_view_attention``
   The real cross-attention column of imagination k: how much attention each visual token pays to
   imagination k (``received``, (layers, B, heads, K, Lq), 0 on padded queries), and the same column
   normalised over the valid visual tokens (``share``: which views attend to that imagination, summing to
-  1 over views). Evaluated at the step the imagination's referent is first visible
-  (``first_visible_step``), its top-k views answer "which observation views that imagination attends to".
+  1 over views). DUET's imaginations are never queries, so "the views an imagination attends to" is read
+  as the views that attend to it. Evaluated at the step the imagination's referent is first visible, its
+  top-k views answer "which observation views that imagination attends to". The referent of
+  sub-instruction k is the last viewpoint of its FG-R2R ``chunk_view`` span (``referent_viewpoints``);
+  it is first visible at the first step it is a navigable candidate of the panorama
+  (``first_visible_step``). The same column of the coarse-scale encoder gives the GraphMap nodes.
+
+Whole runs: ``analyze_pivots`` evaluates both relations on a ``recorded.RecordedRun`` (both scales,
+every imagination, its referent step) and ``pivot_tables`` turns the result into JSON-ready top-k rows.
 
 Ranking: ``top_k`` returns the k largest entries of the last axis among valid ones (values, indices,
 valid), so a table of top tokens / views per head is one call.
