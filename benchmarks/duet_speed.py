@@ -1,0 +1,822 @@
+#!/usr/bin/env python
+"""Speed / memory benchmark of the compiled DUET-Imagine rollout and train step (issue 10, issue 7 part 5).
+
+Reproduces the five runs of issue 10's table with the project's own code path (``imaginejax.agents``):
+
+  1 full_argmax   DuetConfig() (768; 9 language / 2 panorama / 4 cross layers), argmax, 15-step cap
+  2 full_teacher  the same model, teacher forcing, 6 steps, no gradient, no dropout
+  3 full_train    teacher forcing (dropout on) + backward + AdamW in ONE jit, donated params / opt state
+                  ("half a DAgger iteration")
+  4 tiny_argmax   DuetConfig.tiny() (64; 2/1/2), argmax, 15-step cap
+  5 tiny_train    tiny teacher forcing + backward + AdamW
+
+plus, with ``--eval N``, the time to evaluate N val_unseen-sized episodes end to end (host batching,
+compiled argmax rollout, trajectory decoding) at full and tiny size.
+
+Shapes (the issue's): batch 8, 80-token instructions (every token real), 4 sub-instructions with 3
+imaginations each, ground-truth paths of 5-6 viewpoints (real R2R paths of the bundled sample world, on
+its real Matterport3D graphs), random view features of the model's ``image_feat_size``, random weights
+(``init_duet``). Batches are built by ``imaginejax.agents.batching.make_batch``.
+
+Run ``python benchmarks/duet_speed.py --help``; see benchmarks/README.md. This is a script, not a test.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as _dt
+import json
+import math
+import os
+import platform
+import resource
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+
+# The original PyTorch DUET-Imagine on these machines (issue 10): ms per batch of 8, episodes/s.
+ORIGINAL = {
+    "full_argmax": {"ms_per_batch": 4750.0, "episodes_per_s": 1.68},
+    "full_teacher": {"ms_per_batch": 1990.0, "episodes_per_s": 4.0},
+    "full_train": {"ms_per_batch": 8080.0, "episodes_per_s": 0.99,
+                   "note": "backward 3,960 ms, AdamW 830 ms, peak RSS 5.7 GB"},
+    "tiny_argmax": {"ms_per_batch": 200.0, "episodes_per_s": 40.0},
+    "tiny_train": {"ms_per_batch": 246.0, "episodes_per_s": 32.0},
+}
+# Acceptance of issue 10 (episodes/s, on the project's 2-core CPUs).
+TARGETS = {"full_argmax": 1.68, "full_train": 0.99, "tiny_argmax": 400.0}
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    name: str
+    size: str   # full | tiny
+    kind: str   # argmax | teacher | train | eval
+    what: str
+
+
+RUNS = {
+    "1": RunSpec("full_argmax", "full", "argmax", "full config, argmax, up to 15 steps"),
+    "2": RunSpec("full_teacher", "full", "teacher", "full config, teacher forcing, 6 steps, no grad"),
+    "3": RunSpec("full_train", "full", "train", "full config, teacher forcing + backward + AdamW"),
+    "4": RunSpec("tiny_argmax", "tiny", "argmax", "tiny config, argmax, up to 15 steps"),
+    "5": RunSpec("tiny_train", "tiny", "train", "tiny config, teacher forcing + backward + AdamW"),
+    "eval_full": RunSpec("eval_full", "full", "eval", "full config, evaluate N episodes (argmax, end to end)"),
+    "eval_tiny": RunSpec("eval_tiny", "tiny", "eval", "tiny config, evaluate N episodes (argmax, end to end)"),
+}
+BY_NAME = {s.name: k for k, s in RUNS.items()}
+
+BATCH = 8
+NUM_SUB = 4          # sub-instructions per instruction
+NUM_TRUE = 3         # of which have an imagination
+CLS_ID, SEP_ID, FIRST_WORD_ID = 101, 102, 1000   # bert-base-uncased: ids >= 1000 are word pieces
+VAL_UNSEEN_EPISODES = 2349
+
+
+# ------------------------------------------------------------------------------------------ machine
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def load_average() -> list[float]:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return []
+
+
+def peak_rss_mb() -> float:
+    """ru_maxrss of THIS process (KiB on Linux): the process-wide high-water mark since it started."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def current_rss_mb() -> float | None:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
+def git_info() -> dict:
+    def git(*a):
+        try:
+            return subprocess.run(["git", "-C", str(REPO), *a], capture_output=True, text=True, timeout=20).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+    dirty = git("status", "--porcelain", "--", "imaginejax", "benchmarks/duet_speed.py")
+    return {"commit": git("rev-parse", "HEAD"), "dirty_files": [l[3:] for l in dirty.splitlines() if l.strip()]}
+
+
+def machine_info() -> dict:
+    import jax
+    import jaxlib
+
+    try:
+        affinity = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        affinity = None
+    info = {
+        "host": socket.gethostname(),
+        "cpu_model": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "cpus_usable": affinity,
+        "mem_total_gb": None,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "jax": jax.__version__,
+        "jaxlib": getattr(jaxlib, "__version__", None),
+        "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+        "device_kind": jax.devices()[0].device_kind,
+        "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
+        "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", ""),
+        "threads_env": {k: os.environ[k] for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS") if k in os.environ},
+    }
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal:"):
+                info["mem_total_gb"] = round(int(line.split()[1]) / 2**20, 1)
+    except OSError:
+        pass
+    return info
+
+
+# ------------------------------------------------------------------------------------------ compile time
+
+
+class CompileClock:
+    """Sums JAX's own compile events (tracing, lowering to MLIR, XLA backend compile) while active."""
+
+    EVENTS = {
+        "/jax/core/compile/jaxpr_trace_duration": "trace_s",
+        "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+        "/jax/core/compile/backend_compile_duration": "backend_compile_s",
+    }
+
+    def __init__(self):
+        import jax.monitoring
+
+        self.totals = {v: 0.0 for v in self.EVENTS.values()}
+        self.active = False
+        jax.monitoring.register_event_duration_secs_listener(self._on_event)
+
+    def _on_event(self, event, duration, **_):
+        if self.active and event in self.EVENTS:
+            self.totals[self.EVENTS[event]] += float(duration)
+
+    def __enter__(self):
+        self.totals = {v: 0.0 for v in self.EVENTS.values()}
+        self.active = True
+        return self
+
+    def __exit__(self, *exc):
+        self.active = False
+
+    def summary(self) -> dict:
+        out = {k: round(v, 3) for k, v in self.totals.items()}
+        out["compile_s"] = round(sum(self.totals.values()), 3)
+        return out
+
+
+# ------------------------------------------------------------------------------------------ overrides
+
+
+def _parse_value(text: str, default):
+    if isinstance(default, bool):
+        if text.lower() in ("1", "true", "yes", "on"):
+            return True
+        if text.lower() in ("0", "false", "no", "off"):
+            return False
+        raise SystemExit(f"not a boolean: {text!r}")
+    if isinstance(default, int):
+        return int(text)
+    if isinstance(default, float):
+        return float(text)
+    if isinstance(default, str):
+        return text
+    if isinstance(default, tuple):
+        return tuple(json.loads(text))
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def apply_overrides(obj, pairs, what: str):
+    """``dataclasses.replace`` with KEY=VALUE strings, typed by the field's current value."""
+    if not pairs:
+        return obj
+    fields = {f.name for f in dataclasses.fields(obj)}
+    changes = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise SystemExit(f"{what}: expected KEY=VALUE, got {pair!r}")
+        key, text = pair.split("=", 1)
+        if key not in fields:
+            raise SystemExit(f"{what}: {type(obj).__name__} has no field {key!r} (fields: {', '.join(sorted(fields))})")
+        changes[key] = _parse_value(text, getattr(obj, key))
+    return dataclasses.replace(obj, **changes)
+
+
+# ------------------------------------------------------------------------------------------ the world
+
+
+def model_config(size: str, args):
+    from imaginejax.models.duet import DuetConfig
+
+    if size == "full":
+        return apply_overrides(DuetConfig(), args.full_set, "--full-set")
+    return apply_overrides(DuetConfig.tiny(), args.tiny_set, "--tiny-set")
+
+
+def gmap_bound(world, scans, max_action_len: int) -> int:
+    """GraphMap slots that a ``max_action_len``-step rollout can never exceed on ``scans``: the start plus
+    at most every candidate of every visited viewpoint, and never more nodes than the scan has."""
+    import numpy as np
+
+    ncand = np.asarray(world.arrays.num_cands)
+    bound = 2
+    for scan in scans:
+        s = world.scan_index[scan]
+        n = len(world.graphs[scan])
+        bound = max(bound, min(n, 1 + max_action_len * int(ncand[s, :n].max(initial=0))))
+    return bound
+
+
+class Setup:
+    """Everything a run needs at one model size: config, params, world, episodes, device batches."""
+
+    def __init__(self, size: str, args, *, pool: int, path_lengths, max_action_len: int, batches: int = 4):
+        import jax
+        import jax.numpy as jnp
+        import numpy as np
+
+        from imaginejax.agents import batching as BT
+        from imaginejax.agents import duet_agent as A
+        from imaginejax.data.sample_world import load_sample_world
+        from imaginejax.env.environment import build_world
+        from imaginejax.models.duet import init_duet
+
+        self.size = size
+        self.cfg = model_config(size, args)
+        t0 = time.perf_counter()
+        sample = load_sample_world()
+        self.world = build_world(sample.graphs())
+        rng = np.random.default_rng(args.seed)
+        table = rng.standard_normal((len(self.world.feature_keys), 36, self.cfg.image_feat_size), dtype=np.float32)
+        self.env = A.AgentEnv(self.world.arrays, jnp.asarray(table))
+        del table
+        self.params = init_duet(jax.random.PRNGKey(args.seed), self.cfg)
+        jax.block_until_ready(self.params)
+        self.n_params = int(sum(x.size for x in jax.tree.leaves(self.params)))
+
+        base = [e for e in sample.episodes(args.split) if len(e.path) in path_lengths]
+        if not base:
+            raise SystemExit(f"no {args.split} episodes with {sorted(path_lengths)} viewpoints in the sample world")
+        self.episodes, self.imaginations, self.noun_phrases = self._synthetic(base, pool, rng)
+        scans = sorted({e.scan for e in self.episodes})
+        if args.n_max == "auto":
+            n_max = gmap_bound(self.world, scans, max_action_len)
+        else:
+            n_max = int(args.n_max)
+        self.agent = apply_overrides(A.AgentConfig(max_action_len=max_action_len, n_max=n_max),
+                                     args.agent_set, "--agent-set")
+        self.buckets = BT.BucketConfig(batch_size=BATCH, text_lengths=(args.text_len,),
+                                       imagination_counts=(NUM_SUB,))
+        self.host_batches = [self.make_batch(self.episodes[i * BATCH:(i + 1) * BATCH])
+                             for i in range(min(batches, len(self.episodes) // BATCH))]
+        self.device_batches = [jax.device_put(b) for b, _ in self.host_batches]
+        self.setup_s = time.perf_counter() - t0
+        self.scans = scans
+
+    def _synthetic(self, base, n, rng):
+        """n episodes on the real paths of ``base`` (cycled), each with an 80-token instruction of random
+        word pieces, NUM_SUB sub-instructions of which NUM_TRUE have an imagination (random features of
+        the imagination size) and one two-token noun phrase each."""
+        import numpy as np
+
+        L = self._text_len
+        vocab = self.cfg.vocab_size
+        lo = FIRST_WORD_ID if vocab > FIRST_WORD_ID + 100 else 103
+        span = (L - 2) // NUM_SUB
+        episodes, imags, nps = [], {}, {}
+        for i in range(n):
+            e = base[i % len(base)]
+            ids = np.concatenate([[CLS_ID], rng.integers(lo, vocab, L - 2), [SEP_ID]])
+            on = set(int(k) for k in rng.choice(NUM_SUB, NUM_TRUE, replace=False))
+            flags = tuple(k in on for k in range(NUM_SUB))
+            iid = f"bench{i}_{e.instr_id}"
+            episodes.append(dataclasses.replace(e, instr_id=iid, instr_encoding=tuple(int(x) for x in ids),
+                                                imagine_flags=flags, source="benchmarks/duet_speed.py"))
+            imags[iid] = rng.standard_normal((NUM_TRUE, self.cfg.imagination_feat_size), dtype=np.float32)
+            nps[iid] = [[[1 + k * span + 2, 1 + k * span + 3]] for k in range(NUM_SUB)]
+        return episodes, imags, nps
+
+    _text_len = 80
+
+    def make_batch(self, episodes):
+        from imaginejax.agents import batching as BT
+
+        return BT.make_batch(episodes, self.world, self.buckets, imaginations=self.imaginations,
+                             noun_phrase_segs=self.noun_phrases, imagination_dim=self.cfg.imagination_feat_size)
+
+    def describe(self) -> dict:
+        b, meta = self.host_batches[0]
+        gt_len = [int(x) for x in b.gt_len]
+        return {
+            "model_config": dataclasses.asdict(self.cfg),
+            "agent_config": dataclasses.asdict(self.agent),
+            "parameters": self.n_params,
+            "batch": BATCH,
+            "text_len": int(b.txt_ids.shape[1]),
+            "imagination_slots": int(b.imagine_masks.shape[1]),
+            "imaginations_per_episode": float(b.imagine_masks.sum(1).mean()),
+            "gt_path_lengths_first_batch": gt_len,
+            "world_scans": len(self.world.scans),
+            "world_feature_rows": len(self.world.feature_keys),
+            "episode_scans": self.scans,
+            "distinct_batches_cycled": len(self.device_batches),
+            "setup_s": round(self.setup_s, 2),
+        }
+
+
+# ------------------------------------------------------------------------------------------ timing
+
+
+def timed(fn, repeats: int, warmup: int, clock: CompileClock) -> dict:
+    """fn(i) -> output (blocked on here). Call 0 compiles (timed by JAX's compile events and wall clock),
+    then ``warmup - 1`` more warm-up calls, then ``repeats`` timed calls."""
+    import jax
+
+    with clock:
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(0))
+        first = time.perf_counter() - t0
+    comp = clock.summary()
+    for i in range(1, max(warmup, 1)):
+        jax.block_until_ready(fn(i))
+    samples = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(warmup + i))
+        samples.append(time.perf_counter() - t0)
+    return {"first_call_s": round(first, 3), **comp, "samples_ms": [round(s * 1e3, 2) for s in samples]}
+
+
+def summarise(samples_ms) -> dict:
+    s = sorted(samples_ms)
+    q = statistics.quantiles(s, n=4) if len(s) >= 2 else [s[0]] * 3
+    return {
+        "ms_per_batch": round(statistics.median(s), 2),
+        "ms_min": round(s[0], 2), "ms_max": round(s[-1], 2),
+        "ms_iqr": round(q[2] - q[0], 2),
+        "ms_mean": round(statistics.fmean(s), 2),
+        "episodes_per_s": round(BATCH / (statistics.median(s) / 1e3), 3),
+        "repeats": len(s),
+    }
+
+
+def rollout_stats(out, n_max: int) -> dict:
+    """Steps the episodes really took and GraphMap nodes they really used (the scan always runs every
+    step and every slot)."""
+    import numpy as np
+
+    active = np.asarray(out.active)                       # (T, B)
+    used = (np.asarray(out.gmap_vp_ids) >= 0).sum(-1)    # (T, B) entries incl. nothing for [stop]
+    steps = active.sum(0)
+    return {
+        "scan_steps": int(active.shape[0]),
+        "steps_taken_mean": round(float(steps.mean()), 2), "steps_taken_max": int(steps.max()),
+        "gmap_nodes_used_max": int(used.max()), "gmap_slots": int(n_max),
+        "overflow": bool(np.asarray(out.overflow).any()), "invalid": bool(np.asarray(out.invalid).any()),
+    }
+
+
+def run_rollout(spec: RunSpec, args, clock) -> dict:
+    """Runs 1, 2, 4: ``duet_agent.jit_rollout`` (argmax: no dropout; teacher: train=False, no grad)."""
+    import jax
+
+    from imaginejax.agents import duet_agent as A
+
+    T = 15 if spec.kind == "argmax" else args.teacher_steps
+    lengths = (5, 6)
+    su = Setup(spec.size, args, pool=4 * BATCH, path_lengths=lengths, max_action_len=T)
+    nb = len(su.device_batches)
+    kw = dict(env=su.env, model_config=su.cfg, agent_config=su.agent, mode=spec.kind, train=False)
+
+    def fn(i):
+        return A.jit_rollout(su.params, su.device_batches[i % nb], None, **kw)
+
+    res = timed(fn, args.repeats_for(spec), args.warmup, clock)
+    out = fn(0)
+    A.check_output(out, su.host_batches[0][1], where=spec.name)
+    return {"setup": su.describe(), "timing": res, "rollout": rollout_stats(out, su.agent.n_max)}
+
+
+def make_optimizer(args):
+    import jax.numpy as jnp
+    import optax
+
+    if args.optimizer == "three_stage":
+        from imaginejax.optim.three_stage import ThreeStageConfig, stage_boundaries, three_stage_adamw
+
+        cfg = ThreeStageConfig()
+        opt = three_stage_adamw(cfg)
+        start = stage_boundaries(cfg)[1]   # stage 3: every group trains (as the original's AdamW step)
+
+        def init(params):
+            return opt.init(params)._replace(step=jnp.int32(start))
+        return optax.GradientTransformation(init, opt.update), "three_stage_adamw (stage 3, clip 40)"
+    # torch: clip_grad_norm_(40) then AdamW(lr 1e-5, betas 0.9/0.999, eps 1e-8, weight decay 0.01)
+    return optax.chain(optax.clip_by_global_norm(40.0),
+                       optax.adamw(1e-5, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.01)), \
+        "optax clip_by_global_norm(40) + adamw(1e-5, wd 0.01)"
+
+
+def run_train(spec: RunSpec, args, clock) -> dict:
+    """Runs 3, 5: value_and_grad of the teacher rollout's loss (dropout on, as in training) + the optimizer,
+    one jit, params and optimizer state donated."""
+    import jax
+    import optax
+
+    from imaginejax.agents import duet_agent as A
+
+    su = Setup(spec.size, args, pool=4 * BATCH, path_lengths=(5, 6), max_action_len=args.teacher_steps)
+    nb = len(su.device_batches)
+    opt, opt_name = make_optimizer(args)
+    cfg, agent = su.cfg, su.agent
+
+    def loss_fn(params, batch, rng, env):
+        out = A.rollout(params, batch, rng, env=env, model_config=cfg, agent_config=agent, mode="teacher",
+                        train=True)
+        return out.loss, out.il_loss
+
+    def train_step(params, opt_state, batch, rng, env):
+        (loss, il), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, rng, env)
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss
+
+    step = jax.jit(train_step, donate_argnums=(0, 1))
+    key = jax.random.PRNGKey(args.seed + 1)
+    state = {"params": su.params, "opt": opt.init(su.params)}
+    su.params = None   # donated from here on
+    losses = []
+
+    def fn(i):
+        p, o, loss = step(state["params"], state["opt"], su.device_batches[i % nb], jax.random.fold_in(key, i), su.env)
+        state["params"], state["opt"] = p, o
+        losses.append(loss)
+        return loss
+
+    res = timed(fn, args.repeats_for(spec), args.warmup, clock)
+    loss_values = [float(x) for x in losses]
+    record = {"setup": su.describe(), "timing": res, "optimizer": opt_name,
+              "losses": [round(x, 5) for x in loss_values],
+              "loss_finite": all(math.isfinite(x) for x in loss_values)}
+    if args.breakdown:
+        record["breakdown"] = train_breakdown(su, state, loss_fn, opt, args, spec, clock, key)
+    return record
+
+
+def train_breakdown(su, state, loss_fn, opt, args, spec, clock, key) -> dict:
+    """The train step in parts, each its own jit: forward (dropout on), forward + backward, optimizer."""
+    import jax
+    import optax
+
+    nb = len(su.device_batches)
+    params = state["params"]
+    fwd = jax.jit(lambda p, b, r, e: loss_fn(p, b, r, e)[0])
+    vg = jax.jit(lambda p, b, r, e: jax.value_and_grad(lambda q: loss_fn(q, b, r, e)[0])(p))
+    n = args.repeats_for(spec)
+    t_fwd = timed(lambda i: fwd(params, su.device_batches[i % nb], jax.random.fold_in(key, i), su.env), n, args.warmup, clock)
+    t_vg = timed(lambda i: vg(params, su.device_batches[i % nb], jax.random.fold_in(key, i), su.env), n, args.warmup, clock)
+    _, grads = vg(params, su.device_batches[0], key, su.env)
+
+    def upd(g, s, p):
+        u, s = opt.update(g, s, p)
+        return optax.apply_updates(p, u), s
+
+    upd_j = jax.jit(upd)
+    opt_state = state["opt"]
+    t_opt = timed(lambda i: upd_j(grads, opt_state, params), n, args.warmup, clock)
+    f, g, o = (summarise(t["samples_ms"])["ms_per_batch"] for t in (t_fwd, t_vg, t_opt))
+    return {"forward_ms": f, "forward_backward_ms": g, "backward_ms": round(g - f, 2), "optimizer_ms": o,
+            "forward": t_fwd, "forward_backward": t_vg, "optimizer": t_opt}
+
+
+def run_eval(spec: RunSpec, args, clock) -> dict:
+    """``--eval N``: N val_unseen-sized episodes (the sample's val_unseen paths, 5-7 viewpoints, cycled),
+    batched on the host per batch (make_batch), compiled argmax rollout, trajectories decoded
+    (``duet_agent.predictions``), one batch after the other as an evaluator does."""
+    import jax
+
+    from imaginejax.agents import duet_agent as A
+
+    n = args.eval
+    su = Setup(spec.size, args, pool=max(n, BATCH), path_lengths=(5, 6, 7), max_action_len=15, batches=1)
+    kw = dict(env=su.env, model_config=su.cfg, agent_config=su.agent, mode="argmax", train=False)
+    chunks = [su.episodes[i:min(i + BATCH, n)] for i in range(0, n, BATCH)]
+    with clock:
+        t0 = time.perf_counter()
+        b, meta = su.make_batch(chunks[0])
+        A.predictions(A.jit_rollout(su.params, b, None, **kw), su.world, meta)
+        first = time.perf_counter() - t0
+    comp = clock.summary()
+    host_s = device_s = 0.0
+    done = 0
+    t_all = time.perf_counter()
+    for chunk in chunks:
+        t0 = time.perf_counter()
+        b, meta = su.make_batch(chunk)
+        t1 = time.perf_counter()
+        preds = A.predictions(A.jit_rollout(su.params, b, None, **kw), su.world, meta)
+        host_s += t1 - t0
+        device_s += time.perf_counter() - t1
+        done += len(preds)
+    total = time.perf_counter() - t_all
+    eps = done / total
+    return {"setup": su.describe(), "timing": {"first_call_s": round(first, 3), **comp},
+            "episodes": done, "batches": len(chunks), "total_s": round(total, 3),
+            "episodes_per_s": round(eps, 3), "make_batch_s": round(host_s, 3),
+            "rollout_and_decode_s": round(device_s, 3),
+            "projected_val_unseen_s": round(VAL_UNSEEN_EPISODES / eps, 1)}
+
+
+# ------------------------------------------------------------------------------------------ driver
+
+
+def run_one(run_id: str, args) -> dict:
+    spec = RUNS[run_id]
+    clock = CompileClock()
+    la0 = load_average()
+    rss0 = peak_rss_mb()
+    t0 = time.perf_counter()
+    if spec.kind in ("argmax", "teacher"):
+        rec = run_rollout(spec, args, clock)
+    elif spec.kind == "train":
+        rec = run_train(spec, args, clock)
+    else:
+        rec = run_eval(spec, args, clock)
+    if "samples_ms" in rec.get("timing", {}):
+        rec["summary"] = summarise(rec["timing"]["samples_ms"])
+    rec.update({
+        "run": run_id, "name": spec.name, "what": spec.what, "size": spec.size, "kind": spec.kind,
+        "wall_s": round(time.perf_counter() - t0, 2),
+        "peak_rss_mb": round(peak_rss_mb(), 1), "peak_rss_mb_before_run": round(rss0, 1),
+        "rss_mb_end": current_rss_mb(),
+        "peak_rss_scope": "process-wide ru_maxrss of a process that ran only this run"
+        if args.child_out or len(args.run_ids) == 1
+        else "process-wide ru_maxrss (in-process: includes every earlier run of this process)",
+        "load_avg_start": la0, "load_avg_end": load_average(),
+    })
+    try:
+        import jax
+        stats = jax.devices()[0].memory_stats()
+        if stats:
+            rec["device_memory"] = {k: stats[k] for k in ("peak_bytes_in_use", "bytes_limit") if k in stats}
+    except Exception:  # noqa: BLE001 - CPU backends may not report memory stats
+        pass
+    return rec
+
+
+def child_argv(run_id: str, args, out: str) -> list[str]:
+    argv = [sys.executable, str(Path(__file__).resolve()), "--runs", run_id, "--child-out", out,
+            "--warmup", str(args.warmup), "--seed", str(args.seed), "--split", args.split,
+            "--text-len", str(args.text_len), "--teacher-steps", str(args.teacher_steps),
+            "--n-max", str(args.n_max), "--optimizer", args.optimizer, "--eval", str(args.eval or 0)]
+    if args.repeats is not None:
+        argv += ["--repeats", str(args.repeats)]
+    if args.quick:
+        argv.append("--quick")
+    if args.breakdown:
+        argv.append("--breakdown")
+    for flag, pairs in (("--full-set", args.full_set), ("--tiny-set", args.tiny_set), ("--agent-set", args.agent_set)):
+        for p in pairs or ():
+            argv += [flag, p]
+    return argv
+
+
+def run_isolated(run_id: str, args) -> dict:
+    fd, path = tempfile.mkstemp(prefix=f"duet_speed_{run_id}_", suffix=".json")
+    os.close(fd)
+    try:
+        proc = subprocess.run(child_argv(run_id, args, path), cwd=str(REPO))
+        if proc.returncode != 0:
+            return {"run": run_id, "name": RUNS[run_id].name, "error": f"child exited with {proc.returncode}"}
+        return json.loads(Path(path).read_text())
+    finally:
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=1, sort_keys=False)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def fmt(x, nd=0):
+    if x is None:
+        return "-"
+    if isinstance(x, float) and not math.isfinite(x):
+        return "-"
+    return f"{x:,.{nd}f}"
+
+
+def print_table(records: dict, load_start, load_end) -> None:
+    print()
+    print(f"load average (1/5/15 min): start {load_start}, end {load_end}   "
+          "(the original's figures were taken on these 2-core CPUs; compare on a quiet machine)")
+    head = f"{'run':<14}{'ms/batch':>10}{'IQR':>8}{'eps/s':>9}{'compile s':>11}{'peak RSS MB':>13}" \
+           f"{'orig ms':>9}{'orig eps/s':>11}{'speed-up':>10}{'target':>9}  ok"
+    print(head)
+    print("-" * len(head))
+    for rec in records.values():
+        name = rec.get("name", rec.get("run"))
+        if "error" in rec:
+            print(f"{name:<14}  ERROR: {rec['error']}")
+            continue
+        orig = ORIGINAL.get(name, {})
+        if rec.get("kind") == "eval":
+            eps = rec["episodes_per_s"]
+            ms = BATCH / eps * 1e3
+            iqr = None
+        else:
+            s = rec["summary"]
+            ms, eps, iqr = s["ms_per_batch"], s["episodes_per_s"], s["ms_iqr"]
+        speed = orig["ms_per_batch"] / ms if orig else None
+        target = TARGETS.get(name)
+        ok = "" if target is None else ("yes" if eps >= target else "no")
+        print(f"{name:<14}{fmt(ms):>10}{fmt(iqr):>8}{fmt(eps, 2):>9}{fmt(rec['timing'].get('compile_s'), 1):>11}"
+              f"{fmt(rec['peak_rss_mb']):>13}{fmt(orig.get('ms_per_batch')):>9}{fmt(orig.get('episodes_per_s'), 2):>11}"
+              f"{(fmt(speed, 2) + 'x') if speed else '-':>10}{fmt(target, 2) if target else '-':>9}  {ok}")
+    for rec in records.values():
+        if "breakdown" in rec:
+            b = rec["breakdown"]
+            print(f"  {rec['name']}: forward {fmt(b['forward_ms'])} ms, backward {fmt(b['backward_ms'])} ms, "
+                  f"optimizer {fmt(b['optimizer_ms'])} ms (original: backward 3,960 ms, AdamW 830 ms at full size)")
+        if "rollout" in rec:
+            r = rec["rollout"]
+            print(f"  {rec['name']}: scan runs {r['scan_steps']} steps x {r['gmap_slots'] + 1} map entries; "
+                  f"episodes took {r['steps_taken_mean']} steps on average (max {r['steps_taken_max']}), "
+                  f"used at most {r['gmap_nodes_used_max']} map nodes")
+        if rec.get("kind") == "eval":
+            print(f"  {rec['name']}: {rec['episodes']} episodes in {rec['total_s']} s "
+                  f"(make_batch {rec['make_batch_s']} s, rollout + decode {rec['rollout_and_decode_s']} s); "
+                  f"{VAL_UNSEEN_EPISODES} val_unseen episodes ~ {rec['projected_val_unseen_s']} s")
+    print("ms/batch: median over the timed repeats after warm-up; eps/s = 8 / median; compile s: JAX trace + "
+          "lowering + XLA compile of the first call; peak RSS: ru_maxrss of the process that ran the run.")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(
+        description="Issue 10 benchmark: compiled DUET-Imagine rollouts and train step vs the original PyTorch figures.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--runs", default="1,2,3,4,5",
+                   help="comma list of runs: 1-5, names (" + ", ".join(s.name for s in RUNS.values()) + ") or none")
+    p.add_argument("--repeats", type=int, default=None,
+                   help="timed calls per run (default: 5 at full size, 30 at tiny size; --quick: 2)")
+    p.add_argument("--warmup", type=int, default=2, help="untimed calls before timing (the first compiles)")
+    p.add_argument("--quick", action="store_true", help="smoke check: 2 repeats, 1 warm-up call, --eval 16 if --eval")
+    p.add_argument("--eval", type=int, nargs="?", const=VAL_UNSEEN_EPISODES, default=0, metavar="N",
+                   help=f"also time evaluating N val_unseen-sized episodes end to end (no N: {VAL_UNSEEN_EPISODES})")
+    p.add_argument("--eval-sizes", default="full,tiny", help="model sizes of the --eval runs")
+    p.add_argument("--breakdown", action="store_true",
+                   help="train runs: also time forward, forward+backward and the optimizer as separate programs")
+    p.add_argument("--teacher-steps", type=int, default=6, help="max_action_len of the teacher / train runs")
+    p.add_argument("--text-len", type=int, default=80, help="instruction tokens (all real, no padding)")
+    p.add_argument("--n-max", default="auto",
+                   help="GraphMap slots; auto: the bound a rollout can never overflow on the episodes' scans")
+    p.add_argument("--split", default="val_unseen", help="sample-world split whose real paths are used")
+    p.add_argument("--optimizer", choices=("adamw", "three_stage"), default="adamw")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--full-set", action="append", metavar="KEY=VALUE", help="override a DuetConfig field (full size)")
+    p.add_argument("--tiny-set", action="append", metavar="KEY=VALUE", help="override a DuetConfig field (tiny size)")
+    p.add_argument("--agent-set", action="append", metavar="KEY=VALUE", help="override an AgentConfig field (all runs)")
+    p.add_argument("--in-process", action="store_true",
+                   help="run everything in this process (default: one subprocess per run, so peak RSS is per run)")
+    p.add_argument("--out", default=None, help="JSON record path (default: benchmarks/results/<host>-<date>.json)")
+    p.add_argument("--no-write", action="store_true", help="print only, write no JSON record")
+    p.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    ids = []
+    for tok in args.runs.split(","):
+        tok = tok.strip()
+        if not tok or tok == "none":
+            continue
+        rid = tok if tok in RUNS else BY_NAME.get(tok)
+        if rid is None:
+            p.error(f"unknown run {tok!r}")
+        ids.append(rid)
+    if args.eval and not args.child_out:
+        for size in args.eval_sizes.split(","):
+            rid = f"eval_{size.strip()}"
+            if rid not in RUNS:
+                p.error(f"--eval-sizes: unknown size {size!r} (full, tiny)")
+            if rid not in ids:
+                ids.append(rid)
+    args.run_ids = list(dict.fromkeys(ids))
+    if not args.run_ids:
+        p.error("nothing to run (--runs none needs --eval)")
+    if args.quick:
+        args.warmup = 1
+        if args.eval:
+            args.eval = min(args.eval, 16)
+    if args.warmup < 1:
+        p.error("--warmup must be >= 1 (the first call compiles)")
+    if args.text_len < 2 + NUM_SUB * 4:
+        p.error(f"--text-len must be >= {2 + NUM_SUB * 4}")
+    Setup._text_len = args.text_len
+
+    def repeats_for(spec):
+        if args.repeats is not None:
+            return max(1, args.repeats)
+        if args.quick:
+            return 2
+        return 5 if spec.size == "full" else 30
+    args.repeats_for = repeats_for
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.child_out:
+        rec = run_one(args.run_ids[0], args)
+        write_json_atomic(Path(args.child_out), rec)
+        return 0
+
+    started = _dt.datetime.now(_dt.timezone.utc)
+    load_start = load_average()
+    isolate = not args.in_process and len(args.run_ids) > 1
+    records = {}
+    for rid in args.run_ids:
+        spec = RUNS[rid]
+        print(f"[{_dt.datetime.now(_dt.timezone.utc):%H:%M:%S}] run {rid} {spec.name}: {spec.what} "
+              f"(load {load_average()})", file=sys.stderr, flush=True)
+        rec = run_isolated(rid, args) if isolate else run_one(rid, args)
+        records[spec.name] = rec
+        if "error" not in rec:
+            shown = rec.get("summary", {}).get("ms_per_batch", rec.get("episodes_per_s"))
+            print(f"    -> {shown} ({'ms/batch' if 'summary' in rec else 'episodes/s'}), "
+                  f"compile {rec['timing'].get('compile_s')} s, peak RSS {rec['peak_rss_mb']} MB",
+                  file=sys.stderr, flush=True)
+    load_end = load_average()
+    print_table(records, load_start, load_end)
+
+    record = {
+        "schema": "imaginejax.benchmarks.duet_speed/1",
+        "created_utc": started.isoformat(timespec="seconds"),
+        "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "machine": machine_info(),
+        "load_avg_start": load_start, "load_avg_end": load_end,
+        "git": git_info(),
+        "command": " ".join([Path(sys.argv[0]).name] + (sys.argv[1:] if argv is None else list(argv))),
+        "options": {"quick": args.quick, "warmup": args.warmup, "repeats": args.repeats, "eval": args.eval,
+                    "teacher_steps": args.teacher_steps, "text_len": args.text_len, "n_max": args.n_max,
+                    "split": args.split, "optimizer": args.optimizer, "seed": args.seed,
+                    "isolated_processes": isolate, "full_set": args.full_set, "tiny_set": args.tiny_set,
+                    "agent_set": args.agent_set},
+        "original_pytorch": ORIGINAL,
+        "targets_episodes_per_s": TARGETS,
+        "runs": records,
+    }
+    if not args.no_write:
+        out = Path(args.out) if args.out else \
+            RESULTS_DIR / f"{socket.gethostname()}-{started:%Y-%m-%d-%H%M%S}.json"
+        write_json_atomic(out, record)
+        print(f"\nJSON record: {out}")
+    return 0 if all("error" not in r for r in records.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
