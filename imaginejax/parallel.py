@@ -11,7 +11,9 @@ the run is really distributed (explicit arguments, or the coordinator environmen
 such as SLURM or a Cloud TPU pod) and is a no-op on one host. `jax.devices()` then lists the devices of
 all processes, `data_mesh()` spans them, and `shard_batch` builds a global array from the global host
 batch that every process computes identically (the data order is a function of (seed, epoch) only),
-each process placing only the rows of its own devices.
+each process placing only the rows of its own devices. Checked by tests/test_train_multihost.py: two
+processes x 2 CPU devices (gloo collectives, JAX's CPU default) give the losses of one process with 4
+devices (max |diff| 3e-8), with one checkpoint and one log written.
 
 Compatibility helpers: `shard_map` (the current `jax.shard_map`, falling back to the deprecated
 `jax.experimental.shard_map` on old JAX) and `pmap_train_step` for code that still wants `jax.pmap`.
