@@ -44,7 +44,7 @@ def test_overrides():
 
 def test_duet_config_names_what_is_missing():
     e = configs.get_experiment("duet_imagine_r2r")
-    with pytest.raises(ConfigError, match="duet_imagine_r2r"):
+    with pytest.raises(ConfigError, match="'duet_imagine_r2r': the full-data setup .* is not written yet"):
         e.setup(e)
 
 
@@ -76,4 +76,4 @@ def test_sweep_from_the_command_line(tmp_path, capsys):
 def test_list(capsys):
     assert cli.main(["train", "--list"]) == 0
     listed = capsys.readouterr().out
-    assert "toy:" in listed and "duet_imagine_r2r:" in listed
+    assert "toy:" in listed and "duet_tiny:" in listed and "duet_imagine_r2r:" in listed

@@ -104,9 +104,8 @@ def duet_imagine_r2r() -> Experiment:
     Schedule: the original's 2000-iteration chunks (stage 1 = iterations 1..26,000, stage 2 to 50,000),
               lr 1e-5, AdamW wd 0.01, clip 40, ml_weight 0.2, validation every 2000 iterations.
 
-    Status: needs `imaginejax.agents.duet_agent.dagger_loss` / `predictions` and
-    `imaginejax.agents.batching`, which are being written; until they land `setup` stops with a
-    ConfigError naming what is missing.
+    Status: the schedule and loop settings are final; `setup` (loading the real R2R data and features)
+    is not written yet and stops with a ConfigError saying so. `duet_tiny` runs the same agent wiring.
     """
     optimizer = ThreeStageConfig(iters=100_000, lr=1e-5, chunk=2000)
     return Experiment(
@@ -120,27 +119,123 @@ def duet_imagine_r2r() -> Experiment:
 
 
 def _duet_setup(experiment: Experiment) -> Setup:
-    missing = []
-    try:
-        from imaginejax.agents import duet_agent
-    except ImportError:
-        duet_agent = None
-    for name in ("dagger_loss", "predictions", "AgentConfig"):
-        if duet_agent is None or not hasattr(duet_agent, name):
-            missing.append(f"imaginejax.agents.duet_agent.{name}")
-    try:
-        from imaginejax.agents import batching  # noqa: F401
-    except ImportError:
-        missing.append("imaginejax.agents.batching")
-    if missing:
-        raise ConfigError(f"config {experiment.name!r} needs {', '.join(missing)}, which is not available "
-                          "in this checkout yet (the compiled DUET-Imagine rollout and its batching)")
-    raise ConfigError(f"config {experiment.name!r}: the DUET agent is available but train.configs does not "
-                      "wire it into the loop yet")
+    raise ConfigError(
+        f"config {experiment.name!r}: the full-data setup (R2R train / val splits with FG-R2R sub-instructions "
+        "and R2R-Imagine flags, the ViT view-feature HDF5 as the device table, the imagination HDF5 stores, the "
+        "noun-phrase segmentation files, val_unseen / val_seen evaluators) is not written yet; the config "
+        "'duet_tiny' runs the same loss, batching, environment and validation wiring on the fixture")
+
+
+def duet_tiny() -> Experiment:
+    """DAgger finetuning of the duet_tiny fixture model (H64, 2/1/2 layers) on the fixture's 3 R2R
+    episodes, the DUET-Imagine loss and rollout of `imaginejax.agents.duet_agent` end to end: the
+    device-resident environment, bucketed `AgentBatch`es, the three-stage schedule, and validation by
+    argmax rollouts scored with R2REvaluator (split 'val_train_seen', the training episodes, as the
+    original's val_train_seen). View features and imaginations are seeded noise (the fixture ships
+    none): this checks the training machinery, not navigation skill.
+
+    Command:  imaginejax train --config duet_tiny --workdir /tmp/duet_tiny   (from the repository root;
+              settings.fixture_dir / settings.connectivity_dir point elsewhere)
+    Hardware: any CPU; the batch of 4 is split over 1, 2 or 4 devices.
+    Runtime:  about 3-4 min on 2 shared CPU cores: ~2.5 min compiling the DAgger gradient, ~1 min the
+              argmax rollout, then a few seconds per iteration.
+    Expected: finite losses falling from about 7.8 (iteration 1 with the default settings); the
+              imagination parts train alone in stage 1 (iterations 1-5); val_train_seen sr / spl from
+              the evaluator at iterations 10 and 20, the best checkpoint kept by their sum.
+    """
+    optimizer = ThreeStageConfig(iters=20, lr=1e-4)
+    return Experiment(
+        name="duet_tiny",
+        train=TrainConfig(iters=20, batch_size=4, optimizer=optimizer, log_every=5, eval_every=10,
+                          checkpoint_every=10, best_split="val_train_seen"),
+        settings={"fixture_dir": "tests/data/reference/duet_tiny", "connectivity_dir": "tests/data/connectivity",
+                  "feature_seed": 0, "text_lengths": (24, 32), "imagination_counts": (4,), "max_path_len": 8},
+        setup=_duet_tiny_setup,
+    )
+
+
+def _dagger_loss(params, batch, rng, env, *, model_config, agent_config):
+    from imaginejax.agents import duet_agent
+
+    return duet_agent.dagger_loss(params, batch, rng, env=env, model_config=model_config,
+                                  agent_config=agent_config)
+
+
+def _duet_tiny_setup(experiment: Experiment) -> Setup:
+    import functools
+    import json
+    import pathlib
+
+    import numpy as np
+
+    from checkpoints_convert.duet import import_duet_checkpoint
+    from imaginejax.agents import batching as BT
+    from imaginejax.agents import duet_agent as A
+    from imaginejax.data.r2r import Episode
+    from imaginejax.env import environment as E
+    from imaginejax.env.graphs import load_graphs
+    from imaginejax.eval.evaluator import GroundTruth, R2REvaluator
+    from train.loop import BucketedBatches, evaluator_eval_fn
+
+    s = experiment.settings
+    ref = pathlib.Path(s["fixture_dir"])
+    for name in ("episodes.json", "state_dict.pt"):
+        if not (ref / name).is_file():
+            raise ConfigError(f"config {experiment.name!r}: {ref / name} not found (settings.fixture_dir; run from the "
+                              "repository root)")
+    items = json.loads((ref / "episodes.json").read_text())["r2r"]["items"]
+    params, _, model_config = import_duet_checkpoint(ref / "state_dict.pt", num_heads=4)
+    graphs = load_graphs(s["connectivity_dir"], sorted({it["scan"] for it in items}))
+    world = E.build_world(graphs, candidate_order="viewpoint_id")  # the fixture's env sorted candidates
+    noise = np.random.default_rng(int(s["feature_seed"]))
+    table = noise.normal(size=(len(world.feature_keys), E.NUM_VIEWS, model_config.image_feat_size))
+    episodes, imaginations, noun_phrases = [], {}, {}
+    for it in items:
+        flags = tuple(f == "True" for f in it["flags"])
+        episodes.append(Episode(it["instr_id"], it["path_id"], it["scan"], tuple(it["path"]), float(it["heading"]),
+                                it["instruction"], int(it["instr_id"].rsplit("_", 1)[1]), source=str(ref),
+                                instr_encoding=tuple(it["instr_encoding"]), imagine_flags=flags))
+        imaginations[it["instr_id"]] = noise.normal(
+            size=(sum(flags), model_config.imagination_feat_size)).astype(np.float32)
+        noun_phrases[it["instr_id"]] = it["noun_phrase_segs"]
+    buckets = BT.BucketConfig(batch_size=experiment.train.batch_size, text_lengths=tuple(s["text_lengths"]),
+                              imagination_counts=tuple(s["imagination_counts"]), max_path_len=int(s["max_path_len"]))
+    agent = A.AgentConfig(n_max=A.safe_n_max(world, A.AgentConfig().max_action_len))
+    env = A.make_env(world, table, model_config)
+
+    def batch_of(group):
+        return BT.make_batch(group, world, buckets, imaginations=imaginations, noun_phrase_segs=noun_phrases,
+                             imagination_dim=model_config.imagination_feat_size)
+
+    data = BucketedBatches(len(episodes), buckets.batch_size, lambda idx: batch_of([episodes[i] for i in idx])[0],
+                           bucket_of=lambda i: BT.pick_bucket(len(episodes[i].instr_encoding), buckets.text_lengths,
+                                                              f"{episodes[i].instr_id}: instruction length"))
+    eval_batches = [batch_of(group) for group in BT.bucketed_batches(episodes, buckets)]
+
+    def predict(p, split):
+        records = []
+        for batch, meta in eval_batches:
+            out = A.jit_rollout(p, batch, None, env=env, model_config=model_config, agent_config=agent,
+                                mode="argmax")
+            records += A.predictions(out, world, meta)
+        return records
+
+    evaluator = R2REvaluator([GroundTruth(e.instr_id, e.scan, e.path, e.heading, source=str(ref)) for e in episodes],
+                             graphs)
+    return Setup(
+        loss_fn=functools.partial(_dagger_loss, model_config=model_config, agent_config=agent),
+        data=data,
+        init_params=params,
+        eval_fn=evaluator_eval_fn(predict, {"val_train_seen": evaluator}),
+        device_inputs=env,
+        model_meta={"model": "duet", "config": json.loads(model_config.to_json()),
+                    "agent": {k: v for k, v in vars(agent).items()}},
+    )
 
 
 CONFIGS: dict[str, Callable[[], Experiment]] = {
     "toy": toy,
+    "duet_tiny": duet_tiny,
     "duet_imagine_r2r": duet_imagine_r2r,
 }
 

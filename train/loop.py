@@ -31,6 +31,11 @@ seed), so it equals a single run with `seed=member, data_seed=config's`; a learn
 optimizer's update by lr / config lr, which is exact for AdamW in real arithmetic (the update, weight
 decay included, is linear in the learning rate) and agrees with a separate run at that rate to float32
 rounding. Results are reported as mean ± std over members.
+
+Multi-host: call `imaginejax.parallel.initialize_distributed()` first in every process (the train CLI
+does); the mesh then spans all processes' devices, every process builds the same global host batch and
+places its own rows, only process 0 writes the logs, and Orbax writes one checkpoint cooperatively
+(tests/test_train_multihost.py: 2 processes x 2 CPU devices = 1 process x 4 devices).
 """
 from __future__ import annotations
 
