@@ -278,15 +278,29 @@ def _check_sampled(world, meta, batch, out, stats):
 @pytest.mark.slow  # compiles the gradient of two rollouts
 def test_dagger_loss_gradients(fx):
     f = jax.jit(jax.value_and_grad(A.dagger_loss, has_aux=True),
-                static_argnames=("model_config", "agent_config"))
-    (loss, metrics), grads = f(fx["params"], fx["batch"], jax.random.PRNGKey(0), env=fx["env"],
-                               model_config=fx["cfg"], agent_config=AGENT)
-    metrics = jax.tree.map(np.asarray, metrics)
+                static_argnames=("model_config", "agent_config", "return_rollouts"))
+    (loss, (metrics, (t_out, s_out))), grads = f(fx["params"], fx["batch"], jax.random.PRNGKey(0), env=fx["env"],
+                                                 model_config=fx["cfg"], agent_config=AGENT, return_rollouts=True)
+    metrics, t_out, s_out = jax.tree.map(np.asarray, (metrics, t_out, s_out))
     assert np.isfinite(float(loss))
     assert float(loss) == pytest.approx(float(metrics["IL_loss"] + metrics["contrastive_loss"]), abs=1e-5)
     assert float(metrics["IL_loss"]) == pytest.approx(
         float(metrics["teacher_IL_loss"] + metrics["sample_IL_loss"]), abs=1e-5)
     assert not metrics["overflow"] and not metrics["invalid"]
+    # the two rollouts of the vmapped program: weights and modes per rollout
+    assert float(metrics["teacher_IL_loss"]) == pytest.approx(float(t_out.il_loss), abs=1e-6)
+    assert float(loss) == pytest.approx(float(t_out.loss + s_out.loss), abs=1e-5)
+    assert float(t_out.il_loss) == pytest.approx(float(t_out.ce.sum()) * AGENT.ml_weight / 3, abs=1e-5)
+    assert float(s_out.il_loss) == pytest.approx(float(s_out.ce.sum()) * AGENT.sample_ml_weight / 3, abs=1e-5)
+    assert float(t_out.contrastive_loss) > 0 and float(s_out.contrastive_loss) > 0
+    assert int(metrics["teacher_steps"]) == int(t_out.active.sum())
+    # teacher forcing with dropout still follows the ground truth to the goal, then jumps
+    for b, tr in enumerate(A.trajectories(t_out, fx["world"], fx["meta"])):
+        assert tr[: len(fx["eps"][b].path)] == [[v] for v in fx["eps"][b].path]
+    # the sampled half: the spl expert, the graph, the stop rules
+    stats = {"checked": 0, "moves": 0, "ties": 0, "stops": 0, "ended_without_jump": 0}
+    _check_sampled(fx["world"], fx["meta"], fx["batch"], s_out, stats)
+    assert stats["checked"] >= 3, stats
     leaves = jax.tree_util.tree_leaves_with_path(grads)
     assert all(np.isfinite(np.asarray(g)).all() for _, g in leaves)
 

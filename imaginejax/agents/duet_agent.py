@@ -11,8 +11,10 @@ Public API (stable; the train loop codes against it):
   rollout(params, batch, rng, *, env, model_config, agent_config, mode, train=None, train_ml=None)
         -> RolloutOutput      mode 'teacher' | 'argmax' | 'sample'; a pure function, jit it with
                               ``jit_rollout`` (static: model_config, agent_config, mode, train, train_ml)
-  dagger_loss(params, batch, rng, *, env, model_config, agent_config, sample_batch=None)
-        -> (scalar loss, metrics dict)   teacher rollout (ml_weight) + sampled rollout (1.0)
+  dagger_loss(params, batch, rng, *, env, model_config, agent_config, sample_batch=None,
+              return_rollouts=False)
+        -> (scalar loss, metrics dict)   teacher rollout (ml_weight) + sampled rollout (1.0), one
+                                         vmapped program when both batches have the same shapes
   trajectories(output, world, meta) / predictions(output, world, meta)   host-side decoding
   check_output(output, meta)  ConfigError / DataError for map overflow or impossible moves
 
@@ -536,11 +538,15 @@ def dagger_loss(
     model_config: duet.DuetConfig,
     agent_config: AgentConfig,
     sample_batch: AgentBatch | None = None,
-) -> tuple[jax.Array, dict[str, jax.Array]]:
+    return_rollouts: bool = False,
+):
     """One DAgger iteration's loss: a teacher rollout (IL weight ``ml_weight``) plus a sampled rollout
     (``sample_ml_weight``) with dropout on, on the same params. The original resets the env between the
     two (a new batch): pass it as ``sample_batch``; None reuses ``batch``. Each rollout adds its own
     ``cosine_weight`` x alignment loss. Differentiable: ``jax.value_and_grad(dagger_loss, has_aux=True)``.
+
+    Returns (loss, metrics) with scalar metrics (IL / OG / contrastive losses, steps, overflow and
+    invalid flags); with ``return_rollouts`` (static) (loss, (metrics, (teacher, sampled))).
     """
     teacher, sampled = dagger_rollouts(params, batch, rng, env=env, model_config=model_config,
                                        agent_config=agent_config, sample_batch=sample_batch)
@@ -557,6 +563,8 @@ def dagger_loss(
         "overflow": jnp.any(teacher.overflow) | jnp.any(sampled.overflow),
         "invalid": jnp.any(teacher.invalid) | jnp.any(sampled.invalid),
     }
+    if return_rollouts:
+        return loss, (metrics, (teacher, sampled))
     return loss, metrics
 
 
