@@ -528,6 +528,22 @@ def test_make_batch_errors(fx):
         BT.BucketConfig(text_lengths=(64, 32))
 
 
+def test_make_batch_reads_an_imagination_store(fx, tmp_path):
+    """The HDF5 store path gives the same batch as the in-memory features; a wrong row count is named."""
+    from imaginejax.data.features import ImaginationStore, write_h5_atomic
+
+    path = tmp_path / "imagine.h5"
+    write_h5_atomic(path, {k: v for k, v in fx["imags"].items() if len(v)})  # all-'False' items have no key
+    with ImaginationStore(path, 64) as store:
+        batch, _ = BT.make_batch(fx["eps"], fx["world"], BUCKETS, imaginations=store, noun_phrase_segs=fx["nps"],
+                                 imagination_dim=64)
+    for a, b in zip(batch, fx["batch"]):
+        np.testing.assert_array_equal(a, b)
+    write_h5_atomic(path, {"1000_0": fx["imags"]["1000_0"][:1], "1001_1": fx["imags"]["1001_1"]})
+    with ImaginationStore(path, 64) as store, pytest.raises(DataError, match="'1000_0' has 1 imaginations but 2"):
+        BT.make_batch(fx["eps"], fx["world"], BUCKETS, imaginations=store, noun_phrase_segs=fx["nps"], imagination_dim=64)
+
+
 def test_bucketed_batches_cover_every_episode_once(fx):
     from dataclasses import replace
 
