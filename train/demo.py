@@ -1,0 +1,228 @@
+"""`imaginejax demo`: the whole VLN-Imagine recipe on the bundled sample world, in minutes on a CPU.
+
+    imaginejax demo [--workdir runs/demo] [--base-iters 300] [--imagine-iters 150]
+
+  1. the sample world (real Matterport graphs, real R2R / FG-R2R episodes and the paper's
+     imagination flags; synthetic view and imagination features that carry real landmark signal,
+     see imaginejax/data/assets/sample_world/README.md) is loaded and validated through the real loaders;
+  2. a small DUET-Imagine (hidden 64) is initialised (N(0, 0.02));
+  3. the base DUET is trained with DAgger (teacher rollout x 0.2 + sampled rollout), WITHOUT imaginations,
+     standing in for the released DUET checkpoint the paper starts from;
+  4. DUET-Imagine is finetuned from it with the three-stage schedule (stage 1: only the imagination MLP
+     and type embedding at 10 x lr; stage 2: new parts 5 x lr, the rest 0.1 x lr; stage 3: all 0.1 x lr),
+     DAgger + 0.5 x cosine alignment loss per rollout;
+  5. every agent is evaluated on the unseen scans with the original R2R metrics: untrained, the
+     no-imagination baseline, and DUET-Imagine with its imaginations, null imaginations (masks zeroed)
+     and wrong imaginations (another instruction's);
+  6. the table is printed; results.json, training logs (JSONL + TensorBoard), Orbax checkpoints and
+     plots (results.png) are written under the work directory.
+
+Hardware: runs on the 2-core CPU of the project machines; `--base-iters/--imagine-iters` trade time
+for agent quality. Compilation is cached in WORKDIR/jax_cache, so a second run starts faster.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+METRICS = (("sr", "SR"), ("spl", "SPL"), ("nav_error", "NE"), ("lengths", "TL"), ("nDTW", "nDTW"))
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("demo", help="the main job: train and evaluate DUET-Imagine on the bundled sample world",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workdir", default="runs/demo", help="where checkpoints, logs, plots and results go")
+    p.add_argument("--base-iters", type=int, default=300, help="DAgger iterations of the base DUET (no imaginations)")
+    p.add_argument("--imagine-iters", type=int, default=160, help="three-stage DUET-Imagine finetuning iterations")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--base-lr", type=float, default=1e-3, help="AdamW lr of the base DUET")
+    p.add_argument("--lr", type=float, default=1e-4,
+                   help="base lr of the three-stage schedule (new parts 10x / 5x, the rest 0.1x)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eval-split", default="val_unseen")
+    p.add_argument("--overwrite", action="store_true", help="start from scratch even if WORKDIR has a run")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    t_start = time.time()
+    workdir = pathlib.Path(args.workdir).absolute()
+    if args.overwrite and workdir.exists():
+        import shutil
+
+        shutil.rmtree(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(workdir / "jax_cache"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+    from imaginejax.data.sample_world import load_sample_world
+    from imaginejax.models import duet
+    from imaginejax.optim.three_stage import ThreeStageConfig
+    from train import loop
+    from train.duet_task import DuetTask, tiny_model_config
+
+    world = load_sample_world()
+    counts = world.validate()
+    _log(f"[1/6] sample world {world.root} validated: "
+         + ", ".join(f"{k} {v}" for k, v in counts.items()) if isinstance(counts, dict) else "")
+    cfg = tiny_model_config(world.feat_dim)
+    task = DuetTask.from_sample_world(world, cfg, splits=("train", args.eval_split),
+                                      batch_size=args.batch_size, seed=args.seed)
+    n_train = len(task.episodes["train"])
+    n_eval = len(task.episodes[args.eval_split])
+    init = duet.init_duet(jax.random.PRNGKey(args.seed), cfg)
+    n_params = sum(x.size for x in jax.tree_util.tree_leaves(init))
+    _log(f"[2/6] DUET-Imagine hidden {cfg.hidden_size}, {cfg.num_l_layers}/{cfg.num_pano_layers}/{cfg.num_x_layers} "
+         f"layers, {n_params:,} parameters; {n_train} train / {n_eval} {args.eval_split} instructions; "
+         f"{jax.device_count()} device(s)")
+
+    results: dict[str, dict[str, float]] = {}
+    t = time.time()
+    results["untrained"] = task.evaluate(init, args.eval_split, "none")
+    _log(f"      untrained agent: SR {results['untrained']['sr']:.1f} ({time.time() - t:.0f} s incl. compile)")
+
+    common = dict(batch_size=args.batch_size, seed=args.seed, progress=not args.no_progress,
+                  async_checkpoints=False)
+    # Base DUET: one stage, every base parameter at base_lr; the imagination parts get no gradient
+    # (no imagination tokens) and are kept out of the optimizer entirely so they stay at their init.
+    base_opt = ThreeStageConfig(iters=args.base_iters, lr=args.base_lr, stage1_fraction=0.0, stage2_fraction=0.0,
+                                stage3_multiplier=1.0,
+                                never_trained_patterns=(r"^imagination_mlp/", r"^imagination_type_embedding/"))
+    base_cfg = loop.TrainConfig(iters=args.base_iters, optimizer=base_opt, log_every=max(1, args.base_iters // 10),
+                                checkpoint_every=args.base_iters, **common)
+    _log(f"[3/6] base DUET: {args.base_iters} DAgger iterations without imaginations (lr {args.base_lr:g})")
+    t = time.time()
+    base = loop.train(base_cfg, loss_fn=task.loss_fn, data=task.batches("train", "none"), init_params=init,
+                      device_inputs=task.env, workdir=workdir / "base_duet",
+                      model_meta={"model": "duet", "config": _asdict(cfg)})
+    _log(f"      done in {time.time() - t:.0f} s; final loss {_last_loss(base):.3f}")
+    results["DUET (no imaginations)"] = task.evaluate(base.params, args.eval_split, "none")
+
+    im_opt = ThreeStageConfig(iters=args.imagine_iters, lr=args.lr)
+    im_cfg = loop.TrainConfig(iters=args.imagine_iters, optimizer=im_opt, log_every=max(1, args.imagine_iters // 10),
+                              checkpoint_every=args.imagine_iters, **common)
+    _log(f"[4/6] DUET-Imagine: {args.imagine_iters} three-stage iterations from the base DUET (lr {args.lr:g}; "
+         f"new parts {10 * args.lr:g} then {5 * args.lr:g}, the rest {0.1 * args.lr:g})")
+    t = time.time()
+    imagine = loop.train(im_cfg, loss_fn=task.loss_fn, data=task.batches("train", "normal"),
+                         init_params=base.params, device_inputs=task.env, workdir=workdir / "duet_imagine",
+                         model_meta={"model": "duet", "config": _asdict(cfg)})
+    _log(f"      done in {time.time() - t:.0f} s; final loss {_last_loss(imagine):.3f}")
+
+    _log(f"[5/6] evaluating on {args.eval_split} ({n_eval} instructions)")
+    for mode, name in (("normal", "DUET-Imagine"), ("null", "DUET-Imagine, null imaginations"),
+                       ("wrong", "DUET-Imagine, wrong imaginations")):
+        results[name] = task.evaluate(imagine.params, args.eval_split, mode)
+
+    table = format_table(results, args.eval_split)
+    out = {"split": args.eval_split, "results": results, "base_iters": args.base_iters,
+           "imagine_iters": args.imagine_iters, "seed": args.seed, "seconds": time.time() - t_start,
+           "model_config": _asdict(cfg)}
+    from imaginejax.checkpoint import write_json_atomic
+
+    write_json_atomic(workdir / "results.json", out)
+    plot = _plot(results, [workdir / "base_duet", workdir / "duet_imagine"], workdir / "results.png")
+    _log("[6/6] results\n" + table)
+    _log(f"checkpoints: {workdir / 'base_duet' / 'checkpoints'}, {workdir / 'duet_imagine' / 'checkpoints'}")
+    _log(f"logs (JSONL + TensorBoard): {workdir / 'base_duet'}, {workdir / 'duet_imagine'}")
+    _log(f"results: {workdir / 'results.json'}" + (f"; plot: {plot}" if plot else ""))
+    _log(f"total {time.time() - t_start:.0f} s")
+    return 0
+
+
+def format_table(results: dict[str, dict[str, float]], split: str) -> str:
+    head = f"{'agent (' + split + ')':<36}" + "".join(f"{label:>8}" for _, label in METRICS)
+    lines = [head, "-" * len(head)]
+    for name, m in results.items():
+        lines.append(f"{name:<36}" + "".join(f"{m[key]:>8.2f}" for key, _ in METRICS))
+    return "\n".join(lines)
+
+
+def _asdict(cfg) -> dict:
+    import dataclasses
+
+    return dataclasses.asdict(cfg)
+
+
+def _last_loss(result) -> float:
+    if not result.losses:
+        return float("nan")
+    return float(result.losses[max(result.losses)])
+
+
+def _read_jsonl(path: pathlib.Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue  # a torn last line of a killed run
+    return rows
+
+
+def _plot(results, run_dirs, path: pathlib.Path):
+    from train.metrics_log import METRICS_FILE
+
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.2))
+    offset = 0
+    for run_dir in run_dirs:
+        rows = [r for r in _read_jsonl(run_dir / METRICS_FILE)
+                if r.get("split") == "train" and "loss" in r and "iteration" in r]
+        if rows:
+            ax1.plot([offset + r["iteration"] for r in rows], [r["loss"] for r in rows], marker="o",
+                     label=run_dir.name)
+            offset += rows[-1]["iteration"]
+    ax1.set_xlabel("iteration")
+    ax1.set_ylabel("DAgger loss")
+    ax1.set_title("training")
+    ax1.legend()
+    names = list(results)
+    x = range(len(names))
+    ax2.bar([i - 0.2 for i in x], [results[n]["sr"] for n in names], 0.4, label="SR")
+    ax2.bar([i + 0.2 for i in x], [results[n]["spl"] for n in names], 0.4, label="SPL")
+    ax2.set_xticks(list(x))
+    ax2.set_xticklabels(names, rotation=25, ha="right", fontsize=8)
+    ax2.set_title("unseen sample scans")
+    ax2.legend()
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="imaginejax demo", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,185 @@
+"""Everything a DUET-Imagine run needs on one data directory, wired to the train loop and the evaluator.
+
+    task = DuetTask.from_sample_world(load_sample_world(), model_config, agent_config)
+    data = task.batches("train")                       # train.loop.BucketedBatches
+    loss_fn = task.loss_fn                             # DAgger: teacher (ml_weight) + sampled rollout
+    task.evaluate(params, "val_unseen", imaginations="wrong")   # the original's metrics (x100)
+
+Imagination modes (the paper's test-time ablations; the original code leaves them unimplemented, so
+their design is ours, documented here):
+  normal  the instruction's own imaginations (flags == 'True'), as in training;
+  none    no imagination tokens at all (the no-imagination DUET baseline);
+  null    imagination tokens present but every imagination mask zeroed (AgentConfig.null_imaginations);
+  wrong   each instruction gets the imagination FEATURES of another instruction (a seeded derangement
+          over the instructions that have imaginations; rows cycled to the instruction's own count),
+          its own flags and noun phrases kept;
+  goal    only the last 'True' sub-instruction keeps its imagination (goal imagination only).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from imaginejax.agents import batching as BT
+from imaginejax.agents import duet_agent as A
+from imaginejax.data.r2r import Episode
+from imaginejax.errors import ConfigError
+from imaginejax.models import duet
+from train.loop import BucketedBatches
+
+IMAGINATION_MODES = ("normal", "none", "null", "wrong", "goal")
+
+
+def wrong_imaginations(episodes: Sequence[Episode], features: Mapping[str, np.ndarray], seed: int) -> dict[str, np.ndarray]:
+    """Each instruction with imaginations gets another instruction's imagination rows (seeded derangement)."""
+    ids = [e.instr_id for e in episodes if e.imagine_flags and any(e.imagine_flags)]
+    if len(ids) < 2:
+        raise ConfigError("wrong imaginations need at least two instructions with imaginations")
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(len(ids))
+    # a derangement: rotate by one inside the permutation so no instruction keeps its own imaginations
+    donor = {ids[perm[i]]: ids[perm[(i + 1) % len(ids)]] for i in range(len(ids))}
+    out = dict(features)
+    for iid, other in donor.items():
+        own_n = len(features[iid])
+        rows = np.asarray(features[other])
+        out[iid] = rows[np.arange(own_n) % len(rows)].astype(np.float32)
+    return out
+
+
+def goal_only(episodes: Sequence[Episode], features: Mapping[str, np.ndarray]) -> tuple[list[Episode], dict]:
+    """Keep only the last 'True' sub-instruction's imagination of every instruction."""
+    new_eps, feats = [], {}
+    for e in episodes:
+        flags = tuple(bool(f) for f in (e.imagine_flags or ()))
+        if any(flags):
+            last = max(i for i, f in enumerate(flags) if f)
+            feats[e.instr_id] = np.asarray(features[e.instr_id])[-1:]
+            flags = tuple(i == last for i in range(len(flags)))
+        new_eps.append(dataclasses.replace(e, imagine_flags=flags))
+    return new_eps, feats
+
+
+@dataclasses.dataclass
+class DuetTask:
+    world: Any                                 # imaginejax.env.environment.World
+    env: A.AgentEnv
+    model_config: duet.DuetConfig
+    agent_config: A.AgentConfig
+    buckets: BT.BucketConfig
+    episodes: dict[str, list[Episode]]
+    imaginations: dict[str, dict[str, np.ndarray]]
+    noun_phrases: dict[str, dict[str, list]]
+    evaluators: dict[str, Any]
+    seed: int = 0
+
+    @classmethod
+    def from_sample_world(cls, world, model_config: duet.DuetConfig, agent_config: A.AgentConfig | None = None,
+                          *, splits=("train", "val_unseen"), batch_size: int = 8, seed: int = 0,
+                          single_text_bucket: bool = True) -> "DuetTask":
+        """single_text_bucket: pad every instruction to the longest one of the world (one compiled
+        program for training and one for evaluation; right for small worlds)."""
+        from imaginejax.eval.evaluator import R2REvaluator
+
+        env_world, table = world.environment()
+        episodes, imaginations, nps, evaluators = {}, {}, {}, {}
+        for split in splits:
+            eps = world.episodes(split, tokenize=True)
+            episodes[split] = eps
+            with world.imagination_store(split) as store:
+                imaginations[split] = {
+                    e.instr_id: store.get(e.instr_id, sum(map(bool, e.imagine_flags or ()))) for e in eps}
+            nps[split] = world.noun_phrases(split)
+            if split != "train":
+                evaluators[split] = R2REvaluator.from_data_dir(world.root, split)
+        longest = max(len(e.instr_encoding) for eps in episodes.values() for e in eps)
+        most = max(len(e.imagine_flags or ()) for eps in episodes.values() for e in eps)
+        sizes = (longest,) if single_text_bucket else _buckets(longest, (48, 64, 96, 128, 192, 256))
+        buckets = BT.BucketConfig(batch_size=batch_size, text_lengths=sizes,
+                                  imagination_counts=(max(8, most),), max_path_len=20)
+        if agent_config is None:
+            agent_config = A.AgentConfig(n_max=A.safe_n_max(env_world, 15))
+        env = A.make_env(env_world, table, model_config)
+        return cls(env_world, env, model_config, agent_config, buckets, episodes, imaginations, nps, evaluators, seed)
+
+    # -------------------------------------------------------------------------------- batches
+
+    def _episodes_and_features(self, split: str, imaginations: str):
+        if imaginations not in IMAGINATION_MODES:
+            raise ConfigError(f"imaginations must be one of {IMAGINATION_MODES}, got {imaginations!r}")
+        eps, feats = self.episodes[split], self.imaginations[split]
+        if imaginations == "wrong":
+            feats = wrong_imaginations(eps, feats, self.seed)
+        elif imaginations == "goal":
+            eps, feats = goal_only(eps, feats)
+        return eps, (None if imaginations == "none" else feats)
+
+    def make_batch(self, episodes, features, split):
+        return BT.make_batch(episodes, self.world, self.buckets, imaginations=features,
+                             noun_phrase_segs=self.noun_phrases[split],
+                             imagination_dim=self.model_config.imagination_feat_size)
+
+    def batches(self, split: str = "train", imaginations: str = "normal") -> BucketedBatches:
+        eps, feats = self._episodes_and_features(split, imaginations)
+
+        def make(indices):
+            return self.make_batch([eps[i] for i in indices], feats, split)[0]
+
+        return BucketedBatches(len(eps), self.buckets.batch_size, make,
+                               bucket_of=lambda i: BT.pick_bucket(len(eps[i].instr_encoding),
+                                                                  self.buckets.text_lengths, "instruction length"))
+
+    # -------------------------------------------------------------------------------- training
+
+    def loss_fn(self, params, batch, rng, env):
+        return A.dagger_loss(params, batch, rng, env=env, model_config=self.model_config,
+                             agent_config=self.agent_config)
+
+    # -------------------------------------------------------------------------------- evaluation
+
+    def predict(self, params, split: str, imaginations: str = "normal") -> list[dict]:
+        eps, feats = self._episodes_and_features(split, imaginations)
+        agent = dataclasses.replace(self.agent_config, null_imaginations=(imaginations == "null"))
+        records = []
+        for group in BT.bucketed_batches(eps, self.buckets):
+            batch, meta = self.make_batch(group, feats, split)
+            out = A.jit_rollout(params, batch, None, env=self.env, model_config=self.model_config,
+                                agent_config=agent, mode="argmax")
+            A.check_output(out, meta, where=f"{split} ({imaginations} imaginations)")
+            records += A.predictions(out, self.world, meta)
+        return records
+
+    def evaluate(self, params, split: str, imaginations: str = "normal") -> dict[str, float]:
+        from imaginejax.eval.evaluator import parse_predictions
+
+        records = self.predict(params, split, imaginations)
+        preds = parse_predictions(records, source=f"{split} predictions ({imaginations} imaginations)")
+        return dict(self.evaluators[split].evaluate(preds).summary)
+
+    def eval_fn(self, split: str = "val_unseen", imaginations: str = "normal"):
+        """For train.loop.train: validation on `split` every eval_every iterations."""
+        def fn(params, iteration):
+            return {split: self.evaluate(params, split, imaginations)}
+        return fn
+
+
+def _buckets(longest: int, sizes: Sequence[int]) -> tuple[int, ...]:
+    chosen = tuple(s for s in sizes if s < longest) + (next((s for s in sizes if s >= longest), longest),)
+    return chosen
+
+
+def tiny_model_config(feat_dim: int, **overrides) -> duet.DuetConfig:
+    """The demo's small DUET-Imagine: hidden = feature size, 4 heads, 2 text / 1 panorama / 2 cross layers."""
+    base = dict(hidden_size=feat_dim, num_attention_heads=4, intermediate_size=2 * feat_dim, num_l_layers=2,
+                num_pano_layers=1, num_x_layers=2, vocab_size=30522, image_feat_size=feat_dim,
+                imagination_feat_size=feat_dim, imagination_mlp_hidden=128)
+    base.update(overrides)
+    return duet.DuetConfig(**base)
+
+
+def to_device(tree):
+    return jax.tree_util.tree_map(jnp.asarray, tree)
