@@ -118,11 +118,13 @@ def current_rss_mb() -> float | None:
 def git_info() -> dict:
     def git(*a):
         try:
-            return subprocess.run(["git", "-C", str(REPO), *a], capture_output=True, text=True, timeout=20).stdout.strip()
+            return subprocess.run(["git", "-C", str(REPO), *a], capture_output=True, text=True, timeout=20).stdout
         except (OSError, subprocess.SubprocessError):
             return ""
+    # porcelain lines are "XY path": keep the leading blank of an unstaged change
     dirty = git("status", "--porcelain", "--", "imaginejax", "benchmarks/duet_speed.py")
-    return {"commit": git("rev-parse", "HEAD"), "dirty_files": [l[3:] for l in dirty.splitlines() if l.strip()]}
+    return {"commit": git("rev-parse", "HEAD").strip(),
+            "dirty_files": [line[3:] for line in dirty.splitlines() if line.strip()]}
 
 
 def machine_info() -> dict:
