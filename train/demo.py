@@ -48,6 +48,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=1e-4,
                    help="base lr of the three-stage schedule (new parts 10x / 5x, the rest 0.1x)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--train-map-nodes", type=int, default=48,
+                   help="GraphMap node slots in training (the cost grows with it; overflowing episodes stop "
+                        "adding nodes and are counted in the logs); evaluation always uses an overflow-free size")
     p.add_argument("--eval-split", default="val_unseen")
     p.add_argument("--overwrite", action="store_true", help="start from scratch even if WORKDIR has a run")
     p.add_argument("--no-progress", action="store_true")
@@ -82,8 +85,10 @@ def run(args: argparse.Namespace) -> int:
     _log(f"[1/6] sample world {world.root} validated: "
          + ", ".join(f"{k} {v}" for k, v in counts.items()) if isinstance(counts, dict) else "")
     cfg = tiny_model_config(world.feat_dim)
-    task = DuetTask.from_sample_world(world, cfg, splits=("train", args.eval_split),
-                                      batch_size=args.batch_size, seed=args.seed)
+    from imaginejax.agents.duet_agent import AgentConfig
+
+    task = DuetTask.from_sample_world(world, cfg, AgentConfig(n_max=args.train_map_nodes),
+                                      splits=("train", args.eval_split), batch_size=args.batch_size, seed=args.seed)
     n_train = len(task.episodes["train"])
     n_eval = len(task.episodes[args.eval_split])
     init = duet.init_duet(jax.random.PRNGKey(args.seed), cfg)
@@ -111,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     base = loop.train(base_cfg, loss_fn=task.loss_fn, data=task.batches("train", "none"), init_params=init,
                       device_inputs=task.env, workdir=workdir / "base_duet",
                       model_meta={"model": "duet", "config": _asdict(cfg)})
-    _log(f"      done in {time.time() - t:.0f} s; final loss {_last_loss(base):.3f}")
+    _log(f"      done in {time.time() - t:.0f} s; final loss {_last_loss(base):.3f}; {_overflow(base)}")
     results["DUET (no imaginations)"] = task.evaluate(base.params, args.eval_split, "none")
 
     im_opt = ThreeStageConfig(iters=args.imagine_iters, lr=args.lr)
@@ -123,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
     imagine = loop.train(im_cfg, loss_fn=task.loss_fn, data=task.batches("train", "normal"),
                          init_params=base.params, device_inputs=task.env, workdir=workdir / "duet_imagine",
                          model_meta={"model": "duet", "config": _asdict(cfg)})
-    _log(f"      done in {time.time() - t:.0f} s; final loss {_last_loss(imagine):.3f}")
+    _log(f"      done in {time.time() - t:.0f} s; final loss {_last_loss(imagine):.3f}; {_overflow(imagine)}")
 
     _log(f"[5/6] evaluating on {args.eval_split} ({n_eval} instructions)")
     for mode, name in (("normal", "DUET-Imagine"), ("null", "DUET-Imagine, null imaginations"),
@@ -164,6 +169,14 @@ def _last_loss(result) -> float:
     if not result.losses:
         return float("nan")
     return float(result.losses[max(result.losses)])
+
+
+def _overflow(result) -> str:
+    rows = [r for r in result.train_log if "overflow" in r]
+    if not rows:
+        return "map overflow: not logged"
+    frac = sum(float(r["overflow"]) for r in rows) / len(rows)
+    return f"batches whose GraphMap overflowed: {100 * frac:.1f}%"
 
 
 def _read_jsonl(path: pathlib.Path) -> list[dict]:

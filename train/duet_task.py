@@ -76,6 +76,7 @@ class DuetTask:
     noun_phrases: dict[str, dict[str, list]]
     evaluators: dict[str, Any]
     seed: int = 0
+    eval_n_max: int = 2
 
     @classmethod
     def from_sample_world(cls, world, model_config: duet.DuetConfig, agent_config: A.AgentConfig | None = None,
@@ -101,10 +102,12 @@ class DuetTask:
         sizes = (longest,) if single_text_bucket else _buckets(longest, (48, 64, 96, 128, 192, 256))
         buckets = BT.BucketConfig(batch_size=batch_size, text_lengths=sizes,
                                   imagination_counts=(max(8, most),), max_path_len=20)
+        safe = A.safe_n_max(env_world, 15 if agent_config is None else agent_config.max_action_len)
         if agent_config is None:
-            agent_config = A.AgentConfig(n_max=A.safe_n_max(env_world, 15))
+            agent_config = A.AgentConfig(n_max=safe)
         env = A.make_env(env_world, table, model_config)
-        return cls(env_world, env, model_config, agent_config, buckets, episodes, imaginations, nps, evaluators, seed)
+        return cls(env_world, env, model_config, agent_config, buckets, episodes, imaginations, nps, evaluators,
+                   seed, eval_n_max=safe)
 
     # -------------------------------------------------------------------------------- batches
 
@@ -119,9 +122,11 @@ class DuetTask:
         return eps, (None if imaginations == "none" else feats)
 
     def make_batch(self, episodes, features, split):
-        return BT.make_batch(episodes, self.world, self.buckets, imaginations=features,
-                             noun_phrase_segs=self.noun_phrases[split],
-                             imagination_dim=self.model_config.imagination_feat_size)
+        batch, meta = BT.make_batch(episodes, self.world, self.buckets, imaginations=features,
+                                    noun_phrase_segs=self.noun_phrases[split],
+                                    imagination_dim=self.model_config.imagination_feat_size)
+        A.check_token_ids(batch, self.model_config)
+        return batch, meta
 
     def batches(self, split: str = "train", imaginations: str = "normal") -> BucketedBatches:
         eps, feats = self._episodes_and_features(split, imaginations)
@@ -143,7 +148,9 @@ class DuetTask:
 
     def predict(self, params, split: str, imaginations: str = "normal") -> list[dict]:
         eps, feats = self._episodes_and_features(split, imaginations)
-        agent = dataclasses.replace(self.agent_config, null_imaginations=(imaginations == "null"))
+        # evaluation always uses a GraphMap that cannot overflow (check_output would refuse otherwise)
+        agent = dataclasses.replace(self.agent_config, null_imaginations=(imaginations == "null"),
+                                    n_max=max(self.agent_config.n_max, self.eval_n_max))
         records = []
         for group in BT.bucketed_batches(eps, self.buckets):
             batch, meta = self.make_batch(group, feats, split)

@@ -377,6 +377,10 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
     step_keys = jax.random.split(r_steps, T)
     ctx, align_loss = episode_context(params, batch, model_config=model_config, agent_config=agent_config,
                                       rng=r_ctx if train else None)
+    # The text + imagination context is fixed through the episode: its cross-attention keys and values
+    # are computed once here instead of at every step (the original recomputes them each step).
+    ctx = duet.cache_context_kv(params, ctx, model_config)
+    lad_imaginations = ctx.tokens[:, batch.txt_ids.shape[1]:] if model_config.lad_fusion else None
 
     heading0 = jnp.asarray(batch.heading, jnp.float32)
     st = E.reset(W, scan, jnp.asarray(batch.start, jnp.int32), heading0)
@@ -415,6 +419,7 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
             vp_img_embeds=nav["vp_img_embeds"], vp_pos_fts=nav["vp_pos_fts"], vp_masks=nav["vp_masks"],
             vp_nav_masks=nav["vp_nav_masks"], vp_cand_gmap_idx=nav["vp_cand_gmap_idx"],
             vp_obj_masks=nav["vp_obj_masks"] if reverie else None,
+            imagine_embeds=lad_imaginations,
             config=model_config, rng=k_nav,
         )
         logits = duet.decision_logits(out, model_config)
@@ -497,6 +502,17 @@ def jit_rollout(params, batch: AgentBatch, rng, *, env: AgentEnv, model_config: 
         rng = jax.random.PRNGKey(0)
     return _rollout_jit(params, batch, rng, np.int32(MODES.index(mode)), np.float32(train_ml), env=env,
                         model_config=model_config, agent_config=agent_config, train=train)
+
+
+def check_token_ids(batch: AgentBatch, model_config: duet.DuetConfig) -> None:
+    """Host-side: token ids outside the model's vocabulary would silently embed as NaN (jnp.take fills
+    out-of-range rows), so refuse them before the compiled program runs."""
+    ids = batch.txt_ids
+    if isinstance(ids, np.ndarray) and ids.size:
+        bad = int(ids.max())
+        if bad >= model_config.vocab_size or int(ids.min()) < 0:
+            raise DataError(f"instruction token id {bad if bad >= model_config.vocab_size else int(ids.min())} is "
+                            f"outside the model's vocabulary of {model_config.vocab_size} (tokenizer / checkpoint mismatch)")
 
 
 def _same_shapes(a: AgentBatch, b: AgentBatch) -> bool:
