@@ -1,5 +1,4 @@
 """imaginejax.parallel: the mesh, batch sharding, multi-host guard, shard_map / pmap compatibility paths."""
-import functools
 
 import jax
 import jax.numpy as jnp

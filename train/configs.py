@@ -137,11 +137,13 @@ def duet_tiny() -> Experiment:
     Command:  imaginejax train --config duet_tiny --workdir /tmp/duet_tiny   (from the repository root;
               settings.fixture_dir / settings.connectivity_dir point elsewhere)
     Hardware: any CPU; the batch of 4 is split over 1, 2 or 4 devices.
-    Runtime:  about 3-4 min on 2 shared CPU cores: ~2.5 min compiling the DAgger gradient, ~1 min the
-              argmax rollout, then a few seconds per iteration.
-    Expected: finite losses falling from about 7.8 (iteration 1 with the default settings); the
-              imagination parts train alone in stage 1 (iterations 1-5); val_train_seen sr / spl from
-              the evaluator at iterations 10 and 20, the best checkpoint kept by their sum.
+    Runtime:  measured 8 min on 2 CPU cores shared with a test run (1 device): 3 min compiling the
+              DAgger gradient, about 1 min the argmax rollout, 0.4 it/s after that.
+    Expected (measured, 1 CPU device): finite losses that do not fall on noise features (means over
+              windows of 5 iterations: 5.55, 6.91, 6.55, 7.50; the sampled rollout changes every
+              iteration); the imagination parts train alone in stage 1 (iterations 1-5);
+              val_train_seen SR 0 / SPL 0 (nav error 10.2 m, oracle SR 33.3) at iterations 10 and 20;
+              the kept checkpoint is 20 (latest, and best by sr + spl on a tie, as the original's >=).
     """
     optimizer = ThreeStageConfig(iters=20, lr=1e-4)
     return Experiment(
