@@ -12,6 +12,7 @@ nothing else. A checkpoint saved without validation metrics is kept only while i
 """
 from __future__ import annotations
 
+import logging
 import math
 import os
 import pathlib
@@ -22,6 +23,17 @@ import jax
 from imaginejax.errors import CheckpointError, ConfigError
 
 SCORE = "score"
+
+
+class _ExpectedNoMetrics(logging.Filter):
+    """Orbax warns at every save without metrics once `best_fn` is set; here that is the normal case
+    (only checkpoints saved after a validation carry metrics), so that one message is dropped."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "did not provide metrics" not in record.getMessage()
+
+
+logging.getLogger("absl").addFilter(_ExpectedNoMetrics())
 
 
 def validation_score(eval_metrics: Mapping[str, Mapping[str, float]], split: str,
