@@ -1,13 +1,17 @@
 """`imaginejax demo`: the whole VLN-Imagine recipe on the bundled sample world, in minutes on a CPU.
 
-    imaginejax demo [--workdir runs/demo] [--base-iters 300] [--imagine-iters 150]
+    imaginejax demo [--workdir runs/demo] [--imagine-iters 150] [--train-base --base-iters 400]
 
   1. the sample world (real Matterport graphs, real R2R / FG-R2R episodes and the paper's
      imagination flags; synthetic view and imagination features that carry real landmark signal,
      see imaginejax/data/assets/sample_world/README.md) is loaded and validated through the real loaders;
-  2. a small DUET-Imagine (hidden 64) is initialised (N(0, 0.02));
-  3. the base DUET is trained with DAgger (teacher rollout x 0.2 + sampled rollout), WITHOUT imaginations,
-     standing in for the released DUET checkpoint the paper starts from;
+  2. a small DUET-Imagine (hidden 64) is initialised (N(0, 0.02)) and the base DUET, a checkpoint in
+     the ORIGINAL PyTorch layout bundled with the package (standing in for the released DUET checkpoint
+     the paper starts from), is converted with checkpoints_convert into it; the imagination MLP and
+     type embedding it lacks keep their N(0, 0.02) init, as in the official finetuning;
+  3. (--train-base) instead, the base DUET is trained here with DAgger (teacher rollout x 0.2 + sampled
+     rollout), WITHOUT imaginations, and exported to the PyTorch layout: this is how the bundled
+     checkpoint was made (`imaginejax demo --train-base --base-iters 400 --seed 0`);
   4. DUET-Imagine is finetuned from it with the three-stage schedule (stage 1: only the imagination MLP
      and type embedding at 10 x lr; stage 2: new parts 5 x lr, the rest 0.1 x lr; stage 3: all 0.1 x lr),
      DAgger + 0.5 x cosine alignment loss per rollout;
@@ -41,8 +45,12 @@ def register(subparsers) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workdir", default="runs/demo", help="where checkpoints, logs, plots and results go")
-    p.add_argument("--base-iters", type=int, default=300, help="DAgger iterations of the base DUET (no imaginations)")
-    p.add_argument("--imagine-iters", type=int, default=160, help="three-stage DUET-Imagine finetuning iterations")
+    p.add_argument("--train-base", action="store_true",
+                   help="train the base DUET here instead of converting the bundled checkpoint")
+    p.add_argument("--base-checkpoint", default=None,
+                   help="base DUET checkpoint in the original PyTorch layout (default: the bundled one)")
+    p.add_argument("--base-iters", type=int, default=400, help="--train-base: DAgger iterations (no imaginations)")
+    p.add_argument("--imagine-iters", type=int, default=150, help="three-stage DUET-Imagine finetuning iterations")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--base-lr", type=float, default=1e-3, help="AdamW lr of the base DUET")
     p.add_argument("--lr", type=float, default=1e-4,
@@ -104,20 +112,15 @@ def run(args: argparse.Namespace) -> int:
 
     common = dict(batch_size=args.batch_size, seed=args.seed, progress=not args.no_progress,
                   async_checkpoints=False)
-    # Base DUET: one stage, every base parameter at base_lr; the imagination parts get no gradient
-    # (no imagination tokens) and are kept out of the optimizer entirely so they stay at their init.
-    base_opt = ThreeStageConfig(iters=args.base_iters, lr=args.base_lr, stage1_fraction=0.0, stage2_fraction=0.0,
-                                stage3_multiplier=1.0,
-                                never_trained_patterns=(r"^imagination_mlp/", r"^imagination_type_embedding/"))
-    base_cfg = loop.TrainConfig(iters=args.base_iters, optimizer=base_opt, log_every=max(1, args.base_iters // 10),
-                                checkpoint_every=args.base_iters, **common)
-    _log(f"[3/6] base DUET: {args.base_iters} DAgger iterations without imaginations (lr {args.base_lr:g})")
-    t = time.time()
-    base = loop.train(base_cfg, loss_fn=task.loss_fn, data=task.batches("train", "none"), init_params=init,
-                      device_inputs=task.env, workdir=workdir / "base_duet",
-                      model_meta={"model": "duet", "config": _asdict(cfg)})
-    _log(f"      done in {time.time() - t:.0f} s; final loss {_last_loss(base):.3f}; {_overflow(base)}")
-    results["DUET (no imaginations)"] = task.evaluate(base.params, args.eval_split, "none")
+    if args.train_base:
+        base_params = train_base(args, task, init, cfg, workdir, common)
+    else:
+        base_params = convert_base(args, init, cfg)
+    results["DUET (no imaginations)"] = task.evaluate(base_params, args.eval_split, "none")
+    _log(f"      base DUET: SR {results['DUET (no imaginations)']['sr']:.1f}")
+    if args.imagine_iters == 0:
+        _log(format_table(results, args.eval_split))
+        return 0
 
     im_opt = ThreeStageConfig(iters=args.imagine_iters, lr=args.lr)
     im_cfg = loop.TrainConfig(iters=args.imagine_iters, optimizer=im_opt, log_every=max(1, args.imagine_iters // 10),
@@ -126,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
          f"new parts {10 * args.lr:g} then {5 * args.lr:g}, the rest {0.1 * args.lr:g})")
     t = time.time()
     imagine = loop.train(im_cfg, loss_fn=task.loss_fn, data=task.batches("train", "normal"),
-                         init_params=base.params, device_inputs=task.env, workdir=workdir / "duet_imagine",
+                         init_params=base_params, device_inputs=task.env, workdir=workdir / "duet_imagine",
                          model_meta={"model": "duet", "config": _asdict(cfg)})
     _log(f"      done in {time.time() - t:.0f} s; final loss {_last_loss(imagine):.3f}; {_overflow(imagine)}")
 
@@ -142,13 +145,78 @@ def run(args: argparse.Namespace) -> int:
     from imaginejax.checkpoint import write_json_atomic
 
     write_json_atomic(workdir / "results.json", out)
-    plot = _plot(results, [workdir / "base_duet", workdir / "duet_imagine"], workdir / "results.png")
+    runs = [d for d in (workdir / "base_duet", workdir / "duet_imagine") if d.is_dir()]
+    plot = _plot(results, runs, workdir / "results.png")
     _log("[6/6] results\n" + table)
-    _log(f"checkpoints: {workdir / 'base_duet' / 'checkpoints'}, {workdir / 'duet_imagine' / 'checkpoints'}")
-    _log(f"logs (JSONL + TensorBoard): {workdir / 'base_duet'}, {workdir / 'duet_imagine'}")
+    _log("checkpoints: " + ", ".join(str(d / "checkpoints") for d in runs))
+    _log("logs (JSONL + TensorBoard): " + ", ".join(str(d) for d in runs))
     _log(f"results: {workdir / 'results.json'}" + (f"; plot: {plot}" if plot else ""))
     _log(f"total {time.time() - t_start:.0f} s")
     return 0
+
+
+BUNDLED_BASE = "sample_world_duet_base.pt"
+
+
+def bundled_base_checkpoint() -> pathlib.Path:
+    import imaginejax
+
+    return pathlib.Path(imaginejax.__file__).parent / "data" / "assets" / BUNDLED_BASE
+
+
+def convert_base(args, init, cfg):
+    """The bundled base DUET (original PyTorch layout) -> params; imagination parts from `init`."""
+    from checkpoints_convert.duet import import_duet_checkpoint
+    from train.loop import initial_params
+
+    path = pathlib.Path(args.base_checkpoint) if args.base_checkpoint else bundled_base_checkpoint()
+    params, _, base_cfg = import_duet_checkpoint(path, num_heads=cfg.num_attention_heads)
+    mismatch = {k: (getattr(base_cfg, k), getattr(cfg, k)) for k in
+                ("hidden_size", "num_l_layers", "num_pano_layers", "num_x_layers", "image_feat_size", "vocab_size")
+                if getattr(base_cfg, k) != getattr(cfg, k)}
+    if mismatch:
+        from imaginejax.errors import CheckpointError
+
+        raise CheckpointError(f"{path}: base checkpoint does not fit the demo model: {mismatch}")
+    merged, from_init = initial_params(None, lambda _: init, params)
+    _log(f"      converted the base DUET {path} (original PyTorch layout) with checkpoints_convert; "
+         f"{len(from_init)} imagination tensors start from N(0, 0.02)")
+    return merged
+
+
+def train_base(args, task, init, cfg, workdir, common):
+    """Base DUET: one stage, every base parameter at base_lr; the imagination parts get no gradient
+    (no imagination tokens) and are kept out of the optimizer entirely so they stay at their init."""
+    import dataclasses as dc
+
+    from checkpoints_convert.duet import export_duet_checkpoint
+    from imaginejax.optim.three_stage import ThreeStageConfig
+    from train import loop
+
+    base_opt = ThreeStageConfig(iters=args.base_iters, lr=args.base_lr, stage1_fraction=0.0, stage2_fraction=0.0,
+                                stage3_multiplier=1.0,
+                                never_trained_patterns=(r"^imagination_mlp/", r"^imagination_type_embedding/"))
+    base_cfg = loop.TrainConfig(iters=args.base_iters, optimizer=base_opt, log_every=max(1, args.base_iters // 20),
+                                checkpoint_every=args.base_iters, **common)
+    _log(f"[3/6] base DUET: {args.base_iters} DAgger iterations without imaginations (lr {args.base_lr:g})")
+    t = time.time()
+    base = loop.train(base_cfg, loss_fn=task.loss_fn, data=task.batches("train", "none"), init_params=init,
+                      device_inputs=task.env, workdir=workdir / "base_duet",
+                      model_meta={"model": "duet", "config": _asdict(cfg)})
+    _log(f"      done in {time.time() - t:.0f} s; final loss {_last_loss(base):.3f}; {_overflow(base)}")
+    params = jax_tree_numpy(base.params)
+    plain = dc.replace(cfg, use_imagination=False)
+    base_only = {k: v for k, v in params.items() if not k.startswith("imagination_")}
+    export_duet_checkpoint(workdir / BUNDLED_BASE, base_only, plain)
+    _log(f"      exported the base DUET in the original PyTorch layout: {workdir / BUNDLED_BASE}")
+    return base.params
+
+
+def jax_tree_numpy(tree):
+    import jax
+    import numpy as np
+
+    return jax.tree_util.tree_map(np.asarray, tree)
 
 
 def format_table(results: dict[str, dict[str, float]], split: str) -> str:

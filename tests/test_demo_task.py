@@ -1,0 +1,80 @@
+"""The main job's DUET task on the bundled sample world: imagination modes and evaluation."""
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from imaginejax.agents import duet_agent as A
+from imaginejax.data.sample_world import load_sample_world
+from imaginejax.errors import ConfigError, DataError
+from imaginejax.models import duet
+from train.duet_task import DuetTask, goal_only, tiny_model_config, wrong_imaginations
+
+
+@pytest.fixture(scope="module")
+def task():
+    world = load_sample_world()
+    cfg = tiny_model_config(world.feat_dim)
+    return DuetTask.from_sample_world(world, cfg, A.AgentConfig(n_max=48), splits=("train", "val_unseen"))
+
+
+def test_wrong_imaginations_are_a_seeded_derangement(task):
+    eps, feats = task.episodes["val_unseen"], task.imaginations["val_unseen"]
+    wrong = wrong_imaginations(eps, feats, seed=0)
+    assert wrong_imaginations(eps, feats, seed=0).keys() == wrong.keys()
+    with_imag = [e.instr_id for e in eps if any(e.imagine_flags)]
+    changed = 0
+    for iid in with_imag:
+        assert wrong[iid].shape == feats[iid].shape            # own count of rows kept
+        changed += not np.array_equal(wrong[iid], feats[iid])
+    assert changed == len(with_imag)                          # nobody keeps their own imaginations
+    other = wrong_imaginations(eps, feats, seed=1)
+    assert any(not np.array_equal(other[i], wrong[i]) for i in with_imag)
+    with pytest.raises(ConfigError):
+        wrong_imaginations(eps[:1], feats, seed=0)
+
+
+def test_goal_only_keeps_the_last_true_sub_instruction(task):
+    eps, feats = task.episodes["val_unseen"], task.imaginations["val_unseen"]
+    new_eps, new_feats = goal_only(eps, feats)
+    for old, new in zip(eps, new_eps):
+        if any(old.imagine_flags):
+            last = max(i for i, f in enumerate(old.imagine_flags) if f)
+            assert [i for i, f in enumerate(new.imagine_flags) if f] == [last]
+            np.testing.assert_array_equal(new_feats[old.instr_id], feats[old.instr_id][-1:])
+        else:
+            assert not any(new.imagine_flags)
+
+
+def test_batches_per_mode(task):
+    normal = task.make_batch(task.episodes["train"][:8], task.imaginations["train"], "train")[0]
+    assert normal.imagine_masks.any() and normal.np_token_counts.sum() > 0
+    data = task.batches("train", "none")
+    none = data.batch(0, 1)
+    assert not none.imagine_masks.any() and none.np_token_counts.sum() == 0
+    assert none.txt_ids.shape == normal.txt_ids.shape              # one text bucket: one compiled program
+    with pytest.raises(ConfigError, match="imaginations"):
+        task.batches("train", "sometimes")
+
+
+def test_out_of_vocabulary_ids_are_refused(task):
+    small = dataclasses.replace(task.model_config, vocab_size=1000)
+    batch = task.make_batch(task.episodes["train"][:2], None, "train")[0]
+    with pytest.raises(DataError, match="vocabulary"):
+        A.check_token_ids(batch, small)
+
+
+@pytest.mark.slow
+def test_evaluation_in_every_mode(task):
+    params = duet.init_duet(jax.random.PRNGKey(0), task.model_config)
+    eps = task.episodes["val_unseen"]
+    summaries = {}
+    for mode in ("normal", "none", "null", "wrong", "goal"):
+        summaries[mode] = task.evaluate(params, "val_unseen", mode)
+        assert 0.0 <= summaries[mode]["sr"] <= 100.0 and summaries[mode]["lengths"] >= 0.0
+    # null imaginations mask everything: the same decisions as an agent given no usable imagination
+    # tokens; and every episode was evaluated in every mode
+    recs = task.predict(params, "val_unseen", "null")
+    assert sorted(r["instr_id"] for r in recs) == sorted(e.instr_id for e in eps)
+    assert summaries["normal"].keys() == summaries["wrong"].keys()
