@@ -235,9 +235,69 @@ def _duet_tiny_setup(experiment: Experiment) -> Setup:
     )
 
 
+def duet_imagine_sample() -> Experiment:
+    """Three-stage DUET-Imagine finetuning on the bundled sample world, from the bundled base DUET
+    (the main job's step 4 as a config, with the paper's ablations as settings).
+
+    Command:  imaginejax train --config duet_imagine_sample --workdir runs/sample
+              ablations (settings): alignment_loss=cosine|infonce|none, align_imaginations=False (raw
+              imagination tokens, no MLP), project_all=True, lad_fusion=True (LAD late fusion),
+              eval_imaginations=normal|none|null|wrong|goal (test-time mode of the validation),
+              train_imaginations=normal|none|goal, base_checkpoint=PATH (original PyTorch layout),
+              e.g. --override settings.alignment_loss=infonce settings.eval_imaginations=wrong
+    Hardware: any CPU (batch 8; 1, 2, 4 or 8 devices).
+    Runtime:  about 1.5 min compiling + 0.5-1 it/s on 2 CPU cores.
+    Expected: val_unseen SR of the bundled base DUET rises with the imaginations (see README, main job).
+    """
+    optimizer = ThreeStageConfig(iters=150, lr=1e-4)
+    return Experiment(
+        name="duet_imagine_sample",
+        train=TrainConfig(iters=150, batch_size=8, optimizer=optimizer, log_every=15, eval_every=75,
+                          checkpoint_every=75),
+        settings={"base_checkpoint": None, "alignment_loss": "cosine", "align_imaginations": True,
+                  "project_all": False, "lad_fusion": False, "train_imaginations": "normal",
+                  "eval_imaginations": "normal", "train_map_nodes": 48},
+        setup=_duet_sample_setup,
+    )
+
+
+def _duet_sample_setup(experiment: Experiment) -> Setup:
+    import json
+    import types
+
+    import jax
+
+    from imaginejax.agents import duet_agent as A
+    from imaginejax.data.sample_world import load_sample_world
+    from imaginejax.models import duet
+    from train import demo
+    from train.duet_task import DuetTask, tiny_model_config
+
+    s = experiment.settings
+    world = load_sample_world()
+    cfg = tiny_model_config(world.feat_dim, lad_fusion=bool(s["lad_fusion"]),
+                            project_all_imaginations=bool(s["project_all"]))
+    agent = A.AgentConfig(n_max=int(s["train_map_nodes"]), alignment_loss=str(s["alignment_loss"]),
+                          align_imaginations=bool(s["align_imaginations"]))
+    task = DuetTask.from_sample_world(world, cfg, agent, batch_size=experiment.train.batch_size,
+                                      seed=experiment.train.seed)
+    init = duet.init_duet(jax.random.PRNGKey(experiment.train.seed), cfg)
+    args = types.SimpleNamespace(base_checkpoint=s["base_checkpoint"])
+    params = demo.convert_base(args, init, cfg)
+    return Setup(
+        loss_fn=task.loss_fn,
+        data=task.batches("train", str(s["train_imaginations"])),
+        init_params=params,
+        eval_fn=task.eval_fn("val_unseen", str(s["eval_imaginations"])),
+        device_inputs=task.env,
+        model_meta={"model": "duet", "config": json.loads(cfg.to_json())},
+    )
+
+
 CONFIGS: dict[str, Callable[[], Experiment]] = {
     "toy": toy,
     "duet_tiny": duet_tiny,
+    "duet_imagine_sample": duet_imagine_sample,
     "duet_imagine_r2r": duet_imagine_r2r,
 }
 

@@ -178,7 +178,9 @@ def convert_base(args, init, cfg):
         from imaginejax.errors import CheckpointError
 
         raise CheckpointError(f"{path}: base checkpoint does not fit the demo model: {mismatch}")
-    merged, from_init = initial_params(None, lambda _: init, params)
+    merged, from_init = initial_params(None, lambda _: init, params,
+                                       new_prefixes=("imagination_mlp", "imagination_type_embedding",
+                                                     "lad_head", "lad_node_head"))
     _log(f"      converted the base DUET {path} (original PyTorch layout) with checkpoints_convert; "
          f"{len(from_init)} imagination tensors start from N(0, 0.02)")
     return merged
