@@ -102,7 +102,7 @@ def save_agent_checkpoint(
     import torch
 
     def tensors(sd, pre):
-        return {pre + k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in sd.items()}
+        return {pre + k: torch.from_numpy(np.array(v, copy=True, order="C")) for k, v in sd.items()}
 
     obj = {"vln_bert": {"epoch": epoch, "state_dict": tensors(model_sd, prefix), "optimizer": {}}}
     if critic_sd:
