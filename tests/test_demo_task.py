@@ -78,3 +78,25 @@ def test_evaluation_in_every_mode(task):
     recs = task.predict(params, "val_unseen", "null")
     assert sorted(r["instr_id"] for r in recs) == sorted(e.instr_id for e in eps)
     assert summaries["normal"].keys() == summaries["wrong"].keys()
+
+
+def test_paper_config_wiring_on_a_data_dir_with_the_official_layout():
+    """duet_imagine_r2r's setup on the sample world, which is laid out like the public data."""
+    from train.configs import get_experiment
+    from train.demo import bundled_base_checkpoint
+
+    world = load_sample_world()
+    root = world.root
+    exp = get_experiment("duet_imagine_r2r", [
+        f"settings.data_dir={root}", f"settings.view_features={world.view_features_path}",
+        f"settings.imagination_dir={root / 'features'}", "settings.imagination_pattern=imaginations_{split}.hdf5",
+        f"settings.noun_phrase_dir={root / 'noun_phrases'}", "settings.noun_phrase_pattern=noun_phrases_{split}.json",
+        f"settings.init_checkpoint={bundled_base_checkpoint()}", "settings.num_heads=4",
+        "settings.splits=('train','val_unseen')", "iters=10"])
+    setup = exp.setup(exp)
+    assert setup.init_params["imagination_mlp"]["fc1"]["kernel"].shape == (64, 512)  # the paper MLP
+    batch = setup.data.batch(0, 1)
+    assert batch.txt_ids.shape[0] == 8 and batch.imagine_masks.any()
+    missing = get_experiment("duet_imagine_r2r")
+    with pytest.raises(ConfigError, match="data_dir"):
+        missing.setup(missing)

@@ -92,38 +92,82 @@ def _toy_setup(experiment: Experiment) -> Setup:
 def duet_imagine_r2r() -> Experiment:
     """DUET-Imagine finetuning on R2R with the three-stage schedule (the paper's R2R result).
 
-    Command:  imaginejax train --config duet_imagine_r2r --workdir runs/duet_imagine_r2r \\
-                --override settings.data_dir=../shared/data settings.init_checkpoint=ckpts/duet_r2r_best
-              (init_checkpoint: the DUET R2R `best_val_unseen` converted with `imaginejax-convert`;
-              the imagination MLP and type embedding it lacks start from N(0, 0.02)).
+    Command:  imaginejax train --config duet_imagine_r2r --workdir runs/duet_imagine_r2r --override \
+                settings.data_dir=DATA settings.view_features=DATA/features/pth_vit_base_patch16_224_imagenet.hdf5 \
+                settings.imagination_dir=DATA/features/vit-off-the-shelf-imagination-features-v2 \
+                settings.noun_phrase_dir=DATA/FGR2R_nounphrase_segmentations \
+                settings.init_checkpoint=ckpts/duet_r2r/best_val_unseen
+              DATA is laid out like the public data (connectivity/, R2R/, FGR2R/ with FGR2R_train.json,
+              R2R-Imagine/generated_flags_{split}.json); imagination stores are
+              pth_vit_base_patch16_224_imagenet_imagine_{split}.hdf5 and noun phrases
+              fgr2r_nounphrase_segmentation_data_{split}.json (the official file names; another store, e.g.
+              the finetuned-ViT features, is one override away). init_checkpoint: the DUET R2R
+              `best_val_unseen` in the original PyTorch layout; the imagination MLP and type embedding it
+              lacks start from N(0, 0.02).
     Hardware: one GPU (batch 8), or a mesh of 2, 4 or 8 devices with the batch split over them.
-    Runtime:  100k iterations; not measured yet (the compiled rollout is not merged).
+    Runtime:  100k iterations; not measured (no real features or GPU on the project machines).
     Expected: the original's run reports val_unseen SR 71.90 / SPL 60.41 (the released checkpoint,
               iteration 44000 of stage 2: SR 72.12 / SPL 60.48); the best checkpoint is kept by
               val_unseen SR + SPL.
     Schedule: the original's 2000-iteration chunks (stage 1 = iterations 1..26,000, stage 2 to 50,000),
               lr 1e-5, AdamW wd 0.01, clip 40, ml_weight 0.2, validation every 2000 iterations.
-
-    Status: the schedule and loop settings are final; `setup` (loading the real R2R data and features)
-    is not written yet and stops with a ConfigError saying so. `duet_tiny` runs the same agent wiring.
+    The wiring is exercised on the bundled sample world, which has the same layout (tests).
     """
     optimizer = ThreeStageConfig(iters=100_000, lr=1e-5, chunk=2000)
     return Experiment(
         name="duet_imagine_r2r",
         train=TrainConfig(iters=100_000, batch_size=8, optimizer=optimizer, log_every=2000,
                           eval_every=2000, checkpoint_every=2000),
-        settings={"data_dir": None, "init_checkpoint": None, "ml_weight": 0.2, "cosine_weight": 0.5,
-                  "feat_dropout": 0.4},
+        settings={"data_dir": None, "view_features": None, "imagination_dir": None, "noun_phrase_dir": None,
+                  "imagination_pattern": "pth_vit_base_patch16_224_imagenet_imagine_{split}.hdf5",
+                  "noun_phrase_pattern": "fgr2r_nounphrase_segmentation_data_{split}.json",
+                  "init_checkpoint": None, "num_heads": 12, "splits": ("train", "val_seen", "val_unseen"),
+                  "ml_weight": 0.2, "cosine_weight": 0.5, "feat_dropout": 0.4, "eval_split": "val_unseen"},
         setup=_duet_setup,
     )
 
 
 def _duet_setup(experiment: Experiment) -> Setup:
-    raise ConfigError(
-        f"config {experiment.name!r}: the full-data setup (R2R train / val splits with FG-R2R sub-instructions "
-        "and R2R-Imagine flags, the ViT view-feature HDF5 as the device table, the imagination HDF5 stores, the "
-        "noun-phrase segmentation files, val_unseen / val_seen evaluators) is not written yet; the config "
-        "'duet_tiny' runs the same loss, batching, environment and validation wiring on the fixture")
+    import json
+    import os
+
+    import jax
+
+    from checkpoints_convert.duet import import_duet_checkpoint
+    from imaginejax.agents import duet_agent as A
+    from imaginejax.models import duet
+    from train.duet_task import DuetTask
+    from train.loop import initial_params
+
+    s = experiment.settings
+    missing = [k for k in ("data_dir", "view_features", "imagination_dir", "noun_phrase_dir", "init_checkpoint")
+               if not s.get(k)]
+    if missing:
+        raise ConfigError(f"config {experiment.name!r} needs settings {', '.join(missing)} "
+                          "(see `imaginejax train --list` and the config's docstring)")
+    base, _, base_cfg = import_duet_checkpoint(s["init_checkpoint"], num_heads=int(s["num_heads"]))
+    cfg = duet.DuetConfig(**{**json.loads(base_cfg.to_json()), "use_imagination": True,
+                             "imagination_feat_size": base_cfg.hidden_size})
+    splits = tuple(s["splits"])
+    task = DuetTask.from_data_dir(
+        s["data_dir"], cfg,
+        A.AgentConfig(ml_weight=float(s["ml_weight"]), cosine_weight=float(s["cosine_weight"]),
+                      feat_dropout=float(s["feat_dropout"])),
+        view_features=s["view_features"],
+        imagination_files={sp: os.path.join(s["imagination_dir"], s["imagination_pattern"].format(split=sp))
+                           for sp in splits},
+        noun_phrase_files={sp: os.path.join(s["noun_phrase_dir"], s["noun_phrase_pattern"].format(split=sp))
+                           for sp in splits},
+        splits=splits, batch_size=experiment.train.batch_size, seed=experiment.train.seed)
+    params, _ = initial_params(jax.random.PRNGKey(experiment.train.seed), lambda r: duet.init_duet(r, cfg), base)
+    return Setup(
+        loss_fn=task.loss_fn,
+        data=task.batches("train", "normal"),
+        init_params=params,
+        eval_fn=task.eval_fn(str(s["eval_split"]), "normal"),
+        device_inputs=task.env,
+        model_meta={"model": "duet", "config": json.loads(cfg.to_json())},
+    )
 
 
 def duet_tiny() -> Experiment:

@@ -79,24 +79,45 @@ class DuetTask:
     eval_n_max: int = 2
 
     @classmethod
-    def from_sample_world(cls, world, model_config: duet.DuetConfig, agent_config: A.AgentConfig | None = None,
-                          *, splits=("train", "val_unseen"), batch_size: int = 8, seed: int = 0,
-                          single_text_bucket: bool = True) -> "DuetTask":
-        """single_text_bucket: pad every instruction to the longest one of the world (one compiled
-        program for training and one for evaluation; right for small worlds)."""
+    def from_data_dir(cls, data_dir, model_config: duet.DuetConfig, agent_config: A.AgentConfig | None = None, *,
+                      view_features, imagination_files: Mapping[str, Any], noun_phrase_files: Mapping[str, Any],
+                      splits=("train", "val_unseen"), batch_size: int = 8, seed: int = 0,
+                      single_text_bucket: bool = False) -> "DuetTask":
+        """A data folder laid out like the public data (connectivity/, R2R/, FGR2R/, R2R-Imagine/), the
+        view-feature HDF5 ("{scan}_{vp}" -> (36, >= D)), one imagination store per split ("{path_id}_{j}"
+        -> (n_true, D)) and one noun-phrase segmentation file per split (the official
+        fgr2r_nounphrase_segmentation_data_{split}.json format). Everything is validated up front: a
+        viewpoint, imagination or noun-phrase list an episode needs and the files lack is a DataError.
+
+        single_text_bucket: pad every instruction to the longest one (one compiled program for
+        training and one for evaluation; right for small worlds), else buckets of 48 ... 256 tokens.
+        """
+        import os
+
+        from imaginejax.data.features import ImaginationStore, ViewFeatureStore
+        from imaginejax.data.r2r import check_episodes_on_graphs, load_r2r_split, required_viewpoints
+        from imaginejax.env.environment import build_world
+        from imaginejax.env.graphs import load_graphs
         from imaginejax.eval.evaluator import R2REvaluator
 
-        env_world, table = world.environment()
+        feat_dim = model_config.image_feat_size
+        graphs = load_graphs(os.path.join(os.fspath(data_dir), "connectivity"))
+        env_world = build_world(graphs)
         episodes, imaginations, nps, evaluators = {}, {}, {}, {}
-        for split in splits:
-            eps = world.episodes(split, tokenize=True)
-            episodes[split] = eps
-            with world.imagination_store(split) as store:
-                imaginations[split] = {
-                    e.instr_id: store.get(e.instr_id, sum(map(bool, e.imagine_flags or ()))) for e in eps}
-            nps[split] = world.noun_phrases(split)
-            if split != "train":
-                evaluators[split] = R2REvaluator.from_data_dir(world.root, split)
+        with ViewFeatureStore(view_features, feat_dim) as views:
+            for split in splits:
+                eps = load_r2r_split(data_dir, split, imagine_flags=True, tokenize=True)
+                check_episodes_on_graphs(eps, graphs)
+                views.check(required_viewpoints(eps, graphs))
+                episodes[split] = eps
+                with ImaginationStore(imagination_files[split], model_config.imagination_feat_size) as store:
+                    store.check(eps)
+                    imaginations[split] = {
+                        e.instr_id: store.get(e.instr_id, sum(map(bool, e.imagine_flags or ()))) for e in eps}
+                nps[split] = BT.load_noun_phrase_segments(noun_phrase_files[split])
+                if split != "train":
+                    evaluators[split] = R2REvaluator.from_data_dir(data_dir, split, graphs=graphs)
+            table = views.table(env_world.feature_keys)
         longest = max(len(e.instr_encoding) for eps in episodes.values() for e in eps)
         most = max(len(e.imagine_flags or ()) for eps in episodes.values() for e in eps)
         sizes = (longest,) if single_text_bucket else _buckets(longest, (48, 64, 96, 128, 192, 256))
@@ -108,6 +129,16 @@ class DuetTask:
         env = A.make_env(env_world, table, model_config)
         return cls(env_world, env, model_config, agent_config, buckets, episodes, imaginations, nps, evaluators,
                    seed, eval_n_max=safe)
+
+    @classmethod
+    def from_sample_world(cls, world, model_config: duet.DuetConfig, agent_config: A.AgentConfig | None = None,
+                          *, splits=("train", "val_unseen"), batch_size: int = 8, seed: int = 0) -> "DuetTask":
+        """The bundled sample world (`imaginejax.data.sample_world.load_sample_world()`), one text bucket."""
+        return cls.from_data_dir(
+            world.root, model_config, agent_config, view_features=world.view_features_path,
+            imagination_files={s: world.imagination_path(s) for s in splits},
+            noun_phrase_files={s: world.noun_phrases_path(s) for s in splits},
+            splits=splits, batch_size=batch_size, seed=seed, single_text_bucket=True)
 
     # -------------------------------------------------------------------------------- batches
 
