@@ -90,8 +90,9 @@ def run(args: argparse.Namespace) -> int:
 
     world = load_sample_world()
     counts = world.validate()
-    _log(f"[1/6] sample world {world.root} validated: "
-         + ", ".join(f"{k} {v}" for k, v in counts.items()) if isinstance(counts, dict) else "")
+    _log(f"[1/6] sample world {world.root} validated through the real loaders: "
+         + ", ".join(f"{split} {c['instructions']} instructions / {c['true_flags']} imaginations"
+                     for split, c in counts.items()) + f"; {len(world.scans)} scans")
     cfg = tiny_model_config(world.feat_dim)
     from imaginejax.agents.duet_agent import AgentConfig
 
@@ -181,7 +182,7 @@ def convert_base(args, init, cfg):
     merged, from_init = initial_params(None, lambda _: init, params,
                                        new_prefixes=("imagination_mlp", "imagination_type_embedding",
                                                      "lad_head", "lad_node_head"))
-    _log(f"      converted the base DUET {path} (original PyTorch layout) with checkpoints_convert; "
+    _log(f"[3/6] converted the base DUET {path} (original PyTorch layout) with checkpoints_convert; "
          f"{len(from_init)} imagination tensors start from N(0, 0.02)")
     return merged
 
