@@ -44,7 +44,8 @@ def test_overrides():
 
 def test_duet_config_names_what_is_missing():
     e = configs.get_experiment("duet_imagine_r2r")
-    with pytest.raises(ConfigError, match="'duet_imagine_r2r': the full-data setup .* is not written yet"):
+    with pytest.raises(ConfigError, match="'duet_imagine_r2r' needs settings data_dir, view_features, "
+                                          "imagination_dir, noun_phrase_dir, init_checkpoint"):
         e.setup(e)
 
 
