@@ -86,23 +86,18 @@ def cmd_export(args) -> int:
 
 
 def cmd_check_fixture(args) -> int:
+    from checkpoints_convert.duet_fixture import is_duet_fixture, replay_duet_fixture
+    from checkpoints_convert.hamt_fixture import is_hamt_fixture, replay_hamt_fixture
+
     d = pathlib.Path(args.fixture_dir)
-    cfg = d / "config.json"
-    kind = None
-    if cfg.is_file():
-        text = cfg.read_text()
-        kind = "hamt" if ("hist_enc_pano" in text or "num_h_pano_layers" in text or "hamt" in text.lower()[:200]) else None
-    from checkpoints_convert.duet_fixture import is_duet_fixture
-
     t0 = time.time()
-    if kind != "hamt" and is_duet_fixture(d):
-        from checkpoints_convert.duet_fixture import replay_duet_fixture
-
+    if is_hamt_fixture(d):
+        results = replay_hamt_fixture(d)
+    elif is_duet_fixture(d):
         results = replay_duet_fixture(d, num_heads=args.num_heads)
     else:
-        from checkpoints_convert.hamt_fixture import replay_hamt_fixture
-
-        results = replay_hamt_fixture(d)
+        raise ImagineJaxError(f"{d}: not a fixture of the duet_tiny format (inputs_outputs.npz with panorama / "
+                              "navigation calls) nor of the hamt_tiny format (config.json with navcmt_config)")
     for r in results:
         if args.verbose or not r.ok:
             print(r.line())

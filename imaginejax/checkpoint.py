@@ -12,11 +12,11 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import tempfile
 from typing import Any
 
 import numpy as np
 
+from imaginejax import jsonio
 from imaginejax.errors import CheckpointError
 
 
@@ -27,16 +27,7 @@ def _checkpointer():
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1, sort_keys=True)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    jsonio.write_json_atomic(path, obj, indent=1, sort_keys=True)
 
 
 def save_model(directory: str | os.PathLike, params: Any, *, model: str, config: dict,

@@ -73,11 +73,10 @@ def test_evaluation_in_every_mode(task):
     for mode in ("normal", "none", "null", "wrong", "goal"):
         summaries[mode] = task.evaluate(params, "val_unseen", mode)
         assert 0.0 <= summaries[mode]["sr"] <= 100.0 and summaries[mode]["lengths"] >= 0.0
-    # null imaginations mask everything: the same decisions as an agent given no usable imagination
-    # tokens; and every episode was evaluated in every mode
+    # every episode is predicted exactly once, and every step of a trajectory is a list of viewpoints
     recs = task.predict(params, "val_unseen", "null")
     assert sorted(r["instr_id"] for r in recs) == sorted(e.instr_id for e in eps)
-    assert summaries["normal"].keys() == summaries["wrong"].keys()
+    assert all(r["trajectory"] and all(isinstance(step, list) and step for step in r["trajectory"]) for r in recs)
 
 
 def test_paper_config_wiring_on_a_data_dir_with_the_official_layout():

@@ -27,7 +27,6 @@ for agent quality. Compilation is cached in WORKDIR/jax_cache, so a second run s
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pathlib
 import sys
@@ -151,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
     _log("[6/6] results\n" + table)
     _log("checkpoints: " + ", ".join(str(d / "checkpoints") for d in runs))
     _log("logs (JSONL + TensorBoard): " + ", ".join(str(d) for d in runs))
-    _log(f"results: {workdir / 'results.json'}" + (f"; plot: {plot}" if plot else ""))
+    _log(f"results: {workdir / 'results.json'}; plot: {plot}")
     _log(f"total {time.time() - t_start:.0f} s")
     return 0
 
@@ -193,6 +192,7 @@ def train_base(args, task, init, cfg, workdir, common):
     import dataclasses as dc
 
     from checkpoints_convert.duet import export_duet_checkpoint
+    from imaginejax.checkpoint import tree_to_numpy
     from imaginejax.optim.three_stage import ThreeStageConfig
     from train import loop
 
@@ -207,19 +207,12 @@ def train_base(args, task, init, cfg, workdir, common):
                       device_inputs=task.env, workdir=workdir / "base_duet",
                       model_meta={"model": "duet", "config": _asdict(cfg)})
     _log(f"      done in {time.time() - t:.0f} s; final loss {_last_loss(base):.3f}; {_overflow(base)}")
-    params = jax_tree_numpy(base.params)
+    params = tree_to_numpy(base.params)
     plain = dc.replace(cfg, use_imagination=False)
     base_only = {k: v for k, v in params.items() if not k.startswith("imagination_")}
     export_duet_checkpoint(workdir / BUNDLED_BASE, base_only, plain)
     _log(f"      exported the base DUET in the original PyTorch layout: {workdir / BUNDLED_BASE}")
     return base.params
-
-
-def jax_tree_numpy(tree):
-    import jax
-    import numpy as np
-
-    return jax.tree_util.tree_map(np.asarray, tree)
 
 
 def format_table(results: dict[str, dict[str, float]], split: str) -> str:
@@ -250,32 +243,18 @@ def _overflow(result) -> str:
     return f"batches whose GraphMap overflowed: {100 * frac:.1f}%"
 
 
-def _read_jsonl(path: pathlib.Path) -> list[dict]:
-    if not path.is_file():
-        return []
-    rows = []
-    for line in path.read_text().splitlines():
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue  # a torn last line of a killed run
-    return rows
-
-
 def _plot(results, run_dirs, path: pathlib.Path):
-    from train.metrics_log import METRICS_FILE
+    from train.metrics_log import METRICS_FILE, read_records
 
-    try:
-        import matplotlib
+    import matplotlib
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.2))
     offset = 0
     for run_dir in run_dirs:
-        rows = [r for r in _read_jsonl(run_dir / METRICS_FILE)
+        log = run_dir / METRICS_FILE
+        rows = [r for r in (read_records(log) if log.is_file() else [])
                 if r.get("split") == "train" and "loss" in r and "iteration" in r]
         if rows:
             ax1.plot([offset + r["iteration"] for r in rows], [r["loss"] for r in rows], marker="o",

@@ -20,8 +20,6 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping, Sequence
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from imaginejax.agents import batching as BT
@@ -217,7 +215,3 @@ def tiny_model_config(feat_dim: int, **overrides) -> duet.DuetConfig:
                 imagination_feat_size=feat_dim, imagination_mlp_hidden=128)
     base.update(overrides)
     return duet.DuetConfig(**base)
-
-
-def to_device(tree):
-    return jax.tree_util.tree_map(jnp.asarray, tree)

@@ -16,11 +16,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
 import sys
-import tempfile
 
+from imaginejax import jsonio
 from imaginejax.errors import ImagineJaxError
 
 
@@ -42,19 +41,6 @@ def register(subparsers) -> None:
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
-def _write_json_atomic(path: str, obj) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def run_attention(args) -> int:
     from checkpoints_convert.duet import import_duet_checkpoint
     from imaginejax.analysis import attention, recorded
@@ -70,7 +56,7 @@ def run_attention(args) -> int:
         chunk_views = json.loads(pathlib.Path(args.chunk_views).read_text()) if args.chunk_views else None
         pivots = attention.analyze_pivots(params, config, run, chunk_views=chunk_views)
         rows = attention.pivot_tables(pivots, k=args.top_k, scale=args.scale, txt_ids=run.txt_ids)
-        _write_json_atomic(args.out, {"recording": str(rec), "run": args.run, "scale": args.scale,
+        jsonio.write_json_atomic(args.out, {"recording": str(rec), "run": args.run, "scale": args.scale,
                                       "instr_ids": list(run.instr_ids), "rows": rows})
     except (ImagineJaxError, ValueError, OSError) as e:
         print(f"imaginejax analyze attention: error: {e}", file=sys.stderr)

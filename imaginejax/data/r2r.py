@@ -12,12 +12,12 @@ Every loader names the file and the record at fault (``DataError``); nothing is 
 from __future__ import annotations
 
 import ast
-import json
 import os
 from dataclasses import dataclass, replace
 from typing import Iterable, Sequence
 
 from imaginejax.errors import DataError
+from imaginejax.jsonio import read_json  # noqa: F401  (the loaders' reader; re-exported)
 
 DEFAULT_MAX_INSTRUCTIONS = 3
 
@@ -49,19 +49,6 @@ class Episode:
     @property
     def num_imaginations(self) -> int:
         return sum(self.imagine_flags) if self.imagine_flags else 0
-
-
-def read_json(path, what: str = "file"):
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise DataError(f"{what} not found: {path}")
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except json.JSONDecodeError as e:
-        raise DataError(f"{path}: malformed JSON ({e})") from None
-    except UnicodeDecodeError as e:
-        raise DataError(f"{path}: not UTF-8 text ({e})") from None
 
 
 def _require(rec, key, types, path, k):

@@ -15,14 +15,15 @@ start at the gt start, with a DataError naming the file and the record.
 """
 from __future__ import annotations
 
-import json
 import numbers
 import os
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping, Sequence
 
 
+from imaginejax.data.reverie import load_obj2vps  # noqa: F401  (re-exported)
 from imaginejax.errors import DataError
+from imaginejax.jsonio import read_json, write_json_atomic  # noqa: F401  (re-exported)
 from imaginejax.eval import metrics as M
 
 R2R_SPLITS = ("train", "val_seen", "val_unseen", "test")
@@ -35,37 +36,6 @@ LEADERBOARD_FORMAT = "leaderboard"  # trajectory = [[viewpoint, heading, elevati
 
 # ---------------------------------------------------------------------------------------------
 # JSON reading
-
-
-def read_json(path, what: str = "JSON file"):
-    """json.load with a DataError naming the file when it is missing or malformed."""
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise DataError(f"{what} not found: {path}")
-    try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f)
-    except json.JSONDecodeError as e:
-        raise DataError(f"{path}: malformed JSON ({e})") from None
-    except UnicodeDecodeError as e:
-        raise DataError(f"{path}: not UTF-8 text ({e})") from None
-
-
-def write_json_atomic(path, obj, **dump_kwargs) -> None:
-    """Write JSON to ``path`` via a temp file in the same folder and ``os.replace``."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(obj, f, **dump_kwargs)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -155,27 +125,6 @@ def load_r2r_ground_truth(data_dir, split: str, *, official: bool = False) -> li
     if not out:
         raise DataError(f"{source}: no episode with a ground-truth path to evaluate")
     return out
-
-
-def load_obj2vps(bbox_file) -> dict[str, list[str]]:
-    """``"{scan}_{objId}"`` -> viewpoints whose BBox entry lists the object with a non-empty
-    ``visible_pos`` (DUET ``load_obj2vps``; keys of BBoxes.json are ``"{scan}_{vp}"``)."""
-    source = os.fspath(bbox_file)
-    data = read_json(source, "REVERIE BBoxes file")
-    if not isinstance(data, dict):
-        raise DataError(f"{source}: expected a JSON object keyed by '<scan>_<viewpoint>'")
-    obj2vps: dict[str, list[str]] = {}
-    for scanvp, objects in data.items():
-        parts = scanvp.split("_")
-        if len(parts) != 2 or not isinstance(objects, dict):
-            raise DataError(f"{source}: key {scanvp!r} is not '<scan>_<viewpoint>' with an object dict")
-        scan, vp = parts
-        for obj_id, info in objects.items():
-            if not isinstance(info, dict) or "visible_pos" not in info:
-                raise DataError(f"{source}: {scanvp!r} object {obj_id!r} has no 'visible_pos'")
-            if info["visible_pos"]:
-                obj2vps.setdefault(f"{scan}_{obj_id}", []).append(vp)
-    return obj2vps
 
 
 def reverie_annotation_file(data_dir, split: str, version: str = "v1") -> str:

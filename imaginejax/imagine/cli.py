@@ -10,9 +10,9 @@ Sub-instructions come from FG-R2R (`--fgr2r`), REVERIE (`--reverie`: one per ins
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
+from imaginejax import jsonio
 from imaginejax.errors import DataError
 
 
@@ -52,11 +52,7 @@ def load_flags(path: str | Path) -> dict[str, list[str]]:
 
 
 def write_json_atomic(path: str | Path, obj):
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=1), encoding="utf-8")
-    os.replace(tmp, path)
+    jsonio.write_json_atomic(path, obj, indent=1)
 
 
 def compute_flags(args, segs):
