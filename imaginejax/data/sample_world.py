@@ -60,6 +60,7 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from imaginejax.errors import ConfigError, DataError
+from imaginejax.jsonio import read_json
 
 NUM_VIEWS = 36
 IMAGE_WIDTH, IMAGE_HEIGHT = 640, 480  # MatterSim camera (EVAL_SPEC 5.3); REVERIE boxes are in these pixels
@@ -298,13 +299,7 @@ def _write_json_atomic(path: Path, obj, indent: int | None = None) -> None:
 
 
 def _read_json(path: Path, what: str):
-    if not path.is_file():
-        raise DataError(f"{what} not found: {path}")
-    try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f)
-    except json.JSONDecodeError as e:
-        raise DataError(f"{path}: malformed JSON ({e})") from None
+    return read_json(path, what)
 
 
 def _copy_atomic(src: Path, dst: Path) -> None:
