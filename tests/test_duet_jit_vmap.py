@@ -196,3 +196,32 @@ def test_lad_late_fusion_adds_masked_node_logits():
 def dataclasses_replace(cfg, **kw):
     import dataclasses
     return dataclasses.replace(cfg, **kw)
+
+
+def test_dropout_masks_rate_independence_and_vmap():
+    """layers.dropout's keyed counter hash: kept fraction = 1 - rate, inverted scaling, masks of
+    different keys independent, no correlation between neighbours, same key = same mask, vmappable."""
+    from imaginejax.models import layers
+
+    x = jnp.ones((64, 4096))
+    drop = jax.jit(layers.dropout, static_argnums=1)
+    k1, k2 = jax.random.split(jax.random.PRNGKey(7))
+    for rate in (0.1, 0.4, 0.5):
+        y = np.asarray(drop(x, rate, k1))
+        kept = y > 0
+        # 262,144 Bernoulli draws: 5 standard deviations of the kept fraction
+        assert abs(kept.mean() - (1 - rate)) < 5 * np.sqrt(rate * (1 - rate) / kept.size), rate
+        np.testing.assert_allclose(y[kept], 1.0 / (1 - rate), rtol=1e-6)
+    a = np.asarray(drop(x, 0.5, k1)) > 0
+    b = np.asarray(drop(x, 0.5, k2)) > 0
+    assert abs((a == b).mean() - 0.5) < 0.005                      # two keys: independent masks
+    assert abs(np.corrcoef(a.ravel()[:-1], a.ravel()[1:])[0, 1]) < 0.01
+    assert abs(np.corrcoef(a[:, :-1].ravel(), a[:, 1:].ravel())[0, 1]) < 0.01
+    np.testing.assert_array_equal(np.asarray(drop(x, 0.5, k1)) > 0, a)
+    batched = jax.vmap(lambda k: layers.dropout(x[:2], 0.5, k))(jnp.stack([k1, k2]))
+    np.testing.assert_array_equal(np.asarray(batched[0]) > 0, a[:2])
+    np.testing.assert_array_equal(np.asarray(batched[1]) > 0, b[:2])
+    # typed keys work the same way; a rate of 1 is refused (torch allows it, it zeroes everything)
+    assert np.asarray(layers.dropout(x, 0.5, jax.random.key(3)) > 0).mean() == pytest.approx(0.5, abs=0.01)
+    with pytest.raises(ValueError, match="dropout rate"):
+        layers.dropout(x, 1.0, k1)

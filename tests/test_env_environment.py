@@ -303,3 +303,32 @@ def test_encode_episodes_and_camera_angles(duet):
     np.testing.assert_array_equal(np.asarray(e), [0, 0, 0])
     with pytest.raises(DataError, match="episodes.json: record 1000_0: .*'bogus'"):
         E.encode_episodes(world, [Ep(items[0], path=[items[0]["path"][0], "bogus"])])
+
+
+def test_pano_view_table_matches_the_per_step_construction(duet):
+    """world.pano_view_ids (host, once) = the candidates' views then the free views in index order,
+    as _noncandidate_views computes per step; the width is the world's longest panorama."""
+    W = duet["world"].arrays
+    pid, count = np.asarray(W.cand_point_ids), np.asarray(W.num_cands)
+    table = np.asarray(W.pano_view_ids)
+    lens = (table >= 0).sum(-1)
+    assert table.shape[:2] == pid.shape[:2] and table.shape[-1] == lens.max()
+    for s in range(pid.shape[0]):
+        for n in range(int(np.asarray(W.node_mask[s]).sum())):
+            c = count[s, n]
+            cand = pid[s, n, :c].tolist()
+            free = [v for v in range(36) if v not in set(cand)]
+            assert table[s, n, :lens[s, n]].tolist() == cand + free, (s, n)
+            assert (table[s, n, lens[s, n]:] == -1).all()
+    # a random world with shared views: the same rule, and the jnp per-step order agrees
+    rng = np.random.default_rng(0)
+    pids = rng.integers(0, 36, (2, 5, 7)).astype(np.int32)
+    counts = rng.integers(0, 8, (2, 5)).astype(np.int32)
+    t = E.pano_view_table(pids, counts)
+    order, n_free = E._noncandidate_views(jnp.asarray(pids.reshape(10, 7)), jnp.asarray(counts.reshape(10)))
+    for i, (p, c) in enumerate(zip(pids.reshape(10, 7), counts.reshape(10))):
+        want = p[:c].tolist() + np.asarray(order[i])[: int(n_free[i])].tolist()
+        assert t.reshape(10, -1)[i, : len(want)].tolist() == want and (t.reshape(10, -1)[i, len(want):] == -1).all()
+    assert t.shape[-1] == max(c + 36 - len(set(p[:c].tolist())) for p, c in zip(pids.reshape(10, 7), counts.reshape(10)))
+    with pytest.raises(DataError, match="view index 36"):
+        E.pano_view_table(np.full((1, 1, 2), 36, np.int32), np.array([[1]], np.int32))

@@ -530,7 +530,9 @@ def env_replays(fixture):
         heading = jnp.asarray([it["heading"] for it in items], jnp.float32)
         st = E.reset(W, [e[0] for e in enc], [e[1] for e in enc], heading)
         pano = np.zeros(x["pano"].shape[:2] + (n_views, x["pano"].shape[-1]), np.float32)
-        pano[:, :, :V_PAD] = x["pano"]
+        w = min(V_PAD, n_views)  # the env's panorama width is the world's longest panorama
+        assert not x["pano"][:, :, w:].any()
+        pano[:, :, :w] = x["pano"][:, :, :w]
         xs = {"t": x["t"], "pano": pano, "stop_prob": x["stop_prob"], "action": x["action"]}
         (m, st, _, _, _), ys = rollout(st, heading, jax.tree_util.tree_map(jnp.asarray, xs))
         out[prefix_run] = (tables, T, m, jax.tree_util.tree_map(np.asarray, ys))

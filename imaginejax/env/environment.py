@@ -43,6 +43,11 @@ class WorldArrays(NamedTuple):
     cand_distances: jax.Array  # (S, N, C) float32 Euclidean distance to the candidate
     num_cands: jax.Array  # (S, N) int32
     feat_rows: jax.Array  # (S, N) int32 row of the node in the view-feature table, -1 padding
+    # (S, N, P) int32 DUET panorama slots: the view shown in each (candidate views in candidate order,
+    # then the other views in index order), -1 padding. P = the longest panorama of the world
+    # (36 + max #candidates sharing a view, 41 on all 90 R2R scans), not C + 35: the panorama and
+    # fine-scale encoders run on P tokens every step, as the original's batch-max padding.
+    pano_view_ids: jax.Array
 
 
 class EnvState(NamedTuple):
@@ -132,10 +137,39 @@ def build_world(graphs: dict[str, G.ScanGraph], candidate_order: str = "mattersi
             feat_rows[si, i] = len(keys)
             keys.append(f"{s}_{g.viewpoints[i]}")
     arrays = WorldArrays(positions, node_mask, adjacency, distances, cand["rows"], cand["point_ids"],
-                         cand["headings"], cand["elevations"], cand["distances"], num_cands, feat_rows)
+                         cand["headings"], cand["elevations"], cand["distances"], num_cands, feat_rows,
+                         pano_view_table(cand["point_ids"], num_cands))
     if as_jax:
         arrays = jax.tree.map(jnp.asarray, arrays)
     return World(scans, {s: i for i, s in enumerate(scans)}, dict(graphs), arrays, tuple(keys), candidate_order)
+
+
+def pano_view_table(point_ids: np.ndarray, num_cands: np.ndarray) -> np.ndarray:
+    """(S, N, P) view index of every DUET panorama slot per viewpoint (host, numpy): the candidates'
+    views in candidate order (a view shared by two candidates appears twice), then every view no
+    candidate uses, in index order; -1 padding. P = max over the world of the panorama length
+    ``count + 36 - #distinct candidate views``. Static per viewpoint, so computed once here."""
+    S, N, C = point_ids.shape
+    valid = np.arange(C)[None, None, :] < num_cands[..., None]
+    if np.any(valid & ((point_ids < 0) | (point_ids >= NUM_VIEWS))):
+        s, n, c = map(int, np.argwhere(valid & ((point_ids < 0) | (point_ids >= NUM_VIEWS)))[0])
+        raise DataError(f"build_world: scan {s} node {n} candidate {c} has view index {point_ids[s, n, c]} "
+                        f"outside 0..{NUM_VIEWS - 1}")
+    used = np.zeros((S, N, NUM_VIEWS + 1), bool)
+    np.put_along_axis(used, np.where(valid, point_ids, NUM_VIEWS), True, axis=-1)
+    used = used[..., :NUM_VIEWS]
+    ix = np.arange(NUM_VIEWS)
+    order = np.argsort(np.where(used, NUM_VIEWS + ix, ix), axis=-1, kind="stable")   # free views first
+    n_free = NUM_VIEWS - used.sum(-1)
+    lens = num_cands + n_free
+    P = int(max(lens.max(initial=0), C, 1))
+    slot = np.arange(P)[None, None, :]
+    k = slot - num_cands[..., None]
+    cand_view = np.take_along_axis(point_ids, np.clip(slot, 0, C - 1), -1)
+    free_view = np.take_along_axis(order, np.clip(k, 0, NUM_VIEWS - 1), -1)
+    table = np.where(slot < num_cands[..., None], cand_view,
+                     np.where((k >= 0) & (k < n_free[..., None]), free_view, -1))
+    return table.astype(np.int32)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -302,19 +336,14 @@ class DuetObservation(NamedTuple):
 
 
 def observe_duet(world: WorldArrays, view_feats, state: EnvState, angle_feat_size: int = 4) -> DuetObservation:
-    """DUET's ``_panorama_feature_variable`` input (``ob_type`` pano). V = C + 35 slots."""
+    """DUET's ``_panorama_feature_variable`` input (``ob_type`` pano): V = P slots of
+    ``world.pano_view_ids`` (the world's longest panorama)."""
     cands = current_candidates(world, state)
     C = cands.nodes.shape[-1]
-    V = C + NUM_VIEWS - 1
-    order, n_free = _noncandidate_views(cands.point_ids, cands.count)
-    slot = jnp.arange(V)[None, :]
+    view_ids = world.pano_view_ids[state.scan, state.node]
+    slot = jnp.arange(view_ids.shape[-1])[None, :]
     is_cand = slot < cands.count[:, None]
-    k = slot - cands.count[:, None]
-    is_view = ~is_cand & (k < n_free[:, None])
-    pid = jnp.take_along_axis(cands.point_ids, jnp.clip(slot, 0, C - 1), -1)
-    other = jnp.take_along_axis(order, jnp.clip(k, 0, NUM_VIEWS - 1), -1)
-    view_ids = jnp.where(is_cand, pid, jnp.where(is_view, other, -1))
-    valid = is_cand | is_view
+    valid = view_ids >= 0
     pano = panorama_features(view_feats, world, state)
     img = jnp.take_along_axis(pano, jnp.clip(view_ids, 0)[..., None], 1) * valid[..., None]
     base = state.view_index

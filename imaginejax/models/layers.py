@@ -35,11 +35,47 @@ def split_rng(rng: jax.Array | None, n: int) -> list[jax.Array | None]:
     return list(jax.random.split(rng, n))
 
 
+def _fmix32(h: jax.Array) -> jax.Array:
+    """MurmurHash3's 32-bit finalizer: a bijection of uint32 with full avalanche."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(0xC2B2AE35)
+    return h ^ (h >> 16)
+
+
+def keyed_bits(rng: jax.Array, shape: Sequence[int]) -> jax.Array:
+    """32 pseudo-random bits per element of ``shape`` from a PRNG key: a counter hash keyed by the
+    key's two words (Weyl step + fmix32, xor the second word, fmix32).
+
+    Why not ``jax.random.bits``: threefry costs 11-18 ns per element on XLA:CPU and dropout draws
+    ~90 M of them per full-size DUET train rollout (seconds per step, issue 10); this costs under
+    1 ns. The bits are only used for dropout masks (Bernoulli at a fixed rate), where a keyed hash
+    of the element index is as good as a cipher; keys still come from ``jax.random.split`` / fold_in,
+    so streams of different keys are independent and everything stays a pure function of the key.
+    """
+    n = 1
+    for d in shape:
+        n *= int(d)
+    if n >= 2**32:
+        raise ValueError(f"keyed_bits: {n} elements exceed the 32-bit counter")
+    data = jax.random.key_data(rng) if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key) else rng
+    words = jnp.asarray(data).astype(jnp.uint32).reshape(-1)
+    k0, k1 = words[0], words[-1] ^ jnp.uint32(0x5BD1E995)
+    counter = jax.lax.iota(jnp.uint32, n).reshape(tuple(shape)) if shape else jnp.zeros((), jnp.uint32)
+    return _fmix32(_fmix32(counter * jnp.uint32(0x9E3779B9) + k0) ^ k1)
+
+
 def dropout(x: jax.Array, rate: float, rng: jax.Array | None) -> jax.Array:
-    """Inverted dropout as torch.nn.Dropout; identity when `rng` is None or rate is 0."""
+    """Inverted dropout as torch.nn.Dropout; identity when `rng` is None or rate is 0.
+
+    Each element is kept with probability 1 - rate (to 2^-32) from :func:`keyed_bits`."""
     if rng is None or rate <= 0.0:
         return x
-    keep = jax.random.bernoulli(rng, 1.0 - rate, x.shape)
+    if not 0.0 < rate < 1.0:
+        raise ValueError(f"dropout rate must be in [0, 1), got {rate}")
+    threshold = jnp.uint32(min(int(round((1.0 - rate) * 2.0**32)), 2**32 - 1))
+    keep = keyed_bits(rng, x.shape) < threshold
     return jnp.where(keep, x / (1.0 - rate), jnp.zeros_like(x))
 
 
