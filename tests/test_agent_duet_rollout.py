@@ -202,6 +202,10 @@ def test_gmap_widths():
     assert AGENT.gmap_widths(train=True) == (54,)  # automatic buckets are off in training rollouts
     assert A.AgentConfig(n_max=53, map_buckets=(16,)).gmap_widths(train=True) == (16, 54)
     assert PLAIN.gmap_widths() == (54,)
+    # the ended-step skip: automatic = only without dropout; explicit values apply everywhere
+    assert AGENT.skips_ended_steps() and not AGENT.skips_ended_steps(train=True)
+    assert A.AgentConfig(early_exit=True).skips_ended_steps(train=True)
+    assert not PLAIN.skips_ended_steps() and not PLAIN.skips_ended_steps(train=True)
     assert A.AgentConfig(n_max=15).gmap_widths() == (16,)
     assert A.AgentConfig(n_max=40, map_buckets=[8, 20, 64]).gmap_widths() == (8, 20, 41)
     with pytest.raises(ConfigError, match="map_buckets"):

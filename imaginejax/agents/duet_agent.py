@@ -30,10 +30,10 @@ sampled 0 away from the goal ends the episode without the jump (as the original,
 
 Speed, results unchanged (``AgentConfig.map_buckets`` / ``early_exit``): the GraphMap has n_max + 1
 fixed slots, but the coarse encoder runs on the smallest of a few compiled widths that holds every
-used node of the batch (a ``lax.switch``; the navigation inputs put used nodes first; by default
-only in rollouts without dropout, see ``AgentConfig.gmap_widths``), and a step
+used node of the batch (a ``lax.switch``; the navigation inputs put used nodes first), and a step
 where every episode has already ended is skipped by a ``lax.cond`` (the original breaks its loop
-then). Both branch on batch-wide values that stay unbatched under ``vmap`` (the two DAgger rollouts
+then); by default both only in rollouts without dropout (``AgentConfig.gmap_widths`` /
+``skips_ended_steps``: under a gradient the branches cost more than they save). Both branch on batch-wide values that stay unbatched under ``vmap`` (the two DAgger rollouts
 share one branch), so they remain real branches and only the chosen one runs, forward and backward.
 
 Losses (as ``GMapNavAgent``): IL = sum over steps of CrossEntropy(ignore -100, reduction sum) of the
@@ -93,7 +93,8 @@ class AgentConfig:
     # rollouts without dropout, full width in training; (): always the full n_max + 1), and steps after
     # every episode of the batch has ended are skipped.
     map_buckets: tuple[int, ...] | None = None
-    early_exit: bool = True
+    # None: automatic, on in rollouts without dropout, off in training (see ``skips_ended_steps``)
+    early_exit: bool | None = None
     # Timing / analysis: the argmax policy never picks STOP before the last step (every episode makes
     # max_action_len decisions unless no unvisited node is left), for like-for-like speed comparisons.
     force_max_steps: bool = False
@@ -114,6 +115,16 @@ class AgentConfig:
             if any(x < 2 for x in b) or list(b) != sorted(set(b)):
                 raise ConfigError(f"AgentConfig.map_buckets must be increasing widths >= 2, got {self.map_buckets}")
             object.__setattr__(self, "map_buckets", b)  # hashable: the config is a static jit argument
+
+    def skips_ended_steps(self, train: bool = False) -> bool:
+        """Whether the rollout wraps each step in a lax.cond that skips it once every episode ended.
+
+        Automatic (``early_exit=None``): not in training rollouts, for the reason of ``gmap_widths``:
+        under a gradient the cond keeps both branches' residuals and copies them into the scan's
+        stacked buffers (measured: full-size teacher train step 13.9 s with the cond, 11.1 s without,
+        in the same process; benchmarks/README.md). True / False force it in every rollout.
+        """
+        return (not train) if self.early_exit is None else bool(self.early_exit)
 
     def gmap_widths(self, train: bool = False) -> tuple[int, ...]:
         """The coarse-encoder widths the rollout compiles (the last is always the full n_max + 1).
@@ -601,7 +612,7 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
 
     carry = (m, st, heading0, jnp.zeros((B,), jnp.float32), jnp.zeros((B,), bool))
     xs = (jnp.arange(T, dtype=jnp.int32), step_keys)
-    if agent_config.early_exit:
+    if agent_config.skips_ended_steps(train):
         # The original breaks out of its loop once every episode has ended; a step with no active
         # episode changes nothing, so it is skipped (lax.cond runs one branch) with "nothing happened"
         # outputs: logits all -inf, targets -100, no moves.
