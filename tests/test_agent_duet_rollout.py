@@ -31,7 +31,9 @@ SCANS = ["8194nk5LbLH", "zsNo4HB9uLZ"]
 BUCKETS = BT.BucketConfig(batch_size=4, text_lengths=(24, 32), imagination_counts=(4,), max_path_len=8)
 # the GraphMap can hold every node a 15-step rollout can see in these scans (53: all of zsNo4HB9uLZ)
 N_MAX = 53
-AGENT = A.AgentConfig(n_max=N_MAX)
+# view buckets below the fixture world's longest panorama (38 views), so the panorama / fine-encoder
+# switch is exercised by every replay of this module
+AGENT = A.AgentConfig(n_max=N_MAX, view_buckets=(36, 37))
 
 
 @pytest.fixture(scope="module")
@@ -194,7 +196,7 @@ def test_same_bucket_reuses_the_compilation_and_items_are_independent(fx, teache
 
 # ------------------------------------------------------------------ speed options change nothing
 
-PLAIN = A.AgentConfig(n_max=N_MAX, map_buckets=(), early_exit=False)  # full map width, every step run
+PLAIN = A.AgentConfig(n_max=N_MAX, map_buckets=(), view_buckets=(), early_exit=False)  # full widths, every step run
 
 
 def test_gmap_widths():
@@ -202,6 +204,12 @@ def test_gmap_widths():
     assert AGENT.gmap_widths(train=True) == (54,)  # automatic buckets are off in training rollouts
     assert A.AgentConfig(n_max=53, map_buckets=(16,)).gmap_widths(train=True) == (16, 54)
     assert PLAIN.gmap_widths() == (54,)
+    # panorama widths: automatic (38, P) without dropout, P in training; explicit everywhere
+    assert A.AgentConfig().view_widths(41) == (38, 41) and A.AgentConfig().view_widths(41, train=True) == (41,)
+    assert A.AgentConfig().view_widths(38) == (38,) and AGENT.view_widths(38, train=True) == (36, 37, 38)
+    assert PLAIN.view_widths(38) == (38,)
+    with pytest.raises(ConfigError, match="view_buckets"):
+        A.AgentConfig(view_buckets=(37, 37))
     # the ended-step skip: automatic = only without dropout; explicit values apply everywhere
     assert AGENT.skips_ended_steps() and not AGENT.skips_ended_steps(train=True)
     assert A.AgentConfig(early_exit=True).skips_ended_steps(train=True)

@@ -63,6 +63,7 @@ from imaginejax.errors import ConfigError, DataError
 from imaginejax.models import duet, imagination, layers
 
 IGNORE_ID = -100
+AUTO_VIEW_BUCKETS = (38,)
 MODES = ("teacher", "argmax", "sample")
 
 
@@ -93,6 +94,10 @@ class AgentConfig:
     # rollouts without dropout, full width in training; (): always the full n_max + 1), and steps after
     # every episode of the batch has ended are skipped.
     map_buckets: tuple[int, ...] | None = None
+    # Speed (results unchanged), R2R: the panorama and fine-scale encoders run on the smallest of these
+    # panorama widths that holds every view of the batch (None: automatic, (38, P) where P is the
+    # world's longest panorama, for rollouts without dropout, P in training; (): always P).
+    view_buckets: tuple[int, ...] | None = None
     # None: automatic, on in rollouts without dropout, off in training (see ``skips_ended_steps``)
     early_exit: bool | None = None
     # Timing / analysis: the argmax policy never picks STOP before the last step (every episode makes
@@ -110,11 +115,12 @@ class AgentConfig:
             raise ConfigError(f"AgentConfig.feat_dropout must be in [0, 1), got {self.feat_dropout}")
         if self.n_max < 2:
             raise ConfigError(f"AgentConfig.n_max must be >= 2, got {self.n_max}")
-        if self.map_buckets is not None:
-            b = tuple(int(x) for x in self.map_buckets)
-            if any(x < 2 for x in b) or list(b) != sorted(set(b)):
-                raise ConfigError(f"AgentConfig.map_buckets must be increasing widths >= 2, got {self.map_buckets}")
-            object.__setattr__(self, "map_buckets", b)  # hashable: the config is a static jit argument
+        for name in ("map_buckets", "view_buckets"):
+            if getattr(self, name) is not None:
+                b = tuple(int(x) for x in getattr(self, name))
+                if any(x < 2 for x in b) or list(b) != sorted(set(b)):
+                    raise ConfigError(f"AgentConfig.{name} must be increasing widths >= 2, got {getattr(self, name)}")
+                object.__setattr__(self, name, b)  # hashable: the config is a static jit argument
 
     def skips_ended_steps(self, train: bool = False) -> bool:
         """Whether the rollout wraps each step in a lax.cond that skips it once every episode ended.
@@ -125,6 +131,16 @@ class AgentConfig:
         in the same process; benchmarks/README.md). True / False force it in every rollout.
         """
         return (not train) if self.early_exit is None else bool(self.early_exit)
+
+    def view_widths(self, full: int, train: bool = False) -> tuple[int, ...]:
+        """The panorama widths the rollout compiles for a world whose longest panorama has ``full``
+        views (the last is always ``full``). Automatic: 38 and ``full`` without dropout (a batch of 8
+        has <= 38 views in 95% of R2R steps: 36 + the candidates sharing a view), ``full`` in training
+        (as ``gmap_widths``)."""
+        if self.view_buckets is None and train:
+            return (full,)
+        widths = AUTO_VIEW_BUCKETS if self.view_buckets is None else self.view_buckets
+        return tuple(int(w) for w in widths if int(w) < full) + (full,)
 
     def gmap_widths(self, train: bool = False) -> tuple[int, ...]:
         """The coarse-encoder widths the rollout compiles (the last is always the full n_max + 1).
@@ -436,37 +452,60 @@ def _across_batch_max_vmap(axis_size, in_batched, x):
 _GMAP_KEYS = ("gmap_img_embeds", "gmap_step_ids", "gmap_pos_fts", "gmap_masks", "gmap_visited_masks")
 
 
-def _navigate_bucketed(params, ctx, nav: dict, num_nodes, lad_imaginations, rng, *, reverie: bool,
-                       model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool = False):
-    """duet.navigate on the GraphMap cropped to the smallest compiled width that holds every used node
-    of the batch ([stop] + num_nodes entries: the navigation inputs put the used nodes first, pads
-    after, so the crop only drops masked pads and the result is the same). Returns the decision
-    logits padded back to n_max + 1 with -inf, and the object logits (None for R2R)."""
-    full = nav["gmap_masks"].shape[1]
-    widths = agent_config.gmap_widths(train)
+def _bucket_index(need, widths):
+    """Index of the smallest of ``widths`` (increasing) >= the batch-wide ``need`` (the last if none)."""
+    return jnp.minimum(jnp.searchsorted(jnp.asarray(widths, jnp.int32), need), len(widths) - 1)
 
-    def at_width(width):
-        def run(nav, rng):
-            g = {k: nav[k][:, :width] for k in _GMAP_KEYS}
-            g["gmap_pair_dists"] = nav["gmap_pair_dists"][:, :width, :width]
-            out = duet.navigate(
-                params, ctx, **g,
-                vp_img_embeds=nav["vp_img_embeds"], vp_pos_fts=nav["vp_pos_fts"], vp_masks=nav["vp_masks"],
-                vp_nav_masks=nav["vp_nav_masks"], vp_cand_gmap_idx=nav["vp_cand_gmap_idx"],
-                vp_obj_masks=nav["vp_obj_masks"] if reverie else None,
-                imagine_embeds=lad_imaginations, config=model_config, rng=rng,
-            )
-            logits = duet.decision_logits(out, model_config)
-            logits = jnp.pad(logits, ((0, 0), (0, full - width)), constant_values=-jnp.inf)
-            return logits, (out["obj_logits"] if reverie else None)
-        return run
 
+def _pad_to(x, width: int, axis: int = 1):
+    pad = [(0, 0)] * x.ndim
+    pad[axis] = (0, width - x.shape[axis])
+    return jnp.pad(x, pad)
+
+
+def _cropped(fn, widths, index, full: int, operands):
+    """``fn(width, *operands)`` on the compiled width chosen by ``index`` (a lax.switch), its outputs
+    zero-padded back to ``full`` on axis 1; a plain call when only the full width is compiled."""
     if len(widths) == 1:
-        return at_width(full)(nav, rng)
-    need = 1 + _across_batch_max(num_nodes)
-    index = jnp.minimum(jnp.searchsorted(jnp.asarray(widths, jnp.int32), need), len(widths) - 1)
-    return jax.lax.switch(index, [at_width(w) for w in widths], nav, rng)
+        return fn(full, *operands)
 
+    def at(width):
+        return lambda ops: jax.tree.map(lambda y: _pad_to(y, full), fn(width, *ops))
+    return jax.lax.switch(index, [at(w) for w in widths], operands)
+
+
+def _navigate_bucketed(params, ctx, nav: dict, num_nodes, view_index, lad_imaginations, rng, *, reverie: bool,
+                       model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool = False):
+    """duet.navigate with the coarse encoder on the smallest compiled GraphMap width that holds every used
+    node of the batch ([stop] + num_nodes entries: the navigation inputs put used nodes first, pads after)
+    and the fine encoder on the panorama width chosen by ``view_index`` ([stop] + the views: pads after);
+    the encoder outputs are zero-padded back and the heads run at full width, where every pad ends as
+    -inf, so the result is the full-width one. Returns (decision logits, object logits or None)."""
+    full = nav["gmap_masks"].shape[1]
+    vp_full = nav["vp_masks"].shape[1]
+    r_g, r_l = layers.split_rng(rng, 2)   # as duet.navigate: the same dropout streams at full width
+
+    def coarse(width, nav, rng):
+        g = {k: nav[k][:, :width] for k in _GMAP_KEYS}
+        return duet.encode_graph_map(params, ctx, g["gmap_img_embeds"], g["gmap_step_ids"], g["gmap_pos_fts"],
+                                     g["gmap_masks"], nav["gmap_pair_dists"][:, :width, :width], model_config,
+                                     rng=rng)
+
+    def fine(width, nav, rng):
+        return duet.encode_viewpoint(params, ctx, nav["vp_img_embeds"][:, :width], nav["vp_pos_fts"][:, :width],
+                                     nav["vp_masks"][:, :width], model_config, rng=rng)
+
+    widths = agent_config.gmap_widths(train)
+    index = _bucket_index(1 + _across_batch_max(num_nodes), widths)
+    gmap_embeds = _cropped(coarse, widths, index, full, (nav, r_g))
+    vp_widths = tuple(w + 1 for w in agent_config.view_widths(vp_full - 1, train)) if not reverie else (vp_full,)
+    vp_embeds = _cropped(fine, vp_widths, view_index, vp_full, (nav, r_l))
+    out = duet.navigation_heads(
+        params, gmap_embeds, vp_embeds, gmap_masks=nav["gmap_masks"], gmap_visited_masks=nav["gmap_visited_masks"],
+        vp_nav_masks=nav["vp_nav_masks"], vp_cand_gmap_idx=nav["vp_cand_gmap_idx"],
+        vp_obj_masks=nav["vp_obj_masks"] if reverie else None, imagine_embeds=lad_imaginations, config=model_config,
+    )
+    return duet.decision_logits(out, model_config), (out["obj_logits"] if reverie else None)
 
 
 def episode_geometry(batch: AgentBatch):
@@ -544,6 +583,7 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
         o = E.observe_duet(W, view_feats, st, model_config.angle_feat_size)
         view_fts = layers.dropout(o.view_img_fts, agent_config.feat_dropout, k_drop)
         if reverie:
+            view_index = 0   # REVERIE panoramas (views + objects) keep their full width
             k_drop_obj = None if k_drop is None else jax.random.fold_in(k_drop, 1)
             obj_fts, obj_lens, obj_ids, loc_fts, nav_types = _observe_objects(
                 objects, W, st, o, heading, elevation, model_config.angle_feat_size)
@@ -552,13 +592,21 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
                                                     model_config, obj_img_fts=obj_fts, obj_lens=obj_lens, rng=k_pano)
         else:
             nav_types = o.nav_types
-            pano, pano_masks = duet.encode_panorama(params, view_fts, o.loc_fts, nav_types, o.view_lens,
-                                                    model_config, rng=k_pano)
+            # the panorama (and below the fine encoder) on the smallest compiled width that holds the
+            # batch's views; the padded rows come back as zeros (masked everywhere downstream)
+            view_widths = agent_config.view_widths(o.loc_fts.shape[1], train)
+            view_index = _bucket_index(_across_batch_max(o.view_lens), view_widths)
+
+            def panorama(width, view_fts, loc_fts, nav_types, view_lens, rng):
+                return duet.encode_panorama(params, view_fts[:, :width], loc_fts[:, :width], nav_types[:, :width],
+                                            view_lens, model_config, rng=rng)
+            pano, pano_masks = _cropped(panorama, view_widths, view_index, o.loc_fts.shape[1],
+                                        (view_fts, o.loc_fts, nav_types, o.view_lens, k_pano))
         m = gm.update_graph(m, W.positions[st.scan], st.node, o.candidates.nodes, active)
         m = gm.update_node_embeds(m, t, pano, pano_masks, active)
         # gmap / vp position features use the continuous heading: the episode's until the first move
         nav = gm.navigation_inputs(m, heading, elevation, pano, pano_masks, nav_types)
-        logits, obj_logits = _navigate_bucketed(params, ctx, nav, m.num_nodes, lad_imaginations, k_nav,
+        logits, obj_logits = _navigate_bucketed(params, ctx, nav, m.num_nodes, view_index, lad_imaginations, k_nav,
                                                 reverie=reverie, model_config=model_config,
                                                 agent_config=agent_config, train=train)
         frozen = jax.lax.stop_gradient(logits)

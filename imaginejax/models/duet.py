@@ -432,7 +432,19 @@ def navigate(
     gmap_embeds = encode_graph_map(params, ctx, gmap_img_embeds, gmap_step_ids, gmap_pos_fts, gmap_masks,
                                    gmap_pair_dists, config, rng=r_g)
     vp_embeds = encode_viewpoint(params, ctx, vp_img_embeds, vp_pos_fts, vp_masks, config, rng=r_l)
+    return navigation_heads(params, gmap_embeds, vp_embeds, gmap_masks=gmap_masks,
+                            gmap_visited_masks=gmap_visited_masks, vp_nav_masks=vp_nav_masks,
+                            vp_cand_gmap_idx=vp_cand_gmap_idx, vp_obj_masks=vp_obj_masks,
+                            imagine_embeds=imagine_embeds, config=config)
 
+
+def navigation_heads(
+    params: Params, gmap_embeds: jax.Array, vp_embeds: jax.Array, *, gmap_masks, gmap_visited_masks,
+    vp_nav_masks, vp_cand_gmap_idx, vp_obj_masks=None, imagine_embeds=None, config: DuetConfig,
+) -> dict[str, jax.Array]:
+    """The rest of :func:`navigate` after the two encoders: fusion gate, action heads, masking,
+    dynamic fusion (+ LAD, object head). Rows outside the masks may hold anything (the rollout pads
+    cropped encoder outputs with zeros): every one of them ends as -inf."""
     if config.fusion == "dynamic":
         gate_in = jnp.concatenate([gmap_embeds[:, 0], vp_embeds[:, 0]], axis=-1)
         w = jax.nn.sigmoid(layers.classification_head(params["fusion_gate"], gate_in))   # (B, 1)
