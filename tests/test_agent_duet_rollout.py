@@ -10,6 +10,7 @@ rollout is checked against a float64 host implementation of the `spl` expert and
 DAgger loss for finite, non-zero gradients. The REVERIE `teacher` run (objects in the panorama,
 object-grounding loss, pred_objid) is reproduced the same way, with the objects rebuilt too.
 """
+import dataclasses
 import json
 
 import jax
@@ -202,6 +203,9 @@ PLAIN = A.AgentConfig(n_max=N_MAX, map_buckets=(), view_buckets=(), early_exit=F
 def test_gmap_widths():
     assert AGENT.gmap_widths() == (16, 24, 40, 54)
     assert AGENT.gmap_widths(train=True) == (54,)  # automatic buckets are off in training rollouts
+    assert AGENT.gmap_widths(train=True, hidden_size=64) == (54,)  # ... of small models
+    assert AGENT.gmap_widths(train=True, hidden_size=768) == (16, 24, 40, 54)
+    assert A.AgentConfig().view_widths(41, train=True, hidden_size=768) == (38, 41)
     assert A.AgentConfig(n_max=53, map_buckets=(16,)).gmap_widths(train=True) == (16, 54)
     assert PLAIN.gmap_widths() == (54,)
     # panorama widths: automatic (38, P) without dropout, P in training; explicit everywhere
@@ -259,15 +263,21 @@ def test_map_buckets_and_early_exit_change_nothing(fx, teacher, argmax, mode):
 
 @pytest.mark.slow
 def test_map_buckets_gradients_match_the_full_width(fx):
-    """Backward through lax.switch / lax.cond: the teacher loss's gradients (no dropout) are the
-    full-width program's."""
+    """Backward through lax.switch (remat'd branches, as in training) / lax.cond: the gradients of a
+    training rollout's teacher loss (train=True, every dropout rate 0 so both programs draw nothing
+    that depends on the width) are the full-width every-step program's."""
+    cfg = dataclasses.replace(fx["cfg"], hidden_dropout_prob=0.0, attention_probs_dropout_prob=0.0)
+    fast = dataclasses.replace(AGENT, map_buckets=(16, 24, 40), early_exit=True, feat_dropout=0.0)
+    plain = dataclasses.replace(PLAIN, feat_dropout=0.0)
+    assert len(fast.gmap_widths(train=True)) == 4 and fast.skips_ended_steps(train=True)
+
     def grad_of(agent):
         def loss(p):
-            return A.rollout(p, fx["batch"], None, env=fx["env"], model_config=fx["cfg"], agent_config=agent,
-                             mode="teacher", train=False, train_ml=1.0).loss
+            return A.rollout(p, fx["batch"], jax.random.PRNGKey(3), env=fx["env"], model_config=cfg,
+                             agent_config=agent, mode="teacher", train=True, train_ml=1.0).loss
         return jax.jit(jax.value_and_grad(loss))(fx["params"])
 
-    (l_fast, g_fast), (l_plain, g_plain) = grad_of(AGENT), grad_of(PLAIN)
+    (l_fast, g_fast), (l_plain, g_plain) = grad_of(fast), grad_of(plain)
     assert abs(float(l_fast) - float(l_plain)) <= 1e-5
     worst = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(g_fast), jax.tree.leaves(g_plain)))
     assert worst <= 1e-5, worst

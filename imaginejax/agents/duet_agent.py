@@ -64,6 +64,10 @@ from imaginejax.models import duet, imagination, layers
 
 IGNORE_ID = -100
 AUTO_VIEW_BUCKETS = (38,)
+# Automatic buckets in training rollouts only from this hidden size on: with remat'd branches they made
+# the full-size (768) teacher train step 20% faster (14.5 -> 11.6 s, same process) for +30 s of compile;
+# at 64 they gave 15% per step but +65% compile (27 -> 45 s), a loss for short runs (tests, the demo).
+TRAIN_BUCKETS_MIN_HIDDEN = 256
 MODES = ("teacher", "argmax", "sample")
 
 
@@ -93,10 +97,11 @@ class AgentConfig:
     # holds every used node of the batch (None: automatic, geometric from 16 up to n_max + 1, for
     # rollouts without dropout, full width in training; (): always the full n_max + 1), and steps after
     # every episode of the batch has ended are skipped.
+    # (training rollouts: automatic buckets only for large models, see ``gmap_widths``)
     map_buckets: tuple[int, ...] | None = None
     # Speed (results unchanged), R2R: the panorama and fine-scale encoders run on the smallest of these
     # panorama widths that holds every view of the batch (None: automatic, (38, P) where P is the
-    # world's longest panorama, for rollouts without dropout, P in training; (): always P).
+    # world's longest panorama; in training as ``map_buckets``; (): always P).
     view_buckets: tuple[int, ...] | None = None
     # None: automatic, on in rollouts without dropout, off in training (see ``skips_ended_steps``)
     early_exit: bool | None = None
@@ -132,27 +137,28 @@ class AgentConfig:
         """
         return (not train) if self.early_exit is None else bool(self.early_exit)
 
-    def view_widths(self, full: int, train: bool = False) -> tuple[int, ...]:
+    def view_widths(self, full: int, train: bool = False, hidden_size: int | None = None) -> tuple[int, ...]:
         """The panorama widths the rollout compiles for a world whose longest panorama has ``full``
-        views (the last is always ``full``). Automatic: 38 and ``full`` without dropout (a batch of 8
-        has <= 38 views in 95% of R2R steps: 36 + the candidates sharing a view), ``full`` in training
-        (as ``gmap_widths``)."""
-        if self.view_buckets is None and train:
+        views (the last is always ``full``). Automatic: 38 and ``full`` (a batch of 8 has <= 38 views
+        in 95% of R2R steps: 36 + the candidates sharing a view); in training only ``full`` unless the
+        model is large (as ``gmap_widths``)."""
+        if self.view_buckets is None and train and not _buckets_pay_in_training(hidden_size):
             return (full,)
         widths = AUTO_VIEW_BUCKETS if self.view_buckets is None else self.view_buckets
         return tuple(int(w) for w in widths if int(w) < full) + (full,)
 
-    def gmap_widths(self, train: bool = False) -> tuple[int, ...]:
+    def gmap_widths(self, train: bool = False, hidden_size: int | None = None) -> tuple[int, ...]:
         """The coarse-encoder widths the rollout compiles (the last is always the full n_max + 1).
 
-        Automatic buckets are off in training rollouts (``train``: dropout on): under a gradient a
-        lax.switch keeps every branch's residuals (the untaken ones zero-filled), which cost more
-        compile time and memory than the narrower encoder saves (benchmarks/README.md: tiny train
-        step 328 ms full width vs 418 ms bucketed, compile 40 vs 67 s; full size 14.4 vs 13.6 s but
-        10.9 vs 13.8 GB). An explicit ``map_buckets`` applies to every rollout.
+        In training rollouts (``train``: dropout on) every branch of the switch is a jax.checkpoint
+        (the switch then saves only its shared operands, the backward recomputes the chosen branch);
+        automatic buckets are used there only for models of ``hidden_size`` >= TRAIN_BUCKETS_MIN_HIDDEN,
+        where they pay (benchmarks/README.md: full-size teacher train step 14.5 -> 11.6 s); for small
+        models the extra compile time outweighs the saving. An explicit ``map_buckets`` applies to
+        every rollout.
         """
         full = self.n_max + 1
-        if self.map_buckets is None and train:
+        if self.map_buckets is None and train and not _buckets_pay_in_training(hidden_size):
             return (full,)
         if self.map_buckets is None:
             widths, w = [], 16
@@ -162,6 +168,10 @@ class AgentConfig:
         else:
             widths = [int(x) for x in self.map_buckets if int(x) < full]
         return tuple(widths) + (full,)
+
+
+def _buckets_pay_in_training(hidden_size: int | None) -> bool:
+    return hidden_size is not None and int(hidden_size) >= TRAIN_BUCKETS_MIN_HIDDEN
 
 
 def safe_n_max(world: E.World, max_action_len: int = 15) -> int:
@@ -463,14 +473,19 @@ def _pad_to(x, width: int, axis: int = 1):
     return jnp.pad(x, pad)
 
 
-def _cropped(fn, widths, index, full: int, operands):
+def _cropped(fn, widths, index, full: int, operands, remat: bool = False):
     """``fn(width, *operands)`` on the compiled width chosen by ``index`` (a lax.switch), its outputs
-    zero-padded back to ``full`` on axis 1; a plain call when only the full width is compiled."""
+    zero-padded back to ``full`` on axis 1; a plain call when only the full width is compiled.
+
+    ``remat`` (training rollouts): each branch is a ``jax.checkpoint``, so under a gradient the switch
+    saves only its operands (shared by every branch) and the backward recomputes the chosen branch,
+    instead of outputting every branch's residuals (zero-filled for the untaken ones)."""
     if len(widths) == 1:
         return fn(full, *operands)
 
     def at(width):
-        return lambda ops: jax.tree.map(lambda y: _pad_to(y, full), fn(width, *ops))
+        branch = lambda ops: jax.tree.map(lambda y: _pad_to(y, full), fn(width, *ops))  # noqa: E731
+        return jax.checkpoint(branch) if remat else branch
     return jax.lax.switch(index, [at(w) for w in widths], operands)
 
 
@@ -495,11 +510,12 @@ def _navigate_bucketed(params, ctx, nav: dict, num_nodes, view_index, lad_imagin
         return duet.encode_viewpoint(params, ctx, nav["vp_img_embeds"][:, :width], nav["vp_pos_fts"][:, :width],
                                      nav["vp_masks"][:, :width], model_config, rng=rng)
 
-    widths = agent_config.gmap_widths(train)
+    widths = agent_config.gmap_widths(train, model_config.hidden_size)
     index = _bucket_index(1 + _across_batch_max(num_nodes), widths)
-    gmap_embeds = _cropped(coarse, widths, index, full, (nav, r_g))
-    vp_widths = tuple(w + 1 for w in agent_config.view_widths(vp_full - 1, train)) if not reverie else (vp_full,)
-    vp_embeds = _cropped(fine, vp_widths, view_index, vp_full, (nav, r_l))
+    gmap_embeds = _cropped(coarse, widths, index, full, (nav, r_g), remat=train)
+    vp_widths = ((vp_full,) if reverie else
+                 tuple(w + 1 for w in agent_config.view_widths(vp_full - 1, train, model_config.hidden_size)))
+    vp_embeds = _cropped(fine, vp_widths, view_index, vp_full, (nav, r_l), remat=train)
     out = duet.navigation_heads(
         params, gmap_embeds, vp_embeds, gmap_masks=nav["gmap_masks"], gmap_visited_masks=nav["gmap_visited_masks"],
         vp_nav_masks=nav["vp_nav_masks"], vp_cand_gmap_idx=nav["vp_cand_gmap_idx"],
@@ -594,14 +610,14 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
             nav_types = o.nav_types
             # the panorama (and below the fine encoder) on the smallest compiled width that holds the
             # batch's views; the padded rows come back as zeros (masked everywhere downstream)
-            view_widths = agent_config.view_widths(o.loc_fts.shape[1], train)
+            view_widths = agent_config.view_widths(o.loc_fts.shape[1], train, model_config.hidden_size)
             view_index = _bucket_index(_across_batch_max(o.view_lens), view_widths)
 
             def panorama(width, view_fts, loc_fts, nav_types, view_lens, rng):
                 return duet.encode_panorama(params, view_fts[:, :width], loc_fts[:, :width], nav_types[:, :width],
                                             view_lens, model_config, rng=rng)
             pano, pano_masks = _cropped(panorama, view_widths, view_index, o.loc_fts.shape[1],
-                                        (view_fts, o.loc_fts, nav_types, o.view_lens, k_pano))
+                                        (view_fts, o.loc_fts, nav_types, o.view_lens, k_pano), remat=train)
         m = gm.update_graph(m, W.positions[st.scan], st.node, o.candidates.nodes, active)
         m = gm.update_node_embeds(m, t, pano, pano_masks, active)
         # gmap / vp position features use the continuous heading: the episode's until the first move
