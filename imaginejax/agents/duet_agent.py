@@ -32,8 +32,11 @@ Speed, results unchanged (``AgentConfig.map_buckets`` / ``early_exit``): the Gra
 fixed slots, but the coarse encoder runs on the smallest of a few compiled widths that holds every
 used node of the batch (a ``lax.switch``; the navigation inputs put used nodes first), and a step
 where every episode has already ended is skipped by a ``lax.cond`` (the original breaks its loop
-then); by default both only in rollouts without dropout (``AgentConfig.gmap_widths`` /
-``skips_ended_steps``: under a gradient the branches cost more than they save). Both branch on batch-wide values that stay unbatched under ``vmap`` (the two DAgger rollouts
+then). The panorama and fine-scale encoders likewise run on the smallest compiled panorama width that
+holds the batch's views (``AgentConfig.view_buckets``). In training rollouts the switch branches are
+jax.checkpoint'ed and used automatically only for large models, and the ended-step cond is off
+(``AgentConfig.gmap_widths`` / ``skips_ended_steps``: under a gradient branches cost residuals).
+The branches depend on batch-wide values that stay unbatched under ``vmap`` (the two DAgger rollouts
 share one branch), so they remain real branches and only the chosen one runs, forward and backward.
 
 Losses (as ``GMapNavAgent``): IL = sum over steps of CrossEntropy(ignore -100, reduction sum) of the
@@ -94,10 +97,9 @@ class AgentConfig:
     # substitute already is text (aligning text to text would be a trivial regression).
     sub_instruction_text: bool = False
     # Speed (results unchanged): the coarse encoder runs on the smallest of these GraphMap widths that
-    # holds every used node of the batch (None: automatic, geometric from 16 up to n_max + 1, for
-    # rollouts without dropout, full width in training; (): always the full n_max + 1), and steps after
-    # every episode of the batch has ended are skipped.
-    # (training rollouts: automatic buckets only for large models, see ``gmap_widths``)
+    # holds every used node of the batch (None: automatic, geometric from 16 up to n_max + 1; in
+    # training rollouts only for large models, see ``gmap_widths``; (): always the full n_max + 1), and
+    # steps after every episode of the batch has ended are skipped (``early_exit``).
     map_buckets: tuple[int, ...] | None = None
     # Speed (results unchanged), R2R: the panorama and fine-scale encoders run on the smallest of these
     # panorama widths that holds every view of the batch (None: automatic, (38, P) where P is the
