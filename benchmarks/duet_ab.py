@@ -19,8 +19,9 @@ Variants ('+'-joined modifiers of the current defaults):
   early_exit       AgentConfig.early_exit=True (the ended-step lax.cond also in training)
   no_early_exit    AgentConfig.early_exit=False
   threefry         dropout masks from jax.random.bernoulli (threefry) instead of layers.keyed_bits
-Train variants are not donated (they share the parameters), so their absolute times include
-allocating the new parameters and optimizer state; compare them with each other, not with duet_speed.py.
+Train variants share the parameters and are not donated unless ``--donate`` (each variant then
+trains its own copy, donated, as duet_speed.py run 3); undonated times include allocating the new
+parameters and optimizer state.
 """
 from __future__ import annotations
 
@@ -47,7 +48,7 @@ def threefry_dropout(x, rate, rng):
     return jnp.where(jax.random.bernoulli(rng, 1.0 - rate, x.shape), x / (1.0 - rate), jnp.zeros_like(x))
 
 
-def build(variant: str, su, kind: str, opt):
+def build(variant: str, su, kind: str, opt, donate: bool = False):
     import jax
     import jax.numpy as jnp
     import optax
@@ -85,10 +86,21 @@ def build(variant: str, su, kind: str, opt):
         updates, opt_state = opt.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
 
-    step = jax.jit(train_step)
-    opt_state = opt.init(su.params)
-    return lambda i: step(su.params, opt_state, su.device_batches[i % len(su.device_batches)],
-                          jax.random.PRNGKey(i))[2]
+    if not donate:
+        step = jax.jit(train_step)
+        opt_state = opt.init(su.params)
+        return lambda i: step(su.params, opt_state, su.device_batches[i % len(su.device_batches)],
+                              jax.random.PRNGKey(i))[2]
+    # donated, as duet_speed.py run 3: every variant trains its own copy of the parameters
+    step = jax.jit(train_step, donate_argnums=(0, 1))
+    state = {"params": jax.tree.map(jnp.copy, su.params)}
+    state["opt"] = opt.init(state["params"])
+
+    def call(i):
+        state["params"], state["opt"], loss = step(state["params"], state["opt"],
+                                                   su.device_batches[i % len(su.device_batches)], jax.random.PRNGKey(i))
+        return loss
+    return call
 
 
 def main(argv=None) -> int:
@@ -99,6 +111,8 @@ def main(argv=None) -> int:
                     help="argmax15: STOP masked, 15 decisions (duet_speed run 6 / 7)")
     ap.add_argument("--variants", default="old_width,default", help="comma list of '+'-joined modifiers")
     ap.add_argument("--repeats", type=int, default=5, help="timed calls per variant, alternated")
+    ap.add_argument("--donate", action="store_true",
+                    help="train: donate each variant's own copy of the parameters / optimizer state")
     args = ap.parse_args(argv)
 
     import jax
@@ -117,7 +131,7 @@ def main(argv=None) -> int:
         # layers.dropout is looked up at trace time, which is the first call
         layers.dropout = threefry_dropout if "threefry" in v.split("+") else original_dropout
         try:
-            fns[v] = build(v, su, args.kind, opt)
+            fns[v] = build(v, su, args.kind, opt, donate=args.donate)
             t0 = time.perf_counter()
             jax.block_until_ready(fns[v](0))
             print(f"{v}: compile + first call {time.perf_counter() - t0:.1f} s", flush=True)
@@ -130,7 +144,7 @@ def main(argv=None) -> int:
             jax.block_until_ready(fns[v](r + 1))
             samples[v].append((time.perf_counter() - t0) * 1e3)
     print(f"\n{args.size} {args.kind}, batch {DS.BATCH}, {args.repeats} alternated calls per variant"
-          + (f" ({opt_name}, not donated)" if args.kind == "train" else ""))
+          + (f" ({opt_name}, {'donated' if args.donate else 'not donated'})" if args.kind == "train" else ""))
     for v in variants:
         s = samples[v]
         print(f"  {v:34s} median {statistics.median(s):9.1f} ms   min {min(s):9.1f}   "

@@ -203,9 +203,6 @@ PLAIN = A.AgentConfig(n_max=N_MAX, map_buckets=(), view_buckets=(), early_exit=F
 def test_gmap_widths():
     assert AGENT.gmap_widths() == (16, 24, 40, 54)
     assert AGENT.gmap_widths(train=True) == (54,)  # automatic buckets are off in training rollouts
-    assert AGENT.gmap_widths(train=True, hidden_size=64) == (54,)  # ... of small models
-    assert AGENT.gmap_widths(train=True, hidden_size=768) == (16, 24, 40, 54)
-    assert A.AgentConfig().view_widths(41, train=True, hidden_size=768) == (38, 41)
     assert A.AgentConfig(n_max=53, map_buckets=(16,)).gmap_widths(train=True) == (16, 54)
     assert PLAIN.gmap_widths() == (54,)
     # panorama widths: automatic (38, P) without dropout, P in training; explicit everywhere

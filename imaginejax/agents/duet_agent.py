@@ -33,9 +33,9 @@ fixed slots, but the coarse encoder runs on the smallest of a few compiled width
 used node of the batch (a ``lax.switch``; the navigation inputs put used nodes first), and a step
 where every episode has already ended is skipped by a ``lax.cond`` (the original breaks its loop
 then). The panorama and fine-scale encoders likewise run on the smallest compiled panorama width that
-holds the batch's views (``AgentConfig.view_buckets``). In training rollouts the switch branches are
-jax.checkpoint'ed and used automatically only for large models, and the ended-step cond is off
-(``AgentConfig.gmap_widths`` / ``skips_ended_steps``: under a gradient branches cost residuals).
+holds the batch's views (``AgentConfig.view_buckets``). By default none of these branches is used in
+training rollouts (``AgentConfig.gmap_widths`` / ``skips_ended_steps``: under a gradient they cost
+more than they save); explicit buckets there get jax.checkpoint'ed branches.
 The branches depend on batch-wide values that stay unbatched under ``vmap`` (the two DAgger rollouts
 share one branch), so they remain real branches and only the chosen one runs, forward and backward.
 
@@ -67,10 +67,6 @@ from imaginejax.models import duet, imagination, layers
 
 IGNORE_ID = -100
 AUTO_VIEW_BUCKETS = (38,)
-# Automatic buckets in training rollouts only from this hidden size on: with remat'd branches they made
-# the full-size (768) teacher train step 20% faster (14.5 -> 11.6 s, same process) for +30 s of compile;
-# at 64 they gave 15% per step but +65% compile (27 -> 45 s), a loss for short runs (tests, the demo).
-TRAIN_BUCKETS_MIN_HIDDEN = 256
 MODES = ("teacher", "argmax", "sample")
 
 
@@ -97,8 +93,8 @@ class AgentConfig:
     # substitute already is text (aligning text to text would be a trivial regression).
     sub_instruction_text: bool = False
     # Speed (results unchanged): the coarse encoder runs on the smallest of these GraphMap widths that
-    # holds every used node of the batch (None: automatic, geometric from 16 up to n_max + 1; in
-    # training rollouts only for large models, see ``gmap_widths``; (): always the full n_max + 1), and
+    # holds every used node of the batch (None: automatic, geometric from 16 up to n_max + 1, in
+    # rollouts without dropout, full width in training; (): always the full n_max + 1), and
     # steps after every episode of the batch has ended are skipped (``early_exit``).
     map_buckets: tuple[int, ...] | None = None
     # Speed (results unchanged), R2R: the panorama and fine-scale encoders run on the smallest of these
@@ -139,28 +135,27 @@ class AgentConfig:
         """
         return (not train) if self.early_exit is None else bool(self.early_exit)
 
-    def view_widths(self, full: int, train: bool = False, hidden_size: int | None = None) -> tuple[int, ...]:
+    def view_widths(self, full: int, train: bool = False) -> tuple[int, ...]:
         """The panorama widths the rollout compiles for a world whose longest panorama has ``full``
         views (the last is always ``full``). Automatic: 38 and ``full`` (a batch of 8 has <= 38 views
-        in 95% of R2R steps: 36 + the candidates sharing a view); in training only ``full`` unless the
-        model is large (as ``gmap_widths``)."""
-        if self.view_buckets is None and train and not _buckets_pay_in_training(hidden_size):
+        in 95% of R2R steps: 36 + the candidates sharing a view); in training only ``full`` (as
+        ``gmap_widths``)."""
+        if self.view_buckets is None and train:
             return (full,)
         widths = AUTO_VIEW_BUCKETS if self.view_buckets is None else self.view_buckets
         return tuple(int(w) for w in widths if int(w) < full) + (full,)
 
-    def gmap_widths(self, train: bool = False, hidden_size: int | None = None) -> tuple[int, ...]:
+    def gmap_widths(self, train: bool = False) -> tuple[int, ...]:
         """The coarse-encoder widths the rollout compiles (the last is always the full n_max + 1).
 
-        In training rollouts (``train``: dropout on) every branch of the switch is a jax.checkpoint
-        (the switch then saves only its shared operands, the backward recomputes the chosen branch);
-        automatic buckets are used there only for models of ``hidden_size`` >= TRAIN_BUCKETS_MIN_HIDDEN,
-        where they pay (benchmarks/README.md: full-size teacher train step 14.5 -> 11.6 s); for small
-        models the extra compile time outweighs the saving. An explicit ``map_buckets`` applies to
-        every rollout.
+        Automatic buckets are off in training rollouts (``train``: dropout on). There an explicit
+        ``map_buckets`` / ``view_buckets`` makes every switch branch a jax.checkpoint (the switch saves
+        only its shared operands, the backward recomputes the chosen branch), and still did not pay
+        (benchmarks/README.md: full-size train step, donated, 12.2 s bucketed vs 11.3 s full width in
+        one process; +30 s compile). An explicit ``map_buckets`` applies to every rollout.
         """
         full = self.n_max + 1
-        if self.map_buckets is None and train and not _buckets_pay_in_training(hidden_size):
+        if self.map_buckets is None and train:
             return (full,)
         if self.map_buckets is None:
             widths, w = [], 16
@@ -170,10 +165,6 @@ class AgentConfig:
         else:
             widths = [int(x) for x in self.map_buckets if int(x) < full]
         return tuple(widths) + (full,)
-
-
-def _buckets_pay_in_training(hidden_size: int | None) -> bool:
-    return hidden_size is not None and int(hidden_size) >= TRAIN_BUCKETS_MIN_HIDDEN
 
 
 def safe_n_max(world: E.World, max_action_len: int = 15) -> int:
@@ -512,11 +503,10 @@ def _navigate_bucketed(params, ctx, nav: dict, num_nodes, view_index, lad_imagin
         return duet.encode_viewpoint(params, ctx, nav["vp_img_embeds"][:, :width], nav["vp_pos_fts"][:, :width],
                                      nav["vp_masks"][:, :width], model_config, rng=rng)
 
-    widths = agent_config.gmap_widths(train, model_config.hidden_size)
+    widths = agent_config.gmap_widths(train)
     index = _bucket_index(1 + _across_batch_max(num_nodes), widths)
     gmap_embeds = _cropped(coarse, widths, index, full, (nav, r_g), remat=train)
-    vp_widths = ((vp_full,) if reverie else
-                 tuple(w + 1 for w in agent_config.view_widths(vp_full - 1, train, model_config.hidden_size)))
+    vp_widths = (vp_full,) if reverie else tuple(w + 1 for w in agent_config.view_widths(vp_full - 1, train))
     vp_embeds = _cropped(fine, vp_widths, view_index, vp_full, (nav, r_l), remat=train)
     out = duet.navigation_heads(
         params, gmap_embeds, vp_embeds, gmap_masks=nav["gmap_masks"], gmap_visited_masks=nav["gmap_visited_masks"],
@@ -612,7 +602,7 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
             nav_types = o.nav_types
             # the panorama (and below the fine encoder) on the smallest compiled width that holds the
             # batch's views; the padded rows come back as zeros (masked everywhere downstream)
-            view_widths = agent_config.view_widths(o.loc_fts.shape[1], train, model_config.hidden_size)
+            view_widths = agent_config.view_widths(o.loc_fts.shape[1], train)
             view_index = _bucket_index(_across_batch_max(o.view_lens), view_widths)
 
             def panorama(width, view_fts, loc_fts, nav_types, view_lens, rng):
