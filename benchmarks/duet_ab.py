@@ -18,6 +18,7 @@ Variants ('+'-joined modifiers of the current defaults):
   train_buckets    explicit map_buckets=(16, 24, 40), view_buckets=(38,): the buckets also in training
   early_exit       AgentConfig.early_exit=True (the ended-step lax.cond also in training)
   no_early_exit    AgentConfig.early_exit=False
+  unroll           AgentConfig.unroll_steps=True   no_unroll  AgentConfig.unroll_steps=False
   threefry         dropout masks from jax.random.bernoulli (threefry) instead of layers.keyed_bits
 Train variants share the parameters and are not donated unless ``--donate`` (each variant then
 trains its own copy, donated, as duet_speed.py run 3); undonated times include allocating the new
@@ -35,7 +36,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 MODIFIERS = ("default", "old_width", "no_view_buckets", "no_map_buckets", "train_buckets", "early_exit",
-             "no_early_exit", "threefry")
+             "no_early_exit", "threefry", "unroll", "no_unroll")
 
 
 def threefry_dropout(x, rate, rng):
@@ -68,7 +69,8 @@ def build(variant: str, su, kind: str, opt, donate: bool = False):
         agent = dataclasses.replace(agent, view_buckets=())
     for mod, field, value in (("no_view_buckets", "view_buckets", ()), ("no_map_buckets", "map_buckets", ()),
                               ("train_buckets", "map_buckets", (16, 24, 40)), ("train_buckets", "view_buckets", (38,)),
-                              ("early_exit", "early_exit", True), ("no_early_exit", "early_exit", False)):
+                              ("early_exit", "early_exit", True), ("no_early_exit", "early_exit", False),
+                              ("unroll", "unroll_steps", True), ("no_unroll", "unroll_steps", False)):
         if mod in mods:
             agent = dataclasses.replace(agent, **{field: value})
     if kind in ("argmax", "argmax15", "teacher"):
@@ -104,6 +106,9 @@ def build(variant: str, su, kind: str, opt, donate: bool = False):
 
 
 def main(argv=None) -> int:
+    if argv is None:
+        from imaginejax.runtime import reexec_with_jemalloc
+        reexec_with_jemalloc()   # as duet_speed.py: jemalloc when installed (imaginejax/runtime.py)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", choices=("full", "tiny"), default="full")

@@ -41,6 +41,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from imaginejax.runtime import allocator_in_use, reexec_with_jemalloc
+
 REPO = Path(__file__).resolve().parent.parent
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
@@ -158,6 +160,8 @@ def machine_info() -> dict:
         "devices": [str(d) for d in jax.devices()],
         "device_kind": jax.devices()[0].device_kind,
         "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
+        "allocator": allocator_in_use(),
+        "MALLOC_CONF": os.environ.get("MALLOC_CONF", ""),
         "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", ""),
         "threads_env": {k: os.environ[k] for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS") if k in os.environ},
     }
@@ -475,6 +479,10 @@ def run_train(spec: RunSpec, args, clock) -> dict:
     from imaginejax.agents import duet_agent as A
 
     su = Setup(spec.size, args, pool=4 * BATCH, path_lengths=(5, 6), max_action_len=args.teacher_steps)
+    if not any(kv.split("=", 1)[0].strip() == "unroll_steps" for kv in args.agent_set or ()):
+        # the train step as the paper experiments configure it (train/configs.py: unrolled step loop)
+        from train.configs import duet_imagine_r2r
+        su.agent = dataclasses.replace(su.agent, unroll_steps=bool(duet_imagine_r2r().settings["unroll_steps"]))
     nb = len(su.device_batches)
     opt, opt_name = make_optimizer(args)
     cfg, agent = su.cfg, su.agent
@@ -783,6 +791,8 @@ def parse_args(argv=None):
 
 
 def main(argv=None) -> int:
+    if argv is None:
+        reexec_with_jemalloc()   # XLA:CPU on jemalloc when installed (imaginejax/runtime.py); child runs inherit it
     args = parse_args(argv)
     if args.child_out:
         rec = run_one(args.run_ids[0], args)

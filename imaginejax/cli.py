@@ -37,6 +37,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        # the command itself (not a call from Python): XLA:CPU on jemalloc when installed (runtime.py)
+        from imaginejax.errors import ConfigError
+        from imaginejax.runtime import reexec_with_jemalloc
+        try:
+            reexec_with_jemalloc()
+        except ConfigError as e:
+            print(f"imaginejax: error: {e}", file=sys.stderr)
+            return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -25,6 +25,7 @@ from imaginejax.data.r2r import Episode
 from imaginejax.env import environment as E
 from imaginejax.env.graphs import load_graphs, neighbour_candidate, view_elevation, view_heading
 from imaginejax.errors import ConfigError, DataError
+from imaginejax.models import duet
 
 TOL = 1e-4
 SCANS = ["8194nk5LbLH", "zsNo4HB9uLZ"]
@@ -276,9 +277,41 @@ def test_map_buckets_gradients_match_the_full_width(fx):
 
     (l_fast, g_fast), (l_plain, g_plain) = grad_of(fast), grad_of(plain)
     assert abs(float(l_fast) - float(l_plain)) <= 1e-5
-    worst = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(g_fast), jax.tree.leaves(g_plain)))
+    worst = max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(jax.tree.leaves(g_fast), jax.tree.leaves(g_plain)))
     assert worst <= 1e-5, worst
-    assert sum(float(jnp.sum(g * g)) for g in jax.tree.leaves(g_fast)) > 0
+    assert sum(float(np.square(np.asarray(g)).sum()) for g in jax.tree.leaves(g_fast)) > 0
+
+
+@pytest.mark.slow
+def test_unrolled_training_rollout_matches_the_rolled_scan(fx):
+    """AgentConfig.unroll_steps (the paper experiments' setting): the training rollout's step loop as
+    straight-line code gives the rolled scan's loss, outputs and gradients, with dropout on (same keys,
+    so the same masks). Kept cheap: 3 steps and a one-layer model (random weights) on the fixture's
+    episodes, since the unrolled program compiles the step once per step."""
+    cfg = dataclasses.replace(fx["cfg"], num_l_layers=1, num_x_layers=1, num_pano_layers=1)
+    params = duet.init_duet(jax.random.PRNGKey(11), cfg)
+    rolled = dataclasses.replace(PLAIN, max_action_len=3)
+    unrolled = dataclasses.replace(rolled, unroll_steps=True)
+    assert unrolled.unrolls_steps(train=True) and not unrolled.unrolls_steps(train=False)
+    assert not rolled.unrolls_steps(train=True)
+
+    def grad_of(agent):
+        def loss(p):
+            out = A.rollout(p, fx["batch"], jax.random.PRNGKey(5), env=fx["env"], model_config=cfg,
+                            agent_config=agent, mode="teacher", train=True, train_ml=1.0)
+            return out.loss, out
+        return jax.jit(jax.value_and_grad(loss, has_aux=True))(params)
+
+    (l_u, out_u), g_u = grad_of(unrolled)
+    (l_r, out_r), g_r = grad_of(rolled)
+    assert abs(float(l_u) - float(l_r)) <= 1e-5
+    assert (np.asarray(out_u.actions) == np.asarray(out_r.actions)).all()
+    assert (np.isneginf(out_u.logits) == np.isneginf(out_r.logits)).all()
+    fin = np.isfinite(np.asarray(out_r.logits))
+    assert np.abs(np.asarray(out_u.logits)[fin] - np.asarray(out_r.logits)[fin]).max() <= 1e-5
+    worst = max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(jax.tree.leaves(g_u), jax.tree.leaves(g_r)))
+    assert worst <= 1e-5, worst
+    assert sum(float(np.square(np.asarray(g)).sum()) for g in jax.tree.leaves(g_u)) > 0
 
 
 @pytest.mark.slow

@@ -159,6 +159,9 @@ def duet_imagine_r2r() -> Experiment:
               val_unseen SR + SPL.
     Schedule: the original's 2000-iteration chunks (stage 1 = iterations 1..26,000, stage 2 to 50,000),
               lr 1e-5, AdamW wd 0.01, clip 40, ml_weight 0.2, validation every 2000 iterations.
+    Speed:    settings.unroll_steps=True (AgentConfig.unroll_steps): the training rollouts' 15 steps are
+              compiled unrolled, minutes more compile once for a faster step all run long
+              (benchmarks/README.md); False compiles the rolled loop.
     The wiring is exercised on the bundled sample world, which has the same layout (tests).
     """
     optimizer = ThreeStageConfig(iters=100_000, lr=1e-5, chunk=2000, **_IMAGINE_EMBEDDINGS)
@@ -168,7 +171,7 @@ def duet_imagine_r2r() -> Experiment:
                           eval_every=2000, checkpoint_every=2000),
         settings={**_R2R_DATA_SETTINGS,
                   "ml_weight": 0.2, "cosine_weight": 0.5, "feat_dropout": 0.4, "eval_split": "val_unseen",
-                  "imagine_features_type": None, **_MODEL_ABLATIONS},
+                  "imagine_features_type": None, "unroll_steps": True, **_MODEL_ABLATIONS},
         setup=_duet_setup,
     )
 
@@ -201,7 +204,8 @@ def _duet_setup(experiment: Experiment) -> Setup:
     task = DuetTask.from_data_dir(
         s["data_dir"], cfg,
         A.AgentConfig(ml_weight=float(s["ml_weight"]), cosine_weight=float(s["cosine_weight"]),
-                      feat_dropout=float(s["feat_dropout"]), sub_instruction_text=bool(s["sub_instruction_text"])),
+                      feat_dropout=float(s["feat_dropout"]), sub_instruction_text=bool(s["sub_instruction_text"]),
+                      unroll_steps=bool(s["unroll_steps"])),
         view_features=s["view_features"],
         imagination_files={sp: os.path.join(store_dir, s["imagination_pattern"].format(split=sp))
                            for sp in splits},
@@ -502,7 +506,8 @@ def duet_imagine_reverie() -> Experiment:
               max_objects 20 in the train env (all objects in validation), ml_weight 0.2, feat_dropout
               0.4, expert spl (targets every goal viewpoint, which is what --multi_endpoints gives the
               expert), dagger sample, batch 8, AdamW lr 1e-5, cosine_weight 0.5 per rollout, the text NOT
-              detached in the alignment (no --fix_lang_inside_cosine_model in the REVERIE script).
+              detached in the alignment (no --fix_lang_inside_cosine_model in the REVERIE script);
+              unroll_steps True (speed only, as duet_imagine_r2r).
     Hardware: one GPU (batch 8), or a mesh of 2, 4 or 8 devices with the batch split over them.
     Runtime:  100k iterations; not measured (no real features or GPU on the project machines).
     Expected: the paper's REVERIE val_unseen gains over DUET (SR / SPL / RGS / RGSPL); the best
@@ -518,7 +523,7 @@ def duet_imagine_reverie() -> Experiment:
                   "imagination_pattern": None, "bbox_file": None, "init_checkpoint": None, "num_heads": 12,
                   "splits": ("train", "val_seen", "val_unseen"), "versions": {}, "max_objects": 20,
                   "ml_weight": 0.2, "cosine_weight": 0.5, "feat_dropout": 0.4, "detach_text": False,
-                  "eval_split": "val_unseen"},
+                  "eval_split": "val_unseen", "unroll_steps": True},
         setup=_duet_reverie_setup,
     )
 
@@ -547,7 +552,8 @@ def _duet_reverie_setup(experiment: Experiment) -> Setup:
     task = DuetTask.from_reverie_data_dir(
         s["data_dir"], cfg,
         A.AgentConfig(ml_weight=float(s["ml_weight"]), cosine_weight=float(s["cosine_weight"]),
-                      feat_dropout=float(s["feat_dropout"]), detach_text=bool(s["detach_text"])),
+                      feat_dropout=float(s["feat_dropout"]), detach_text=bool(s["detach_text"]),
+                      unroll_steps=bool(s["unroll_steps"])),
         view_features=s["view_features"], object_features=s["object_features"],
         imagination_files={sp: os.path.join(s["imagination_dir"], s["imagination_pattern"].format(split=sp))
                            for sp in splits},

@@ -103,6 +103,9 @@ class AgentConfig:
     view_buckets: tuple[int, ...] | None = None
     # None: automatic, on in rollouts without dropout, off in training (see ``skips_ended_steps``)
     early_exit: bool | None = None
+    # Speed of long training runs: the training rollouts' step loop as straight-line code instead of a
+    # rolled lax.scan (see ``unrolls_steps``); the paper experiments (train/configs.py) turn it on.
+    unroll_steps: bool = False
     # Timing / analysis: the argmax policy never picks STOP before the last step (every episode makes
     # max_action_len decisions unless no unvisited node is left), for like-for-like speed comparisons.
     force_max_steps: bool = False
@@ -134,6 +137,20 @@ class AgentConfig:
         in the same process; benchmarks/README.md). True / False force it in every rollout.
         """
         return (not train) if self.early_exit is None else bool(self.early_exit)
+
+    def unrolls_steps(self, train: bool = False) -> bool:
+        """Whether the rollout's step loop is unrolled (``lax.scan(unroll=True)``): training rollouts
+        (dropout on) with ``unroll_steps`` only.
+
+        Under a gradient a rolled scan writes every step's residuals into stacked buffers, reads them
+        back one slice per step in the backward loop and accumulates each weight's gradient across the
+        iterations; unrolled, XLA uses the residuals where they were computed. Measured in one process
+        (benchmarks/duet_ab.py, donated train steps, 6 teacher steps, batch 8): full size 15.1 vs 20.0 s,
+        tiny 214 vs 355 ms. The price is compile time (the step is compiled ``max_action_len`` times:
+        tiny 87 vs 38 s), so it pays in long runs, not in short ones (the demo, the tests), and never
+        without a gradient (nothing to save there).
+        """
+        return bool(self.unroll_steps) and train
 
     def view_widths(self, full: int, train: bool = False) -> tuple[int, ...]:
         """The panorama widths the rollout compiles for a world whose longest panorama has ``full``
@@ -680,9 +697,9 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
         def maybe_step(carry, x):
             return jax.lax.cond(_across_batch_any(~carry[1].ended), step, skip, carry, x)
 
-        (m, st, _, _, _), ys = jax.lax.scan(maybe_step, carry, xs)
+        (m, st, _, _, _), ys = jax.lax.scan(maybe_step, carry, xs, unroll=agent_config.unrolls_steps(train))
     else:
-        (m, st, _, _, _), ys = jax.lax.scan(step, carry, xs)
+        (m, st, _, _, _), ys = jax.lax.scan(step, carry, xs, unroll=agent_config.unrolls_steps(train))
 
     n_items = jnp.maximum(jnp.sum(item_mask), 1).astype(jnp.float32)
     il_loss = jnp.sum(ys["ce"]) * train_ml / n_items

@@ -1,0 +1,86 @@
+"""Process set-up for CPU hosts: run XLA:CPU on jemalloc instead of glibc's malloc when it is installed.
+
+Why: XLA:CPU allocates the buffers of every execution with malloc and frees them when it returns.
+glibc hands large blocks back to the kernel (munmap; its per-thread arenas are deleted and re-created),
+so the next call faults every page in again. The full-size DUET-Imagine train step touches ~3 GB of
+fresh pages per call that way (786k minor page faults and 2 s of system time per step on the 2-core
+project VM); glibc's tunables did not cure it (``mmap_threshold`` is capped at 32 MiB,
+``mmap_max=0`` + ``arena_max=1`` removed the faults but serialised the threads: slower). jemalloc
+keeps freed pages for reuse: the same step ran 9.6 s instead of 11.9 s, with 0.08 s of system time
+(benchmarks/README.md, round 4).
+
+The allocator of a process is fixed when it starts, so :func:`reexec_with_jemalloc` re-executes the
+current command (``sys.orig_argv``) once with ``LD_PRELOAD`` set. The ``imaginejax`` command and the
+benchmark scripts call it first thing; library code never does. ``IMAGINEJAX_ALLOCATOR``:
+``auto`` (default: jemalloc if a libjemalloc.so.2 is found, else the system allocator), ``system``
+(never re-execute), ``jemalloc`` (require it: a ConfigError if it is not installed). Debian / Ubuntu:
+``apt install libjemalloc2``. ``MALLOC_CONF`` defaults to ``dirty_decay_ms:-1,muzzy_decay_ms:-1``
+(freed pages are never returned, so the process stays at its peak RSS); a ``MALLOC_CONF`` of your own
+is kept.
+"""
+from __future__ import annotations
+
+import os
+import sys
+from typing import Mapping, Sequence
+
+from imaginejax.errors import ConfigError
+
+ENV_SWITCH = "IMAGINEJAX_ALLOCATOR"
+MODES = ("auto", "system", "jemalloc")
+DEFAULT_MALLOC_CONF = "dirty_decay_ms:-1,muzzy_decay_ms:-1"
+JEMALLOC_CANDIDATES = (
+    "/usr/lib/x86_64-linux-gnu/libjemalloc.so.2",
+    "/usr/lib/aarch64-linux-gnu/libjemalloc.so.2",
+    "/usr/lib64/libjemalloc.so.2",
+    "/usr/lib/libjemalloc.so.2",
+    "/usr/local/lib/libjemalloc.so.2",
+)
+_GUARD = "_IMAGINEJAX_ALLOCATOR_REEXEC"   # set in the re-executed process: never loop
+
+
+def find_jemalloc(candidates: Sequence[str] = JEMALLOC_CANDIDATES) -> str | None:
+    """The first existing libjemalloc.so.2 of ``candidates``, or None."""
+    return next((c for c in candidates if os.path.isfile(c)), None)
+
+
+def allocator_in_use(environ: Mapping[str, str] = os.environ) -> str:
+    """'jemalloc' when this process was started with jemalloc preloaded, else 'system'."""
+    return "jemalloc" if "libjemalloc" in environ.get("LD_PRELOAD", "") else "system"
+
+
+def reexec_plan(environ: Mapping[str, str] = os.environ,
+                candidates: Sequence[str] = JEMALLOC_CANDIDATES) -> dict[str, str] | None:
+    """The environment to re-execute with, or None to go on as is (see the module docstring)."""
+    mode = environ.get(ENV_SWITCH, "auto").strip().lower() or "auto"
+    if mode not in MODES:
+        raise ConfigError(f"{ENV_SWITCH}={environ[ENV_SWITCH]!r}: expected one of {', '.join(MODES)}")
+    if mode == "system" or allocator_in_use(environ) == "jemalloc":
+        return None
+    if environ.get(_GUARD):
+        # re-executed already and jemalloc is still not in LD_PRELOAD: the loader dropped it
+        if mode == "jemalloc":
+            raise ConfigError(f"{ENV_SWITCH}=jemalloc: LD_PRELOAD was set but the process runs without jemalloc")
+        return None
+    lib = find_jemalloc(candidates)
+    if lib is None:
+        if mode == "jemalloc":
+            raise ConfigError(f"{ENV_SWITCH}=jemalloc but no libjemalloc.so.2 in {', '.join(candidates)} "
+                              "(Debian / Ubuntu: apt install libjemalloc2)")
+        return None
+    env = dict(environ)
+    env["LD_PRELOAD"] = lib + (":" + environ["LD_PRELOAD"] if environ.get("LD_PRELOAD") else "")
+    env.setdefault("MALLOC_CONF", DEFAULT_MALLOC_CONF)
+    env[_GUARD] = "1"
+    return env
+
+
+def reexec_with_jemalloc() -> None:
+    """Re-execute this process's command line with jemalloc preloaded when the plan says so (returns
+    only when it does not). Call it before any work: everything done before is done twice."""
+    env = reexec_plan()
+    if env is None:
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execve(sys.executable, list(sys.orig_argv), env)
