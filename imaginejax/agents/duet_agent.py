@@ -35,7 +35,9 @@ where every episode has already ended is skipped by a ``lax.cond`` (the original
 then). The panorama and fine-scale encoders likewise run on the smallest compiled panorama width that
 holds the batch's views (``AgentConfig.view_buckets``). By default none of these branches is used in
 training rollouts (``AgentConfig.gmap_widths`` / ``skips_ended_steps``: under a gradient they cost
-more than they save); explicit buckets there get jax.checkpoint'ed branches.
+more than they save); explicit buckets there get jax.checkpoint'ed branches. Training rollouts
+can instead be compiled with the step loop unrolled (``AgentConfig.unroll_steps``, on in the paper
+experiments: the backward then uses each step's residuals in place instead of stacking and slicing them).
 The branches depend on batch-wide values that stay unbatched under ``vmap`` (the two DAgger rollouts
 share one branch), so they remain real branches and only the chosen one runs, forward and backward.
 
