@@ -306,8 +306,8 @@ def test_encode_episodes_and_camera_angles(duet):
 
 
 def test_pano_view_table_matches_the_per_step_construction(duet):
-    """world.pano_view_ids (host, once) = the candidates' views then the free views in index order,
-    as _noncandidate_views computes per step; the width is the world's longest panorama."""
+    """world.pano_view_ids (host, once) = the candidates' views then the free views in index order
+    (DUET's panorama; HAMT's reads it around its STOP slot); the width is the world's longest panorama."""
     W = duet["world"].arrays
     pid, count = np.asarray(W.cand_point_ids), np.asarray(W.num_cands)
     table = np.asarray(W.pano_view_ids)
@@ -320,14 +320,14 @@ def test_pano_view_table_matches_the_per_step_construction(duet):
             free = [v for v in range(36) if v not in set(cand)]
             assert table[s, n, :lens[s, n]].tolist() == cand + free, (s, n)
             assert (table[s, n, lens[s, n]:] == -1).all()
-    # a random world with shared views: the same rule, and the jnp per-step order agrees
+    # a random world with shared views (a view used by two candidates appears twice): the same rule
     rng = np.random.default_rng(0)
     pids = rng.integers(0, 36, (2, 5, 7)).astype(np.int32)
     counts = rng.integers(0, 8, (2, 5)).astype(np.int32)
     t = E.pano_view_table(pids, counts)
-    order, n_free = E._noncandidate_views(jnp.asarray(pids.reshape(10, 7)), jnp.asarray(counts.reshape(10)))
+    assert any(len(set(p[:c].tolist())) < c for p, c in zip(pids.reshape(10, 7), counts.reshape(10)))
     for i, (p, c) in enumerate(zip(pids.reshape(10, 7), counts.reshape(10))):
-        want = p[:c].tolist() + np.asarray(order[i])[: int(n_free[i])].tolist()
+        want = p[:c].tolist() + [v for v in range(36) if v not in set(p[:c].tolist())]
         assert t.reshape(10, -1)[i, : len(want)].tolist() == want and (t.reshape(10, -1)[i, len(want):] == -1).all()
     assert t.shape[-1] == max(c + 36 - len(set(p[:c].tolist())) for p, c in zip(pids.reshape(10, 7), counts.reshape(10)))
     with pytest.raises(DataError, match="view index 36"):

@@ -309,18 +309,6 @@ def current_candidates(world: WorldArrays, state: EnvState) -> Candidates:
                       world.cand_headings[s, n], world.cand_elevations[s, n])
 
 
-def _noncandidate_views(point_ids, count):
-    """Per item: (36,) views not used by any candidate, in index order, then the used ones; and how many
-    are unused."""
-    C = point_ids.shape[-1]
-    valid = jnp.arange(C)[None, :] < count[:, None]
-    used = jnp.zeros(point_ids.shape[:-1] + (NUM_VIEWS,), bool)
-    used = jax.vmap(lambda u, p, v: u.at[jnp.where(v, p, NUM_VIEWS)].set(True, mode="drop"))(used, point_ids, valid)
-    ix = jnp.arange(NUM_VIEWS)
-    order = jnp.argsort(jnp.where(used, NUM_VIEWS + ix, ix), axis=-1, stable=True)
-    return order, NUM_VIEWS - used.sum(-1)
-
-
 def panorama_features(view_feats, world: WorldArrays, state: EnvState):
     """(B, 36, D) view features of the current viewpoints, from the device-resident table."""
     return view_feats[world.feat_rows[state.scan, state.node]]
@@ -378,15 +366,19 @@ def observe_hamt(world: WorldArrays, view_feats, state: EnvState, angle_feat_siz
     cands = current_candidates(world, state)
     C = cands.nodes.shape[-1]
     O = C + NUM_VIEWS
-    order, n_free = _noncandidate_views(cands.point_ids, cands.count)
+    # world.pano_view_ids holds DUET's panorama (the candidates' views, then the free views in index
+    # order); HAMT's has the STOP slot between the two, so its slot j > ncand shows the table's j - 1.
+    table = world.pano_view_ids[state.scan, state.node]
+    P = table.shape[-1]
+    n_free = (table >= 0).sum(-1) - cands.count
     ncand = cands.count[:, None]
     slot = jnp.arange(O)[None, :]
     is_cand = slot < ncand
     is_stop = slot == ncand
     k = slot - ncand - 1
     is_view = (k >= 0) & (k < n_free[:, None])
-    pid = jnp.take_along_axis(cands.point_ids, jnp.clip(slot, 0, C - 1), -1)
-    other = jnp.take_along_axis(order, jnp.clip(k, 0, NUM_VIEWS - 1), -1)
+    pid = jnp.take_along_axis(table, jnp.clip(slot, 0, P - 1), -1)
+    other = jnp.take_along_axis(table, jnp.clip(slot - 1, 0, P - 1), -1)
     view_ids = jnp.where(is_cand, pid, jnp.where(is_view, other, -1))
     has_feat = is_cand | is_view
     pano = panorama_features(view_feats, world, state)
