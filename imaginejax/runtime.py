@@ -44,9 +44,18 @@ def find_jemalloc(candidates: Sequence[str] = JEMALLOC_CANDIDATES) -> str | None
     return next((c for c in candidates if os.path.isfile(c)), None)
 
 
-def allocator_in_use(environ: Mapping[str, str] = os.environ) -> str:
-    """'jemalloc' when this process was started with jemalloc preloaded, else 'system'."""
-    return "jemalloc" if "libjemalloc" in environ.get("LD_PRELOAD", "") else "system"
+def _asks_for_jemalloc(environ: Mapping[str, str]) -> bool:
+    return "libjemalloc" in environ.get("LD_PRELOAD", "")
+
+
+def allocator_in_use() -> str:
+    """'jemalloc' when jemalloc is loaded in this process (its mappings in /proc/self/maps; where that
+    cannot be read, whether LD_PRELOAD names it), else 'system'."""
+    try:
+        with open("/proc/self/maps") as f:
+            return "jemalloc" if "libjemalloc" in f.read() else "system"
+    except OSError:
+        return "jemalloc" if _asks_for_jemalloc(os.environ) else "system"
 
 
 def reexec_plan(environ: Mapping[str, str] = os.environ,
@@ -55,7 +64,7 @@ def reexec_plan(environ: Mapping[str, str] = os.environ,
     mode = environ.get(ENV_SWITCH, "auto").strip().lower() or "auto"
     if mode not in MODES:
         raise ConfigError(f"{ENV_SWITCH}={environ[ENV_SWITCH]!r}: expected one of {', '.join(MODES)}")
-    if mode == "system" or allocator_in_use(environ) == "jemalloc":
+    if mode == "system" or _asks_for_jemalloc(environ):
         return None
     if environ.get(_GUARD):
         # re-executed already and jemalloc is still not in LD_PRELOAD: the loader dropped it

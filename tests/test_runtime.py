@@ -31,8 +31,8 @@ def test_plan_goes_on_as_is_when_it_should(fake_lib):
     assert R.reexec_plan({"LD_PRELOAD": "/usr/lib/libjemalloc.so.2"}, candidates=(fake_lib,)) is None
     assert R.reexec_plan({}, candidates=("/nonexistent/libjemalloc.so.2",)) is None   # auto: not installed
     assert R.reexec_plan({R._GUARD: "1"}, candidates=(fake_lib,)) is None            # never loops
-    assert R.allocator_in_use({"LD_PRELOAD": fake_lib}) == "jemalloc"
-    assert R.allocator_in_use({}) == "system"
+    # this test process was not started on jemalloc (pytest is not the imaginejax command)
+    assert R.allocator_in_use() == ("jemalloc" if "libjemalloc" in os.environ.get("LD_PRELOAD", "") else "system")
 
 
 def test_plan_errors_name_the_variable():
@@ -55,7 +55,8 @@ def test_cli_reports_a_bad_allocator_setting():
 def test_reexec_runs_the_same_command_on_jemalloc():
     env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", R.ENV_SWITCH, R._GUARD, "MALLOC_CONF")}
     code = ("import os, sys; from imaginejax.runtime import reexec_with_jemalloc; reexec_with_jemalloc(); "
-            "maps = open('/proc/self/maps').read(); print(sys.argv[1:], 'libjemalloc' in maps, os.environ['MALLOC_CONF'])")
+            "from imaginejax.runtime import allocator_in_use; "
+            "print(sys.argv[1:], allocator_in_use(), os.environ['MALLOC_CONF'])")
     proc = subprocess.run([sys.executable, "-c", code, "a", "b c"], env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == f"['a', 'b c'] True {R.DEFAULT_MALLOC_CONF}"
+    assert proc.stdout.strip() == f"['a', 'b c'] jemalloc {R.DEFAULT_MALLOC_CONF}"
