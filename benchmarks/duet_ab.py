@@ -19,6 +19,9 @@ Variants ('+'-joined modifiers of the current defaults):
   early_exit       AgentConfig.early_exit=True (the ended-step lax.cond also in training)
   no_early_exit    AgentConfig.early_exit=False
   unroll           AgentConfig.unroll_steps=True   no_unroll  AgentConfig.unroll_steps=False
+  remat            AgentConfig.bucket_remat=True   no_remat   AgentConfig.bucket_remat=False
+  map_buckets      explicit map_buckets=(16, 24, 40) only (the panorama keeps its defaults)
+  no_cap           the unrolled loop without the per-step GraphMap width cap (duet_agent.map_width_cap)
   threefry         dropout masks from jax.random.bernoulli (threefry) instead of layers.keyed_bits
 Train variants share the parameters and are not donated unless ``--donate`` (each variant then
 trains its own copy, donated, as duet_speed.py run 3); undonated times include allocating the new
@@ -36,7 +39,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 MODIFIERS = ("default", "old_width", "no_view_buckets", "no_map_buckets", "train_buckets", "early_exit",
-             "no_early_exit", "threefry", "unroll", "no_unroll")
+             "no_early_exit", "threefry", "unroll", "no_unroll", "remat", "no_remat",
+             "map_buckets", "no_cap")
 
 
 def threefry_dropout(x, rate, rng):
@@ -70,7 +74,9 @@ def build(variant: str, su, kind: str, opt, donate: bool = False):
     for mod, field, value in (("no_view_buckets", "view_buckets", ()), ("no_map_buckets", "map_buckets", ()),
                               ("train_buckets", "map_buckets", (16, 24, 40)), ("train_buckets", "view_buckets", (38,)),
                               ("early_exit", "early_exit", True), ("no_early_exit", "early_exit", False),
-                              ("unroll", "unroll_steps", True), ("no_unroll", "unroll_steps", False)):
+                              ("unroll", "unroll_steps", True), ("no_unroll", "unroll_steps", False),
+                              ("remat", "bucket_remat", True), ("no_remat", "bucket_remat", False),
+                              ("map_buckets", "map_buckets", (16, 24, 40))):
         if mod in mods:
             agent = dataclasses.replace(agent, **{field: value})
     if kind in ("argmax", "argmax15", "teacher"):
@@ -123,6 +129,7 @@ def main(argv=None) -> int:
     import jax
 
     import duet_speed as DS
+    from imaginejax.agents import duet_agent as A
     from imaginejax.models import layers
 
     ds_args = DS.parse_args(["--runs", "1"])   # only its defaults are used
@@ -131,17 +138,18 @@ def main(argv=None) -> int:
     opt, opt_name = DS.make_optimizer(ds_args)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     fns = {}
-    original_dropout = layers.dropout
+    original_dropout, original_cap = layers.dropout, A.map_width_cap
     for v in variants:
-        # layers.dropout is looked up at trace time, which is the first call
+        # layers.dropout / map_width_cap are looked up at trace time, which is the first call
         layers.dropout = threefry_dropout if "threefry" in v.split("+") else original_dropout
+        A.map_width_cap = (lambda step, max_cands, full: full) if "no_cap" in v.split("+") else original_cap
         try:
             fns[v] = build(v, su, args.kind, opt, donate=args.donate)
             t0 = time.perf_counter()
             jax.block_until_ready(fns[v](0))
             print(f"{v}: compile + first call {time.perf_counter() - t0:.1f} s", flush=True)
         finally:
-            layers.dropout = original_dropout
+            layers.dropout, A.map_width_cap = original_dropout, original_cap
     samples = {v: [] for v in variants}
     for r in range(args.repeats):
         for v in variants:

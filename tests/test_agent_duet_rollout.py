@@ -261,13 +261,14 @@ def test_map_buckets_and_early_exit_change_nothing(fx, teacher, argmax, mode):
 
 @pytest.mark.slow
 def test_map_buckets_gradients_match_the_full_width(fx):
-    """Backward through lax.switch (remat'd branches, as in training) / lax.cond: the gradients of a
-    training rollout's teacher loss (train=True, every dropout rate 0 so both programs draw nothing
-    that depends on the width) are the full-width every-step program's."""
-    cfg = dataclasses.replace(fx["cfg"], hidden_dropout_prob=0.0, attention_probs_dropout_prob=0.0)
-    fast = dataclasses.replace(AGENT, map_buckets=(16, 24, 40), early_exit=True, feat_dropout=0.0)
-    plain = dataclasses.replace(PLAIN, feat_dropout=0.0)
+    """Backward through lax.switch (remat'd branches, as in rolled training loops) / lax.cond: the
+    gradients of a training rollout's teacher loss (train=True, dropout on: keyed_bits draws the same
+    masks at a cropped width) are the full-width every-step program's."""
+    fast = dataclasses.replace(AGENT, map_buckets=(16, 24, 40), early_exit=True)
     assert len(fast.gmap_widths(train=True)) == 4 and fast.skips_ended_steps(train=True)
+    assert fast.remats_buckets(train=True) and not fast.remats_buckets(train=False)
+    cfg = fx["cfg"]
+    assert cfg.hidden_dropout_prob > 0 and fast.feat_dropout > 0
 
     def grad_of(agent):
         def loss(p):
@@ -275,7 +276,7 @@ def test_map_buckets_gradients_match_the_full_width(fx):
                              agent_config=agent, mode="teacher", train=True, train_ml=1.0).loss
         return jax.jit(jax.value_and_grad(loss))(fx["params"])
 
-    (l_fast, g_fast), (l_plain, g_plain) = grad_of(fast), grad_of(plain)
+    (l_fast, g_fast), (l_plain, g_plain) = grad_of(fast), grad_of(PLAIN)
     assert abs(float(l_fast) - float(l_plain)) <= 1e-5
     worst = max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(jax.tree.leaves(g_fast), jax.tree.leaves(g_plain)))
     assert worst <= 1e-5, worst
@@ -285,15 +286,21 @@ def test_map_buckets_gradients_match_the_full_width(fx):
 @pytest.mark.slow
 def test_unrolled_training_rollout_matches_the_rolled_scan(fx):
     """AgentConfig.unroll_steps (the paper experiments' setting): the training rollout's step loop as
-    straight-line code gives the rolled scan's loss, outputs and gradients, with dropout on (same keys,
-    so the same masks). Kept cheap: 3 steps and a one-layer model (random weights) on the fixture's
-    episodes, since the unrolled program compiles the step once per step."""
+    straight-line code, each step's coarse encoder cropped to the GraphMap width it can reach
+    (map_width_cap), gives the rolled full-width scan's loss, outputs and gradients, with dropout on
+    (same keys; keyed_bits draws the same masks at the cropped width). Kept cheap: 3 steps and a
+    one-layer model (random weights) on the fixture's episodes, since the unrolled program compiles
+    the step once per step."""
     cfg = dataclasses.replace(fx["cfg"], num_l_layers=1, num_x_layers=1, num_pano_layers=1)
     params = duet.init_duet(jax.random.PRNGKey(11), cfg)
     rolled = dataclasses.replace(PLAIN, max_action_len=3)
     unrolled = dataclasses.replace(rolled, unroll_steps=True)
     assert unrolled.unrolls_steps(train=True) and not unrolled.unrolls_steps(train=False)
     assert not rolled.unrolls_steps(train=True)
+    # the crop is exercised: the first two steps run narrower than the map's n_max + 1 slots
+    max_cands = fx["env"].world.cand_nodes.shape[-1]
+    caps = [A.map_width_cap(t, max_cands, N_MAX + 1) for t in range(3)]
+    assert caps[1] < N_MAX + 1 and caps == sorted(caps), caps
 
     def grad_of(agent):
         def loss(p):

@@ -221,6 +221,19 @@ def test_dropout_masks_rate_independence_and_vmap():
     batched = jax.vmap(lambda k: layers.dropout(x[:2], 0.5, k))(jnp.stack([k1, k2]))
     np.testing.assert_array_equal(np.asarray(batched[0]) > 0, a[:2])
     np.testing.assert_array_equal(np.asarray(batched[1]) > 0, b[:2])
+    assert abs(np.corrcoef(a[:-1].ravel(), a[1:].ravel())[0, 1]) < 0.01   # vertical neighbours
+    # an element's bits depend on its coordinates, not the shape: a prefix crop of the last two axes
+    # keeps them (the cropped GraphMap encoder draws the full-width masks); the leading axes' slabs differ
+    key = jax.random.PRNGKey(3)
+    full, crop = layers.keyed_bits(key, (3, 45, 768)), layers.keyed_bits(key, (3, 16, 700))
+    np.testing.assert_array_equal(np.asarray(full)[:, :16, :700], np.asarray(crop))
+    att = np.asarray(layers.keyed_bits(key, (2, 3, 45, 45)))
+    np.testing.assert_array_equal(att[..., :16, :16], np.asarray(layers.keyed_bits(key, (2, 3, 16, 16))))
+    slabs = np.asarray(full) < 2**31
+    assert abs((slabs[0] == slabs[1]).mean() - 0.5) < 0.01 and abs((slabs[1] == slabs[2]).mean() - 0.5) < 0.01
+    assert not (att[0, 0] == att[1, 2]).any() and not (att[0, 1] == att[0, 2]).any()
+    with pytest.raises(ValueError, match="65536"):
+        layers.keyed_bits(key, (2, 70000))
     # typed keys work the same way; a rate of 1 is refused (torch allows it, it zeroes everything)
     assert np.asarray(layers.dropout(x, 0.5, jax.random.key(3)) > 0).mean() == pytest.approx(0.5, abs=0.01)
     with pytest.raises(ValueError, match="dropout rate"):

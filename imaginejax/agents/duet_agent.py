@@ -111,6 +111,9 @@ class AgentConfig:
     # Timing / analysis: the argmax policy never picks STOP before the last step (every episode makes
     # max_action_len decisions unless no unvisited node is left), for like-for-like speed comparisons.
     force_max_steps: bool = False
+    # Speed, training rollouts with buckets: each bucket branch a jax.checkpoint (None: automatic, see
+    # ``remats_buckets``).
+    bucket_remat: bool | None = None
 
     def __post_init__(self):
         if self.max_action_len < 1:
@@ -153,6 +156,13 @@ class AgentConfig:
         without a gradient (nothing to save there).
         """
         return bool(self.unroll_steps) and train
+
+    def remats_buckets(self, train: bool = False) -> bool:
+        """Whether bucket switches (``_cropped``) make each branch a jax.checkpoint. Automatic: in
+        rolled training loops only (there every branch's zero-filled residuals would be stacked)."""
+        if self.bucket_remat is None:
+            return train and not self.unrolls_steps(train)
+        return bool(self.bucket_remat) and train
 
     def view_widths(self, full: int, train: bool = False) -> tuple[int, ...]:
         """The panorama widths the rollout compiles for a world whose longest panorama has ``full``
@@ -487,13 +497,14 @@ def _pad_to(x, width: int, axis: int = 1):
 
 def _cropped(fn, widths, index, full: int, operands, remat: bool = False):
     """``fn(width, *operands)`` on the compiled width chosen by ``index`` (a lax.switch), its outputs
-    zero-padded back to ``full`` on axis 1; a plain call when only the full width is compiled.
+    zero-padded back to ``full`` on axis 1; a plain call when only one width is compiled.
 
     ``remat`` (training rollouts): each branch is a ``jax.checkpoint``, so under a gradient the switch
     saves only its operands (shared by every branch) and the backward recomputes the chosen branch,
     instead of outputting every branch's residuals (zero-filled for the untaken ones)."""
     if len(widths) == 1:
-        return fn(full, *operands)
+        out = fn(widths[0], *operands)
+        return out if widths[0] == full else jax.tree.map(lambda y: _pad_to(y, full), out)
 
     def at(width):
         branch = lambda ops: jax.tree.map(lambda y: _pad_to(y, full), fn(width, *ops))  # noqa: E731
@@ -501,13 +512,24 @@ def _cropped(fn, widths, index, full: int, operands, remat: bool = False):
     return jax.lax.switch(index, [at(w) for w in widths], operands)
 
 
+def map_width_cap(step: int, max_cands: int, full: int) -> int:
+    """The GraphMap width ([stop] + nodes) that step ``step`` (0-based) can never exceed: by then
+    step + 1 viewpoints were observed, the start adding itself and its candidates, every later one at
+    most its candidates (a visited viewpoint is already a node)."""
+    return min(full, 2 + (step + 1) * max_cands)
+
+
 def _navigate_bucketed(params, ctx, nav: dict, num_nodes, view_index, lad_imaginations, rng, *, reverie: bool,
-                       model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool = False):
+                       model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool = False,
+                       step: int | None = None, max_cands: int = 0):
     """duet.navigate with the coarse encoder on the smallest compiled GraphMap width that holds every used
     node of the batch ([stop] + num_nodes entries: the navigation inputs put used nodes first, pads after)
     and the fine encoder on the panorama width chosen by ``view_index`` ([stop] + the views: pads after);
     the encoder outputs are zero-padded back and the heads run at full width, where every pad ends as
-    -inf, so the result is the full-width one. Returns (decision logits, object logits or None)."""
+    -inf, so the result is the full-width one. Returns (decision logits, object logits or None).
+
+    ``step`` (a Python int: the unrolled loop traces each step on its own): only the widths up to
+    ``map_width_cap(step, max_cands, full)`` are compiled, the cap itself the widest."""
     full = nav["gmap_masks"].shape[1]
     vp_full = nav["vp_masks"].shape[1]
     r_g, r_l = layers.split_rng(rng, 2)   # as duet.navigate: the same dropout streams at full width
@@ -523,10 +545,19 @@ def _navigate_bucketed(params, ctx, nav: dict, num_nodes, view_index, lad_imagin
                                      nav["vp_masks"][:, :width], model_config, rng=rng)
 
     widths = agent_config.gmap_widths(train)
-    index = _bucket_index(1 + _across_batch_max(num_nodes), widths)
-    gmap_embeds = _cropped(coarse, widths, index, full, (nav, r_g), remat=train)
-    vp_widths = (vp_full,) if reverie else tuple(w + 1 for w in agent_config.view_widths(vp_full - 1, train))
-    vp_embeds = _cropped(fine, vp_widths, view_index, vp_full, (nav, r_l), remat=train)
+    if step is not None:
+        cap = map_width_cap(step, max_cands, full)
+        widths = tuple(w for w in widths if w < cap) + (cap,)
+    # concat_imagine_with='visual': the imagination tokens follow the nodes / views, so a crop would
+    # move them and, under dropout, change their masks; training rollouts then keep the full widths
+    visual_dropout = train and ctx.imagine_tokens is not None
+    if visual_dropout:
+        widths = (full,)
+    index = _bucket_index(1 + _across_batch_max(num_nodes), widths) if len(widths) > 1 else 0
+    gmap_embeds = _cropped(coarse, widths, index, full, (nav, r_g), remat=agent_config.remats_buckets(train))
+    vp_widths = (vp_full,) if reverie or visual_dropout else tuple(
+        w + 1 for w in agent_config.view_widths(vp_full - 1, train))
+    vp_embeds = _cropped(fine, vp_widths, view_index, vp_full, (nav, r_l), remat=agent_config.remats_buckets(train))
     out = duet.navigation_heads(
         params, gmap_embeds, vp_embeds, gmap_masks=nav["gmap_masks"], gmap_visited_masks=nav["gmap_visited_masks"],
         vp_nav_masks=nav["vp_nav_masks"], vp_cand_gmap_idx=nav["vp_cand_gmap_idx"],
@@ -628,14 +659,16 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
                 return duet.encode_panorama(params, view_fts[:, :width], loc_fts[:, :width], nav_types[:, :width],
                                             view_lens, model_config, rng=rng)
             pano, pano_masks = _cropped(panorama, view_widths, view_index, o.loc_fts.shape[1],
-                                        (view_fts, o.loc_fts, nav_types, o.view_lens, k_pano), remat=train)
+                                        (view_fts, o.loc_fts, nav_types, o.view_lens, k_pano), remat=agent_config.remats_buckets(train))
         m = gm.update_graph(m, W.positions[st.scan], st.node, o.candidates.nodes, active)
         m = gm.update_node_embeds(m, t, pano, pano_masks, active)
         # gmap / vp position features use the continuous heading: the episode's until the first move
         nav = gm.navigation_inputs(m, heading, elevation, pano, pano_masks, nav_types)
         logits, obj_logits = _navigate_bucketed(params, ctx, nav, m.num_nodes, view_index, lad_imaginations, k_nav,
                                                 reverie=reverie, model_config=model_config,
-                                                agent_config=agent_config, train=train)
+                                                agent_config=agent_config, train=train,
+                                                step=t if isinstance(t, int) else None,
+                                                max_cands=W.cand_nodes.shape[-1])
         frozen = jax.lax.stop_gradient(logits)
         if reverie:
             # the predicted object at this node: argmax of the object logits over its objects
@@ -696,12 +729,24 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
         def skip(carry, _):
             return carry, {k: jnp.full(v.shape, _SKIPPED_FILL.get(k, 0), v.dtype) for k, v in ys_shape.items()}
 
-        def maybe_step(carry, x):
-            return jax.lax.cond(_across_batch_any(~carry[1].ended), step, skip, carry, x)
-
-        (m, st, _, _, _), ys = jax.lax.scan(maybe_step, carry, xs, unroll=agent_config.unrolls_steps(train))
+        def step_fn(carry, x):
+            t, key = x   # t closed over, not an operand: a Python int stays static in the unrolled loop
+            return jax.lax.cond(_across_batch_any(~carry[1].ended), lambda c, k: step(c, (t, k)),
+                                lambda c, k: skip(c, None), carry, key)
     else:
-        (m, st, _, _, _), ys = jax.lax.scan(step, carry, xs, unroll=agent_config.unrolls_steps(train))
+        step_fn = step
+
+    if agent_config.unrolls_steps(train):
+        # Straight-line code, each step traced with its index as a Python int: the backward uses every
+        # step's residuals where they were computed, and a step compiles only the GraphMap widths it
+        # can reach (map_width_cap).
+        per_step = []
+        for t in range(T):
+            carry, y = step_fn(carry, (t, step_keys[t]))
+            per_step.append(y)
+        (m, st, _, _, _), ys = carry, jax.tree.map(lambda *y: jnp.stack(y), *per_step)
+    else:
+        (m, st, _, _, _), ys = jax.lax.scan(step_fn, carry, xs)
 
     n_items = jnp.maximum(jnp.sum(item_mask), 1).astype(jnp.float32)
     il_loss = jnp.sum(ys["ce"]) * train_ml / n_items

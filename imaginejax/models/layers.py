@@ -48,21 +48,40 @@ def keyed_bits(rng: jax.Array, shape: Sequence[int]) -> jax.Array:
     """32 pseudo-random bits per element of ``shape`` from a PRNG key: a counter hash keyed by the
     key's two words (Weyl step + fmix32, xor the second word, fmix32).
 
+    An element's bits depend on its coordinates, not on the shape: the last two axes enter as
+    ``row * 2**16 + column`` and the leading axes' flat index is hashed into the key. So a prefix
+    crop along the last two axes keeps the kept elements' bits: a cropped GraphMap encoder in training
+    draws the full-width encoder's dropout masks (agents/duet_agent.py, ``map_width_cap``).
+
     Why not ``jax.random.bits``: threefry costs 11-18 ns per element on XLA:CPU and dropout draws
-    ~90 M of them per full-size DUET train rollout (seconds per step, issue 10); this costs under
+    ~90 M of them per full-size DUET train rollout (seconds per step, issue 10); this costs about
     1 ns. The bits are only used for dropout masks (Bernoulli at a fixed rate), where a keyed hash
     of the element index is as good as a cipher; keys still come from ``jax.random.split`` / fold_in,
     so streams of different keys are independent and everything stays a pure function of the key.
     """
-    n = 1
-    for d in shape:
-        n *= int(d)
-    if n >= 2**32:
-        raise ValueError(f"keyed_bits: {n} elements exceed the 32-bit counter")
+    shape = tuple(int(d) for d in shape)
     data = jax.random.key_data(rng) if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key) else rng
     words = jnp.asarray(data).astype(jnp.uint32).reshape(-1)
     k0, k1 = words[0], words[-1] ^ jnp.uint32(0x5BD1E995)
-    counter = jax.lax.iota(jnp.uint32, n).reshape(tuple(shape)) if shape else jnp.zeros((), jnp.uint32)
+    if len(shape) < 2:
+        if shape and shape[0] >= 2**32:
+            raise ValueError(f"keyed_bits: {shape[0]} elements exceed the 32-bit counter")
+        counter = jax.lax.iota(jnp.uint32, shape[0]) if shape else jnp.zeros((), jnp.uint32)
+    else:
+        if shape[-2] > 2**16 or shape[-1] > 2**16:
+            raise ValueError(f"keyed_bits: the last two axes of {shape} must each be <= 65536")
+        lead = shape[:-2]
+        n_lead = 1
+        for d in lead:
+            n_lead *= d
+        if n_lead >= 2**32:
+            raise ValueError(f"keyed_bits: the leading axes of {shape} exceed the 32-bit counter")
+        rows = jax.lax.broadcasted_iota(jnp.uint32, shape, len(shape) - 2)
+        cols = jax.lax.broadcasted_iota(jnp.uint32, shape, len(shape) - 1)
+        counter = (rows << 16) | cols
+        if lead:
+            slab = jax.lax.iota(jnp.uint32, n_lead).reshape(lead + (1, 1))
+            k0 = _fmix32(slab * jnp.uint32(0x27D4EB2F) + k0)
     return _fmix32(_fmix32(counter * jnp.uint32(0x9E3779B9) + k0) ^ k1)
 
 
