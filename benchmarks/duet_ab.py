@@ -22,6 +22,7 @@ Variants ('+'-joined modifiers of the current defaults):
   remat            AgentConfig.bucket_remat=True   no_remat   AgentConfig.bucket_remat=False
   map_buckets      explicit map_buckets=(16, 24, 40) only (the panorama keeps its defaults)
   no_cap           the unrolled loop without the per-step GraphMap width cap (duet_agent.map_width_cap)
+  plain_dense      layers.dense as a plain jnp.matmul (autodiff's backward, no optimization barrier)
   threefry         dropout masks from jax.random.bernoulli (threefry) instead of layers.keyed_bits
 Train variants share the parameters and are not donated unless ``--donate`` (each variant then
 trains its own copy, donated, as duet_speed.py run 3); undonated times include allocating the new
@@ -40,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 MODIFIERS = ("default", "old_width", "no_view_buckets", "no_map_buckets", "train_buckets", "early_exit",
              "no_early_exit", "threefry", "unroll", "no_unroll", "remat", "no_remat",
-             "map_buckets", "no_cap")
+             "map_buckets", "no_cap", "plain_dense")
 
 
 def threefry_dropout(x, rate, rng):
@@ -51,6 +52,14 @@ def threefry_dropout(x, rate, rng):
     if rng is None or rate <= 0.0:
         return x
     return jnp.where(jax.random.bernoulli(rng, 1.0 - rate, x.shape), x / (1.0 - rate), jnp.zeros_like(x))
+
+
+def plain_dense(p, x):
+    """layers.dense before its custom backward: jnp.matmul, autodiff's transpose."""
+    import jax.numpy as jnp
+
+    y = jnp.matmul(x, p["kernel"])
+    return y + p["bias"] if "bias" in p else y
 
 
 def build(variant: str, su, kind: str, opt, donate: bool = False):
@@ -138,18 +147,19 @@ def main(argv=None) -> int:
     opt, opt_name = DS.make_optimizer(ds_args)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     fns = {}
-    original_dropout, original_cap = layers.dropout, A.map_width_cap
+    original_dropout, original_cap, original_dense = layers.dropout, A.map_width_cap, layers.dense
     for v in variants:
         # layers.dropout / map_width_cap are looked up at trace time, which is the first call
         layers.dropout = threefry_dropout if "threefry" in v.split("+") else original_dropout
         A.map_width_cap = (lambda step, max_cands, full: full) if "no_cap" in v.split("+") else original_cap
+        layers.dense = plain_dense if "plain_dense" in v.split("+") else original_dense
         try:
             fns[v] = build(v, su, args.kind, opt, donate=args.donate)
             t0 = time.perf_counter()
             jax.block_until_ready(fns[v](0))
             print(f"{v}: compile + first call {time.perf_counter() - t0:.1f} s", flush=True)
         finally:
-            layers.dropout, A.map_width_cap = original_dropout, original_cap
+            layers.dropout, A.map_width_cap, layers.dense = original_dropout, original_cap, original_dense
     samples = {v: [] for v in variants}
     for r in range(args.repeats):
         for v in variants:

@@ -37,7 +37,9 @@ holds the batch's views (``AgentConfig.view_buckets``). By default none of these
 training rollouts (``AgentConfig.gmap_widths`` / ``skips_ended_steps``: under a gradient they cost
 more than they save); explicit buckets there get jax.checkpoint'ed branches. Training rollouts
 can instead be compiled with the step loop unrolled (``AgentConfig.unroll_steps``, on in the paper
-experiments: the backward then uses each step's residuals in place instead of stacking and slicing them).
+experiments: the backward then uses each step's residuals in place instead of stacking and slicing them,
+and each step's coarse encoder runs on the widest GraphMap that step can reach, ``map_width_cap``: no
+branch, and exact under dropout since ``layers.keyed_bits`` keys the masks by coordinates).
 The branches depend on batch-wide values that stay unbatched under ``vmap`` (the two DAgger rollouts
 share one branch), so they remain real branches and only the chosen one runs, forward and backward.
 
@@ -144,16 +146,18 @@ class AgentConfig:
         return (not train) if self.early_exit is None else bool(self.early_exit)
 
     def unrolls_steps(self, train: bool = False) -> bool:
-        """Whether the rollout's step loop is unrolled (``lax.scan(unroll=True)``): training rollouts
+        """Whether the rollout's step loop is unrolled (a Python loop over the steps): training rollouts
         (dropout on) with ``unroll_steps`` only.
 
         Under a gradient a rolled scan writes every step's residuals into stacked buffers, reads them
         back one slice per step in the backward loop and accumulates each weight's gradient across the
         iterations; unrolled, XLA uses the residuals where they were computed. Measured in one process
         (benchmarks/duet_ab.py, donated train steps, 6 teacher steps, batch 8): full size 15.1 vs 20.0 s,
-        tiny 214 vs 355 ms. The price is compile time (the step is compiled ``max_action_len`` times:
-        tiny 87 vs 38 s), so it pays in long runs, not in short ones (the demo, the tests), and never
-        without a gradient (nothing to save there).
+        tiny 214 vs 355 ms. Each step is traced with its index as a Python int, so its coarse encoder
+        is cropped to ``map_width_cap`` (no branch): 9.3 -> 8.5 s on top, in one process. The price is
+        compile time (the step is compiled ``max_action_len`` times: tiny 87 vs 38 s), so it pays in
+        long runs, not in short ones (the demo, the tests), and never without a gradient (nothing to
+        save there).
         """
         return bool(self.unroll_steps) and train
 

@@ -101,8 +101,37 @@ def dropout(x: jax.Array, rate: float, rng: jax.Array | None) -> jax.Array:
 # ----------------------------------------------------------------------------- primitives
 
 
+@jax.custom_vjp
+def _matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    """``x @ w`` (x: (..., K), w: (K, N)) whose backward first materializes the output cotangent.
+
+    Why: under a gradient XLA:CPU otherwise fuses the sum of an activation's cotangents (every use
+    of it, plus the layer-norm / dropout backward it passes through) into the transposed copy that
+    feeds the weight-gradient matmul; that fusion reads a dozen (T, H) arrays column-wise, cache miss
+    after cache miss (25-65 ms for one 320 x 768 panorama cotangent in the full-size DUET train
+    step, ~1.5 s per step in all). The optimization barrier makes XLA write the sum row-wise first;
+    the transpose of the finished array is then cheap. Values are those of autodiff's ``x @ w``."""
+    return jnp.matmul(x, w)
+
+
+def _matmul_fwd(x, w):
+    return jnp.matmul(x, w), (x, w)
+
+
+def _matmul_bwd(res, g):
+    x, w = res
+    g = jax.lax.optimization_barrier(g)
+    dx = jnp.matmul(g, w.T)
+    dw = jnp.matmul(x.reshape(-1, x.shape[-1]).T, g.reshape(-1, g.shape[-1]))
+    return dx, dw
+
+
+_matmul.defvjp(_matmul_fwd, _matmul_bwd)
+
+
 def dense(p: Params, x: jax.Array) -> jax.Array:
-    y = jnp.matmul(x, p["kernel"])
+    kernel = p["kernel"]
+    y = _matmul(x, kernel) if x.ndim >= 2 and kernel.ndim == 2 else jnp.matmul(x, kernel)
     if "bias" in p:
         y = y + p["bias"]
     return y
