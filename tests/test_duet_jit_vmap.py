@@ -238,3 +238,28 @@ def test_dropout_masks_rate_independence_and_vmap():
     assert np.asarray(layers.dropout(x, 0.5, jax.random.key(3)) > 0).mean() == pytest.approx(0.5, abs=0.01)
     with pytest.raises(ValueError, match="dropout rate"):
         layers.dropout(x, 1.0, k1)
+
+
+def test_dense_custom_backward_equals_autodiff():
+    """layers.dense's backward (output cotangent behind an optimization barrier) gives autodiff's
+    gradients of x @ W + b, for batched inputs, under vmap and under jit."""
+    from imaginejax.models import layers
+
+    k1, k2, k3, k4 = jax.random.split(jax.random.PRNGKey(2), 4)
+    p = {"kernel": jax.random.normal(k1, (6, 5)), "bias": jax.random.normal(k2, (5,))}
+    x = jax.random.normal(k3, (3, 4, 6))
+    t = jax.random.normal(k4, (3, 4, 5))
+
+    def loss(dense_fn, p, x):
+        return jnp.sum(jnp.tanh(dense_fn(p, x)) * t)
+
+    def plain(p, x):
+        return jnp.matmul(x, p["kernel"]) + p["bias"]
+
+    want = jax.grad(loss, argnums=(1, 2))(plain, p, x)
+    got = jax.jit(jax.grad(loss, argnums=(1, 2)), static_argnums=0)(layers.dense, p, x)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    per_item = jax.vmap(jax.grad(lambda x, tt: jnp.sum(jnp.tanh(layers.dense(p, x)) * tt)))(x, t)
+    np.testing.assert_allclose(np.asarray(per_item), np.asarray(want[1]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(layers.dense(p, x)), np.asarray(plain(p, x)), rtol=1e-6, atol=1e-6)

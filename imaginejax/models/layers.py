@@ -121,8 +121,8 @@ def _matmul_fwd(x, w):
 def _matmul_bwd(res, g):
     x, w = res
     g = jax.lax.optimization_barrier(g)
-    dx = jnp.matmul(g, w.T)
-    dw = jnp.matmul(x.reshape(-1, x.shape[-1]).T, g.reshape(-1, g.shape[-1]))
+    dx = jnp.matmul(g, w.T).astype(x.dtype)   # a custom backward returns the primals' dtypes
+    dw = jnp.matmul(x.reshape(-1, x.shape[-1]).T, g.reshape(-1, g.shape[-1])).astype(w.dtype)
     return dx, dw
 
 
