@@ -525,15 +525,15 @@ def map_width_cap(step: int, max_cands: int, full: int) -> int:
 
 def _navigate_bucketed(params, ctx, nav: dict, num_nodes, view_index, lad_imaginations, rng, *, reverie: bool,
                        model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool = False,
-                       step: int | None = None, max_cands: int = 0):
+                       width_cap: int | None = None):
     """duet.navigate with the coarse encoder on the smallest compiled GraphMap width that holds every used
     node of the batch ([stop] + num_nodes entries: the navigation inputs put used nodes first, pads after)
     and the fine encoder on the panorama width chosen by ``view_index`` ([stop] + the views: pads after);
     the encoder outputs are zero-padded back and the heads run at full width, where every pad ends as
     -inf, so the result is the full-width one. Returns (decision logits, object logits or None).
 
-    ``step`` (a Python int: the unrolled loop traces each step on its own): only the widths up to
-    ``map_width_cap(step, max_cands, full)`` are compiled, the cap itself the widest."""
+    ``width_cap`` (the unrolled loop, which traces each step on its own: ``map_width_cap``): only the
+    widths up to it are compiled, the cap itself the widest."""
     full = nav["gmap_masks"].shape[1]
     vp_full = nav["vp_masks"].shape[1]
     r_g, r_l = layers.split_rng(rng, 2)   # as duet.navigate: the same dropout streams at full width
@@ -549,19 +549,19 @@ def _navigate_bucketed(params, ctx, nav: dict, num_nodes, view_index, lad_imagin
                                      nav["vp_masks"][:, :width], model_config, rng=rng)
 
     widths = agent_config.gmap_widths(train)
-    if step is not None:
-        cap = map_width_cap(step, max_cands, full)
-        widths = tuple(w for w in widths if w < cap) + (cap,)
+    if width_cap is not None:
+        widths = tuple(w for w in widths if w < width_cap) + (width_cap,)
     # concat_imagine_with='visual': the imagination tokens follow the nodes / views, so a crop would
     # move them and, under dropout, change their masks; training rollouts then keep the full widths
     visual_dropout = train and ctx.imagine_tokens is not None
     if visual_dropout:
         widths = (full,)
+    remat = agent_config.remats_buckets(train)
     index = _bucket_index(1 + _across_batch_max(num_nodes), widths) if len(widths) > 1 else 0
-    gmap_embeds = _cropped(coarse, widths, index, full, (nav, r_g), remat=agent_config.remats_buckets(train))
+    gmap_embeds = _cropped(coarse, widths, index, full, (nav, r_g), remat=remat)
     vp_widths = (vp_full,) if reverie or visual_dropout else tuple(
         w + 1 for w in agent_config.view_widths(vp_full - 1, train))
-    vp_embeds = _cropped(fine, vp_widths, view_index, vp_full, (nav, r_l), remat=agent_config.remats_buckets(train))
+    vp_embeds = _cropped(fine, vp_widths, view_index, vp_full, (nav, r_l), remat=remat)
     out = duet.navigation_heads(
         params, gmap_embeds, vp_embeds, gmap_masks=nav["gmap_masks"], gmap_visited_masks=nav["gmap_visited_masks"],
         vp_nav_masks=nav["vp_nav_masks"], vp_cand_gmap_idx=nav["vp_cand_gmap_idx"],
@@ -663,7 +663,8 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
                 return duet.encode_panorama(params, view_fts[:, :width], loc_fts[:, :width], nav_types[:, :width],
                                             view_lens, model_config, rng=rng)
             pano, pano_masks = _cropped(panorama, view_widths, view_index, o.loc_fts.shape[1],
-                                        (view_fts, o.loc_fts, nav_types, o.view_lens, k_pano), remat=agent_config.remats_buckets(train))
+                                        (view_fts, o.loc_fts, nav_types, o.view_lens, k_pano),
+                                        remat=agent_config.remats_buckets(train))
         m = gm.update_graph(m, W.positions[st.scan], st.node, o.candidates.nodes, active)
         m = gm.update_node_embeds(m, t, pano, pano_masks, active)
         # gmap / vp position features use the continuous heading: the episode's until the first move
@@ -671,8 +672,8 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
         logits, obj_logits = _navigate_bucketed(params, ctx, nav, m.num_nodes, view_index, lad_imaginations, k_nav,
                                                 reverie=reverie, model_config=model_config,
                                                 agent_config=agent_config, train=train,
-                                                step=t if isinstance(t, int) else None,
-                                                max_cands=W.cand_nodes.shape[-1])
+                                                width_cap=(map_width_cap(t, W.cand_nodes.shape[-1], agent_config.n_max + 1)
+                                                           if isinstance(t, int) else None))
         frozen = jax.lax.stop_gradient(logits)
         if reverie:
             # the predicted object at this node: argmax of the object logits over its objects

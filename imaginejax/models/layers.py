@@ -110,28 +110,33 @@ def _matmul(x: jax.Array, w: jax.Array) -> jax.Array:
     feeds the weight-gradient matmul; that fusion reads a dozen (T, H) arrays column-wise, cache miss
     after cache miss (25-65 ms for one 320 x 768 panorama cotangent in the full-size DUET train
     step, ~1.5 s per step in all). The optimization barrier makes XLA write the sum row-wise first;
-    the transpose of the finished array is then cheap. Values are those of autodiff's ``x @ w``."""
+    the transpose of the finished array is then cheap. Values are those of autodiff's ``x @ w``; as
+    autodiff, nothing is computed for an input without a gradient (symbolic zeros: the view
+    features entering the first layers)."""
     return jnp.matmul(x, w)
 
 
 def _matmul_fwd(x, w):
-    return jnp.matmul(x, w), (x, w)
+    # each residual only where the other input's cotangent needs it (None: no gradient wanted)
+    return jnp.matmul(x.value, w.value), (x.value if w.perturbed else None, w.value if x.perturbed else None)
 
 
 def _matmul_bwd(res, g):
     x, w = res
     g = jax.lax.optimization_barrier(g)
-    dx = jnp.matmul(g, w.T).astype(x.dtype)   # a custom backward returns the primals' dtypes
-    dw = jnp.matmul(x.reshape(-1, x.shape[-1]).T, g.reshape(-1, g.shape[-1])).astype(w.dtype)
+    dx = None if w is None else jnp.matmul(g, w.T)
+    dw = None if x is None else jnp.matmul(x.reshape(-1, x.shape[-1]).T, g.reshape(-1, g.shape[-1]))
     return dx, dw
 
 
-_matmul.defvjp(_matmul_fwd, _matmul_bwd)
+_matmul.defvjp(_matmul_fwd, _matmul_bwd, symbolic_zeros=True)
 
 
 def dense(p: Params, x: jax.Array) -> jax.Array:
     kernel = p["kernel"]
-    y = _matmul(x, kernel) if x.ndim >= 2 and kernel.ndim == 2 else jnp.matmul(x, kernel)
+    # one dtype: the custom backward's cotangents then have the primals' dtypes
+    custom = x.ndim >= 2 and kernel.ndim == 2 and x.dtype == kernel.dtype
+    y = _matmul(x, kernel) if custom else jnp.matmul(x, kernel)
     if "bias" in p:
         y = y + p["bias"]
     return y
