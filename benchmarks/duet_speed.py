@@ -263,17 +263,10 @@ def model_config(size: str, args):
 
 
 def gmap_bound(world, scans, max_action_len: int) -> int:
-    """GraphMap slots that a ``max_action_len``-step rollout can never exceed on ``scans``: the start plus
-    at most every candidate of every visited viewpoint, and never more nodes than the scan has."""
-    import numpy as np
+    """GraphMap slots that a ``max_action_len``-step rollout can never exceed on ``scans``."""
+    from imaginejax.agents import duet_agent as A
 
-    ncand = np.asarray(world.arrays.num_cands)
-    bound = 2
-    for scan in scans:
-        s = world.scan_index[scan]
-        n = len(world.graphs[scan])
-        bound = max(bound, min(n, 1 + max_action_len * int(ncand[s, :n].max(initial=0))))
-    return bound
+    return A.safe_n_max(world, max_action_len, scans=scans)
 
 
 class Setup:

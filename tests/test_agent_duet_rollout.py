@@ -60,6 +60,11 @@ def fx(data_dir):
     batch, meta = BT.make_batch(eps, world, BUCKETS, imaginations=imags, noun_phrase_segs=nps,
                                 imagination_dim=cfg.imagination_feat_size)
     assert A.safe_n_max(world, AGENT.max_action_len) == N_MAX
+    # on a subset of the scans: the bound of those scans only (benchmarks/duet_speed.py sizes its maps so)
+    assert A.safe_n_max(world, AGENT.max_action_len, scans=SCANS) == N_MAX
+    assert A.safe_n_max(world, 1, scans=SCANS[:1]) <= A.safe_n_max(world, 1)
+    with pytest.raises(ConfigError, match="not in the world"):
+        A.safe_n_max(world, 1, scans=["no_such_scan"])
     env = A.make_env(world, table, cfg)
     return dict(episodes=episodes, z=z, params=params, cfg=cfg, graphs=graphs, world=world, env=env,
                 batch=batch, meta=meta, eps=eps, imags=imags, nps=nps)
@@ -259,6 +264,14 @@ def test_map_buckets_and_early_exit_change_nothing(fx, teacher, argmax, mode):
     assert abs(float(fast.loss) - float(plain.loss)) <= 1e-5
 
 
+def _assert_same_gradients(grads, ref, tol=1e-5):
+    """Two gradient pytrees: the same structure, every leaf within ``tol``, and not all zero."""
+    assert jax.tree.structure(grads) == jax.tree.structure(ref)
+    worst = max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(ref)))
+    assert worst <= tol, worst
+    assert sum(float(np.square(np.asarray(g)).sum()) for g in jax.tree.leaves(grads)) > 0
+
+
 @pytest.mark.slow
 def test_map_buckets_gradients_match_the_full_width(fx):
     """Backward through lax.switch (remat'd branches, as in rolled training loops) / lax.cond: the
@@ -278,9 +291,7 @@ def test_map_buckets_gradients_match_the_full_width(fx):
 
     (l_fast, g_fast), (l_plain, g_plain) = grad_of(fast), grad_of(PLAIN)
     assert abs(float(l_fast) - float(l_plain)) <= 1e-5
-    worst = max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(jax.tree.leaves(g_fast), jax.tree.leaves(g_plain)))
-    assert worst <= 1e-5, worst
-    assert sum(float(np.square(np.asarray(g)).sum()) for g in jax.tree.leaves(g_fast)) > 0
+    _assert_same_gradients(g_fast, g_plain)
 
 
 @pytest.mark.slow
@@ -316,9 +327,7 @@ def test_unrolled_training_rollout_matches_the_rolled_scan(fx):
     assert (np.isneginf(out_u.logits) == np.isneginf(out_r.logits)).all()
     fin = np.isfinite(np.asarray(out_r.logits))
     assert np.abs(np.asarray(out_u.logits)[fin] - np.asarray(out_r.logits)[fin]).max() <= 1e-5
-    worst = max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(jax.tree.leaves(g_u), jax.tree.leaves(g_r)))
-    assert worst <= 1e-5, worst
-    assert sum(float(np.square(np.asarray(g)).sum()) for g in jax.tree.leaves(g_u)) > 0
+    _assert_same_gradients(g_u, g_r)
 
 
 @pytest.mark.slow

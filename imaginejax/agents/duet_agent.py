@@ -200,13 +200,16 @@ class AgentConfig:
         return tuple(widths) + (full,)
 
 
-def safe_n_max(world: E.World, max_action_len: int = 15) -> int:
-    """GraphMap slots that can never overflow on ``world``: per scan, a rollout observes at most
-    ``max_action_len`` viewpoints, each adding at most its candidates (the start adds itself too), and
-    never more nodes than the scan has."""
+def safe_n_max(world: E.World, max_action_len: int = 15, scans=None) -> int:
+    """GraphMap slots that can never overflow on ``world`` (or on its ``scans`` only): per scan, a
+    rollout observes at most ``max_action_len`` viewpoints, each adding at most its candidates (the
+    start adds itself too), and never more nodes than the scan has."""
     ncand = np.asarray(world.arrays.num_cands)
     bound = 0
-    for s, scan in enumerate(world.scans):
+    for scan in (world.scans if scans is None else scans):
+        if scan not in world.scan_index:
+            raise ConfigError(f"safe_n_max: scan {scan!r} is not in the world")
+        s = world.scan_index[scan]
         n = len(world.graphs[scan])
         bound = max(bound, min(n, 1 + max_action_len * int(ncand[s, :n].max(initial=0))))
     return max(bound, 2)
