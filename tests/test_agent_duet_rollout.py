@@ -61,8 +61,9 @@ def fx(data_dir):
                                 imagination_dim=cfg.imagination_feat_size)
     assert A.safe_n_max(world, AGENT.max_action_len) == N_MAX
     # on a subset of the scans: the bound of those scans only (benchmarks/duet_speed.py sizes its maps so)
-    assert A.safe_n_max(world, AGENT.max_action_len, scans=SCANS) == N_MAX
-    assert A.safe_n_max(world, 1, scans=SCANS[:1]) <= A.safe_n_max(world, 1)
+    per_scan = [A.safe_n_max(world, AGENT.max_action_len, scans=[s]) for s in SCANS]
+    assert per_scan[1] == N_MAX == len(world.graphs[SCANS[1]])      # all of zsNo4HB9uLZ
+    assert 2 <= per_scan[0] <= len(world.graphs[SCANS[0]])
     with pytest.raises(ConfigError, match="not in the world"):
         A.safe_n_max(world, 1, scans=["no_such_scan"])
     env = A.make_env(world, table, cfg)
