@@ -54,14 +54,6 @@ def threefry_dropout(x, rate, rng):
     return jnp.where(jax.random.bernoulli(rng, 1.0 - rate, x.shape), x / (1.0 - rate), jnp.zeros_like(x))
 
 
-def plain_dense(p, x):
-    """layers.dense before its custom backward: jnp.matmul, autodiff's transpose."""
-    import jax.numpy as jnp
-
-    y = jnp.matmul(x, p["kernel"])
-    return y + p["bias"] if "bias" in p else y
-
-
 def build(variant: str, su, kind: str, opt, donate: bool = False):
     import jax
     import jax.numpy as jnp
@@ -136,6 +128,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     import jax
+    import jax.numpy as jnp
 
     import duet_speed as DS
     from imaginejax.agents import duet_agent as A
@@ -147,19 +140,20 @@ def main(argv=None) -> int:
     opt, opt_name = DS.make_optimizer(ds_args)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     fns = {}
-    original_dropout, original_cap, original_dense = layers.dropout, A.map_width_cap, layers.dense
+    original_dropout, original_cap, original_matmul = layers.dropout, A.map_width_cap, layers._matmul
     for v in variants:
-        # layers.dropout / map_width_cap are looked up at trace time, which is the first call
+        # layers.dropout / map_width_cap / layers._matmul are looked up at trace time, which is the first call
         layers.dropout = threefry_dropout if "threefry" in v.split("+") else original_dropout
         A.map_width_cap = (lambda step, max_cands, full: full) if "no_cap" in v.split("+") else original_cap
-        layers.dense = plain_dense if "plain_dense" in v.split("+") else original_dense
+        # plain_dense: dense's matmul without the custom backward (autodiff's transpose)
+        layers._matmul = jnp.matmul if "plain_dense" in v.split("+") else original_matmul
         try:
             fns[v] = build(v, su, args.kind, opt, donate=args.donate)
             t0 = time.perf_counter()
             jax.block_until_ready(fns[v](0))
             print(f"{v}: compile + first call {time.perf_counter() - t0:.1f} s", flush=True)
         finally:
-            layers.dropout, A.map_width_cap, layers.dense = original_dropout, original_cap, original_dense
+            layers.dropout, A.map_width_cap, layers._matmul = original_dropout, original_cap, original_matmul
     samples = {v: [] for v in variants}
     for r in range(args.repeats):
         for v in variants:

@@ -260,6 +260,10 @@ def test_dense_custom_backward_equals_autodiff():
     got = jax.jit(jax.grad(loss, argnums=(1, 2)), static_argnums=0)(layers.dense, p, x)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    # one input without a gradient (symbolic zero: no cotangent computed for it), either one
+    only_p = jax.jit(jax.grad(lambda p: loss(layers.dense, p, x)))(p)
+    for a, b in zip(jax.tree.leaves(only_p), jax.tree.leaves(want[0])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
     per_item = jax.vmap(jax.grad(lambda x, tt: jnp.sum(jnp.tanh(layers.dense(p, x)) * tt)))(x, t)
     np.testing.assert_allclose(np.asarray(per_item), np.asarray(want[1]), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(layers.dense(p, x)), np.asarray(plain(p, x)), rtol=1e-6, atol=1e-6)
