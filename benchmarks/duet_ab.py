@@ -23,6 +23,7 @@ Variants ('+'-joined modifiers of the current defaults):
   map_buckets      explicit map_buckets=(16, 24, 40) only (the panorama keeps its defaults)
   no_cap           the unrolled loop without the per-step GraphMap width cap (duet_agent.map_width_cap)
   plain_dense      layers.dense as a plain jnp.matmul (autodiff's backward, no optimization barrier)
+  plan             AgentConfig.teacher_map_widths planned over the run's episodes (teacher / train kinds)
   threefry         dropout masks from jax.random.bernoulli (threefry) instead of layers.keyed_bits
 Train variants share the parameters and are not donated unless ``--donate`` (each variant then
 trains its own copy, donated, as duet_speed.py run 3); undonated times include allocating the new
@@ -41,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 MODIFIERS = ("default", "old_width", "no_view_buckets", "no_map_buckets", "train_buckets", "early_exit",
              "no_early_exit", "threefry", "unroll", "no_unroll", "remat", "no_remat",
-             "map_buckets", "no_cap", "plain_dense")
+             "map_buckets", "no_cap", "plain_dense", "plan")
 
 
 def threefry_dropout(x, rate, rng):
@@ -80,6 +81,9 @@ def build(variant: str, su, kind: str, opt, donate: bool = False):
                               ("map_buckets", "map_buckets", (16, 24, 40))):
         if mod in mods:
             agent = dataclasses.replace(agent, **{field: value})
+    if "plan" in mods:
+        agent = dataclasses.replace(agent, teacher_map_widths=A.teacher_map_widths(su.world, su.episodes,
+                                                                                   agent.max_action_len))
     if kind in ("argmax", "argmax15", "teacher"):
         mode = "teacher" if kind == "teacher" else "argmax"
         f = jax.jit(lambda p, b, e: A.rollout(p, b, jax.random.PRNGKey(0), env=e, model_config=su.cfg,

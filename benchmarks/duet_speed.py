@@ -429,6 +429,8 @@ def run_rollout(spec: RunSpec, args, clock) -> dict:
     su = Setup(spec.size, args, pool=4 * BATCH, path_lengths=lengths, max_action_len=T)
     if spec.name.endswith("_15"):
         su.agent = dataclasses.replace(su.agent, force_max_steps=True)
+    if spec.kind == "teacher":
+        su.agent = paper_training_agent(su, args)
     nb = len(su.device_batches)
     kw = dict(env=su.env, model_config=su.cfg, agent_config=su.agent, mode=spec.kind, train=False)
 
@@ -441,6 +443,24 @@ def run_rollout(spec: RunSpec, args, clock) -> dict:
     stats = rollout_stats(out, su.agent.n_max)
     stats["gmap_widths"] = list(su.agent.gmap_widths())
     return {"setup": su.describe(), "timing": res, "rollout": stats}
+
+
+def paper_training_agent(su, args):
+    """The run's AgentConfig as the paper experiments train (train/configs.py, duet_imagine_r2r): the
+    unrolled step loop (training rollouts only) and the teacher plan over the run's episodes, as
+    DuetTask.with_teacher_plan plans over the train split; a field set by --agent-set is kept."""
+    from imaginejax.agents import duet_agent as A
+    from train.configs import duet_imagine_r2r
+
+    settings = duet_imagine_r2r().settings
+    given = {kv.split("=", 1)[0].strip() for kv in args.agent_set or ()}
+    agent = su.agent
+    if "unroll_steps" not in given:
+        agent = dataclasses.replace(agent, unroll_steps=bool(settings["unroll_steps"]))
+    if "teacher_map_widths" not in given and settings["teacher_plan"]:
+        agent = dataclasses.replace(agent, teacher_map_widths=A.teacher_map_widths(
+            su.world, su.episodes, agent.max_action_len))
+    return agent
 
 
 def make_optimizer(args):
@@ -472,10 +492,7 @@ def run_train(spec: RunSpec, args, clock) -> dict:
     from imaginejax.agents import duet_agent as A
 
     su = Setup(spec.size, args, pool=4 * BATCH, path_lengths=(5, 6), max_action_len=args.teacher_steps)
-    if not any(kv.split("=", 1)[0].strip() == "unroll_steps" for kv in args.agent_set or ()):
-        # the train step as the paper experiments configure it (train/configs.py: unrolled step loop)
-        from train.configs import duet_imagine_r2r
-        su.agent = dataclasses.replace(su.agent, unroll_steps=bool(duet_imagine_r2r().settings["unroll_steps"]))
+    su.agent = paper_training_agent(su, args)
     nb = len(su.device_batches)
     opt, opt_name = make_optimizer(args)
     cfg, agent = su.cfg, su.agent

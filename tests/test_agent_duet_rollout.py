@@ -273,36 +273,92 @@ def _assert_same_gradients(grads, ref, tol=1e-5):
     assert sum(float(np.square(np.asarray(g)).sum()) for g in jax.tree.leaves(grads)) > 0
 
 
+def _train_teacher(fx, agent):
+    """A training teacher rollout (dropout on, PRNGKey(3)) and its gradient: ((loss, output), grads)."""
+    def loss(p):
+        out = A.rollout(p, fx["batch"], jax.random.PRNGKey(3), env=fx["env"], model_config=fx["cfg"],
+                        agent_config=agent, mode="teacher", train=True, train_ml=1.0)
+        return out.loss, out
+    return jax.jit(jax.value_and_grad(loss, has_aux=True))(fx["params"])
+
+
+@pytest.fixture(scope="module")
+def plain_train_teacher(fx):
+    """The reference of the training speed options: the full-width, every-step program's teacher rollout."""
+    assert fx["cfg"].hidden_dropout_prob > 0 and PLAIN.feat_dropout > 0
+    return _train_teacher(fx, PLAIN)
+
+
 @pytest.mark.slow
-def test_map_buckets_gradients_match_the_full_width(fx):
+def test_map_buckets_gradients_match_the_full_width(fx, plain_train_teacher):
     """Backward through lax.switch (remat'd branches, as in rolled training loops) / lax.cond: the
     gradients of a training rollout's teacher loss (train=True, dropout on: keyed_bits draws the same
     masks at a cropped width) are the full-width every-step program's."""
     fast = dataclasses.replace(AGENT, map_buckets=(16, 24, 40), early_exit=True)
     assert len(fast.gmap_widths(train=True)) == 4 and fast.skips_ended_steps(train=True)
     assert fast.remats_buckets(train=True) and not fast.remats_buckets(train=False)
-    cfg = fx["cfg"]
-    assert cfg.hidden_dropout_prob > 0 and fast.feat_dropout > 0
-
-    def grad_of(agent):
-        def loss(p):
-            return A.rollout(p, fx["batch"], jax.random.PRNGKey(3), env=fx["env"], model_config=cfg,
-                             agent_config=agent, mode="teacher", train=True, train_ml=1.0).loss
-        return jax.jit(jax.value_and_grad(loss))(fx["params"])
-
-    (l_fast, g_fast), (l_plain, g_plain) = grad_of(fast), grad_of(PLAIN)
+    (l_fast, _), g_fast = _train_teacher(fx, fast)
+    (l_plain, _), g_plain = plain_train_teacher
     assert abs(float(l_fast) - float(l_plain)) <= 1e-5
     _assert_same_gradients(g_fast, g_plain)
+
+
+@pytest.mark.slow
+def test_teacher_plan_changes_nothing(fx, plain_train_teacher):
+    """AgentConfig.teacher_map_widths (the teacher plan) with the unrolled loop, as the paper experiments
+    train: only the steps the longest ground-truth path needs, each coarse encoder on the planned
+    width, give the full-width every-step program's loss, outputs (padded like skipped steps) and
+    gradients; the plan is exactly the widest map of each step; a plan too narrow or too short is
+    flagged per episode and refused by check_output."""
+    (l_r, out_r), g_r = plain_train_teacher
+    plan = A.teacher_map_widths(fx["world"], fx["eps"], PLAIN.max_action_len)
+    lengths = np.array([len(e.path) for e in fx["eps"]])
+    assert len(plan) == lengths.max() < PLAIN.max_action_len
+    # exactly the widest map of each step among the episodes still going ([stop] + used nodes)
+    used = 1 + (np.asarray(out_r.gmap_vp_ids) >= 0).sum(-1)
+    active = np.asarray(out_r.active)
+    assert plan == tuple(int(used[t][active[t]].max()) for t in range(len(plan)))
+    assert plan[-1] < N_MAX + 1   # narrower than the full map: the crop is exercised
+
+    planned = dataclasses.replace(PLAIN, teacher_map_widths=plan, unroll_steps=True)
+    (l_p, out_p), g_p = _train_teacher(fx, planned)
+    assert abs(float(l_p) - float(l_r)) <= 1e-5
+    for k in ("active", "actions", "targets", "move_ids", "jump_ids", "final_node", "stop_node",
+              "overflow", "invalid", "plan_exceeded"):
+        np.testing.assert_array_equal(getattr(out_p, k), getattr(out_r, k), err_msg=k)
+    assert not np.asarray(out_p.plan_exceeded).any()
+    a = active
+    np.testing.assert_array_equal(np.asarray(out_p.gmap_vp_ids)[a], np.asarray(out_r.gmap_vp_ids)[a])
+    np.testing.assert_array_equal(np.isneginf(out_p.logits)[a], np.isneginf(out_r.logits)[a])
+    fin = np.isfinite(np.asarray(out_r.logits)[a])
+    assert np.abs(np.asarray(out_p.logits)[a][fin] - np.asarray(out_r.logits)[a][fin]).max() <= 1e-5
+    after = slice(len(plan), None)   # the steps not run: a skipped step's outputs
+    assert np.isneginf(out_p.logits[after]).all() and (out_p.targets[after] == A.IGNORE_ID).all()
+    assert (np.asarray(out_p.gmap_vp_ids)[after] == -1).all() and not active[after].any()
+    _assert_same_gradients(g_p, g_r)
+    assert A._teacher_plan(fx["env"], planned, "sample") is None   # the plan is the teacher's only
+
+    # a slot and a step too few (the rolled loop, no dropout, runs every step at the widest planned width)
+    short = dataclasses.replace(PLAIN, teacher_map_widths=tuple(w - 1 for w in plan[:-1]))
+    out = A.jit_rollout(fx["params"], fx["batch"], None, env=fx["env"], model_config=fx["cfg"],
+                        agent_config=short, mode="teacher", train=False)
+    n, cap = fx["meta"].size, plan[-2] - 1
+    want = (active & (used > cap))[:len(plan) - 1, :n].any(0) | (lengths == lengths.max())
+    assert want.any() and not want.all()
+    np.testing.assert_array_equal(np.asarray(out.plan_exceeded)[:n], want)
+    with pytest.raises(ConfigError, match="teacher_map_widths"):
+        A.check_output(out, fx["meta"])
 
 
 @pytest.mark.slow
 def test_unrolled_training_rollout_matches_the_rolled_scan(fx):
     """AgentConfig.unroll_steps (the paper experiments' setting): the training rollout's step loop as
     straight-line code, each step's coarse encoder cropped to the GraphMap width it can reach
-    (map_width_cap), gives the rolled full-width scan's loss, outputs and gradients, with dropout on
-    (same keys; keyed_bits draws the same masks at the cropped width). Kept cheap: 3 steps and a
-    one-layer model (random weights) on the fixture's episodes, since the unrolled program compiles
-    the step once per step."""
+    (map_width_cap), gives the rolled full-width scan's loss and outputs, with dropout on (same keys;
+    keyed_bits draws the same masks at the cropped width). The unrolled loop's gradients are checked
+    by test_teacher_plan_changes_nothing (the same per-step crops, at the plan's widths). Kept cheap:
+    3 steps and a one-layer model (random weights) on the fixture's episodes, since the unrolled
+    program compiles the step once per step."""
     cfg = dataclasses.replace(fx["cfg"], num_l_layers=1, num_x_layers=1, num_pano_layers=1)
     params = duet.init_duet(jax.random.PRNGKey(11), cfg)
     rolled = dataclasses.replace(PLAIN, max_action_len=3)
@@ -314,21 +370,17 @@ def test_unrolled_training_rollout_matches_the_rolled_scan(fx):
     caps = [A.map_width_cap(t, max_cands, N_MAX + 1) for t in range(3)]
     assert caps[1] < N_MAX + 1 and caps == sorted(caps), caps
 
-    def grad_of(agent):
-        def loss(p):
-            out = A.rollout(p, fx["batch"], jax.random.PRNGKey(5), env=fx["env"], model_config=cfg,
-                            agent_config=agent, mode="teacher", train=True, train_ml=1.0)
-            return out.loss, out
-        return jax.jit(jax.value_and_grad(loss, has_aux=True))(params)
+    def run(agent):
+        return jax.jit(lambda p: A.rollout(p, fx["batch"], jax.random.PRNGKey(5), env=fx["env"], model_config=cfg,
+                                           agent_config=agent, mode="teacher", train=True, train_ml=1.0))(params)
 
-    (l_u, out_u), g_u = grad_of(unrolled)
-    (l_r, out_r), g_r = grad_of(rolled)
-    assert abs(float(l_u) - float(l_r)) <= 1e-5
-    assert (np.asarray(out_u.actions) == np.asarray(out_r.actions)).all()
+    out_u, out_r = run(unrolled), run(rolled)
+    assert abs(float(out_u.loss) - float(out_r.loss)) <= 1e-5 and float(out_r.il_loss) > 0
+    for k in ("actions", "active", "targets", "move_ids", "gmap_vp_ids"):
+        np.testing.assert_array_equal(getattr(out_u, k), getattr(out_r, k), err_msg=k)
     assert (np.isneginf(out_u.logits) == np.isneginf(out_r.logits)).all()
     fin = np.isfinite(np.asarray(out_r.logits))
     assert np.abs(np.asarray(out_u.logits)[fin] - np.asarray(out_r.logits)[fin]).max() <= 1e-5
-    _assert_same_gradients(g_u, g_r)
 
 
 @pytest.mark.slow

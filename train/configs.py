@@ -161,7 +161,10 @@ def duet_imagine_r2r() -> Experiment:
               lr 1e-5, AdamW wd 0.01, clip 40, ml_weight 0.2, validation every 2000 iterations.
     Speed:    settings.unroll_steps=True (AgentConfig.unroll_steps): the training rollouts' 15 steps are
               compiled unrolled, minutes more compile once for a faster step all run long
-              (benchmarks/README.md); False compiles the rolled loop.
+              (benchmarks/README.md); False compiles the rolled loop. settings.teacher_plan=True
+              (DuetTask.with_teacher_plan): the teacher rollouts run only the steps and GraphMap
+              widths teacher forcing reaches on the train split (at most its longest path: 7 steps
+              on R2R train instead of 15), as the original, which pads to the batch and stops early.
     The wiring is exercised on the bundled sample world, which has the same layout (tests).
     """
     optimizer = ThreeStageConfig(iters=100_000, lr=1e-5, chunk=2000, **_IMAGINE_EMBEDDINGS)
@@ -171,7 +174,7 @@ def duet_imagine_r2r() -> Experiment:
                           eval_every=2000, checkpoint_every=2000),
         settings={**_R2R_DATA_SETTINGS,
                   "ml_weight": 0.2, "cosine_weight": 0.5, "feat_dropout": 0.4, "eval_split": "val_unseen",
-                  "imagine_features_type": None, "unroll_steps": True, **_MODEL_ABLATIONS},
+                  "imagine_features_type": None, "unroll_steps": True, "teacher_plan": True, **_MODEL_ABLATIONS},
         setup=_duet_setup,
     )
 
@@ -212,6 +215,8 @@ def _duet_setup(experiment: Experiment) -> Setup:
         noun_phrase_files={sp: os.path.join(s["noun_phrase_dir"], s["noun_phrase_pattern"].format(split=sp))
                            for sp in splits},
         splits=splits, batch_size=experiment.train.batch_size, seed=experiment.train.seed)
+    if s["teacher_plan"]:
+        task = task.with_teacher_plan("train")
     params, _ = initial_params(jax.random.PRNGKey(experiment.train.seed), lambda r: duet.init_duet(r, cfg), base,
                                new_prefixes=("imagination_mlp", "imagination_type_embedding", "imagination_encoder"))
     return Setup(

@@ -223,6 +223,16 @@ class DuetTask:
             noun_phrase_files={s: world.noun_phrases_path(s) for s in splits},
             splits=splits, batch_size=batch_size, seed=seed, single_text_bucket=True)
 
+    def with_teacher_plan(self, split: str = "train") -> "DuetTask":
+        """This task with ``AgentConfig.teacher_map_widths`` planned over ``split``'s episodes: its DAgger
+        teacher rollouts then run only the steps and GraphMap widths that teacher forcing reaches on them
+        (results unchanged; ``duet_agent.teacher_map_widths``). R2R only."""
+        if self.task != "r2r":
+            raise ConfigError(f"with_teacher_plan: R2R tasks only, this one is {self.task!r} (REVERIE's teacher "
+                              "is the spl expert)")
+        plan = A.teacher_map_widths(self.world, self.episodes[split], self.agent_config.max_action_len)
+        return dataclasses.replace(self, agent_config=dataclasses.replace(self.agent_config, teacher_map_widths=plan))
+
     # -------------------------------------------------------------------------------- batches
 
     def _episodes_and_features(self, split: str, imaginations: str):

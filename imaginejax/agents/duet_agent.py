@@ -8,6 +8,7 @@ Public API (stable; the train loop codes against it):
                               features in ``World.feature_keys`` row order (``ViewFeatureStore.table``);
                               build it with make_env(world, table, model_config)
   safe_n_max(world, T)        GraphMap slots that cannot overflow on that world
+  teacher_map_widths(world, episodes, T)   the teacher plan of those episodes (AgentConfig.teacher_map_widths)
   rollout(params, batch, rng, *, env, model_config, agent_config, mode, train=None, train_ml=None)
         -> RolloutOutput      mode 'teacher' | 'argmax' | 'sample'; a pure function, jit it with
                               ``jit_rollout`` (static: model_config, agent_config, mode, train, train_ml)
@@ -116,6 +117,12 @@ class AgentConfig:
     # Speed, training rollouts with buckets: each bucket branch a jax.checkpoint (None: automatic, see
     # ``remats_buckets``).
     bucket_remat: bool | None = None
+    # Speed of teacher-forcing rollouts (results unchanged): per step, the GraphMap width ([stop] +
+    # nodes) that teacher forcing reaches on the training episodes, from ``teacher_map_widths``; its
+    # length is the number of steps a teacher rollout runs (the longest ground-truth path). Teacher
+    # rollouts then run only those steps, each coarse encoder on that width, and a batch that needs
+    # more is flagged (``RolloutOutput.plan_exceeded``, a ConfigError in check_output). R2R only.
+    teacher_map_widths: tuple[int, ...] | None = None
 
     def __post_init__(self):
         if self.max_action_len < 1:
@@ -134,6 +141,12 @@ class AgentConfig:
                 if any(x < 2 for x in b) or list(b) != sorted(set(b)):
                     raise ConfigError(f"AgentConfig.{name} must be increasing widths >= 2, got {getattr(self, name)}")
                 object.__setattr__(self, name, b)  # hashable: the config is a static jit argument
+        if self.teacher_map_widths is not None:
+            w = tuple(int(x) for x in self.teacher_map_widths)
+            if not 1 <= len(w) <= self.max_action_len or min(w) < 2:
+                raise ConfigError(f"AgentConfig.teacher_map_widths must be 1 to max_action_len="
+                                  f"{self.max_action_len} widths >= 2, got {self.teacher_map_widths}")
+            object.__setattr__(self, "teacher_map_widths", w)
 
     def skips_ended_steps(self, train: bool = False) -> bool:
         """Whether the rollout wraps each step in a lax.cond that skips it once every episode ended.
@@ -213,6 +226,36 @@ def safe_n_max(world: E.World, max_action_len: int = 15, scans=None) -> int:
         n = len(world.graphs[scan])
         bound = max(bound, min(n, 1 + max_action_len * int(ncand[s, :n].max(initial=0))))
     return max(bound, 2)
+
+
+def teacher_map_widths(world: E.World, episodes, max_action_len: int = 15) -> tuple[int, ...]:
+    """The plan of ``AgentConfig.teacher_map_widths`` for teacher forcing on ``episodes`` (anything with
+    ``scan`` and ``path``, the ground-truth viewpoints): per step t, 1 + the most GraphMap nodes an
+    episode still going at t has, and as many steps as the longest path needs (capped at
+    ``max_action_len``).
+
+    Teacher forcing walks the ground truth, so before step t's navigation the map holds exactly the
+    viewpoints path[0..t] and their candidates; an episode stops at its last viewpoint. The original
+    pads each step to the batch's nodes and breaks once every episode stopped; this bound, fixed per
+    dataset, gives one compiled program for every batch of it. DataError for an unknown viewpoint.
+    """
+    ncand, cands = np.asarray(world.arrays.num_cands), np.asarray(world.arrays.cand_nodes)
+    most = np.zeros(max_action_len, np.int64)
+    steps = 0
+    for e in episodes:
+        rows = [world.encode(e.scan, vp) for vp in e.path]
+        if not rows:
+            raise DataError(f"teacher_map_widths: episode {getattr(e, 'instr_id', e)!r} has an empty path")
+        nodes: set[int] = set()
+        length = min(len(rows), max_action_len)
+        for t, (s, v) in enumerate(rows[:length]):
+            nodes.add(v)
+            nodes.update(int(c) for c in cands[s, v, :ncand[s, v]])
+            most[t] = max(most[t], len(nodes))
+        steps = max(steps, length)
+    if steps == 0:
+        raise DataError("teacher_map_widths: no episodes")
+    return tuple(int(1 + n) for n in most[:steps])
 
 
 class ObjectTable(NamedTuple):
@@ -311,6 +354,7 @@ class RolloutOutput(NamedTuple):
     final_node: jax.Array    # (B,) node where the env agent ended (before the jump: the jump is bookkeeping)
     stop_node: jax.Array     # (B,) node of the stop-time jump target (-1: ended without a jump)
     overflow: jax.Array      # (B,) bool the map ran out of node slots
+    plan_exceeded: jax.Array  # (B,) bool the teacher plan (AgentConfig.teacher_map_widths) did not cover it
     invalid: jax.Array       # (B,) bool the env was asked for an impossible move
     obj_targets: jax.Array   # (T, B) int32 REVERIE object-grounding targets (index into the 1+V local slots)
     og_ce: jax.Array         # (T,) object-grounding CrossEntropy sum per step (0 for R2R)
@@ -611,15 +655,33 @@ def rollout(
             raise ConfigError(f"rollout(mode={mode!r}, train={train}) needs a PRNG key")
         rng = jax.random.PRNGKey(0)  # unused: no dropout, no sampling
     return _rollout(params, batch, rng, jnp.int32(MODES.index(mode)), jnp.float32(train_ml), env=env,
-                    model_config=model_config, agent_config=agent_config, train=train)
+                    model_config=model_config, agent_config=agent_config, train=train,
+                    plan=_teacher_plan(env, agent_config, mode))
+
+
+def _teacher_plan(env: AgentEnv, agent_config: AgentConfig, mode: str) -> tuple[int, ...] | None:
+    """``agent_config.teacher_map_widths`` for a teacher rollout, None for the other modes."""
+    if mode != "teacher" or agent_config.teacher_map_widths is None:
+        return None
+    if env.objects is not None:
+        raise ConfigError("AgentConfig.teacher_map_widths is for R2R teacher forcing (REVERIE's teacher is the "
+                          "spl expert, whose path the plan does not follow)")
+    return agent_config.teacher_map_widths
 
 
 def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentEnv,
-             model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool) -> RolloutOutput:
-    """The rollout with the mode (index into MODES) and the IL weight as traced scalars."""
+             model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool,
+             plan: tuple[int, ...] | None = None) -> RolloutOutput:
+    """The rollout with the mode (index into MODES) and the IL weight as traced scalars.
+
+    plan: the teacher plan (``AgentConfig.teacher_map_widths``), only for teacher mode (``_teacher_plan``):
+    len(plan) steps are run (the outputs padded to max_action_len like skipped steps), step t's coarse
+    encoder on plan[t] GraphMap slots."""
     W, view_feats, objects = env.world, env.view_feats, env.objects
     reverie = objects is not None
     T = agent_config.max_action_len
+    K = T if plan is None else len(plan)   # steps run
+    full_width = agent_config.n_max + 1
     is_teacher, is_argmax = mode_code == 0, mode_code == 1
     item_mask, scan, gt_path, gt_len, goal = episode_geometry(batch)
     B = item_mask.shape[0]
@@ -672,11 +734,15 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
         m = gm.update_node_embeds(m, t, pano, pano_masks, active)
         # gmap / vp position features use the continuous heading: the episode's until the first move
         nav = gm.navigation_inputs(m, heading, elevation, pano, pano_masks, nav_types)
+        if plan is not None:   # the plan's width of this step (of every step in a rolled loop)
+            width_cap = min(full_width, plan[t] if isinstance(t, int) else max(plan))
+        else:
+            width_cap = map_width_cap(t, W.cand_nodes.shape[-1], full_width) if isinstance(t, int) else None
+        # a width below the batch's nodes would crop used nodes: flagged, never silent
+        beyond_plan = active & (1 + m.num_nodes > (full_width if width_cap is None else width_cap))
         logits, obj_logits = _navigate_bucketed(params, ctx, nav, m.num_nodes, view_index, lad_imaginations, k_nav,
                                                 reverie=reverie, model_config=model_config,
-                                                agent_config=agent_config, train=train,
-                                                width_cap=(map_width_cap(t, W.cand_nodes.shape[-1], agent_config.n_max + 1)
-                                                           if isinstance(t, int) else None))
+                                                agent_config=agent_config, train=train, width_cap=width_cap)
         frozen = jax.lax.stop_gradient(logits)
         if reverie:
             # the predicted object at this node: argmax of the object logits over its objects
@@ -723,11 +789,12 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
             "logits": logits, "targets": targets, "actions": actions, "active": active, "ce": ce,
             "move_ids": res["move_ids"], "jump_ids": res["jump_ids"], "stop_ids": res["stop_ids"],
             "gmap_vp_ids": nav["gmap_vp_ids"], "obj_targets": obj_tgt, "og_ce": og_ce, "stop_og": res["stop_og"],
+            "beyond_plan": beyond_plan,
         }
         return (m, st, heading, elevation, moved), ys
 
     carry = (m, st, heading0, jnp.zeros((B,), jnp.float32), jnp.zeros((B,), bool))
-    xs = (jnp.arange(T, dtype=jnp.int32), step_keys)
+    xs = (jnp.arange(K, dtype=jnp.int32), step_keys[:K])
     if agent_config.skips_ended_steps(train):
         # The original breaks out of its loop once every episode has ended; a step with no active
         # episode changes nothing, so it is skipped (lax.cond runs one branch) with "nothing happened"
@@ -749,12 +816,17 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
         # step's residuals where they were computed, and a step compiles only the GraphMap widths it
         # can reach (map_width_cap).
         per_step = []
-        for t in range(T):
+        for t in range(K):
             carry, y = step_fn(carry, (t, step_keys[t]))
             per_step.append(y)
         (m, st, _, _, _), ys = carry, jax.tree.map(lambda *y: jnp.stack(y), *per_step)
     else:
         (m, st, _, _, _), ys = jax.lax.scan(step_fn, carry, xs)
+    # the plan: an episode still going after its last step, or a step wider than planned
+    plan_exceeded = jnp.any(ys.pop("beyond_plan"), 0) | (item_mask & ~st.ended)
+    if K < T:   # steps the plan does not run: what a skipped step outputs
+        ys = {k: jnp.concatenate([v, jnp.full((T - K,) + v.shape[1:], _SKIPPED_FILL.get(k, 0), v.dtype)])
+              for k, v in ys.items()}
 
     n_items = jnp.maximum(jnp.sum(item_mask), 1).astype(jnp.float32)
     il_loss = jnp.sum(ys["ce"]) * train_ml / n_items
@@ -764,14 +836,14 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
         logits=ys["logits"], targets=ys["targets"], actions=ys["actions"], active=ys["active"], ce=ys["ce"],
         move_ids=ys["move_ids"], jump_ids=ys["jump_ids"], gmap_vp_ids=ys["gmap_vp_ids"],
         final_node=st.node, stop_node=jnp.max(ys["stop_ids"], 0),
-        overflow=m.overflow, invalid=st.invalid,
+        overflow=m.overflow, plan_exceeded=plan_exceeded, invalid=st.invalid,
         obj_targets=ys["obj_targets"], og_ce=ys["og_ce"], pred_objid=jnp.max(ys["stop_og"], 0),
         il_loss=il_loss, og_loss=og_loss, align_loss=align_loss, contrastive_loss=contrastive,
         loss=il_loss + og_loss + contrastive,
     )
 
 
-_rollout_jit = jax.jit(_rollout, static_argnames=("model_config", "agent_config", "train"))
+_rollout_jit = jax.jit(_rollout, static_argnames=("model_config", "agent_config", "train", "plan"))
 
 
 def jit_rollout(params, batch: AgentBatch, rng, *, env: AgentEnv, model_config: duet.DuetConfig,
@@ -786,7 +858,8 @@ def jit_rollout(params, batch: AgentBatch, rng, *, env: AgentEnv, model_config: 
             raise ConfigError(f"rollout(mode={mode!r}, train={train}) needs a PRNG key")
         rng = jax.random.PRNGKey(0)
     return _rollout_jit(params, batch, rng, np.int32(MODES.index(mode)), np.float32(train_ml), env=env,
-                        model_config=model_config, agent_config=agent_config, train=train)
+                        model_config=model_config, agent_config=agent_config, train=train,
+                        plan=_teacher_plan(env, agent_config, mode))
 
 
 def check_token_ids(batch: AgentBatch, model_config: duet.DuetConfig) -> None:
@@ -809,7 +882,8 @@ def dagger_rollouts(params, batch: AgentBatch, rng, *, env: AgentEnv, model_conf
     """The two rollouts of a DAgger iteration with dropout on: (teacher, sampled) RolloutOutputs.
 
     When both batches have the same shapes the two rollouts run as ONE vmapped program (one
-    compiled scan body for both); otherwise one after the other.
+    compiled scan body for both); otherwise, or with a teacher plan (``AgentConfig.teacher_map_widths``:
+    the teacher rollout is then its own, shorter and narrower program), one after the other.
     """
     if rng is None:
         raise ConfigError("dagger_loss needs a PRNG key (dropout and sampling)")
@@ -821,11 +895,12 @@ def dagger_rollouts(params, batch: AgentBatch, rng, *, env: AgentEnv, model_conf
     codes = jnp.array([MODES.index("teacher"), MODES.index("sample")], jnp.int32)
     weights = jnp.array([agent_config.ml_weight, agent_config.sample_ml_weight], jnp.float32)
     kw = dict(env=env, model_config=model_config, agent_config=agent_config, train=True)
-    if _same_shapes(batch, sample_batch):
+    plan = _teacher_plan(env, agent_config, "teacher")
+    if plan is None and _same_shapes(batch, sample_batch):
         both = jax.tree.map(lambda a, b: jnp.stack([jnp.asarray(a), jnp.asarray(b)]), batch, sample_batch)
         outs = jax.vmap(lambda bt, k, c, w: _rollout(params, bt, k, c, w, **kw))(both, keys, codes, weights)
         return jax.tree.map(lambda x: x[0], outs), jax.tree.map(lambda x: x[1], outs)
-    teacher = _rollout(params, batch, keys[0], codes[0], weights[0], **kw)
+    teacher = _rollout(params, batch, keys[0], codes[0], weights[0], plan=plan, **kw)
     sampled = _rollout(params, sample_batch, keys[1], codes[1], weights[1], **kw)
     return teacher, sampled
 
@@ -852,6 +927,11 @@ def dagger_loss(
     teacher, sampled = dagger_rollouts(params, batch, rng, env=env, model_config=model_config,
                                        agent_config=agent_config, sample_batch=sample_batch)
     loss = teacher.loss + sampled.loss
+    beyond_plan = jnp.any(teacher.plan_exceeded)
+    if agent_config.teacher_map_widths is not None:
+        # a batch the teacher plan does not cover has no valid loss: NaN stops a train.loop run, whose
+        # finite check names the 'plan_exceeded' metric
+        loss = jnp.where(beyond_plan, jnp.nan, loss)
     metrics = {
         "loss": loss,
         "IL_loss": teacher.il_loss + sampled.il_loss,
@@ -864,6 +944,8 @@ def dagger_loss(
         "overflow": jnp.any(teacher.overflow) | jnp.any(sampled.overflow),
         "invalid": jnp.any(teacher.invalid) | jnp.any(sampled.invalid),
     }
+    if agent_config.teacher_map_widths is not None:
+        metrics["plan_exceeded"] = jnp.where(beyond_plan, jnp.nan, 0.0)
     if return_rollouts:
         return loss, (metrics, (teacher, sampled))
     return loss, metrics
@@ -879,6 +961,11 @@ def check_output(output: RolloutOutput, meta: BatchMeta, where: str = "rollout")
     if len(over):
         raise ConfigError(f"{where}: episodes {[meta.instr_ids[i] for i in over]} saw more viewpoints than "
                           f"the GraphMap's n_max={output.move_ids.shape[-1]} slots; raise AgentConfig.n_max")
+    beyond = np.flatnonzero(np.asarray(output.plan_exceeded)[:n])
+    if len(beyond):
+        raise ConfigError(f"{where}: episodes {[meta.instr_ids[i] for i in beyond]} needed more steps or GraphMap "
+                          "slots than AgentConfig.teacher_map_widths plans (computed on other episodes? rebuild "
+                          "it with teacher_map_widths over these)")
     bad = np.flatnonzero(np.asarray(output.invalid)[:n])
     if len(bad):
         raise DataError(f"{where}: episodes {[meta.instr_ids[i] for i in bad]} requested a move that is not a "

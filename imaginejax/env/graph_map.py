@@ -345,7 +345,6 @@ def best_stop_node(state: GraphMapState):
     Returns (slot (B,), node id (B,), og (B,), found (B,))."""
 
     def one(s):
-        n = s.node_ids.shape[0]
         has = s.stop_order >= 0
         best = jnp.max(jnp.where(has, s.stop_scores, -jnp.inf))
         # the original starts from -inf with strict '>', so a node scoring -inf is never picked
