@@ -319,6 +319,9 @@ def test_teacher_plan_changes_nothing(fx, plain_train_teacher):
     active = np.asarray(out_r.active)
     assert plan == tuple(int(used[t][active[t]].max()) for t in range(len(plan)))
     assert plan[-1] < N_MAX + 1   # narrower than the full map: the crop is exercised
+    lost = dataclasses.replace(fx["eps"][1], path=fx["eps"][1].path + ("no_such_viewpoint",))
+    with pytest.raises(DataError, match=f"episode '{lost.instr_id}'.*no_such_viewpoint"):
+        A.teacher_map_widths(fx["world"], [fx["eps"][0], lost], PLAIN.max_action_len)
 
     planned = dataclasses.replace(PLAIN, teacher_map_widths=plan, unroll_steps=True)
     (l_p, out_p), g_p = _train_teacher(fx, planned)

@@ -41,6 +41,11 @@ can instead be compiled with the step loop unrolled (``AgentConfig.unroll_steps`
 experiments: the backward then uses each step's residuals in place instead of stacking and slicing them,
 and each step's coarse encoder runs on the widest GraphMap that step can reach, ``map_width_cap``: no
 branch, and exact under dropout since ``layers.keyed_bits`` keys the masks by coordinates).
+Teacher rollouts can also follow a plan (``AgentConfig.teacher_map_widths``, from
+``teacher_map_widths`` over the training episodes): teacher forcing walks the ground truth, so the
+GraphMap of every step is known before the run, and a teacher rollout then runs only the steps the
+longest path needs, each coarse encoder on that step's widest map (the original pads to the batch's
+nodes and stops once every episode has); a batch the plan does not cover is flagged, never cropped.
 The branches depend on batch-wide values that stay unbatched under ``vmap`` (the two DAgger rollouts
 share one branch), so they remain real branches and only the chosen one runs, forward and backward.
 
@@ -243,9 +248,13 @@ def teacher_map_widths(world: E.World, episodes, max_action_len: int = 15) -> tu
     most = np.zeros(max_action_len, np.int64)
     steps = 0
     for e in episodes:
-        rows = [world.encode(e.scan, vp) for vp in e.path]
+        name = getattr(e, "instr_id", None) or getattr(e, "path_id", e)
+        try:
+            rows = [world.encode(e.scan, vp) for vp in e.path]
+        except DataError as err:
+            raise DataError(f"teacher_map_widths: episode {name!r}: {err}") from None
         if not rows:
-            raise DataError(f"teacher_map_widths: episode {getattr(e, 'instr_id', e)!r} has an empty path")
+            raise DataError(f"teacher_map_widths: episode {name!r} has an empty path")
         nodes: set[int] = set()
         length = min(len(rows), max_action_len)
         for t, (s, v) in enumerate(rows[:length]):
