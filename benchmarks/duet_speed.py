@@ -441,7 +441,13 @@ def run_rollout(spec: RunSpec, args, clock) -> dict:
     out = fn(0)
     A.check_output(out, su.host_batches[0][1], where=spec.name)
     stats = rollout_stats(out, su.agent.n_max)
-    stats["gmap_widths"] = list(su.agent.gmap_widths())
+    widths = su.agent.gmap_widths()
+    plan = su.agent.teacher_map_widths if spec.kind == "teacher" else None
+    if plan is not None:   # the rolled teacher loop compiles the widths up to the plan's widest
+        cap = min(su.agent.n_max + 1, max(plan))
+        widths = tuple(w for w in widths if w < cap) + (cap,)
+        stats["teacher_plan"] = list(plan)
+    stats["gmap_widths"] = list(widths)
     return {"setup": su.describe(), "timing": res, "rollout": stats}
 
 
@@ -721,7 +727,12 @@ def print_table(records: dict, load_start, load_end) -> None:
             print(f"  {rec['name']}: {r['steps_computed']} of {r['scan_steps']} steps computed, map widths "
                   f"{r.get('gmap_widths')} of {r['gmap_slots'] + 1} entries; "
                   f"episodes took {r['steps_taken_mean']} steps on average (max {r['steps_taken_max']}), "
-                  f"used at most {r['gmap_nodes_used_max']} map nodes")
+                  f"used at most {r['gmap_nodes_used_max']} map nodes"
+                  + (f"; teacher plan {r['teacher_plan']}" if r.get("teacher_plan") else ""))
+        plan = rec.get("setup", {}).get("agent_config", {}).get("teacher_map_widths")
+        if rec.get("kind") == "train" and plan:
+            print(f"  {rec['name']}: teacher plan {list(plan)} (steps x GraphMap widths; unrolled loop: "
+                  f"{rec['setup']['agent_config'].get('unroll_steps')})")
         if rec.get("kind") == "eval":
             print(f"  {rec['name']}: {rec['episodes']} episodes in {rec['total_s']} s "
                   f"(make_batch {rec['make_batch_s']} s, rollout + decode {rec['rollout_and_decode_s']} s); "
