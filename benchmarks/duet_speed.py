@@ -133,7 +133,8 @@ def git_info() -> dict:
         except (OSError, subprocess.SubprocessError):
             return ""
     # porcelain lines are "XY path": keep the leading blank of an unstaged change
-    dirty = git("status", "--porcelain", "--", "imaginejax", "benchmarks/duet_speed.py")
+    # (train/: the train and teacher runs read the paper config's settings)
+    dirty = git("status", "--porcelain", "--", "imaginejax", "train", "benchmarks/duet_speed.py")
     return {"commit": git("rev-parse", "HEAD").strip(),
             "dirty_files": [line[3:] for line in dirty.splitlines() if line.strip()]}
 

@@ -163,8 +163,9 @@ def duet_imagine_r2r() -> Experiment:
               compiled unrolled, minutes more compile once for a faster step all run long
               (benchmarks/README.md); False compiles the rolled loop. settings.teacher_plan=True
               (DuetTask.with_teacher_plan): the teacher rollouts run only the steps and GraphMap
-              widths teacher forcing reaches on the train split (at most its longest path: 7 steps
-              on R2R train instead of 15), as the original, which pads to the batch and stops early.
+              widths teacher forcing reaches on the train split, as the original, which pads to the
+              batch and stops early: on R2R train 7 steps of 15 / 20 / 25 / 30 / 35 / 39 / 44 slots
+              instead of 15 steps of up to 65 (results unchanged).
     The wiring is exercised on the bundled sample world, which has the same layout (tests).
     """
     optimizer = ThreeStageConfig(iters=100_000, lr=1e-5, chunk=2000, **_IMAGINE_EMBEDDINGS)
