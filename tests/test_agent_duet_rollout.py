@@ -516,6 +516,22 @@ def test_dagger_loss_gradients(fx):
                  "['panorama_encoder']", "['global_encoder']", "['local_encoder']", "['fusion_gate']"):
         assert norm(part) > 0, part
 
+    # with a teacher plan the two rollouts run as two programs (the teacher shorter and narrower): the
+    # same loss, metrics and rollouts as the vmapped pair (forward only; the planned teacher's gradients
+    # are test_teacher_plan_changes_nothing's)
+    planned = dataclasses.replace(AGENT, teacher_map_widths=A.teacher_map_widths(fx["world"], fx["eps"],
+                                                                                 AGENT.max_action_len))
+    p_loss, (p_metrics, (p_t, p_s)) = jax.jit(A.dagger_loss, static_argnames=(
+        "model_config", "agent_config", "return_rollouts"))(
+        fx["params"], fx["batch"], jax.random.PRNGKey(0), env=fx["env"], model_config=fx["cfg"],
+        agent_config=planned, return_rollouts=True)
+    assert float(p_loss) == pytest.approx(float(loss), abs=1e-5) and float(p_metrics["plan_exceeded"]) == 0.0
+    for name in ("IL_loss", "teacher_IL_loss", "sample_IL_loss", "contrastive_loss", "teacher_steps", "sample_steps"):
+        assert float(p_metrics[name]) == pytest.approx(float(metrics[name]), abs=1e-5), name
+    for mine, ref in ((p_t, t_out), (p_s, s_out)):
+        for k in ("active", "actions", "targets", "move_ids", "jump_ids", "stop_node"):
+            np.testing.assert_array_equal(np.asarray(getattr(mine, k)), getattr(ref, k), err_msg=k)
+
 
 # ------------------------------------------------------------------------------------------------ REVERIE
 

@@ -654,7 +654,8 @@ def rollout(
     train_ml: the IL weight; default ``agent_config.ml_weight`` for teacher, ``sample_ml_weight``
       otherwise (the fixture's teacher run used 1.0).
     The mode enters the program as a value, so under ``jit_rollout`` the three modes share one
-    compilation per (batch shapes, configs, train).
+    compilation per (batch shapes, configs, train); with a teacher plan (``AgentConfig.teacher_map_widths``)
+    teacher mode is its own, shorter program.
     """
     _check_static(model_config, agent_config, mode)
     _check_reverie(env, batch, model_config)
