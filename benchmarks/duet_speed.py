@@ -442,13 +442,12 @@ def run_rollout(spec: RunSpec, args, clock) -> dict:
     out = fn(0)
     A.check_output(out, su.host_batches[0][1], where=spec.name)
     stats = rollout_stats(out, su.agent.n_max)
-    widths = su.agent.gmap_widths()
     plan = su.agent.teacher_map_widths if spec.kind == "teacher" else None
-    if plan is not None:   # the rolled teacher loop compiles the widths up to the plan's widest
-        cap = min(su.agent.n_max + 1, max(plan))
-        widths = tuple(w for w in widths if w < cap) + (cap,)
+    # the rolled teacher loop with a plan compiles the widths up to the plan's widest
+    cap = None if plan is None else min(su.agent.n_max + 1, max(plan))
+    stats["gmap_widths"] = list(su.agent.gmap_widths(cap=cap))
+    if plan is not None:
         stats["teacher_plan"] = list(plan)
-    stats["gmap_widths"] = list(widths)
     return {"setup": su.describe(), "timing": res, "rollout": stats}
 
 

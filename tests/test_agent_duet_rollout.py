@@ -211,6 +211,8 @@ def test_gmap_widths():
     assert AGENT.gmap_widths() == (16, 24, 40, 54)
     assert AGENT.gmap_widths(train=True) == (54,)  # automatic buckets are off in training rollouts
     assert A.AgentConfig(n_max=53, map_buckets=(16,)).gmap_widths(train=True) == (16, 54)
+    # a step's cap (map_width_cap / the teacher plan): the widths below it, then the cap
+    assert AGENT.gmap_widths(cap=30) == (16, 24, 30) and AGENT.gmap_widths(train=True, cap=20) == (20,)
     assert PLAIN.gmap_widths() == (54,)
     # panorama widths: automatic (38, P) without dropout, P in training; explicit everywhere
     assert A.AgentConfig().view_widths(41) == (38, 41) and A.AgentConfig().view_widths(41, train=True) == (41,)

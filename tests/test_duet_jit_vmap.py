@@ -260,7 +260,7 @@ def test_dense_custom_backward_equals_autodiff():
     got = jax.jit(jax.grad(loss, argnums=(1, 2)), static_argnums=0)(layers.dense, p, x)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
-    # one input without a gradient (symbolic zero: no cotangent computed for it), either one
+    # the gradient with respect to the parameters alone: x gets no cotangent (a symbolic zero)
     only_p = jax.jit(jax.grad(lambda p: loss(layers.dense, p, x)))(p)
     for a, b in zip(jax.tree.leaves(only_p), jax.tree.leaves(want[0])):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)

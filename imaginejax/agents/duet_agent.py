@@ -196,8 +196,10 @@ class AgentConfig:
         widths = AUTO_VIEW_BUCKETS if self.view_buckets is None else self.view_buckets
         return tuple(int(w) for w in widths if int(w) < full) + (full,)
 
-    def gmap_widths(self, train: bool = False) -> tuple[int, ...]:
-        """The coarse-encoder widths the rollout compiles (the last is always the full n_max + 1).
+    def gmap_widths(self, train: bool = False, cap: int | None = None) -> tuple[int, ...]:
+        """The coarse-encoder widths the rollout compiles (the last is always the full n_max + 1, or
+        ``cap``: a step that can never need more, ``map_width_cap`` / the teacher plan, compiles only
+        the widths below it and the cap itself).
 
         Automatic buckets are off in training rollouts (``train``: dropout on). There an explicit
         ``map_buckets`` / ``view_buckets`` makes every switch branch a jax.checkpoint (the switch saves
@@ -207,14 +209,16 @@ class AgentConfig:
         """
         full = self.n_max + 1
         if self.map_buckets is None and train:
-            return (full,)
-        if self.map_buckets is None:
+            widths = []
+        elif self.map_buckets is None:
             widths, w = [], 16
             while w < full:
                 widths.append(w)
                 w = -(-(w * 3 // 2) // 8) * 8  # x1.5, rounded up to a multiple of 8
         else:
             widths = [int(x) for x in self.map_buckets if int(x) < full]
+        if cap is not None:
+            return tuple(w for w in widths if w < cap) + (cap,)
         return tuple(widths) + (full,)
 
 
@@ -604,9 +608,7 @@ def _navigate_bucketed(params, ctx, nav: dict, num_nodes, view_index, lad_imagin
         return duet.encode_viewpoint(params, ctx, nav["vp_img_embeds"][:, :width], nav["vp_pos_fts"][:, :width],
                                      nav["vp_masks"][:, :width], model_config, rng=rng)
 
-    widths = agent_config.gmap_widths(train)
-    if width_cap is not None:
-        widths = tuple(w for w in widths if w < width_cap) + (width_cap,)
+    widths = agent_config.gmap_widths(train, cap=width_cap)
     # concat_imagine_with='visual': the imagination tokens follow the nodes / views, so a crop would
     # move them and, under dropout, change their masks; training rollouts then keep the full widths
     visual_dropout = train and ctx.imagine_tokens is not None
