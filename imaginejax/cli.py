@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+from imaginejax.errors import ImagineJaxError
 
 # sub-command name -> module defining `register(subparsers)`; the module's parser sets `func`.
 SUBCOMMANDS = {
@@ -17,12 +20,17 @@ SUBCOMMANDS = {
     "imagine": "imaginejax.imagine.cli",
     "analyze": "imaginejax.analysis.cli",
     "train": "train.cli",
+    "predict": "train.predict",
+    "export": "train.export",
+    "data": "imaginejax.data.cli",
     "demo": "train.demo",
 }
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="imaginejax", description=__doc__.splitlines()[0])
+    parser.add_argument("--debug", action="store_true",
+                        help="show the traceback of a project error (also: IMAGINEJAX_DEBUG=1)")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module_name in SUBCOMMANDS.items():
         try:
@@ -51,7 +59,15 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    return int(args.func(args) or 0)
+    debug = args.debug or os.environ.get("IMAGINEJAX_DEBUG", "") not in ("", "0")
+    try:
+        return int(args.func(args) or 0)
+    except ImagineJaxError as exc:
+        # a project error names the file, key, record or setting: one line is the whole message
+        if debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
