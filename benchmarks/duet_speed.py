@@ -41,7 +41,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from imaginejax.runtime import allocator_in_use, reexec_with_jemalloc
+from imaginejax.runtime import CompileClock, allocator_in_use, reexec_with_jemalloc
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
@@ -176,40 +176,6 @@ def machine_info() -> dict:
 
 
 # ------------------------------------------------------------------------------------------ compile time
-
-
-class CompileClock:
-    """Sums JAX's own compile events (tracing, lowering to MLIR, XLA backend compile) while active."""
-
-    EVENTS = {
-        "/jax/core/compile/jaxpr_trace_duration": "trace_s",
-        "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
-        "/jax/core/compile/backend_compile_duration": "backend_compile_s",
-    }
-
-    def __init__(self):
-        import jax.monitoring
-
-        self.totals = {v: 0.0 for v in self.EVENTS.values()}
-        self.active = False
-        jax.monitoring.register_event_duration_secs_listener(self._on_event)
-
-    def _on_event(self, event, duration, **_):
-        if self.active and event in self.EVENTS:
-            self.totals[self.EVENTS[event]] += float(duration)
-
-    def __enter__(self):
-        self.totals = {v: 0.0 for v in self.EVENTS.values()}
-        self.active = True
-        return self
-
-    def __exit__(self, *exc):
-        self.active = False
-
-    def summary(self) -> dict:
-        out = {k: round(v, 3) for k, v in self.totals.items()}
-        out["compile_s"] = round(sum(self.totals.values()), 3)
-        return out
 
 
 # ------------------------------------------------------------------------------------------ overrides

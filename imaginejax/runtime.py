@@ -93,3 +93,59 @@ def reexec_with_jemalloc() -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os.execve(sys.executable, list(sys.orig_argv), env)
+
+
+# ----------------------------------------------------------------------------------------------
+# Compile time, from JAX's own events
+
+
+class CompileClock:
+    """Sums JAX's own compile events (tracing, lowering to MLIR, XLA backend compile) while active.
+
+        with CompileClock() as clock:
+            run()
+        clock.summary()   # {'trace_s', 'lower_s', 'backend_compile_s', 'compile_s'}
+
+    One JAX listener serves every clock of the process (listeners cannot be removed), so clocks may be
+    made as often as needed; nested or concurrent clocks each count the events while they are active.
+    """
+
+    EVENTS = {
+        "/jax/core/compile/jaxpr_trace_duration": "trace_s",
+        "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+        "/jax/core/compile/backend_compile_duration": "backend_compile_s",
+    }
+    _active: list["CompileClock"] = []
+    _listening = False
+
+    def __init__(self):
+        self.totals = {v: 0.0 for v in self.EVENTS.values()}
+        if not CompileClock._listening:
+            import jax.monitoring
+
+            jax.monitoring.register_event_duration_secs_listener(CompileClock._on_event)
+            CompileClock._listening = True
+
+    @staticmethod
+    def _on_event(event, duration, **_):
+        name = CompileClock.EVENTS.get(event)
+        if name is not None:
+            for clock in CompileClock._active:
+                clock.totals[name] += float(duration)
+
+    def __enter__(self):
+        self.totals = {v: 0.0 for v in self.EVENTS.values()}
+        CompileClock._active.append(self)
+        return self
+
+    def __exit__(self, *exc):
+        CompileClock._active.remove(self)
+
+    @property
+    def seconds(self) -> float:
+        return float(sum(self.totals.values()))
+
+    def summary(self) -> dict:
+        out = {k: round(v, 3) for k, v in self.totals.items()}
+        out["compile_s"] = round(self.seconds, 3)
+        return out

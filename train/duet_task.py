@@ -34,6 +34,7 @@ from imaginejax.agents import duet_agent as A
 from imaginejax.data.r2r import Episode
 from imaginejax.errors import ConfigError
 from imaginejax.models import duet
+from train.evaluation import has_ground_truth, predict_episodes, reads_flags
 from train.loop import BucketedBatches
 
 IMAGINATION_MODES = ("normal", "none", "null", "wrong", "goal")
@@ -89,7 +90,8 @@ class DuetTask:
 
     @classmethod
     def from_data_dir(cls, data_dir, model_config: duet.DuetConfig, agent_config: A.AgentConfig | None = None, *,
-                      view_features, imagination_files: Mapping[str, Any], noun_phrase_files: Mapping[str, Any],
+                      view_features, imagination_files: Mapping[str, Any] | None,
+                      noun_phrase_files: Mapping[str, Any] | None,
                       splits=("train", "val_unseen"), batch_size: int = 8, seed: int = 0,
                       single_text_bucket: bool = False) -> "DuetTask":
         """A data folder laid out like the public data (connectivity/, R2R/, FGR2R/, R2R-Imagine/), the
@@ -100,6 +102,8 @@ class DuetTask:
 
         single_text_bucket: pad every instruction to the longest one (one compiled program for
         training and one for evaluation; right for small worlds), else buckets of 48 ... 256 tokens.
+        imagination_files / noun_phrase_files None: no imaginations loaded (a base DUET; only the
+        imagination mode 'none' runs). A split without ground-truth paths (test) gets no evaluator.
         """
         import os
 
@@ -115,18 +119,22 @@ class DuetTask:
         episodes, imaginations, nps, evaluators, subs = {}, {}, {}, {}, {}
         with ViewFeatureStore(view_features, feat_dim) as views:
             for split in splits:
-                eps = load_r2r_split(data_dir, split, imagine_flags=True, tokenize=True)
+                eps = load_r2r_split(data_dir, split, imagine_flags=reads_flags(data_dir, split, imagination_files),
+                                     tokenize=True)
                 check_episodes_on_graphs(eps, graphs)
                 views.check(required_viewpoints(eps, graphs))
                 episodes[split] = eps
-                with ImaginationStore(imagination_files[split], model_config.imagination_feat_size) as store:
-                    store.check(eps)
-                    imaginations[split] = {
-                        e.instr_id: store.get(e.instr_id, sum(map(bool, e.imagine_flags or ()))) for e in eps}
-                nps[split] = BT.load_noun_phrase_segments(noun_phrase_files[split])
+                if imagination_files is not None:
+                    with ImaginationStore(imagination_files[split], model_config.imagination_feat_size) as store:
+                        store.check(eps)
+                        imaginations[split] = {
+                            e.instr_id: store.get(e.instr_id, sum(map(bool, e.imagine_flags or ()))) for e in eps}
+                    nps[split] = BT.load_noun_phrase_segments(noun_phrase_files[split])
+                else:
+                    nps[split] = {}
                 if agent_config is not None and agent_config.sub_instruction_text:
                     subs[split] = BT.load_sub_instruction_spans(noun_phrase_files[split])
-                if split != "train":
+                if split != "train" and has_ground_truth(eps):
                     evaluators[split] = R2REvaluator.from_data_dir(data_dir, split, graphs=graphs)
             table = views.table(env_world.feature_keys)
         longest = max(len(e.instr_encoding) for eps in episodes.values() for e in eps)
@@ -182,7 +190,7 @@ class DuetTask:
                 with ImaginationStore(imagination_files[split], model_config.imagination_feat_size) as store:
                     store.check(eps)
                     imaginations[split] = {e.instr_id: store.get(e.instr_id, 1) for e in eps}
-                if split != "train":
+                if split != "train" and has_ground_truth(eps):
                     evaluators[split] = ReverieEvaluator.from_data_dir(data_dir, split, version=version,
                                                                        bbox_file=bbox_file, graphs=graphs)
             table = views.table(env_world.feature_keys)
@@ -238,6 +246,13 @@ class DuetTask:
     def _episodes_and_features(self, split: str, imaginations: str):
         if imaginations not in IMAGINATION_MODES:
             raise ConfigError(f"imaginations must be one of {IMAGINATION_MODES}, got {imaginations!r}")
+        if split not in self.episodes:
+            raise ConfigError(f"split {split!r} is not loaded (loaded: {sorted(self.episodes)})")
+        if imaginations == "none":
+            return self.episodes[split], None
+        if split not in self.imaginations:
+            raise ConfigError(f"imaginations={imaginations!r} needs imagination features, and none are loaded for "
+                              f"split {split!r} (a model without imaginations runs with 'none')")
         eps, feats = self.episodes[split], self.imaginations[split]
         if imaginations == "wrong":
             feats = wrong_imaginations(eps, feats, self.seed)
@@ -271,35 +286,52 @@ class DuetTask:
 
     # -------------------------------------------------------------------------------- evaluation
 
-    def predict(self, params, split: str, imaginations: str = "normal") -> list[dict]:
+    def predict(self, params, split: str, imaginations: str = "normal", *, mesh=None,
+                per_device_batch: int | None = None, progress: bool = False, with_stats: bool = False):
+        """Argmax rollouts of ``split`` -> DUET-format records (``predObjId`` for REVERIE), data-parallel
+        over ``mesh`` (train/evaluation.py; default one device); ``with_stats``: also the PredictStats."""
         eps, feats = self._episodes_and_features(split, imaginations)
         # evaluation always uses a GraphMap that cannot overflow (check_output would refuse otherwise)
         agent = dataclasses.replace(self.agent_config, null_imaginations=(imaginations == "null"),
                                     n_max=max(self.agent_config.n_max, self.eval_n_max))
-        records = []
-        for group in BT.bucketed_batches(eps, self.buckets):
-            batch, meta = self.make_batch(group, feats, split)
-            out = A.jit_rollout(params, batch, None, env=self.eval_env or self.env, model_config=self.model_config,
-                                agent_config=agent, mode="argmax")
-            A.check_output(out, meta, where=f"{split} ({imaginations} imaginations)")
-            records += A.predictions(out, self.world, meta, reverie=self.task == "reverie")
-        return records
+        where = f"{split} ({imaginations} imaginations)"
 
-    def evaluate(self, params, split: str, imaginations: str = "normal") -> dict[str, float]:
+        def rollout(p, batch, env):
+            return A.jit_rollout(p, batch, None, env=env, model_config=self.model_config, agent_config=agent,
+                                 mode="argmax")
+
+        def decode(out, meta):
+            A.check_output(out, meta, where=where)
+            return A.predictions(out, self.world, meta, reverie=self.task == "reverie")
+
+        records, stats = predict_episodes(
+            eps, self.buckets, make_batch=lambda group: self.make_batch(group, feats, split), rollout=rollout,
+            decode=decode, params=params, device_inputs=self.eval_env or self.env, mesh=mesh,
+            per_device_batch=per_device_batch, progress=progress, desc=f"predict {split}")
+        return (records, stats) if with_stats else records
+
+    def evaluate(self, params, split: str, imaginations: str = "normal", *, mesh=None,
+                 progress: bool = False) -> dict[str, float]:
+        records = self.predict(params, split, imaginations, mesh=mesh, progress=progress)
+        return self.score(records, split, imaginations)[0]
+
+    def score(self, records, split: str, imaginations: str = "normal"):
+        """(summary, EvalResult) of DUET-format records on ``split`` (the original's metrics, x100)."""
         from imaginejax.eval.evaluator import parse_predictions
 
-        records = self.predict(params, split, imaginations)
+        if split not in self.evaluators:
+            raise ConfigError(f"split {split!r} has no ground truth to score (scored splits: {sorted(self.evaluators)})")
         preds = parse_predictions(records, source=f"{split} predictions ({imaginations} imaginations)")
         result = self.evaluators[split].evaluate(preds)
         summary = dict(result.summary)
         if self.task == "reverie":  # DUET's REVERIE summary has no NE; eval_release.py's nav_error
             summary["nav_error"] = float(np.mean(result.per_episode["nav_error"]))
-        return summary
+        return summary, result
 
     def eval_fn(self, split: str = "val_unseen", imaginations: str = "normal"):
-        """For train.loop.train: validation on `split` every eval_every iterations."""
-        def fn(params, iteration):
-            return {split: self.evaluate(params, split, imaginations)}
+        """For train.loop.train: validation on `split` every eval_every iterations, over the run's mesh."""
+        def fn(params, iteration, *, mesh=None, progress=False):
+            return {split: self.evaluate(params, split, imaginations, mesh=mesh, progress=progress)}
         return fn
 
 

@@ -43,6 +43,7 @@ from imaginejax.errors import ConfigError
 from imaginejax.models import hamt
 from imaginejax.optim.three_stage import ThreeStageConfig
 from train.duet_task import IMAGINATION_MODES, goal_only, wrong_imaginations
+from train.evaluation import has_ground_truth, predict_episodes, reads_flags
 from train.loop import BucketedBatches
 
 # The parts VLN-Imagine adds to HAMT: the only leaves a base HAMT checkpoint may lack.
@@ -229,7 +230,8 @@ class HamtTask:
         episodes, imaginations, nps, evaluators = {}, {}, {}, {}
         with ViewFeatureStore(view_features, feat_dim) as views:
             for split in splits:
-                eps = load_r2r_split(data_dir, split, imagine_flags=True, tokenize=True, max_instr_len=max_instr_len)
+                eps = load_r2r_split(data_dir, split, imagine_flags=reads_flags(data_dir, split, imagination_files),
+                                     tokenize=True, max_instr_len=max_instr_len)
                 check_episodes_on_graphs(eps, graphs)
                 views.check(required_viewpoints(eps, graphs))
                 episodes[split] = eps
@@ -242,8 +244,10 @@ class HamtTask:
                         imaginations[split] = {
                             e.instr_id: store.get(e.instr_id, sum(map(bool, e.imagine_flags or ()))) for e in eps}
                     nps[split] = BT.load_noun_phrase_segments(noun_phrase_files[split])
-                # the train split too: the original's val_train_seen (the agent on its own training episodes)
-                evaluators[split] = R2REvaluator.from_data_dir(data_dir, split, graphs=graphs)
+                # the train split too: the original's val_train_seen (the agent on its own training episodes);
+                # a split without ground-truth paths (test) is scored by the leaderboard only
+                if has_ground_truth(eps):
+                    evaluators[split] = R2REvaluator.from_data_dir(data_dir, split, graphs=graphs)
             table = views.table(env_world.feature_keys)
         longest = max(len(e.instr_encoding) for eps in episodes.values() for e in eps)
         most = max(len(e.imagine_flags or ()) for eps in episodes.values() for e in eps)
@@ -330,30 +334,50 @@ class HamtTask:
 
     # -------------------------------------------------------------------------------- evaluation
 
-    def predict(self, params, split: str, imaginations: str = "normal") -> list[dict]:
+    def predict(self, params, split: str, imaginations: str = "normal", *, mesh=None,
+                per_device_batch: int | None = None, progress: bool = False, with_stats: bool = False):
+        """Argmax rollouts of ``split`` -> HAMT-format records, data-parallel over ``mesh``
+        (train/evaluation.py). ``params``: the agent tree (VLN-BERT + 'critic') or the VLN-BERT params
+        alone; the critic is never applied here (a checkpoint's critic need not even fit the model)."""
         eps, feats = self._episodes_and_features(split, imaginations)
         agent_config = self.agent_for(imaginations)
-        records = []
-        for group in BT.bucketed_batches(eps, self.buckets):
-            batch, meta = self.make_batch(group, feats, split, null=imaginations == "null")
-            records += argmax_predictions(params, batch, meta, env=self.env, world=self.world,
-                                          model_config=self.model_config, agent_config=agent_config,
-                                          where=f"{split} ({imaginations} imaginations)")
-        return records
+        vln_bert = H.split_agent_params(params)[0] if H.CRITIC_KEY in params else params
+        where = f"{split} ({imaginations} imaginations)"
 
-    def evaluate(self, params, split: str, imaginations: str = "normal") -> dict[str, float]:
+        def rollout(p, batch, env):
+            return H.jit_rollout(p, None, batch, None, env=env, model_config=self.model_config,
+                                 agent_config=agent_config, mode="argmax")
+
+        def decode(out, meta):
+            H.check_output(out, meta, where=where)
+            return H.predictions(out, self.world, meta)
+
+        records, stats = predict_episodes(
+            eps, self.buckets, make_batch=lambda group: self.make_batch(group, feats, split,
+                                                                        null=imaginations == "null"),
+            rollout=rollout, decode=decode, params=vln_bert, device_inputs=self.env, mesh=mesh,
+            per_device_batch=per_device_batch, progress=progress, desc=f"predict {split}")
+        return (records, stats) if with_stats else records
+
+    def evaluate(self, params, split: str, imaginations: str = "normal", *, mesh=None,
+                 progress: bool = False) -> dict[str, float]:
+        records = self.predict(params, split, imaginations, mesh=mesh, progress=progress)
+        return self.score(records, split, imaginations)[0]
+
+    def score(self, records, split: str, imaginations: str = "normal"):
+        """(summary, EvalResult) of HAMT-format records on ``split`` (the original's metrics, x100)."""
         from imaginejax.eval.evaluator import parse_predictions
 
         if split not in self.evaluators:
-            raise ConfigError(f"no evaluator for split {split!r} (evaluated splits: {sorted(self.evaluators)})")
-        records = self.predict(params, split, imaginations)
+            raise ConfigError(f"split {split!r} has no ground truth to score (scored splits: {sorted(self.evaluators)})")
         preds = parse_predictions(records, source=f"{split} predictions ({imaginations} imaginations)")
-        return dict(self.evaluators[split].evaluate(preds).summary)
+        result = self.evaluators[split].evaluate(preds)
+        return dict(result.summary), result
 
     def eval_fn(self, split: str = "val_unseen", imaginations: str = "normal"):
-        """For train.loop.train: validation on `split` every eval_every iterations."""
-        def fn(params, iteration):
-            return {split: self.evaluate(params, split, imaginations)}
+        """For train.loop.train: validation on `split` every eval_every iterations, over the run's mesh."""
+        def fn(params, iteration, *, mesh=None, progress=False):
+            return {split: self.evaluate(params, split, imaginations, mesh=mesh, progress=progress)}
         return fn
 
 
@@ -371,11 +395,3 @@ def make_env(world, table, model_config: hamt.HAMTConfig):
 
 def hamt_loss(params, batch, rng, *, env, model_config, agent_config):
     return H.hamt_loss(params, batch, rng, env=env, model_config=model_config, agent_config=agent_config)
-
-
-def argmax_predictions(params, batch, meta, *, env, world, model_config, agent_config, where: str) -> list[dict]:
-    vln_bert, critic = H.split_agent_params(params)
-    out = H.jit_rollout(vln_bert, critic, batch, None, env=env, model_config=model_config, agent_config=agent_config,
-                        mode="argmax")
-    H.check_output(out, meta, where=where)
-    return H.predictions(out, world, meta)

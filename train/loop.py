@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import math
 import os
 import pathlib
@@ -430,7 +431,9 @@ def train(config: TrainConfig, *, loss_fn: Callable, data: BucketedBatches, init
     data: `BucketedBatches` (or anything with `batch(seed, iteration)` giving a host pytree).
     init_params: a params tree, or `init(rng) -> params` called with fold_in(key(seed), 0) (needed for a
         seed sweep to give members their own initialisation; see `initial_params`).
-    eval_fn(params, iteration) -> {split: {metric: value}}: validation (float32 master params).
+    eval_fn(params, iteration) -> {split: {metric: value}}: validation (float32 master params); an
+        eval_fn with keyword parameters ``mesh`` and ``progress`` (the tasks' ``eval_fn``) gets the run's
+        mesh, over which it shards the split (train/evaluation.py), and shows a progress bar.
     mesh: default `parallel.data_mesh()` (every device). device_inputs: replicated once on the mesh.
     optimizer: default `three_stage_adamw(config.optimizer_config())`.
     resume: continue from the latest checkpoint in workdir/checkpoints when there is one.
@@ -447,6 +450,8 @@ def train(config: TrainConfig, *, loss_fn: Callable, data: BucketedBatches, init
         raise ConfigError(f"batch_size {config.batch_size} is not divisible by the {parallel.data_size(mesh)} "
                           "devices of the mesh")
     main_process = jax.process_index() == 0
+    if eval_fn is not None and {"mesh", "progress"} <= set(inspect.signature(eval_fn).parameters):
+        eval_fn = functools.partial(eval_fn, mesh=mesh, progress=config.progress and main_process)
 
     # -- the compiled step ----------------------------------------------------------------------
     rep = parallel.replicated(mesh)

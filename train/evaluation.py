@@ -1,0 +1,109 @@
+"""Data-parallel evaluation: a split's episodes in global batches over every device of the mesh.
+
+    records, stats = predict_episodes(episodes, buckets, make_batch=..., rollout=..., decode=...,
+                                      mesh=mesh, per_device_batch=8, progress=True)
+
+The global batch is ``per_device_batch x devices`` (all processes' devices): the episodes are grouped by
+text bucket (`batching.bucketed_batches`), each group padded to the global batch (padding items start
+ended and are dropped when decoding), split over the mesh's ``data`` axis (`parallel.shard_batch`; every
+process builds the same host batch and puts its own devices' rows), and rolled out with the parameters
+and the environment replicated once per call. Each episode's rollout depends only on its own inputs, so
+the trajectories are the same for any batch size and device count (tests/test_predict.py checks 1 vs 4
+devices and two batch sizes).
+
+Both agents' ``predict`` (train/duet_task.py, train/hamt_task.py), the `imaginejax predict` command and the
+train loop's periodic validation go through here.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from typing import Any, Callable, Sequence
+
+import jax
+
+from imaginejax import parallel
+from imaginejax.agents import batching as BT
+from imaginejax.data import layout
+from imaginejax.runtime import CompileClock
+
+
+@dataclasses.dataclass
+class PredictStats:
+    """What one pass over a split cost."""
+
+    episodes: int
+    batches: int
+    global_batch: int
+    devices: int
+    wall_s: float          # the whole pass: batching, replication, compiles, rollouts, decoding
+    compile_s: float       # JAX's trace + lowering + XLA compile events during the pass
+    text_buckets: tuple[int, ...]  # the text lengths compiled for (one program each)
+
+    @property
+    def episodes_per_s(self) -> float:
+        return self.episodes / self.wall_s if self.wall_s > 0 else 0.0
+
+    def as_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["text_buckets"] = list(self.text_buckets)
+        d["episodes_per_s"] = round(self.episodes_per_s, 4)
+        d["wall_s"], d["compile_s"] = round(self.wall_s, 3), round(self.compile_s, 3)
+        return d
+
+
+def predict_episodes(episodes: Sequence, buckets: BT.BucketConfig, *,
+                     make_batch: Callable[[list], tuple[Any, BT.BatchMeta]],
+                     rollout: Callable[[Any, Any, Any], Any],
+                     decode: Callable[[Any, BT.BatchMeta], list[dict]],
+                     params: Any, device_inputs: Any, mesh=None, per_device_batch: int | None = None,
+                     progress: bool = False, desc: str = "predict") -> tuple[list[dict], PredictStats]:
+    """Run ``rollout(params, batch, device_inputs)`` over ``episodes`` on ``mesh`` (default: one device).
+
+    make_batch(episodes) -> (host batch padded to the global batch, meta); decode(host output, meta) ->
+    one record per real episode (it checks the output). per_device_batch: default ``buckets.batch_size``.
+    Returns the records in bucket order and the pass's :class:`PredictStats`.
+    """
+    mesh = mesh if mesh is not None else parallel.data_mesh(1)
+    devices = parallel.data_size(mesh)
+    per_device = int(per_device_batch or buckets.batch_size)
+    global_buckets = dataclasses.replace(buckets, batch_size=per_device * devices)
+    groups = BT.bucketed_batches(list(episodes), global_buckets)
+    bar = None
+    if progress and jax.process_index() == 0:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(episodes), desc=desc, unit="ep", dynamic_ncols=True)
+    t0 = time.perf_counter()
+    records: list[dict] = []
+    lengths = set()
+    with CompileClock() as clock:
+        params = parallel.replicate(params, mesh)
+        device_inputs = parallel.replicate(device_inputs, mesh)
+        for group in groups:
+            batch, meta = make_batch(group)
+            lengths.add(meta.text_len)
+            out = rollout(params, parallel.shard_batch(batch, mesh), device_inputs)
+            records += decode(parallel.to_host(out), meta)
+            if bar is not None:
+                bar.update(len(group))
+    if bar is not None:
+        bar.close()
+    stats = PredictStats(episodes=len(records), batches=len(groups), global_batch=global_buckets.batch_size,
+                         devices=devices, wall_s=time.perf_counter() - t0, compile_s=clock.seconds,
+                         text_buckets=tuple(sorted(lengths)))
+    return records, stats
+
+
+def has_ground_truth(episodes: Sequence) -> bool:
+    """Whether a split can be scored locally: its paths go beyond the start viewpoint (R2R / REVERIE test
+    annotations hold the start only; they are scored by the leaderboard, from a submission)."""
+    return any(len(e.path) > 1 for e in episodes)
+
+
+def reads_flags(data_dir, split: str, imagination_files) -> bool:
+    """Whether a task loads the R2R-Imagine flags of ``split``: always with imaginations; without them
+    (a base model) only when the flags file exists, so a split the flags were never made for (test)
+    still runs while every other split keeps the FG-R2R episode order it trains and evaluates in."""
+    return imagination_files is not None or os.path.exists(layout.imagine_flags(data_dir, split))
