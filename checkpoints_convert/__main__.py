@@ -16,52 +16,40 @@ import time
 from imaginejax.errors import ImagineJaxError
 
 
-def _detect_model(path: pathlib.Path, forced: str | None) -> str:
+def _detect_model(path: pathlib.Path, forced: str | None, loaded) -> str:
     if forced:
         return forced
     from checkpoints_convert import torch_io
 
-    sd = torch_io.split_agent_checkpoint(torch_io.load_torch_file(path), path=path)["vln_bert"]
-    if any(k.startswith("global_encoder.") for k in sd):
-        return "duet"
-    if any(k.startswith("hist_embeddings.") for k in sd):
-        return "hamt"
-    raise ImagineJaxError(f"{path}: neither a DUET (global_encoder.*) nor a HAMT (hist_embeddings.*) checkpoint")
-
-
-def _heads_from_config_json(path: pathlib.Path) -> int | None:
-    cfg = path.parent / "config.json"
-    if cfg.is_file():
-        try:
-            return json.loads(cfg.read_text()).get("num_attention_heads")
-        except json.JSONDecodeError:
-            return None
-    return None
+    sd = torch_io.split_agent_checkpoint(loaded, path=path)["vln_bert"]
+    return torch_io.detect_model(sd, where=str(path))
 
 
 def cmd_import(args) -> int:
+    from checkpoints_convert import torch_io
     from imaginejax.checkpoint import save_model, tree_to_numpy
 
     src = pathlib.Path(args.checkpoint)
-    model = _detect_model(src, args.model)
-    heads = args.num_heads or _heads_from_config_json(src)
     t0 = time.time()
+    loaded = torch_io.load_torch_file(src)
+    model = _detect_model(src, args.model, loaded)
     if model == "duet":
         from checkpoints_convert.duet import import_duet_checkpoint
 
-        params, critic, config = import_duet_checkpoint(src, num_heads=heads, og_head_path=args.og_head)
+        params, critic, config = import_duet_checkpoint(src, num_heads=args.num_heads, og_head_path=args.og_head,
+                                                        loaded=loaded)
     else:
         from checkpoints_convert.hamt import import_hamt_checkpoint
 
-        params, critic, config = import_hamt_checkpoint(src, num_heads=heads)
+        params, critic, config = import_hamt_checkpoint(src, num_heads=args.num_heads, loaded=loaded)
     out = save_model(args.out, tree_to_numpy(params), model=model, config=dataclasses.asdict(config),
                      critic=None if critic is None else tree_to_numpy(critic), source=str(src),
                      overwrite=args.overwrite)
     import jax
 
     n = sum(x.size for x in jax.tree_util.tree_leaves(params))
-    print(f"{model}: {n:,} parameters ({len(jax.tree_util.tree_leaves(params))} tensors) -> {out} "
-          f"[{time.time() - t0:.1f} s]")
+    print(f"{model}: {n:,} parameters ({len(jax.tree_util.tree_leaves(params))} tensors"
+          f"{', critic' if critic is not None else ', no critic'}) -> {out} [{time.time() - t0:.1f} s]")
     print(json.dumps(dataclasses.asdict(config), sort_keys=True))
     return 0
 
@@ -120,17 +108,18 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--num-heads", type=int, help="attention heads (default: config.json beside the "
                    "checkpoint, else hidden/64 for hidden >= 256)")
     q.add_argument("--og-head", help="extra state dict merged in (e.g. a REVERIE og_head)")
-    q.add_argument("--overwrite", action="store_true")
+    q.add_argument("--overwrite", action="store_true",
+                   help="replace an existing output directory as a whole (nothing of the old one is kept)")
     q.set_defaults(func=cmd_import)
 
     e = sub.add_parser("export", help="imaginejax model directory -> original PyTorch layout")
-    e.add_argument("model_dir")
+    e.add_argument("model_dir", help="imaginejax model directory (config.json + params/)")
     e.add_argument("--out", required=True, help="output checkpoint file")
     e.set_defaults(func=cmd_export)
 
     c = sub.add_parser("check-fixture", help="replay a reference fixture and compare every output")
     c.add_argument("fixture_dir")
-    c.add_argument("--num-heads", type=int)
+    c.add_argument("--num-heads", type=int, help="attention heads (default: the fixture's config.json)")
     c.add_argument("-v", "--verbose", action="store_true", help="print every comparison, not only failures")
     c.set_defaults(func=cmd_check_fixture)
     return p

@@ -6,7 +6,9 @@
 """
 from __future__ import annotations
 
+import json
 import os
+import pathlib
 import re
 from typing import Mapping
 
@@ -207,13 +209,31 @@ def convert_duet_state_dict(
     return params, config
 
 
+def heads_from_config_json(path: str | os.PathLike) -> int | None:
+    """`num_attention_heads` of a `config.json` beside the checkpoint (e.g. the duet_tiny fixture's), if any."""
+    cfg = pathlib.Path(path).parent / "config.json"
+    if not cfg.is_file():
+        return None
+    try:
+        obj = json.loads(cfg.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"{cfg}: cannot read as JSON: {exc}") from exc
+    heads = obj.get("num_attention_heads") if isinstance(obj, dict) else None
+    return None if heads is None else int(heads)
+
+
 def import_duet_checkpoint(path: str | os.PathLike, *, num_heads: int | None = None,
-                           og_head_path: str | os.PathLike | None = None, **overrides):
+                           og_head_path: str | os.PathLike | None = None, loaded=None, **overrides):
     """Original agent checkpoint file -> (params, critic_params or None, config).
 
+    `num_heads` defaults to a `config.json` beside the checkpoint, else hidden / 64 (hidden >= 256).
     `og_head_path`: extra tensors (e.g. the fixture's `reverie_og_head.pt`) merged in before conversion.
+    `loaded`: the file's `torch_io.load_torch_file` object when the caller has read it already.
     """
-    parts = torch_io.split_agent_checkpoint(torch_io.load_torch_file(path), path=path)
+    if num_heads is None:
+        num_heads = heads_from_config_json(path)
+    obj = torch_io.load_torch_file(path) if loaded is None else loaded
+    parts = torch_io.split_agent_checkpoint(obj, path=path)
     sd = dict(parts["vln_bert"])
     if og_head_path is not None:
         extra = torch_io.split_agent_checkpoint(torch_io.load_torch_file(og_head_path), path=og_head_path)

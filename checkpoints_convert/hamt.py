@@ -8,7 +8,7 @@ Accepted layouts (all normalised by `torch_io.split_agent_checkpoint` or here):
     heads (mlm, sprel, mrc, itm) are ignored, as `get_vlnbert_models` / `from_pretrained` do.
 The config is inferred from the tensor shapes (layers, hidden, vocab, feature sizes, the history
 position table size 50 or 100, the imagination modules); the number of heads (not visible in any
-shape) comes from the argument, a `config.json` next to the checkpoint, or bert-base (12 for H 768).
+shape) comes from the argument, a `config.json` next to the checkpoint, or hidden / 64 (12 for H 768).
 """
 from __future__ import annotations
 
@@ -247,12 +247,14 @@ def infer_hamt_config(
     if num_heads is None:
         num_heads = navcmt.get("num_attention_heads")
     if num_heads is None:
-        if hidden != 768:
+        # 64-d heads as bert-base (768 -> 12, which every HAMT model starts from); a small hidden size
+        # is ambiguous (the tiny fixtures use 16-d heads)
+        if hidden < 256 or hidden % 64:
             raise ConfigError(
                 f"{where}: the number of attention heads is not in the tensors; pass num_heads or put a "
                 f"config.json (num_attention_heads) next to the checkpoint (hidden size {hidden})"
             )
-        num_heads = 12  # bert-base-uncased, which every HAMT model starts from
+        num_heads = hidden // 64
     fields["num_attention_heads"] = int(num_heads)
     return HAMTConfig(**fields)
 
@@ -287,9 +289,11 @@ def _pretrain_to_navcmt(obj: Mapping[str, Any], where: str) -> dict[str, Any]:
     return kept
 
 
-def read_hamt_state_dicts(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """(NavCMT state dict, critic state dict) as prefix-free numpy arrays, from any accepted layout."""
-    obj = torch_io.load_torch_file(path)
+def read_hamt_state_dicts(path: str | os.PathLike, *, loaded: Any = None
+                          ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(NavCMT state dict, critic state dict) as prefix-free numpy arrays, from any accepted layout
+    (`loaded`: the file's `torch_io.load_torch_file` object when the caller has read it already)."""
+    obj = torch_io.load_torch_file(path) if loaded is None else loaded
     if _is_pretrain_layout(obj):
         obj = _pretrain_to_navcmt(obj, str(path))
     parts = torch_io.split_agent_checkpoint(obj, path=path)
@@ -313,6 +317,7 @@ def import_hamt_checkpoint(
     num_heads: int | None = None,
     *,
     config_json: str | os.PathLike | Mapping[str, Any] | None = None,
+    loaded: Any = None,
 ) -> tuple[dict, dict | None, HAMTConfig]:
     """Read a HAMT / HAMT-Imagine checkpoint -> (params, critic_params or None, config).
 
@@ -324,7 +329,7 @@ def import_hamt_checkpoint(
         config_json = path.parent / "config.json"
     if config_json is not None and not isinstance(config_json, Mapping):
         config_json = load_config_json(config_json)
-    sd, critic_sd = read_hamt_state_dicts(path)
+    sd, critic_sd = read_hamt_state_dicts(path, loaded=loaded)
     config = infer_hamt_config(sd, critic_sd, num_heads=num_heads, config_json=config_json, where=str(path))
     params, critic = convert_state_dicts(sd, critic_sd, config, where=str(path))
     return params, critic, config

@@ -1,7 +1,8 @@
 """Declarative conversion tables: source tensor name -> target params path + transform.
 
 A table is a list of `Rule`s built from a model config. Applying a table is strict: every
-missing, unexpected or mis-shaped tensor is collected and reported in ONE `CheckpointError`.
+missing, unexpected, mis-shaped or non-float tensor and every tensor holding NaN / Inf is collected
+and reported in ONE `CheckpointError`.
 Every transform is exactly invertible, so JAX -> PyTorch -> JAX is bit-exact.
 
 Transforms:
@@ -157,7 +158,8 @@ def get_path(tree: Any, path: Path) -> Any:
 
 
 def check_state_dict(state_dict: Mapping[str, Any], rules: Sequence[Rule], *, what: str) -> None:
-    """Raise ONE CheckpointError listing every missing, unexpected and mis-shaped tensor."""
+    """Raise ONE CheckpointError listing every missing, unexpected, mis-shaped, non-float and
+    non-finite tensor."""
     expected = {}
     for r in rules:
         expected.setdefault(r.source, r.shape)
@@ -168,9 +170,20 @@ def check_state_dict(state_dict: Mapping[str, Any], rules: Sequence[Rule], *, wh
         for k in set(expected) & set(state_dict)
         if tuple(np.shape(state_dict[k])) != tuple(expected[k])
     )
-    if missing or unexpected or misshaped:
-        lines = [f"{what}: the checkpoint does not match the model layout"]
-        for title, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)):
+    # Every tensor of the tables is a float weight: an integer / bool tensor or a NaN / Inf value
+    # means a corrupt or foreign file, which would otherwise load and navigate wrongly.
+    non_float, non_finite = [], []
+    for k in sorted(set(expected) & set(state_dict)):
+        a = np.asarray(state_dict[k])
+        if not np.issubdtype(a.dtype, np.floating):
+            non_float.append(f"{k}: dtype {a.dtype}")
+        elif not np.isfinite(a).all():
+            n_nan, n_inf = int(np.isnan(a).sum()), int(np.isinf(a).sum())
+            non_finite.append(f"{k}: {n_nan} NaN, {n_inf} Inf of {a.size} values")
+    if missing or unexpected or misshaped or non_float or non_finite:
+        lines = [f"{what}: the checkpoint does not fit the model (layout, dtypes or values)"]
+        for title, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped),
+                             ("non-float", non_float), ("non-finite", non_finite)):
             if items:
                 lines.append(f"  {len(items)} {title} tensor(s):")
                 lines += [f"    {x}" for x in items]

@@ -39,12 +39,28 @@ def load_torch_file(path: str | os.PathLike) -> Any:
 def to_numpy_state_dict(sd: Mapping[str, Any], *, where: str) -> dict[str, np.ndarray]:
     import torch
 
-    out = {}
+    out, bad = {}, []
     for k, v in sd.items():
         if not isinstance(v, torch.Tensor):
-            raise CheckpointError(f"{where}: entry {k!r} is a {type(v).__name__}, not a tensor")
-        out[k] = v.detach().cpu().numpy()
+            bad.append(f"{k!r} is a {type(v).__name__}, not a tensor")
+            continue
+        try:
+            out[k] = v.detach().cpu().numpy()
+        except TypeError:  # e.g. bfloat16, which numpy has no type for
+            bad.append(f"{k!r} has dtype {v.dtype}, which numpy cannot hold (save it as float32)")
+    if bad:
+        raise CheckpointError(f"{where}: {len(bad)} unreadable entr{'y' if len(bad) == 1 else 'ies'}: "
+                              + "; ".join(bad))
     return out
+
+
+def detect_model(state_dict: Mapping[str, Any], *, where: str) -> str:
+    """'duet' or 'hamt' from a prefix-free VLN-BERT state dict (`split_agent_checkpoint(...)['vln_bert']`)."""
+    if any(k.startswith("global_encoder.") for k in state_dict):
+        return "duet"
+    if any(k.startswith("hist_embeddings.") for k in state_dict):
+        return "hamt"
+    raise CheckpointError(f"{where}: neither a DUET (global_encoder.*) nor a HAMT (hist_embeddings.*) checkpoint")
 
 
 def strip_prefix(sd: Mapping[str, np.ndarray], prefix: str) -> dict[str, np.ndarray]:
