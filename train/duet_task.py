@@ -261,8 +261,8 @@ class DuetTask:
             eps, feats = goal_only(eps, feats)
         return eps, (None if imaginations == "none" else feats)
 
-    def make_batch(self, episodes, features, split):
-        batch, meta = BT.make_batch(episodes, self.world, self.buckets, imaginations=features,
+    def make_batch(self, episodes, features, split, buckets: BT.BucketConfig | None = None):
+        batch, meta = BT.make_batch(episodes, self.world, buckets or self.buckets, imaginations=features,
                                     noun_phrase_segs=self.noun_phrases[split],
                                     imagination_dim=self.model_config.imagination_feat_size, task=self.task,
                                     sub_instr_spans=None if not self.sub_instructions else self.sub_instructions[split])
@@ -306,7 +306,7 @@ class DuetTask:
             return A.predictions(out, self.world, meta, reverie=self.task == "reverie")
 
         records, stats = predict_episodes(
-            eps, self.buckets, make_batch=lambda group: self.make_batch(group, feats, split), rollout=rollout,
+            eps, self.buckets, make_batch=lambda group, buckets: self.make_batch(group, feats, split, buckets), rollout=rollout,
             decode=decode, params=params, device_inputs=self.eval_env or self.env, mesh=mesh,
             per_device_batch=per_device_batch, progress=progress, desc=f"predict {split}")
         return (records, stats) if with_stats else records

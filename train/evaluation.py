@@ -54,14 +54,14 @@ class PredictStats:
 
 
 def predict_episodes(episodes: Sequence, buckets: BT.BucketConfig, *,
-                     make_batch: Callable[[list], tuple[Any, BT.BatchMeta]],
+                     make_batch: Callable[[list, BT.BucketConfig], tuple[Any, BT.BatchMeta]],
                      rollout: Callable[[Any, Any, Any], Any],
                      decode: Callable[[Any, BT.BatchMeta], list[dict]],
                      params: Any, device_inputs: Any, mesh=None, per_device_batch: int | None = None,
                      progress: bool = False, desc: str = "predict") -> tuple[list[dict], PredictStats]:
     """Run ``rollout(params, batch, device_inputs)`` over ``episodes`` on ``mesh`` (default: one device).
 
-    make_batch(episodes) -> (host batch padded to the global batch, meta); decode(host output, meta) ->
+    make_batch(episodes, buckets) -> (host batch padded to ``buckets.batch_size``, the global batch, meta); decode(host output, meta) ->
     one record per real episode (it checks the output). per_device_batch: default ``buckets.batch_size``.
     Returns the records in bucket order and the pass's :class:`PredictStats`.
     """
@@ -82,7 +82,7 @@ def predict_episodes(episodes: Sequence, buckets: BT.BucketConfig, *,
         params = parallel.replicate(params, mesh)
         device_inputs = parallel.replicate(device_inputs, mesh)
         for group in groups:
-            batch, meta = make_batch(group)
+            batch, meta = make_batch(group, global_buckets)
             lengths.add(meta.text_len)
             out = rollout(params, parallel.shard_batch(batch, mesh), device_inputs)
             records += decode(parallel.to_host(out), meta)

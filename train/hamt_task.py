@@ -294,8 +294,8 @@ class HamtTask:
             eps, feats = goal_only(eps, feats)
         return eps, feats
 
-    def make_batch(self, episodes, features, split, *, null: bool = False):
-        batch, meta = BT.make_batch(episodes, self.world, self.buckets, imaginations=features,
+    def make_batch(self, episodes, features, split, *, null: bool = False, buckets: BT.BucketConfig | None = None):
+        batch, meta = BT.make_batch(episodes, self.world, buckets or self.buckets, imaginations=features,
                                     noun_phrase_segs=self.noun_phrases.get(split),
                                     imagination_dim=self.model_config.imagine_feat_size)
         if null:
@@ -353,8 +353,8 @@ class HamtTask:
             return H.predictions(out, self.world, meta)
 
         records, stats = predict_episodes(
-            eps, self.buckets, make_batch=lambda group: self.make_batch(group, feats, split,
-                                                                        null=imaginations == "null"),
+            eps, self.buckets, make_batch=lambda group, buckets: self.make_batch(
+                group, feats, split, null=imaginations == "null", buckets=buckets),
             rollout=rollout, decode=decode, params=vln_bert, device_inputs=self.env, mesh=mesh,
             per_device_batch=per_device_batch, progress=progress, desc=f"predict {split}")
         return (records, stats) if with_stats else records
