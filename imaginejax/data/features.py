@@ -47,6 +47,26 @@ class H5Store:
     def close(self):
         self._f.close()
 
+    def __contains__(self, key: str) -> bool:
+        return key in self._f
+
+    def keys(self) -> list[str]:
+        return list(self._f.keys())
+
+    def shape(self, key: str) -> tuple[int, ...] | None:
+        """The shape of ``key``'s dataset (None when the file has no such key)."""
+        return tuple(self._f[key].shape) if key in self._f else None
+
+    def count_nonfinite(self, key: str, columns: int | None = None) -> int:
+        """How many NaN / inf values ``key`` holds in its first ``columns`` columns (all: None). Reads one
+        dataset at a time, so a check over a multi-GB store stays within a dataset's memory."""
+        ds = self._f[key]
+        x = ds[()] if ds.ndim < 2 or columns is None else ds[:, :columns]
+        x = np.asarray(x)
+        if not np.issubdtype(x.dtype, np.floating):
+            return 0
+        return int(x.size - np.count_nonzero(np.isfinite(x)))
+
     def __enter__(self):
         return self
 
@@ -56,12 +76,6 @@ class H5Store:
 
 class ViewFeatureStore(H5Store):
     """Read-only access to ``"{scan}_{vp}"`` -> (36, >= feat_dim) panorama features."""
-
-    def __contains__(self, key: str) -> bool:
-        return key in self._f
-
-    def keys(self) -> list[str]:
-        return list(self._f.keys())
 
     def get(self, scan: str, vp: str) -> np.ndarray:
         key = f"{scan}_{vp}"
@@ -113,17 +127,23 @@ class ImaginationStore(H5Store):
 
     def check(self, episodes) -> None:
         """Every episode with flags: present (when it has a "True" flag) with one row per "True" flag."""
+        for err in self.problems(episodes):
+            raise err
+
+    def problems(self, episodes):
+        """Yield a DataError for every episode that :meth:`check` would reject (all of them, not the first)."""
         for e in episodes:
             if e.imagine_flags is None:
-                raise DataError(f"{e.source}: episode {e.instr_id} has no imagination flags")
+                yield DataError(f"{e.source}: episode {e.instr_id} has no imagination flags")
+                continue
             n = sum(e.imagine_flags)
             if e.instr_id not in self._f:
                 if n:
-                    raise DataError(f"{self.path}: no imaginations for instruction {e.instr_id!r} ({n} flagged 'True')")
+                    yield DataError(f"{self.path}: no imaginations for instruction {e.instr_id!r} ({n} flagged 'True')")
                 continue
             shape = self._f[e.instr_id].shape
             if len(shape) != 2 or shape[0] != n or shape[1] < self.feat_dim:
-                raise DataError(f"{self.path}: key {e.instr_id!r} has shape {shape}, expected ({n}, >= {self.feat_dim})"
+                yield DataError(f"{self.path}: key {e.instr_id!r} has shape {shape}, expected ({n}, >= {self.feat_dim})"
                                 f" for its {n} 'True' flags")
 
 

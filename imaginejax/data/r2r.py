@@ -81,6 +81,99 @@ def check_unique_ids(episodes: Sequence[Episode], path: str = "") -> None:
         seen[e.instr_id] = e
 
 
+def _r2r_record_episodes(rec, path, k, max_instructions) -> list[Episode]:
+    """The episodes of record ``k`` of an R2R file (DataError naming the file and record)."""
+    path_id = _require(rec, "path_id", (int, str), path, k)
+    scan = _require(rec, "scan", str, path, k)
+    vps = _check_path_field(rec, path, k)
+    heading = float(_require(rec, "heading", (int, float), path, k))
+    instrs = _require(rec, "instructions", list, path, k)
+    distance = rec.get("distance")
+    out = []
+    for j, instr in enumerate(instrs):
+        if max_instructions is not None and j >= max_instructions:
+            break
+        if not isinstance(instr, str):
+            raise DataError(f"{path}: record {k} (path_id {path_id}) instruction {j} is not a string")
+        out.append(Episode(f"{path_id}_{j}", path_id, scan, vps, heading, instr, j,
+                           None if distance is None else float(distance), path))
+    return out
+
+
+def _fgr2r_record_episodes(rec, path, k, max_instructions) -> list[Episode]:
+    """The episodes of record ``k`` of an FG-R2R file: the R2R fields plus sub-instructions / chunk_view."""
+    base = _r2r_record_episodes(rec, path, k, max_instructions)  # same record fields and checks
+    path_id = rec["path_id"]
+    raw = _require(rec, "new_instructions", str, path, k)
+    try:
+        subs = ast.literal_eval(raw)
+    except (ValueError, SyntaxError) as e:
+        raise DataError(f"{path}: record {k} (path_id {path_id}) new_instructions is not a Python literal ({e})") from None
+    # FG-R2R may segment fewer instructions than the record has (val_seen path 757 has 4
+    # instructions, 3 segmented); a missing segmentation is an error only for a loaded instruction.
+    if not isinstance(subs, list):
+        raise DataError(f"{path}: record {k} (path_id {path_id}) new_instructions is not a list")
+    chunks = rec.get("chunk_view")
+    if chunks is not None and (not isinstance(chunks, list) or len(chunks) != len(subs)):
+        raise DataError(f"{path}: record {k} (path_id {path_id}) chunk_view does not have one entry per "
+                        f"segmented instruction ({len(subs)})")
+    n_vps = len(rec["path"])
+    out = []
+    for e in base:
+        if e.instr_index >= len(subs):
+            raise DataError(f"{path}: record {k} ({e.instr_id}) has no sub-instructions in new_instructions "
+                            f"(it segments {len(subs)} instructions)")
+        sub = subs[e.instr_index]
+        if not isinstance(sub, list) or not all(isinstance(s, list) and all(isinstance(w, str) for w in s) for s in sub):
+            raise DataError(f"{path}: record {k} ({e.instr_id}) sub-instructions must be lists of token strings")
+        cv = None
+        if chunks is not None:
+            cv = chunks[e.instr_index]
+            if len(cv) != len(sub):
+                raise DataError(f"{path}: record {k} ({e.instr_id}) chunk_view has {len(cv)} spans for {len(sub)} sub-instructions")
+            for span in cv:
+                if not (isinstance(span, list) and len(span) == 2 and 1 <= span[0] <= span[1] <= n_vps):
+                    raise DataError(f"{path}: record {k} ({e.instr_id}) chunk_view span {span} is not a 1-based inclusive range into a path of {n_vps}")
+            cv = tuple((int(a), int(b)) for a, b in cv)
+        out.append(replace(e, sub_instructions=tuple(tuple(s) for s in sub), chunk_view=cv))
+    return out
+
+
+def episodes_of_records(data, path, *, fine_grained: bool = False,
+                        max_instructions: int | None = DEFAULT_MAX_INSTRUCTIONS,
+                        problems: list | None = None) -> list[Episode]:
+    """Episodes of the parsed JSON ``data`` of an R2R (or, ``fine_grained``, FG-R2R) file ``path``.
+
+    ``problems=None``: the first fault raises a DataError. With a list, every faulty record's DataError is
+    appended to it and the record skipped, so a check can report all of them (``imaginejax data check``).
+    """
+    path = os.fspath(path)
+    if not isinstance(data, list):
+        err = DataError(f"{path}: expected a JSON list of path records")
+        if problems is None:
+            raise err
+        problems.append(err)
+        return []
+    one = _fgr2r_record_episodes if fine_grained else _r2r_record_episodes
+    out = []
+    for k, rec in enumerate(data):
+        try:
+            out.extend(one(rec, path, k, max_instructions))
+        except DataError as err:
+            if problems is None:
+                raise
+            problems.append(err)
+    if problems is None:
+        check_unique_ids(out, path)
+    else:
+        seen = set()
+        for e in out:
+            if e.instr_id in seen:
+                problems.append(DataError(f"{path}: duplicate instruction id {e.instr_id!r}"))
+            seen.add(e.instr_id)
+    return out
+
+
 def load_r2r(path, max_instructions: int | None = DEFAULT_MAX_INSTRUCTIONS, *, tokenize: bool = False,
              max_instr_len: int | None = None) -> list[Episode]:
     """Episodes of an original R2R JSON file (``R2R_<split>.json``), in file order.
@@ -89,25 +182,7 @@ def load_r2r(path, max_instructions: int | None = DEFAULT_MAX_INSTRUCTIONS, *, t
     ``max_instr_len`` tokens when given, as DUET's ``construct_instrs``).
     """
     path = os.fspath(path)
-    data = read_json(path, "R2R file")
-    if not isinstance(data, list):
-        raise DataError(f"{path}: expected a JSON list of path records")
-    out = []
-    for k, rec in enumerate(data):
-        path_id = _require(rec, "path_id", (int, str), path, k)
-        scan = _require(rec, "scan", str, path, k)
-        vps = _check_path_field(rec, path, k)
-        heading = float(_require(rec, "heading", (int, float), path, k))
-        instrs = _require(rec, "instructions", list, path, k)
-        distance = rec.get("distance")
-        for j, instr in enumerate(instrs):
-            if max_instructions is not None and j >= max_instructions:
-                break
-            if not isinstance(instr, str):
-                raise DataError(f"{path}: record {k} (path_id {path_id}) instruction {j} is not a string")
-            out.append(Episode(f"{path_id}_{j}", path_id, scan, vps, heading, instr, j,
-                               None if distance is None else float(distance), path))
-    check_unique_ids(out, path)
+    out = episodes_of_records(read_json(path, "R2R file"), path, max_instructions=max_instructions)
     if tokenize:
         out = encode_instructions(out, max_instr_len)
     return out
@@ -131,63 +206,38 @@ def load_fgr2r(path, max_instructions: int | None = DEFAULT_MAX_INSTRUCTIONS, *,
                max_instr_len: int | None = None) -> list[Episode]:
     """FG-R2R episodes: the R2R fields plus ``sub_instructions`` and (train/val) ``chunk_view``."""
     path = os.fspath(path)
-    data = read_json(path, "FG-R2R file")
-    if not isinstance(data, list):
-        raise DataError(f"{path}: expected a JSON list of path records")
-    base = load_r2r(path, max_instructions)  # same record fields and checks
-    by_record = {}
-    for k, rec in enumerate(data):
-        path_id = rec["path_id"]
-        raw = _require(rec, "new_instructions", str, path, k)
-        try:
-            subs = ast.literal_eval(raw)
-        except (ValueError, SyntaxError) as e:
-            raise DataError(f"{path}: record {k} (path_id {path_id}) new_instructions is not a Python literal ({e})") from None
-        # FG-R2R may segment fewer instructions than the record has (val_seen path 757 has 4
-        # instructions, 3 segmented); a missing segmentation is an error only for a loaded instruction.
-        if not isinstance(subs, list):
-            raise DataError(f"{path}: record {k} (path_id {path_id}) new_instructions is not a list")
-        chunks = rec.get("chunk_view")
-        if chunks is not None and (not isinstance(chunks, list) or len(chunks) != len(subs)):
-            raise DataError(f"{path}: record {k} (path_id {path_id}) chunk_view does not have one entry per "
-                            f"segmented instruction ({len(subs)})")
-        by_record[str(path_id)] = (k, subs, chunks, len(rec["path"]))
-    out = []
-    for e in base:
-        k, subs, chunks, n_vps = by_record[str(e.path_id)]
-        if e.instr_index >= len(subs):
-            raise DataError(f"{path}: record {k} ({e.instr_id}) has no sub-instructions in new_instructions "
-                            f"(it segments {len(subs)} instructions)")
-        sub = subs[e.instr_index]
-        if not isinstance(sub, list) or not all(isinstance(s, list) and all(isinstance(w, str) for w in s) for s in sub):
-            raise DataError(f"{path}: record {k} ({e.instr_id}) sub-instructions must be lists of token strings")
-        cv = None
-        if chunks is not None:
-            cv = chunks[e.instr_index]
-            if len(cv) != len(sub):
-                raise DataError(f"{path}: record {k} ({e.instr_id}) chunk_view has {len(cv)} spans for {len(sub)} sub-instructions")
-            for span in cv:
-                if not (isinstance(span, list) and len(span) == 2 and 1 <= span[0] <= span[1] <= n_vps):
-                    raise DataError(f"{path}: record {k} ({e.instr_id}) chunk_view span {span} is not a 1-based inclusive range into a path of {n_vps}")
-            cv = tuple((int(a), int(b)) for a, b in cv)
-        out.append(replace(e, sub_instructions=tuple(tuple(s) for s in sub), chunk_view=cv))
+    out = episodes_of_records(read_json(path, "FG-R2R file"), path, fine_grained=True,
+                              max_instructions=max_instructions)
     if tokenize:
         out = encode_instructions(out, max_instr_len)
+    return out
+
+
+def imagine_flags_of(data, path, problems: list | None = None) -> dict[str, tuple[bool, ...]]:
+    """The parsed JSON ``data`` of a flags file -> ``{instr_id: bools}``; ``problems`` as
+    :func:`episodes_of_records` (a faulty entry is reported there and left out)."""
+    path = os.fspath(path)
+    faults = [] if problems is None else problems
+    out = {}
+    if not isinstance(data, dict):
+        faults.append(DataError(f"{path}: expected a JSON object {{instr_id: [flags]}}"))
+        data = {}
+    for iid, flags in data.items():
+        if not isinstance(flags, list) or not all(f in ("True", "False") for f in flags):
+            faults.append(DataError(f"{path}: flags of {iid!r} must be a list of 'True' / 'False' strings"))
+            if problems is None:
+                break
+            continue
+        out[iid] = tuple(f == "True" for f in flags)
+    if problems is None and faults:
+        raise faults[0]
     return out
 
 
 def load_imagine_flags(path) -> dict[str, tuple[bool, ...]]:
     """R2R-Imagine ``generated_flags_<split>.json``: ``{instr_id: ("True"|"False", ...)}`` -> bools."""
     path = os.fspath(path)
-    data = read_json(path, "imagination flags file")
-    if not isinstance(data, dict):
-        raise DataError(f"{path}: expected a JSON object {{instr_id: [flags]}}")
-    out = {}
-    for iid, flags in data.items():
-        if not isinstance(flags, list) or not all(f in ("True", "False") for f in flags):
-            raise DataError(f"{path}: flags of {iid!r} must be a list of 'True' / 'False' strings")
-        out[iid] = tuple(f == "True" for f in flags)
-    return out
+    return imagine_flags_of(read_json(path, "imagination flags file"), path)
 
 
 def attach_imagine_flags(episodes: Iterable[Episode], flags: dict[str, tuple[bool, ...]], flags_file: str = "flags",

@@ -44,6 +44,66 @@ def load_obj2vps(bbox_file) -> dict[str, tuple[str, ...]]:
     return {k: tuple(v) for k, v in out.items()}
 
 
+def _reverie_record_episodes(rec, path, k, obj2vps, max_instructions) -> list[Episode]:
+    """The episodes of record ``k`` of a REVERIE file (DataError naming the file and record)."""
+    rid = str(_require(rec, "id", (str, int), path, k))
+    scan = _require(rec, "scan", str, path, k)
+    vps = _check_path_field(rec, path, k)
+    heading = float(_require(rec, "heading", (int, float), path, k))
+    instrs = _require(rec, "instructions", list, path, k)
+    obj_id = rec.get("objId")
+    if obj_id is not None and (not isinstance(obj_id, int) or isinstance(obj_id, bool)):
+        raise DataError(f"{path}: record {k} (id {rid}) objId must be an integer")
+    path_id = rec.get("path_id", rid.split("_")[0])
+    goals = None
+    if obj_id is not None and obj2vps is not None:
+        goals = obj2vps.get(f"{scan}_{obj_id}")
+        if not goals:
+            raise DataError(f"{path}: record {k} (id {rid}): object {obj_id} of scan {scan} is visible from no "
+                            f"viewpoint in the BBoxes file")
+    distance = rec.get("distance")
+    out = []
+    for j, instr in enumerate(instrs):
+        if max_instructions is not None and j >= max_instructions:
+            break
+        if not isinstance(instr, str):
+            raise DataError(f"{path}: record {k} (id {rid}) instruction {j} is not a string")
+        out.append(Episode(f"{rid}_{j}", path_id, scan, vps, heading, instr, j,
+                           None if distance is None else float(distance), path, obj_id=obj_id,
+                           goal_viewpoints=goals))
+    return out
+
+
+def reverie_episodes_of(data, path, obj2vps=None, max_instructions: int | None = None,
+                        problems: list | None = None) -> list[Episode]:
+    """Episodes of the parsed JSON ``data`` of REVERIE file ``path``. ``problems=None``: the first fault
+    raises; with a list, each faulty record's DataError is appended and the record skipped."""
+    path = os.fspath(path)
+    faults = [] if problems is None else problems
+    out = []
+    if not isinstance(data, list):
+        faults.append(DataError(f"{path}: expected a JSON list of records"))
+        data = []
+    for k, rec in enumerate(data):
+        try:
+            out.extend(_reverie_record_episodes(rec, path, k, obj2vps, max_instructions))
+        except DataError as err:
+            if problems is None:
+                raise
+            faults.append(err)
+    if problems is None:
+        if faults:
+            raise faults[0]
+        check_unique_ids(out, path)
+    else:
+        seen = set()
+        for e in out:
+            if e.instr_id in seen:
+                faults.append(DataError(f"{path}: duplicate instruction id {e.instr_id!r}"))
+            seen.add(e.instr_id)
+    return out
+
+
 def load_reverie(path, obj2vps: dict[str, tuple[str, ...]] | None = None, max_instructions: int | None = None, *,
                  tokenize: bool = False, max_instr_len: int | None = None) -> list[Episode]:
     """Episodes of a REVERIE v1 or v2 split file.
@@ -52,36 +112,7 @@ def load_reverie(path, obj2vps: dict[str, tuple[str, ...]] | None = None, max_in
     ``goal_viewpoints``; a target with no goal viewpoint is a DataError (it could never succeed).
     """
     path = os.fspath(path)
-    data = read_json(path, "REVERIE file")
-    if not isinstance(data, list):
-        raise DataError(f"{path}: expected a JSON list of records")
-    out = []
-    for k, rec in enumerate(data):
-        rid = str(_require(rec, "id", (str, int), path, k))
-        scan = _require(rec, "scan", str, path, k)
-        vps = _check_path_field(rec, path, k)
-        heading = float(_require(rec, "heading", (int, float), path, k))
-        instrs = _require(rec, "instructions", list, path, k)
-        obj_id = rec.get("objId")
-        if obj_id is not None and (not isinstance(obj_id, int) or isinstance(obj_id, bool)):
-            raise DataError(f"{path}: record {k} (id {rid}) objId must be an integer")
-        path_id = rec.get("path_id", rid.split("_")[0])
-        goals = None
-        if obj_id is not None and obj2vps is not None:
-            goals = obj2vps.get(f"{scan}_{obj_id}")
-            if not goals:
-                raise DataError(f"{path}: record {k} (id {rid}): object {obj_id} of scan {scan} is visible from no "
-                                f"viewpoint in the BBoxes file")
-        distance = rec.get("distance")
-        for j, instr in enumerate(instrs):
-            if max_instructions is not None and j >= max_instructions:
-                break
-            if not isinstance(instr, str):
-                raise DataError(f"{path}: record {k} (id {rid}) instruction {j} is not a string")
-            out.append(Episode(f"{rid}_{j}", path_id, scan, vps, heading, instr, j,
-                               None if distance is None else float(distance), path, obj_id=obj_id,
-                               goal_viewpoints=goals))
-    check_unique_ids(out, path)
+    out = reverie_episodes_of(read_json(path, "REVERIE file"), path, obj2vps, max_instructions)
     if tokenize:
         out = encode_instructions(out, max_instr_len)
     return out
@@ -129,9 +160,6 @@ class ObjectFeatureStore(H5Store):
     def __init__(self, path, feat_dim: int):
         super().__init__(path, feat_dim, what="object feature")
 
-    def keys(self) -> list[str]:
-        return list(self._f.keys())
-
     def get(self, scan: str, vp: str) -> dict:
         """``{'feats': (n, D) float32, 'obj_ids': (n,) int64, 'headings', 'elevations': (n,), 'sizes': (n, 2)}``."""
         key = f"{scan}_{vp}"
@@ -170,16 +198,26 @@ class ObjectFeatureStore(H5Store):
     def check_targets(self, episodes) -> None:
         """Every goal viewpoint of every episode lists the episode's target object (else the grounding
         target could never be found: a DataError naming the record)."""
-        cache: dict[str, set] = {}
+        for err in self.target_problems(episodes):
+            raise err
+
+    def target_problems(self, episodes):
+        """Yield a DataError for every (episode, goal viewpoint) :meth:`check_targets` would reject, and one
+        per unreadable key (all of them, not the first)."""
+        cache: dict[str, set | None] = {}
         for e in episodes:
             if e.obj_id is None:
                 continue
             for vp in e.goal_viewpoints or ():
                 key = f"{e.scan}_{vp}"
                 if key not in cache:
-                    cache[key] = set(self.get(e.scan, vp)["obj_ids"].tolist())
-                if e.obj_id not in cache[key]:
-                    raise DataError(f"{self.path}: {key} has no features for object {e.obj_id}, the target of "
+                    try:
+                        cache[key] = set(self.get(e.scan, vp)["obj_ids"].tolist())
+                    except DataError as err:
+                        cache[key] = None
+                        yield err
+                if cache[key] is not None and e.obj_id not in cache[key]:
+                    yield DataError(f"{self.path}: {key} has no features for object {e.obj_id}, the target of "
                                     f"{e.source}: record {e.instr_id}")
 
 
