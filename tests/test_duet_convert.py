@@ -135,6 +135,21 @@ def test_all_problems_reported_in_one_error(tiny_sd):
         assert needle in msg, needle
 
 
+def test_non_float_and_non_finite_tensors_named_in_one_error(tiny_sd):
+    sd = dict(tiny_sd)
+    sd["global_encoder.gmap_step_embeddings.weight"] = sd["global_encoder.gmap_step_embeddings.weight"].astype(np.int64)
+    bad = sd["local_sap_head.net.0.weight"].copy()
+    bad[0, :3] = [np.nan, np.inf, np.nan]
+    sd["local_sap_head.net.0.weight"] = bad
+    del sd["global_encoder.sprel_linear.bias"]
+    with pytest.raises(CheckpointError) as info:
+        conv.convert_duet_state_dict(sd, num_heads=4, where="my_ckpt")
+    msg = str(info.value)
+    for needle in ("my_ckpt", "1 missing", "1 non-float", "global_encoder.gmap_step_embeddings.weight: dtype int64",
+                   "1 non-finite", f"local_sap_head.net.0.weight: 2 NaN, 1 Inf of {bad.size} values"):
+        assert needle in msg, needle
+
+
 def test_heads_must_be_given_for_small_models(tiny_sd):
     with pytest.raises(CheckpointError, match="num_heads"):
         conv.convert_duet_state_dict(tiny_sd)

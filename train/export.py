@@ -7,8 +7,8 @@ same parameters back bit for bit. RUN_DIR may also be a converted model folder o
 
 The critic: the run's (HAMT trains one) or the model folder's, written as it is. DUET never trains one,
 but the original load() reads a 'critic' entry unconditionally, so without one a freshly initialised
-critic of the original's hard-coded shape, Linear(768, 512) + Linear(512, 1) (torch's default init,
-seed 0), is written and said so; --no-critic leaves it out.
+critic of the original's hard-coded shape, Linear(768, 512) + Linear(512, 1) (torch's default init
+distribution, seed 0), is written and said so; --no-critic leaves it out.
 """
 from __future__ import annotations
 
@@ -41,24 +41,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "checkpoint file")
     p.add_argument("--which", default="best",
                    help="for a run workdir: best (highest validation score) | latest | an iteration number")
-    p.add_argument("--out", required=True, help="the checkpoint file to write (e.g. best_val_unseen)")
+    p.add_argument("--out", required=True, metavar="FILE", help="the checkpoint file to write (e.g. best_val_unseen)")
     p.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
     p.add_argument("--member", type=int, default=None, help="for a sweep run: the member to export (0-based)")
     p.add_argument("--num-heads", type=int, default=None,
-                   help="for an original checkpoint file: attention heads (default: config.json beside it, "
+                   help="for an original checkpoint file: attention heads (None: a config.json beside it, "
                         "else hidden / 64)")
     p.add_argument("--no-critic", action="store_true",
                    help="write no critic when the source has none (the original load() then refuses the file)")
 
 
-def placeholder_critic() -> dict:
-    """A critic as the original builds it before training: torch's default Linear init, seed 0."""
-    import jax
+def placeholder_critic(seed: int = 0) -> dict:
+    """A critic as the original builds it before training: torch's default Linear init
+    U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases, from numpy's generator `seed`."""
+    rng = np.random.default_rng(seed)
 
-    from imaginejax.models import hamt
+    def linear(d_in, d_out):
+        bound = 1.0 / np.sqrt(d_in)
+        return {"kernel": rng.uniform(-bound, bound, (d_in, d_out)).astype(np.float32),
+                "bias": rng.uniform(-bound, bound, (d_out,)).astype(np.float32)}
 
-    sizes = hamt.HAMTConfig(critic_input_size=ORIGINAL_CRITIC_SIZES[0], critic_hidden_size=ORIGINAL_CRITIC_SIZES[1])
-    return jax.tree_util.tree_map(np.asarray, hamt.init_critic(jax.random.PRNGKey(0), sizes))
+    d_in, d_hidden = ORIGINAL_CRITIC_SIZES
+    return {"hidden": linear(d_in, d_hidden), "value": linear(d_hidden, 1)}
 
 
 def export_agent(agent, out: str | pathlib.Path, *, critic: str = "auto") -> dict:
