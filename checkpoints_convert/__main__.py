@@ -106,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", required=True, help="output model directory")
     q.add_argument("--model", choices=("duet", "hamt"), help="default: detected from the tensor names")
     q.add_argument("--num-heads", type=int, help="attention heads (default: config.json beside the "
-                   "checkpoint, else hidden/64 for hidden >= 256)")
+                   "checkpoint, else hidden / 64)")
     q.add_argument("--og-head", help="extra state dict merged in (e.g. a REVERIE og_head)")
     q.add_argument("--overwrite", action="store_true",
                    help="replace an existing output directory as a whole (nothing of the old one is kept)")

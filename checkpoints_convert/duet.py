@@ -153,13 +153,14 @@ def infer_duet_config(sd: Mapping[str, np.ndarray], *, num_heads: int | None = N
         "lang_encoder.layer.0.intermediate.dense.weight" in sd else _shape(
             sd, "img_embeddings.pano_encoder.layers.0.linear1.weight", where)[0]
     if num_heads is None:
-        # bert-base-style models use 64-d heads; smaller hidden sizes are ambiguous.
-        if hidden >= 256 and hidden % 64 == 0:
+        # not visible in any shape: 64-d heads as bert-base (768 -> 12), whatever the size
+        if hidden % 64 == 0:
             num_heads = hidden // 64
         else:
             raise CheckpointError(
-                f"{where}: cannot infer the number of attention heads of a hidden-{hidden} model from tensor "
-                "shapes; pass num_heads (CLI: --num-heads, or a config.json next to the checkpoint)"
+                f"{where}: cannot infer the number of attention heads of a hidden-{hidden} model (not a multiple "
+                "of the 64-d heads assumed by default); pass num_heads (CLI: --num-heads, or a config.json next "
+                "to the checkpoint)"
             )
     has_imag = "imagine_embeddings.type_embedding.weight" in sd
     # ImagineEmbeddings (no bypass) is recognised by its pano_img_linear
@@ -226,7 +227,7 @@ def import_duet_checkpoint(path: str | os.PathLike, *, num_heads: int | None = N
                            og_head_path: str | os.PathLike | None = None, loaded=None, **overrides):
     """Original agent checkpoint file -> (params, critic_params or None, config).
 
-    `num_heads` defaults to a `config.json` beside the checkpoint, else hidden / 64 (hidden >= 256).
+    `num_heads` defaults to a `config.json` beside the checkpoint, else hidden / 64.
     `og_head_path`: extra tensors (e.g. the fixture's `reverie_og_head.pt`) merged in before conversion.
     `loaded`: the file's `torch_io.load_torch_file` object when the caller has read it already.
     """

@@ -247,9 +247,9 @@ def infer_hamt_config(
     if num_heads is None:
         num_heads = navcmt.get("num_attention_heads")
     if num_heads is None:
-        # 64-d heads as bert-base (768 -> 12, which every HAMT model starts from); a small hidden size
-        # is ambiguous (the tiny fixtures use 16-d heads)
-        if hidden < 256 or hidden % 64:
+        # not visible in any shape: 64-d heads as bert-base (768 -> 12, which every HAMT model starts
+        # from), whatever the size
+        if hidden % 64:
             raise ConfigError(
                 f"{where}: the number of attention heads is not in the tensors; pass num_heads or put a "
                 f"config.json (num_attention_heads) next to the checkpoint (hidden size {hidden})"

@@ -150,9 +150,13 @@ def test_non_float_and_non_finite_tensors_named_in_one_error(tiny_sd):
         assert needle in msg, needle
 
 
-def test_heads_must_be_given_for_small_models(tiny_sd):
-    with pytest.raises(CheckpointError, match="num_heads"):
-        conv.convert_duet_state_dict(tiny_sd)
+def test_default_heads_are_64_dimensional(tiny_sd):
+    # the fixture has 4 heads (its config.json says so); without it the rule gives 64 / 64 = 1
+    assert conv.infer_duet_config(tiny_sd).num_attention_heads == 1
+    assert conv.infer_duet_config(tiny_sd, num_heads=4).num_attention_heads == 4
+    odd = {**tiny_sd, "embeddings.word_embeddings.weight": np.zeros((1000, 48), np.float32)}
+    with pytest.raises(CheckpointError, match="hidden-48 model.*num_heads"):
+        conv.infer_duet_config(odd)
 
 
 class _Boom:

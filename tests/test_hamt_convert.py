@@ -212,9 +212,13 @@ def test_code_running_pickle_refused(tmp_path):
 def test_no_file_and_no_heads(raw, tmp_path):
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         conv.import_hamt_checkpoint(tmp_path / "absent.pt")
-    path = _save(raw, tmp_path / "noconfig.pt")  # hidden 64, no config.json, no num_heads
-    with pytest.raises(ConfigError, match="attention heads"):
-        conv.import_hamt_checkpoint(path)
+    path = _save(raw, tmp_path / "noconfig.pt")  # hidden 64, no config.json, no num_heads: 64-d heads
+    assert conv.import_hamt_checkpoint(path)[2].num_attention_heads == 1
+    sd, csd = _state_dicts(raw)
+    odd = {k[len("vln_bert."):]: v for k, v in sd.items()}
+    odd["embeddings.word_embeddings.weight"] = torch.zeros(1000, 48)
+    with pytest.raises(ConfigError, match="attention heads.*hidden size 48"):
+        conv.infer_hamt_config(odd)
 
 
 # ----------------------------------------------------------------------------- init -> export -> import
