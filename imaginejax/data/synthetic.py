@@ -649,8 +649,8 @@ def synthesize(source, out, config: SynthConfig = SynthConfig(), *, overwrite: b
     m["counts"] = verify_folder(out, config.splits)
     m["timings_s"]["verify"] = round(time.time() - t, 1)
     m["timings_s"]["total"] = round(time.time() - t0, 1)
-    files = [p for p in out.rglob("*") if p.is_file()]
-    m["size"] = {"files": len(files) + 2, "bytes": sum(p.stat().st_size for p in files)}
+    files = [p for p in out.rglob("*") if p.is_file() and p.name not in ("README.md", MANIFEST_FILE)]
+    m["size"] = {"files": len(files) + 2, "bytes": sum(p.stat().st_size for p in files)}  # + README, manifest
     m["source"] = {"sources_md5": {rel: _md5(source / rel) for rel in _small_sources(source, config.splits)}}
     _write_text(out / "README.md", readme_text(m))
     write_json_atomic(out / MANIFEST_FILE, m, indent=1)
