@@ -742,18 +742,18 @@ class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescription
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.formatter_class = _Formatter
     p.add_argument("--source", default=default_source(),
-                   help="the real annotation data (connectivity/, R2R/, FGR2R/, R2R-Imagine/); default: "
-                        "$IMAGINEJAX_DATA, else ../shared/data")
+                   help="the real annotation data (connectivity/, R2R/, FGR2R/, R2R-Imagine/); "
+                        "$IMAGINEJAX_DATA when set")
     p.add_argument("--out", required=True, help="the folder to write (must be empty or absent)")
     p.add_argument("--seed", type=int, default=0, help="seed of every synthetic feature")
     p.add_argument("--splits", nargs="+", default=list(layout.SPLITS), choices=list(layout.SPLITS),
                    help="splits to write (each needs R2R/R2R_<split>.json in the source)")
     p.add_argument("--scans", type=int, default=None,
                    help="a smaller quick build: only N scans (first those that give every split an episode); "
-                        "default: every scan")
+                        "None: every scan")
     p.add_argument("--paths-per-split", type=int, default=None,
                    help="a smaller quick build: only the first M paths (file order) of each split on the chosen "
-                        "scans; default: all")
+                        "scans; None: all")
     p.add_argument("--hamt-features", action="store_true",
                    help="also write HAMT's view store (36, 768) float64, gzip (pth_..._r2r.e2e.ft.22k.hdf5)")
     p.add_argument("--noun-phrases", default="auto", choices=NOUN_PHRASE_METHODS,
