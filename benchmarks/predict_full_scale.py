@@ -10,7 +10,7 @@ A script, not a test (about 10 to 20 minutes per batch size on 2 cores). It
    time and peak RSS (`os.wait4`'s rusage of that child: ru_maxrss, exact, the jemalloc re-exec included);
 3. reads OUT_B/predict_log.json (episodes, batch_size, wall_s, compile_s, episodes_per_s) when predict
    writes it, and the trajectories predict wrote (every JSON file under OUT_B that is a list of
-   {instr_id, trajectory} records, or --predictions NAME); the trajectories must be identical at every
+   {instr_id, trajectory} records: trajectories_<split>.json, or --predictions NAME); they must be identical at every
    batch size;
 4. writes a JSON record to benchmarks/results/<host>-<date>-<time>.json: commit, dirty files, machine, load
    averages, options, the features' size, and per batch size the figures above, the speed-up over the
@@ -197,8 +197,8 @@ def parse_args(argv=None):
                    help="where the checkpoint and predict's outputs go (default: a new folder in the temp dir)")
     p.add_argument("--checkpoint", default=None, help="use this checkpoint instead of writing a random one")
     p.add_argument("--predictions", default=None,
-                   help="predict's trajectory file under its --out (default: every JSON list of "
-                        "{instr_id, trajectory} records there)")
+                   help="predict's trajectory file under its --out (default: trajectories_<split>.json, "
+                        "else every JSON list of {instr_id, trajectory} records there)")
     p.add_argument("--predict-command", default="imaginejax predict",
                    help="the command to time (a stand-in can be given to check this script quickly)")
     p.add_argument("--extra", default="", help="more options for predict, e.g. '--num-threads 2'")
@@ -282,7 +282,9 @@ def main(argv=None) -> int:
         if log.is_file():
             r["predict_log"] = json.loads(log.read_text())
         if r["returncode"] == 0:
-            trajectories[b], r["prediction_files"] = load_trajectories(out, args.predictions)
+            name = args.predictions or (f"trajectories_{args.split}.json"
+                                        if (out / f"trajectories_{args.split}.json").is_file() else None)
+            trajectories[b], r["prediction_files"] = load_trajectories(out, name)
             episodes = len(trajectories[b]) or r.get("predict_log", {}).get("episodes")
             r["episodes"] = episodes
             if episodes:
