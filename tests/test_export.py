@@ -151,6 +151,31 @@ def test_best_without_scores_says_pass_latest(tmp_path):
     assert load_agent(tmp_path, which="latest").iteration == 1
 
 
+def test_sweep_run_needs_a_member(tmp_path):
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    from train.checkpointing import TrainCheckpoints
+    from train.loop import TrainState
+
+    model, config = FAMILIES["duet_imagine"]
+    members = [agent_params(model, config, seed)[0] for seed in (10, 11)]
+    stacked = jax.tree_util.tree_map(lambda a, b: np.stack([a, b]), *members)  # the leading member axis
+    ckpts = TrainCheckpoints(tmp_path / "checkpoints", async_save=False)
+    ckpts.save(5, TrainState(jnp.zeros([2], jnp.int32) + 5, stacked, optax.adam(1e-3).init(stacked)),
+               {"model": {"model": model, "config": dataclasses.asdict(config)}, "sweep": [[0, 1e-4], [1, 1e-4]],
+                "iteration": 5}, metrics=None)
+    ckpts.close()
+    with pytest.raises(CheckpointError, match="a sweep run of 2 members"):
+        load_agent(tmp_path, which="latest")
+    agent = load_agent(tmp_path, which="latest", member=1)
+    assert agent.iteration == 5 and agent.settings == {}
+    assert_trees_bit_equal(agent.params, members[1])
+    with pytest.raises(ConfigError, match="members 0..1"):
+        load_agent(tmp_path, which="latest", member=2)
+
+
 def test_cli_export_and_converter_import(hamt_run, tmp_path, capsys):
     """`imaginejax export RUN_DIR` -> `checkpoints_convert import` -> the model folder loads as the run."""
     from checkpoints_convert.__main__ import main as convert_main

@@ -30,7 +30,7 @@ MODELS = ("duet", "hamt")
 CRITIC_KEY = "critic"  # where a HAMT run keeps the critic in its one parameter tree (hamt_agent.agent_params)
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)  # (eq would compare array trees)
 class LoadedAgent:
     """A trained agent: what a rollout needs plus where it came from.
 
