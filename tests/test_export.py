@@ -138,6 +138,8 @@ def test_which_checkpoint_of_a_run(hamt_run, which, iteration):
 
 def test_absent_iteration_and_bad_which(hamt_run):
     d, _ = hamt_run
+    with pytest.raises(CheckpointError, match=f"pass the run workdir: {d} --which 4$"):
+        load_agent(d / "checkpoints" / "4")
     with pytest.raises(CheckpointError, match=r"checkpoints: no checkpoint of iteration 5 \(it has \[2, 4, 6\]\)"):
         load_agent(d, which="5")
     with pytest.raises(ConfigError, match="best, latest or an iteration"):

@@ -111,8 +111,12 @@ def load_agent(path: str | os.PathLike, *, which: str | int = "best", num_heads:
         if og_head is not None:
             raise ConfigError(f"og_head is for an original checkpoint file; {p} is a model folder")
         if not (p / "config.json").is_file():
+            hint = ""
+            for up, steps in ((p.parent, ""), (p.parent.parent, f" --which {p.name}")):
+                if (up / "checkpoints").is_dir() and p.resolve().is_relative_to((up / "checkpoints").resolve()):
+                    hint = f"; for a run's checkpoint pass the run workdir: {up}{steps}"
             raise CheckpointError(f"{p}: neither a model folder (config.json + params/) nor a run workdir "
-                                  "(checkpoints/)")
+                                  f"(checkpoints/){hint}")
         return _check_heads(_load_model_folder(p), num_heads)
     return _load_original(p, num_heads=num_heads, og_head=og_head)
 
