@@ -8,6 +8,7 @@ detects itself); see `imaginejax.parallel.initialize_distributed`.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import pathlib
 
@@ -41,6 +42,9 @@ def run(args: argparse.Namespace) -> int:
 
     parallel.initialize_distributed(auto_detect=args.distributed)
 
+    import jax
+
+    from imaginejax.locking import output_lock
     from train import configs
     from train.loop import train
 
@@ -51,14 +55,18 @@ def run(args: argparse.Namespace) -> int:
     if not args.config:
         raise SystemExit("imaginejax train: --config NAME is required (see --list)")
     experiment = configs.get_experiment(args.config, _flatten(args.override))
-    setup = experiment.setup(experiment)
     workdir = pathlib.Path(args.workdir or pathlib.Path("runs") / experiment.name)
-    mesh = parallel.data_mesh(args.devices)
-    result = train(experiment.train, loss_fn=setup.loss_fn, data=setup.data, init_params=setup.init_params,
-                   workdir=workdir, eval_fn=setup.eval_fn, mesh=mesh, device_inputs=setup.device_inputs,
-                   sweep=experiment.sweep, resume=not args.no_resume,
-                   model_meta={"experiment": experiment.name, "settings": dict(experiment.settings),
-                               **dict(setup.model_meta or {})})
+    # one writer per run: the lock is taken before the data are read or anything compiles (in a
+    # multi-host run by process 0, which writes the checkpoints and logs)
+    lock = output_lock(workdir, "train --workdir") if jax.process_index() == 0 else contextlib.nullcontext()
+    with lock:
+        setup = experiment.setup(experiment)
+        mesh = parallel.data_mesh(args.devices)
+        result = train(experiment.train, loss_fn=setup.loss_fn, data=setup.data, init_params=setup.init_params,
+                       workdir=workdir, eval_fn=setup.eval_fn, mesh=mesh, device_inputs=setup.device_inputs,
+                       sweep=experiment.sweep, resume=not args.no_resume,
+                       model_meta={"experiment": experiment.name, "settings": dict(experiment.settings),
+                                   **dict(setup.model_meta or {})})
     summary = {"config": experiment.name, "workdir": str(result.workdir), "iteration": result.iteration,
                "best_iteration": result.best_iteration}
     if result.train_log:

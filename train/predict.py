@@ -43,6 +43,7 @@ import time
 
 from imaginejax.data import layout
 from imaginejax.errors import ConfigError
+from imaginejax.locking import output_lock
 
 IMAGINATION_MODES = ("normal", "null", "wrong", "goal", "none")
 
@@ -235,7 +236,8 @@ def print_summary(summary: dict, split: str, mode: str, stats) -> None:
 
 
 def run(args) -> int:
-    from imaginejax import jsonio, parallel
+    # jax and the checkpoint readers are imported when the command runs, so `imaginejax --help` stays fast
+    from imaginejax import parallel
     from train.agent_checkpoint import load_agent
 
     t_start = time.perf_counter()
@@ -251,6 +253,15 @@ def run(args) -> int:
     mode = resolve_mode(agent, args.imaginations_mode)
     data = resolve_data(args, agent, task_name, mode)
     check_data(data, agent)
+    if parallel.jax.process_index() != 0:
+        return _predict(args, agent, data, mode, out, files, t_start)
+    with output_lock(out, "predict --out"):
+        return _predict(args, agent, data, mode, out, files, t_start)
+
+
+def _predict(args, agent, data, mode, out, files, t_start) -> int:
+    from imaginejax import jsonio, parallel
+
     task = build_task(agent, data, batch_size=args.batch_size, seed=args.seed, start_heading=args.start_heading,
                       candidate_order=args.candidate_order)
     mesh = parallel.data_mesh(args.devices)

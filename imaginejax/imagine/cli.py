@@ -14,6 +14,7 @@ from pathlib import Path
 
 from imaginejax import jsonio
 from imaginejax.errors import DataError
+from imaginejax.locking import output_lock
 
 
 def _add_source(p):
@@ -101,9 +102,11 @@ def cmd_generate(args):
                               batch_size=args.batch_size, base_seed=args.seed, dtype=args.dtype, device=args.device)
     items = build_items(segs, flags, prompt_config=prompt_cfg, base_seed=args.seed,
                         flags_source=args.flags or "computed flags")
-    summary = generate_imaginations(items, args.out, model_dir=args.model_dir, config=config,
-                                    shard=parse_shard(args.shard), progress=not args.no_progress,
-                                    verify_hash=args.verify)
+    shard = parse_shard(args.shard)
+    # one writer per shard of the folder (the shards of a job array write it side by side)
+    with output_lock(args.out, "imagine generate --out", part=f"shard{shard[0]}of{shard[1]}"):
+        summary = generate_imaginations(items, args.out, model_dir=args.model_dir, config=config, shard=shard,
+                                        progress=not args.no_progress, verify_hash=args.verify)
     print(json.dumps(summary))
     return 0
 
@@ -114,7 +117,9 @@ def cmd_encode(args):
     params, vit_cfg = load_vit_weights(args.vit)
     encoder = ViTEncoder(params, vit_cfg, batch_size=args.batch_size,
                          preprocess=PreprocessConfig(size=vit_cfg.image_size, crop_pct=args.crop_pct))
-    summary = build_imagination_store(args.images, load_flags(args.flags), args.out, encoder, flags_source=args.flags)
+    with output_lock(args.out, "imagine encode --out", inside=False):
+        summary = build_imagination_store(args.images, load_flags(args.flags), args.out, encoder,
+                                          flags_source=args.flags)
     print(json.dumps(summary))
     return 0
 
