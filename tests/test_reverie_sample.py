@@ -301,7 +301,7 @@ def test_real_data_config_wires_on_the_sample_layout(world, tmp_path):
         f"settings.object_features={world.object_features_path}", f"settings.imagination_dir={world.root / 'features'}",
         "settings.imagination_pattern=reverie_imaginations_{split}.hdf5", f"settings.bbox_file={world.bbox_path}",
         f"settings.init_checkpoint={ckpt}", "settings.num_heads=4", "settings.splits=('train', 'val_seen')",
-        "settings.versions={'train': 'v2'}", "settings.eval_split=val_seen"])
+        "settings.versions={'train': 'v2'}", "settings.eval_split=val_seen", "best_split=val_seen"])
     assert exp.settings["detach_text"] is False and exp.settings["max_objects"] == 20 and exp.train.iters == 100_000
     setup = exp.setup(exp)
     assert setup.model_meta["task"] == "reverie" and setup.device_inputs.objects.feats.shape[1] == 20

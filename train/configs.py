@@ -54,6 +54,95 @@ _R2R_DATA_SETTINGS = {
 }
 
 
+# The imagination modes of the paper's ablations (train/duet_task.py designs them; the original code has
+# none): every mode at test time (the validation); in training only those that change what is learnt
+# (null / wrong are test-time probes of a trained agent).
+EVAL_IMAGINATIONS = ("normal", "null", "wrong", "goal", "none")
+TRAIN_IMAGINATIONS = ("normal", "goal", "none")
+# REVERIE has one (goal) imagination per instruction: 'goal' would be 'normal' again.
+REVERIE_EVAL_IMAGINATIONS = ("normal", "null", "wrong", "none")
+REVERIE_TRAIN_IMAGINATIONS = ("normal", "none")
+CONCAT_IMAGINE_WITH = ("language", "visual")
+
+
+def _one_of(name: str, value, allowed, why: str = "") -> None:
+    if isinstance(value, bool) or value not in allowed:   # True == 1 must not pass for a name
+        raise ConfigError(f"settings.{name}: {value!r} is not one of {'|'.join(map(str, allowed))}{why}")
+
+
+def _flag(name: str, value) -> None:
+    # a typed literal only: bool('false') would be True
+    if not isinstance(value, bool):
+        raise ConfigError(f"settings.{name}: {value!r} is not True|False")
+
+
+def _check_eval_split(experiment: Experiment) -> None:
+    """The validation's split is loaded and is the one the best checkpoint is kept by; otherwise the
+    run would stop at its first validation, after the training step has compiled and run."""
+    s = experiment.settings
+    split, splits = s["eval_split"], tuple(s["splits"])
+    if split not in splits:
+        raise ConfigError(f"settings.eval_split: {split!r} is not one of settings.splits ({'|'.join(splits)})")
+    if split == "test":
+        raise ConfigError("settings.eval_split: 'test' has no ground-truth paths to validate on "
+                          "(`imaginejax predict` writes its submission)")
+    if experiment.train.best_split != split:
+        raise ConfigError(f"settings.eval_split: {split!r} is validated but best_split is "
+                          f"{experiment.train.best_split!r}; override best_split={split} too")
+
+
+def _check_imagination_modes(experiment: Experiment, *, reverie: bool = False) -> None:
+    s = experiment.settings
+    if reverie:
+        why = " (REVERIE's one imagination per instruction is the goal's: 'goal' is 'normal')"
+        _one_of("eval_imaginations", s["eval_imaginations"], REVERIE_EVAL_IMAGINATIONS,
+                why if s["eval_imaginations"] == "goal" else "")
+        _one_of("train_imaginations", s["train_imaginations"], REVERIE_TRAIN_IMAGINATIONS,
+                why if s["train_imaginations"] == "goal" else " (null / wrong are test-time ablations)")
+    else:
+        _one_of("eval_imaginations", s["eval_imaginations"], EVAL_IMAGINATIONS)
+        _one_of("train_imaginations", s["train_imaginations"], TRAIN_IMAGINATIONS,
+                " (null / wrong are test-time ablations)")
+
+
+def _check_duet_r2r_settings(experiment: Experiment) -> None:
+    """The duet_imagine_r2r ablation settings, before any file is read."""
+    s = experiment.settings
+    _check_imagination_modes(experiment)
+    for name in ("sub_instruction_text", "bypass_imag_encoder", "unroll_steps", "teacher_plan"):
+        _flag(name, s[name])
+    _one_of("concat_imagine_with", s["concat_imagine_with"], CONCAT_IMAGINE_WITH)
+    if s["imagine_features_type"] is not None:
+        _one_of("imagine_features_type", s["imagine_features_type"], tuple(IMAGINATION_FEATURE_DIRS) + (None,))
+    if s["sub_instruction_text"] and s["eval_imaginations"] == "wrong":
+        # the text substitute reads the flags and the instruction, never the imagination features
+        raise ConfigError("settings.eval_imaginations: 'wrong' with settings.sub_instruction_text=True would be "
+                          "'normal' (the sub-instruction text reads no imagination features); "
+                          "use normal|null|goal|none")
+    _check_eval_split(experiment)
+
+
+def _check_hamt_r2r_settings(experiment: Experiment) -> None:
+    """The hamt_imagine_r2r ablation settings, before any file is read."""
+    s = experiment.settings
+    _check_imagination_modes(experiment)
+    _flag("bypass_imag_encoder", s["bypass_imag_encoder"])
+    _one_of("concat_imagine_with", s["concat_imagine_with"], CONCAT_IMAGINE_WITH)
+    _flag("sub_instruction_text", s["sub_instruction_text"])
+    if s["sub_instruction_text"]:
+        raise ConfigError("settings.sub_instruction_text: HAMT-Imagine has no sub-instruction-text variant in the "
+                          "paper / original code (allowed: False; the variant is DUET-Imagine's, duet_imagine_r2r)")
+    _check_eval_split(experiment)
+
+
+def _check_real_data(experiment: Experiment, **kwargs) -> None:
+    """`imaginejax data check` of every file the run reads (all problems in one DataError), before the
+    task is built and anything compiled: the same check `imaginejax predict` runs."""
+    from imaginejax.data.check import check_data
+
+    check_data(experiment.settings["data_dir"], **kwargs).raise_if_problems()
+
+
 def _require_settings(experiment: Experiment, keys) -> None:
     """One ConfigError naming every real-data setting the experiment still lacks."""
     missing = [k for k in keys if not experiment.settings.get(k)]
@@ -140,12 +229,20 @@ def duet_imagine_r2r() -> Experiment:
               the finetuned-ViT features, is one override away). init_checkpoint: the DUET R2R
               `best_val_unseen` in the original PyTorch layout; the imagination MLP and type embedding it
               lacks start from N(0, 0.02).
-    Ablations (settings; defaults = the paper):
+    Ablations (settings; defaults = the paper; checked at setup, a bad value is a ConfigError naming it):
+              eval_imaginations=normal|null|wrong|goal|none   the validation's test-time imaginations
+                                          (train/duet_task.py: null = every imagination masked, wrong =
+                                          another instruction's, goal = the last one only, none = no
+                                          imagination tokens); default normal
+              train_imaginations=normal|goal|none   the training batches' imaginations (null / wrong
+                                          are test-time ablations only); default normal
               sub_instruction_text=True   each imagination token replaced by the mean language output
                                           over its sub-instruction's tokens (instr_segmentation_indices of
-                                          the noun-phrase files; type embedding kept, no MLP / alignment loss)
+                                          the noun-phrase files; type embedding kept, no MLP / alignment
+                                          loss); refuses eval_imaginations=wrong (it reads no features)
               bypass_imag_encoder=False   the transformer imagination encoder (ImagineEmbeddings, 2 layers)
-              concat_imagine_with=visual  imaginations in the visual streams of both cross-modal encoders
+              concat_imagine_with=language|visual   visual: imaginations in the visual streams of both
+                                          cross-modal encoders
               imagine_features_type=off-the-shelf-vit|hamt-vit   the store: imagination_dir is then the
                                           features folder holding the official store folders
                                           vit-off-the-shelf-imagination-features-v2 (paper) /
@@ -175,7 +272,8 @@ def duet_imagine_r2r() -> Experiment:
                           eval_every=2000, checkpoint_every=2000),
         settings={**_R2R_DATA_SETTINGS,
                   "ml_weight": 0.2, "cosine_weight": 0.5, "feat_dropout": 0.4, "eval_split": "val_unseen",
-                  "imagine_features_type": None, "unroll_steps": True, "teacher_plan": True, **_MODEL_ABLATIONS},
+                  "imagine_features_type": None, "unroll_steps": True, "teacher_plan": True,
+                  "train_imaginations": "normal", "eval_imaginations": "normal", **_MODEL_ABLATIONS},
         setup=_duet_setup,
     )
 
@@ -193,6 +291,7 @@ def _duet_setup(experiment: Experiment) -> Setup:
     from train.loop import initial_params
 
     s = experiment.settings
+    _check_duet_r2r_settings(experiment)
     _require_settings(experiment, ("data_dir", "view_features", "imagination_dir", "noun_phrase_dir",
                                    "init_checkpoint"))
     base, _, base_cfg = import_duet_checkpoint(s["init_checkpoint"], num_heads=int(s["num_heads"]))
@@ -201,20 +300,19 @@ def _duet_setup(experiment: Experiment) -> Setup:
     splits = tuple(s["splits"])
     store_dir = s["imagination_dir"]
     if s["imagine_features_type"] is not None:
-        if s["imagine_features_type"] not in IMAGINATION_FEATURE_DIRS:
-            raise ConfigError(f"settings.imagine_features_type must be one of {sorted(IMAGINATION_FEATURE_DIRS)} "
-                              f"or None, got {s['imagine_features_type']!r}")
         store_dir = os.path.join(store_dir, IMAGINATION_FEATURE_DIRS[s["imagine_features_type"]])
+    imagination_files = {sp: os.path.join(store_dir, s["imagination_pattern"].format(split=sp)) for sp in splits}
+    noun_phrase_files = {sp: os.path.join(s["noun_phrase_dir"], s["noun_phrase_pattern"].format(split=sp))
+                         for sp in splits}
+    _check_real_data(experiment, task="r2r", splits=splits, model="duet", view_features=s["view_features"],
+                     imaginations=imagination_files, noun_phrases=noun_phrase_files,
+                     feat_dim=cfg.image_feat_size, imagination_dim=cfg.imagination_feat_size)
     task = DuetTask.from_data_dir(
         s["data_dir"], cfg,
         A.AgentConfig(ml_weight=float(s["ml_weight"]), cosine_weight=float(s["cosine_weight"]),
-                      feat_dropout=float(s["feat_dropout"]), sub_instruction_text=bool(s["sub_instruction_text"]),
-                      unroll_steps=bool(s["unroll_steps"])),
-        view_features=s["view_features"],
-        imagination_files={sp: os.path.join(store_dir, s["imagination_pattern"].format(split=sp))
-                           for sp in splits},
-        noun_phrase_files={sp: os.path.join(s["noun_phrase_dir"], s["noun_phrase_pattern"].format(split=sp))
-                           for sp in splits},
+                      feat_dropout=float(s["feat_dropout"]), sub_instruction_text=s["sub_instruction_text"],
+                      unroll_steps=s["unroll_steps"]),
+        view_features=s["view_features"], imagination_files=imagination_files, noun_phrase_files=noun_phrase_files,
         splits=splits, batch_size=experiment.train.batch_size, seed=experiment.train.seed)
     if s["teacher_plan"]:
         task = task.with_teacher_plan("train")
@@ -222,9 +320,9 @@ def _duet_setup(experiment: Experiment) -> Setup:
                                new_prefixes=("imagination_mlp", "imagination_type_embedding", "imagination_encoder"))
     return Setup(
         loss_fn=task.loss_fn,
-        data=task.batches("train", "normal"),
+        data=task.batches("train", s["train_imaginations"]),
         init_params=params,
-        eval_fn=task.eval_fn(str(s["eval_split"]), "normal"),
+        eval_fn=task.eval_fn(str(s["eval_split"]), s["eval_imaginations"]),
         device_inputs=task.env,
         model_meta={"model": "duet", "config": json.loads(cfg.to_json())},
     )
@@ -514,6 +612,13 @@ def duet_imagine_reverie() -> Experiment:
               expert), dagger sample, batch 8, AdamW lr 1e-5, cosine_weight 0.5 per rollout, the text NOT
               detached in the alignment (no --fix_lang_inside_cosine_model in the REVERIE script);
               unroll_steps True (speed only, as duet_imagine_r2r).
+    Ablations (settings; defaults = the paper; checked at setup, a bad value is a ConfigError naming it):
+              eval_imaginations=normal|null|wrong|none   the validation's test-time imaginations (as
+                                          duet_imagine_r2r); no 'goal': the one imagination per
+                                          instruction already is the goal's
+              train_imaginations=normal|none   the training batches' imaginations
+              The R2R model ablations (sub-instruction text, transformer encoder, visual concatenation)
+              are not REVERIE settings: the paper reports them on R2R.
     Hardware: one GPU (batch 8), or a mesh of 2, 4 or 8 devices with the batch split over them.
     Runtime:  100k iterations; not measured (no real features or GPU on the project machines).
     Expected: the paper's REVERIE val_unseen gains over DUET (SR / SPL / RGS / RGSPL); the best
@@ -529,7 +634,8 @@ def duet_imagine_reverie() -> Experiment:
                   "imagination_pattern": None, "bbox_file": None, "init_checkpoint": None, "num_heads": 12,
                   "splits": ("train", "val_seen", "val_unseen"), "versions": {}, "max_objects": 20,
                   "ml_weight": 0.2, "cosine_weight": 0.5, "feat_dropout": 0.4, "detach_text": False,
-                  "eval_split": "val_unseen", "unroll_steps": True},
+                  "eval_split": "val_unseen", "unroll_steps": True, "train_imaginations": "normal",
+                  "eval_imaginations": "normal"},
         setup=_duet_reverie_setup,
     )
 
@@ -547,30 +653,46 @@ def _duet_reverie_setup(experiment: Experiment) -> Setup:
     from train.loop import initial_params
 
     s = experiment.settings
+    _check_imagination_modes(experiment, reverie=True)
+    for name in ("detach_text", "unroll_steps"):
+        _flag(name, s[name])
+    _check_eval_split(experiment)
     _require_settings(experiment, ("data_dir", "view_features", "object_features", "imagination_dir",
                                    "imagination_pattern", "init_checkpoint"))
+    splits = tuple(s["splits"])
+    versions = dict(s["versions"] or {})
+    if set(versions) - set(splits):
+        raise ConfigError(f"settings.versions: splits {sorted(set(versions) - set(splits))} are not in "
+                          f"settings.splits ({'|'.join(splits)})")
     base, _, base_cfg = import_duet_checkpoint(s["init_checkpoint"], num_heads=int(s["num_heads"]))
     if not base_cfg.obj_feat_size:
         raise ConfigError(f"{s['init_checkpoint']}: not a REVERIE DUET checkpoint (no object-grounding head)")
     cfg = duet.DuetConfig(**{**json.loads(base_cfg.to_json()), "use_imagination": True,
                              "imagination_feat_size": base_cfg.hidden_size})
-    splits = tuple(s["splits"])
+    imagination_files = {sp: os.path.join(s["imagination_dir"], s["imagination_pattern"].format(split=sp))
+                         for sp in splits}
+    # one data check per REVERIE version (e.g. v2 train with v1 validation)
+    for version in sorted({versions.get(sp, "v1") for sp in splits}):
+        group = tuple(sp for sp in splits if versions.get(sp, "v1") == version)
+        _check_real_data(experiment, task="reverie", splits=group, model="duet", view_features=s["view_features"],
+                         imaginations={sp: imagination_files[sp] for sp in group}, noun_phrases=False,
+                         object_features=s["object_features"], feat_dim=cfg.image_feat_size,
+                         imagination_dim=cfg.imagination_feat_size, reverie_version=version,
+                         bbox_file=s["bbox_file"])
     task = DuetTask.from_reverie_data_dir(
         s["data_dir"], cfg,
         A.AgentConfig(ml_weight=float(s["ml_weight"]), cosine_weight=float(s["cosine_weight"]),
-                      feat_dropout=float(s["feat_dropout"]), detach_text=bool(s["detach_text"]),
-                      unroll_steps=bool(s["unroll_steps"])),
+                      feat_dropout=float(s["feat_dropout"]), detach_text=s["detach_text"],
+                      unroll_steps=s["unroll_steps"]),
         view_features=s["view_features"], object_features=s["object_features"],
-        imagination_files={sp: os.path.join(s["imagination_dir"], s["imagination_pattern"].format(split=sp))
-                           for sp in splits},
-        splits=splits, versions=dict(s["versions"] or {}), bbox_file=s["bbox_file"],
+        imagination_files=imagination_files, splits=splits, versions=versions, bbox_file=s["bbox_file"],
         batch_size=experiment.train.batch_size, seed=experiment.train.seed, max_objects=int(s["max_objects"]))
     params, _ = initial_params(jax.random.PRNGKey(experiment.train.seed), lambda r: duet.init_duet(r, cfg), base)
     return Setup(
         loss_fn=task.loss_fn,
-        data=task.batches("train", "normal"),
+        data=task.batches("train", s["train_imaginations"]),
         init_params=params,
-        eval_fn=task.eval_fn(str(s["eval_split"]), "normal"),
+        eval_fn=task.eval_fn(str(s["eval_split"]), s["eval_imaginations"]),
         device_inputs=task.env,
         model_meta={"model": "duet", "task": "reverie", "config": json.loads(cfg.to_json())},
     )
@@ -608,6 +730,19 @@ def hamt_imagine_r2r() -> Experiment:
               A2C, gamma 0.9, entropy 0.01), 0.5 x cosine alignment per rollout, feat_dropout 0.4, critic
               dropout 0.5, 15 action steps, no instruction truncation, no augmented data, validation
               every 2000 iterations.
+    Ablations (settings; defaults = the paper; checked at setup, a bad value is a ConfigError naming it):
+              eval_imaginations=normal|null|wrong|goal|none   the validation's test-time imaginations
+                                          (train/hamt_task.py, as DUET's: null = every imagination
+                                          masked, wrong = another instruction's, goal = the last one
+                                          only, none = the base HAMT path, no imagination tokens)
+              train_imaginations=normal|goal|none   the training batches' imaginations
+              bypass_imag_encoder=False   the original's transformer imagination encoder
+                                          (ImagineEmbeddings: position + type embeddings, LN, 2 layers;
+                                          needs image_feat_size == hidden size, 768 = 768)
+              concat_imagine_with=language|visual   visual: the imagination tokens join the history +
+                                          observation stream of every cross-modal layer
+              sub_instruction_text        refused when True: the paper / original code has no HAMT
+                                          variant (it is DUET-Imagine's, duet_imagine_r2r)
     The wiring is exercised on the bundled sample world, which has the same layout (tests).
     """
     from imaginejax.models.hamt import HAMTConfig
@@ -620,7 +755,8 @@ def hamt_imagine_r2r() -> Experiment:
                           eval_every=2000, checkpoint_every=2000),
         settings={**_R2R_DATA_SETTINGS,
                   "ml_weight": 0.2, "cosine_weight": 0.5, "feat_dropout": 0.4, "critic_dropout": 0.5,
-                  "eval_split": "val_unseen"},
+                  "eval_split": "val_unseen", "train_imaginations": "normal", "eval_imaginations": "normal",
+                  **_MODEL_ABLATIONS},
         setup=_hamt_r2r_setup,
     )
 
@@ -635,25 +771,31 @@ def _hamt_r2r_setup(experiment: Experiment) -> Setup:
     from train import hamt_task as HT
 
     s = experiment.settings
+    _check_hamt_r2r_settings(experiment)
     _require_settings(experiment, ("data_dir", "view_features", "imagination_dir", "noun_phrase_dir",
                                    "init_checkpoint"))
     base, base_cfg = HT.import_base_checkpoint(s["init_checkpoint"], num_heads=int(s["num_heads"]))
     # bypass imagination tokens are feature + type embedding: the feature size is the hidden size (768)
-    cfg = dc.replace(base_cfg, imagine=True, imagine_feat_size=base_cfg.hidden_size)
+    cfg = dc.replace(base_cfg, imagine=True, imagine_feat_size=base_cfg.hidden_size,
+                     bypass_imag_encoder=s["bypass_imag_encoder"], concat_imagine_with=s["concat_imagine_with"])
     _check_hamt_groups(experiment, cfg)
     splits = tuple(s["splits"])
+    imagination_files = {sp: os.path.join(s["imagination_dir"], s["imagination_pattern"].format(split=sp))
+                         for sp in splits}
+    noun_phrase_files = {sp: os.path.join(s["noun_phrase_dir"], s["noun_phrase_pattern"].format(split=sp))
+                         for sp in splits}
+    _check_real_data(experiment, task="r2r", splits=splits, model="hamt", view_features=s["view_features"],
+                     imaginations=imagination_files, noun_phrases=noun_phrase_files,
+                     feat_dim=cfg.image_feat_size, imagination_dim=cfg.imagine_feat_size)
     agent = H.HamtAgentConfig(ml_weight=float(s["ml_weight"]), cosine_weight=float(s["cosine_weight"]),
                               feat_dropout=float(s["feat_dropout"]), critic_dropout=float(s["critic_dropout"]))
     task = HT.HamtTask.from_data_dir(
-        s["data_dir"], cfg, agent, view_features=s["view_features"],
-        imagination_files={sp: os.path.join(s["imagination_dir"], s["imagination_pattern"].format(split=sp))
-                           for sp in splits},
-        noun_phrase_files={sp: os.path.join(s["noun_phrase_dir"], s["noun_phrase_pattern"].format(split=sp))
-                           for sp in splits},
-        splits=splits, batch_size=experiment.train.batch_size, seed=experiment.train.seed)
+        s["data_dir"], cfg, agent, view_features=s["view_features"], imagination_files=imagination_files,
+        noun_phrase_files=noun_phrase_files, splits=splits, batch_size=experiment.train.batch_size,
+        seed=experiment.train.seed)
     params, _ = HT.imagine_params_from_base(jax.random.PRNGKey(experiment.train.seed), cfg, base)
-    return Setup(loss_fn=task.loss_fn, data=task.batches("train", "normal"), init_params=params,
-                 eval_fn=task.eval_fn(str(s["eval_split"]), "normal"), device_inputs=task.env,
+    return Setup(loss_fn=task.loss_fn, data=task.batches("train", s["train_imaginations"]), init_params=params,
+                 eval_fn=task.eval_fn(str(s["eval_split"]), s["eval_imaginations"]), device_inputs=task.env,
                  model_meta={"model": "hamt", "config": dc.asdict(cfg), "agent": dc.asdict(agent)})
 
 
