@@ -205,7 +205,8 @@ _IMAGINE_EMBEDDINGS = dict(imagination_type_embedding_pattern=r"^(imagination_ty
 IMAGINATION_FEATURE_DIRS = {"off-the-shelf-vit": "vit-off-the-shelf-imagination-features-v2",
                             "hamt-vit": "vit-hamt-imagination-features-v2"}
 
-# The DUET-Imagine ablations that are settings of both duet_imagine_* R2R configs (see their docstrings).
+# The model ablations that are settings of the R2R configs, duet_imagine_sample, duet_imagine_r2r and
+# hamt_imagine_r2r (which refuses sub_instruction_text=True; see their docstrings).
 _MODEL_ABLATIONS = {"sub_instruction_text": False, "bypass_imag_encoder": True, "concat_imagine_with": "language"}
 
 
