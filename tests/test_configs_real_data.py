@@ -174,8 +174,8 @@ def _r2r_overrides(world, checkpoint):
     root = world.root
     return [f"settings.data_dir={root}", f"settings.view_features={world.view_features_path}",
             f"settings.imagination_dir={root / 'features'}", "settings.imagination_pattern=imaginations_{split}.hdf5",
-            f"settings.noun_phrase_dir={root / 'noun_phrases'}", "settings.noun_phrase_pattern=noun_phrases_{split}.json",
-            f"settings.init_checkpoint={checkpoint}", "settings.num_heads=4", "settings.splits=('train','val_unseen')"]
+            f"settings.noun_phrase_dir={root / 'noun_phrases'}",
+            "settings.noun_phrase_pattern=noun_phrases_{split}.json", f"settings.init_checkpoint={checkpoint}", "settings.num_heads=4", "settings.splits=('train','val_unseen')"]
 
 
 def _r2r_files(world):
