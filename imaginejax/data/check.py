@@ -294,26 +294,27 @@ class _Checker:
             self.problem(split, path, "not found (imagination features)")
             return
         try:
-            # rows are checked at width 1; the width against imagination_dim once for the whole store
-            store = ImaginationStore(path, 1)
+            store = ImaginationStore(path, self.imagination_dim)
         except DataError as err:
             self.error(split, path, err)
             return
         with store:
-            bad_rows = set()
-            for err in store.problems(eps):
-                self.error(split, path, err)
-                bad_rows.add(str(err))
             read = [e.instr_id for e in eps if e.instr_id in store and e.num_imaginations
                     and len(store.shape(e.instr_id)) == 2]
             narrow = [k for k in read if store.shape(k)[1] < self.imagination_dim]
+            narrow_set = set(narrow)
             if narrow:
+                # a store of the wrong width: one line, not one per instruction
                 widths = sorted({store.shape(k)[1] for k in narrow})
                 self.problem(split, path, f"{'all ' if len(narrow) == len(read) else ''}{len(narrow)} of {len(read)} "
                                           f"keys read are {'/'.join(map(str, widths))} wide, narrower than "
                                           f"imagination_dim {self.imagination_dim}"
                              + ("" if len(narrow) == len(read) else f": {', '.join(narrow)}"))
-            wide = [k for k in read if k not in set(narrow)]
+            only_narrow = {e.instr_id for e in eps if e.instr_id in narrow_set
+                           and store.shape(e.instr_id)[0] == e.num_imaginations}
+            for err in store.problems([e for e in eps if e.instr_id not in only_narrow]):
+                self.error(split, path, err)
+            wide = [k for k in read if k not in narrow_set]
             n_bad = self._nonfinite(store, wide, self.imagination_dim, lambda k: split, path)
             rows = sum(e.num_imaginations for e in eps)
             self.checked(split, path, f"{len(read)} instructions with imaginations ({rows} 'True' flags), "
@@ -412,7 +413,8 @@ class _Checker:
                     self.error(split, path, err)
             keys = [k for k in store.keys() if k.split("_", 1)[0] in graphs]
             wide = [k for k in keys if len(store.shape(k)) == 2 and store.shape(k)[1] >= self.feat_dim]
-            narrow = [k for k in keys if k not in set(wide)]
+            wide_set = set(wide)
+            narrow = [k for k in keys if k not in wide_set]
             if narrow:
                 self.problem(all_splits, path, f"{'all ' if len(narrow) == len(keys) else ''}{len(narrow)} of "
                                                f"{len(keys)} keys are not (n_objects, >= feat_dim {self.feat_dim})"

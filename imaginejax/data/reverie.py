@@ -202,9 +202,10 @@ class ObjectFeatureStore(H5Store):
             raise err
 
     def target_problems(self, episodes):
-        """Yield a DataError for every (episode, goal viewpoint) :meth:`check_targets` would reject, and one
-        per unreadable key (all of them, not the first)."""
+        """Yield a DataError for every (goal viewpoint, target object) :meth:`check_targets` would reject,
+        naming the first record that needs it, and one per unreadable key (all of them, not the first)."""
         cache: dict[str, set | None] = {}
+        reported = set()  # one fault per (viewpoint, object), not once more per instruction of the record
         for e in episodes:
             if e.obj_id is None:
                 continue
@@ -216,7 +217,8 @@ class ObjectFeatureStore(H5Store):
                     except DataError as err:
                         cache[key] = None
                         yield err
-                if cache[key] is not None and e.obj_id not in cache[key]:
+                if cache[key] is not None and e.obj_id not in cache[key] and (key, e.obj_id) not in reported:
+                    reported.add((key, e.obj_id))
                     yield DataError(f"{self.path}: {key} has no features for object {e.obj_id}, the target of "
                                     f"{e.source}: record {e.instr_id}")
 
