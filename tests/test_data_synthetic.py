@@ -35,11 +35,16 @@ def source(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def built(source, tmp_path_factory) -> Path:
-    """Build A through the `imaginejax` command line."""
-    from imaginejax.cli import main
+    """Build A through the `imaginejax data` command's parser (imaginejax.data.cli)."""
+    import argparse
 
+    from imaginejax.data import cli
+
+    parser = argparse.ArgumentParser(prog="imaginejax")
+    cli.register(parser.add_subparsers(dest="command"))
     out = tmp_path_factory.mktemp("synth") / "a"
-    assert main(["data", "synthesize", "--source", str(source), "--out", str(out), "--seed", "0", *OPTS]) == 0
+    args = parser.parse_args(["data", "synthesize", "--source", str(source), "--out", str(out), "--seed", "0", *OPTS])
+    assert args.func(args) == 0
     return out
 
 
