@@ -63,11 +63,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except ImagineJaxError as exc:
-        # a project error names the file, key, record or setting: one line is the whole message
+        # a project error names the file, key, record or setting: one line is the whole message (a
+        # preempted training run says where its checkpoint is and exits with its own status)
         if debug:
             raise
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        print(f"{getattr(exc, 'prefix', 'error')}: {exc}", file=sys.stderr)
+        return int(getattr(exc, "exit_status", 2))
 
 
 if __name__ == "__main__":

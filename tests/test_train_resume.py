@@ -1,9 +1,12 @@
 """Kill and resume: parameters bit-identical to an uninterrupted run (in-process stop and a real SIGKILL)."""
 import json
 import os
+import re
+import signal
 import subprocess
 import sys
 import textwrap
+import time
 
 import jax
 import numpy as np
@@ -124,3 +127,65 @@ def test_sigkill_subprocess_then_resume_is_bit_identical(problem, uninterrupted,
     records = read_records(workdir / "metrics.jsonl")
     assert [r["iteration"] for r in records if r["split"] == "train"] == list(range(2, ITERS + 1, 2))
     json.dumps(records)  # the log stays valid JSON lines
+
+
+def test_resume_refuses_any_changed_setting_unless_forced(problem, tmp_path):
+    meta = {"experiment": "toy", "settings": {"dropout": 0.1, "num_examples": 32}}
+    with pytest.raises(Killed):
+        run(problem, tmp_path, callback=stop_at(3), model_meta=meta)
+    changed = {"experiment": "toy", "settings": {"dropout": 0.0, "num_examples": 32, "extra": True}}
+    with pytest.raises(CheckpointError) as e:
+        run(problem, tmp_path, model_meta=changed, cfg=config(log_every=3))
+    msg = str(e.value)
+    assert ("cannot resume, the run's config changed (log_every: checkpoint 2 vs now 3; settings.dropout: "
+            "checkpoint 0.1 vs now 0.0; settings.extra: checkpoint '<absent>' vs now True)") in msg
+    assert "\n" not in msg
+    # display-only fields may change
+    assert loop.resume_changes({"train_config": config().to_dict(), "sweep": None, "model": meta},
+                               {"train_config": config(progress=True, tensorboard=True).to_dict(), "sweep": None,
+                                "model": meta}) == []
+    resumed = run(problem, tmp_path, model_meta=changed, force_resume_with_changes=True)
+    assert min(resumed.losses) == 4
+    record = json.loads((tmp_path / "resume_changes.jsonl").read_text())
+    assert record["resumed_from"] == 3 and record["changes"] == [
+        "settings.dropout: checkpoint 0.1 vs now 0.0", "settings.extra: checkpoint '<absent>' vs now True"]
+
+
+def test_sigterm_writes_a_checkpoint_and_the_resume_is_bit_identical(tmp_path):
+    """A real SIGTERM to the `imaginejax train` command: it finishes the step, writes the checkpoint, says
+    where and exits 75; the same command resumes it to the state of an uninterrupted run, bit for bit."""
+    from train import configs
+
+    overrides = ["iters=40", "log_every=1", "eval_every=0", "checkpoint_every=40", "progress=False",
+                 "tensorboard=False"]
+    workdir = tmp_path / "run"
+    env = dict(os.environ, IMAGINEJAX_ALLOCATOR="system")
+    cmd = [sys.executable, "-m", "imaginejax.cli", "train", "--config", "toy", "--workdir", str(workdir),
+           "--override", *overrides]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    log = workdir / "metrics.jsonl"
+    deadline = time.time() + 240
+    while time.time() < deadline and not (log.exists() and len(log.read_text().splitlines()) >= 3):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == loop.PREEMPTED_EXIT_STATUS == 75, err[-2000:]
+    line = err.strip().splitlines()[-1]
+    m = re.fullmatch(r"stopped: SIGTERM after iteration (\d+) of 40: checkpoint written to (\S+); the same "
+                     r"command resumes the run \(exit status 75\)", line)
+    assert m, line
+    stopped = int(m.group(1))
+    assert 3 <= stopped < 40 and m.group(2) == str(workdir.absolute() / "checkpoints" / str(stopped))
+    assert (workdir / "checkpoints" / str(stopped)).is_dir()
+
+    experiment = configs.get_experiment("toy", overrides)
+    setup = experiment.setup(experiment)
+    meta = {"experiment": "toy", "settings": dict(experiment.settings), **dict(setup.model_meta or {})}
+
+    def train_toy(wd):
+        return loop.train(experiment.train, loss_fn=setup.loss_fn, data=setup.data, init_params=setup.init_params,
+                          workdir=wd, eval_fn=setup.eval_fn, model_meta=meta)
+
+    resumed = train_toy(workdir)
+    assert min(resumed.losses) == stopped + 1
+    assert_bit_identical(resumed.state, train_toy(tmp_path / "uninterrupted").state)

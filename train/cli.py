@@ -1,7 +1,10 @@
 """`imaginejax train --config NAME [--override k=v ...] [--workdir DIR]`: run or resume an experiment.
 
 The run uses every device (`--devices N` for the first N); a workdir that holds checkpoints is resumed
-from its latest one unless `--no-resume`. Multi-host: start the same command in every process with
+from its latest one unless `--no-resume`; the resume is refused when the experiment changed (any
+TrainConfig field or setting; `--force-resume-with-changes` records the changes and goes on). SIGTERM or
+Ctrl-C: the current iteration finishes, a checkpoint is written, the command exits with status 75 and
+the same command resumes it. Multi-host: start the same command in every process with
 JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID set (or `--distributed` on a cluster JAX
 detects itself); see `imaginejax.parallel.initialize_distributed`.
 """
@@ -23,6 +26,10 @@ def register(subparsers) -> None:
                    nargs="+")
     p.add_argument("--workdir", help="run directory (default: runs/<config>)")
     p.add_argument("--no-resume", action="store_true", help="refuse to resume; the workdir must hold no checkpoints")
+    p.add_argument("--force-resume-with-changes", action="store_true",
+                   help="resume although the experiment differs from the one the checkpoint recorded (the "
+                        "changes are listed and kept in WORKDIR/resume_changes.jsonl); without it such a resume "
+                        "is refused")
     p.add_argument("--devices", type=int, default=None, help="use the first N devices (default: all)")
     p.add_argument("--distributed", action="store_true",
                    help="initialise jax.distributed from the cluster environment (SLURM, TPU pod, ...)")
@@ -65,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
         result = train(experiment.train, loss_fn=setup.loss_fn, data=setup.data, init_params=setup.init_params,
                        workdir=workdir, eval_fn=setup.eval_fn, mesh=mesh, device_inputs=setup.device_inputs,
                        sweep=experiment.sweep, resume=not args.no_resume,
+                       force_resume_with_changes=args.force_resume_with_changes,
                        model_meta={"experiment": experiment.name, "settings": dict(experiment.settings),
                                    **dict(setup.model_meta or {})})
     summary = {"config": experiment.name, "workdir": str(result.workdir), "iteration": result.iteration,

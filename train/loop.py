@@ -42,9 +42,14 @@ from __future__ import annotations
 import dataclasses
 import functools
 import inspect
+import json
 import math
 import os
 import pathlib
+import shutil
+import signal
+import threading
+import time
 from typing import Any, Callable, Hashable, Mapping, NamedTuple, Sequence
 
 import jax
@@ -61,6 +66,23 @@ from train.checkpointing import TrainCheckpoints, flat_metrics, validation_score
 from train.metrics_log import MetricsLogger, Progress
 
 COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+# The exit status of a run stopped by SIGTERM / SIGINT after writing its checkpoint (EX_TEMPFAIL: "try
+# again": a scheduler that requeues on it resumes the run bit-identically).
+PREEMPTED_EXIT_STATUS = 75
+
+
+class Preempted(ImagineJaxError):
+    """SIGTERM / SIGINT: the run finished its step, wrote a checkpoint and stopped (resume it as it was)."""
+
+    exit_status = PREEMPTED_EXIT_STATUS
+    prefix = "stopped"
+
+    def __init__(self, message: str, iteration: int, signal_name: str):
+        super().__init__(message)
+        self.iteration = iteration
+        self.signal_name = signal_name
 
 
 class NonFiniteLossError(ImagineJaxError, FloatingPointError):
@@ -142,6 +164,9 @@ class TrainConfig:
 
 # The fields whose values decide the trajectory of the parameters.
 TRAJECTORY_FIELDS = ("iters", "batch_size", "seed", "data_seed", "compute_dtype", "optimizer")
+# Fields that change only how a run shows its progress or when its writes finish, never what it computes,
+# logs or keeps: a resume may change them. Every other field (and every setting) must stay as recorded.
+DISPLAY_FIELDS = ("progress", "tensorboard", "async_checkpoints")
 
 
 def _check_int(name, value, minimum):
@@ -424,7 +449,8 @@ def train(config: TrainConfig, *, loss_fn: Callable, data: BucketedBatches, init
           workdir: str | os.PathLike, eval_fn: Callable | None = None, mesh=None,
           device_inputs: Any = None, optimizer: optax.GradientTransformation | None = None,
           sweep: Sweep | None = None, resume: bool = True, model_meta: Mapping | None = None,
-          callback: Callable[[int, TrainState], None] | None = None) -> TrainResult:
+          callback: Callable[[int, TrainState], None] | None = None,
+          force_resume_with_changes: bool = False) -> TrainResult:
     """Train (or resume) a run in `workdir`; see the module docstring for one iteration.
 
     loss_fn(params, batch, rng[, device_inputs]) -> (scalar loss, {term: scalar}); jit-able.
@@ -436,7 +462,14 @@ def train(config: TrainConfig, *, loss_fn: Callable, data: BucketedBatches, init
         mesh, over which it shards the split (train/evaluation.py), and shows a progress bar.
     mesh: default `parallel.data_mesh()` (every device). device_inputs: replicated once on the mesh.
     optimizer: default `three_stage_adamw(config.optimizer_config())`.
-    resume: continue from the latest checkpoint in workdir/checkpoints when there is one.
+    resume: continue from the latest checkpoint in workdir/checkpoints when there is one; the experiment
+        must be the one the checkpoint recorded (every TrainConfig field but the display ones, every setting,
+        the model config: `resume_changes`), unless force_resume_with_changes, which records the changes
+        in workdir/resume_changes.jsonl and goes on.
+    SIGTERM / SIGINT (a preempted VM, a scheduler, Ctrl-C): the current iteration finishes, a checkpoint
+        is written, and `Preempted` is raised (the command exits with PREEMPTED_EXIT_STATUS = 75); a
+        second SIGINT interrupts at once. Free disk space is checked against one checkpoint's size at
+        the start and before every save (a CheckpointError before anything is written).
     callback(iteration, state): called after each iteration (tests stop a run from it).
     """
     workdir = pathlib.Path(workdir).absolute()
@@ -491,7 +524,10 @@ def train(config: TrainConfig, *, loss_fn: Callable, data: BucketedBatches, init
                                       f"{checkpoints.iterations()}; resume or use another workdir")
             state = parallel.replicate(initial_state(), mesh)
         else:
-            _check_resumable(checkpoints.restore_meta(latest), meta_base, f"{workdir}/checkpoints/{latest}")
+            forced = _check_resumable(checkpoints.restore_meta(latest), meta_base, f"{workdir}/checkpoints/{latest}",
+                                      force=force_resume_with_changes)
+            if forced and main_process:
+                _record_forced_resume(workdir, latest, forced)
             abstract = jax.eval_shape(initial_state)
             abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep), abstract)
             state, _ = checkpoints.restore(latest, abstract)
@@ -567,6 +603,10 @@ def train(config: TrainConfig, *, loss_fn: Callable, data: BucketedBatches, init
         scores = [validation_score(r, config.best_split, config.best_metrics) for r in per_member]
         return results, float(np.mean(scores))
 
+    checkpoint_bytes = _tree_bytes(state)
+    if main_process:
+        _check_disk(workdir, checkpoint_bytes, "at the start")
+    stop = _StopRequest()
     try:
         for it in range(start + 1, config.iters + 1):
             batch = parallel.shard_batch(data.batch(data_seed, it), mesh)
@@ -587,22 +627,83 @@ def train(config: TrainConfig, *, loss_fn: Callable, data: BucketedBatches, init
             if do_eval:
                 eval_results, score = validate(it)
                 metrics_for_ckpt = flat_metrics(eval_results, score)
+            if stop.requested and not do_save:   # preempted: this iteration's state is the checkpoint
+                if pending is not None:
+                    finish(pending)
+                pending, do_save = None, True
             if do_save:
+                if main_process:
+                    _check_disk(workdir, checkpoint_bytes, f"before the checkpoint of iteration {it}")
                 checkpoints.save(it, state, {**meta_base, "iteration": it, "eval": eval_results},
                                  metrics=metrics_for_ckpt)
             if callback is not None:
                 callback(it, state)
+            if stop.requested and not last:
+                checkpoints.wait()
+                where = workdir / "checkpoints" / str(it)
+                progress.write(f"{stop.requested}: checkpoint of iteration {it} written to {where}")
+                raise Preempted(f"{stop.requested} after iteration {it} of {config.iters}: checkpoint written to "
+                                f"{where}; the same command resumes the run (exit status {PREEMPTED_EXIT_STATUS})",
+                                it, stop.requested)
         if pending is not None:
             finish(pending)
         checkpoints.wait()
         best = checkpoints.best_iteration()
     finally:
+        stop.restore()
         checkpoints.close()
         logger.close()
         progress.close()
     return TrainResult(state=state, iteration=int(parallel.to_host(state.iteration).reshape(-1)[0]), losses=losses,
                        train_log=train_log, eval_log=eval_log, best_iteration=best, workdir=workdir,
                        members=members)
+
+
+class _StopRequest:
+    """SIGTERM / SIGINT handlers for the loop (main thread only): the first signal sets ``requested`` (its
+    name), the loop stops after the step it is in; a second SIGINT raises KeyboardInterrupt at once."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.requested: str | None = None
+        self._previous = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame):
+        if self.requested and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.requested = signal.Signals(signum).name
+
+    def restore(self):
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous = {}
+
+
+def _tree_bytes(tree) -> int:
+    return int(sum(np.dtype(x.dtype).itemsize * math.prod(x.shape) for x in jax.tree.leaves(tree)))
+
+
+def _check_disk(workdir: pathlib.Path, checkpoint_bytes: int, when: str) -> None:
+    """A checkpoint that cannot fit is refused before a byte is written (Orbax would fail half-way)."""
+    free = shutil.disk_usage(workdir).free
+    need = int(checkpoint_bytes * 1.05) + (16 << 20)   # the arrays + metadata / temp-dir slack
+    if free < need:
+        raise CheckpointError(f"{workdir}: {free / 2**20:.0f} MiB free, one checkpoint needs about "
+                              f"{need / 2**20:.0f} MiB ({when}); free some space or use another workdir")
+
+
+def _record_forced_resume(workdir: pathlib.Path, iteration: int, changes: list[str]) -> None:
+    line = json.dumps({"time": time.time(), "resumed_from": iteration, "changes": changes})
+    with open(workdir / "resume_changes.jsonl", "a", encoding="utf-8") as f:
+        f.write(line + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    print(f"resuming {workdir} from iteration {iteration} WITH CHANGES (recorded in resume_changes.jsonl): "
+          + "; ".join(changes))
 
 
 def _check_finite(it, loss, metrics, members):
@@ -631,15 +732,37 @@ def _check_eval(results, it):
                           f"{type(results).__name__}")
 
 
-def _check_resumable(meta: Mapping, current: Mapping, where: str) -> None:
+def resume_changes(meta: Mapping, current: Mapping) -> list[str]:
+    """Every difference between the experiment a checkpoint recorded and the one resuming it: each
+    TrainConfig field but the DISPLAY_FIELDS, the sweep, and every key of the model meta (the config's
+    name, its settings, the model config), as ``key: checkpoint OLD vs now NEW`` (nested keys dotted)."""
     saved_cfg, cfg = meta.get("train_config", {}), current["train_config"]
-    diffs = [f"{k}: checkpoint {saved_cfg.get(k)!r} vs now {cfg[k]!r}" for k in TRAJECTORY_FIELDS
-             if _jsonish(saved_cfg.get(k)) != _jsonish(cfg[k])]
+    diffs = _flat_diff({k: v for k, v in saved_cfg.items() if k not in DISPLAY_FIELDS},
+                       {k: v for k, v in cfg.items() if k not in DISPLAY_FIELDS}, "")
     if _jsonish(meta.get("sweep")) != _jsonish(current["sweep"]):
         diffs.append(f"sweep: checkpoint {meta.get('sweep')!r} vs now {current['sweep']!r}")
-    if diffs:
+    diffs += _flat_diff(meta.get("model") or {}, current.get("model") or {}, "")
+    return diffs
+
+
+def _flat_diff(old: Mapping, new: Mapping, prefix: str) -> list[str]:
+    out = []
+    for k in sorted(set(old) | set(new), key=str):
+        a, b = old.get(k, "<absent>"), new.get(k, "<absent>")
+        if isinstance(a, Mapping) and isinstance(b, Mapping):
+            out += _flat_diff(a, b, f"{prefix}{k}.")
+        elif _jsonish(a) != _jsonish(b):
+            out.append(f"{prefix}{k}: checkpoint {a!r} vs now {b!r}")
+    return out
+
+
+def _check_resumable(meta: Mapping, current: Mapping, where: str, *, force: bool = False) -> list[str]:
+    diffs = resume_changes(meta, current)
+    if diffs and not force:
         raise CheckpointError(f"{where}: cannot resume, the run's config changed ({'; '.join(diffs)}); a resumed "
-                              "run would not reproduce the uninterrupted one. Use a new workdir.")
+                              "run would not reproduce the uninterrupted one. Use a new workdir (or "
+                              "--force-resume-with-changes, recorded in the run's log).")
+    return diffs
 
 
 def _jsonish(x):
