@@ -1,5 +1,6 @@
 """``imaginejax data check``: every fault of a table of broken copies of the sample world, one line each."""
 import json
+import os
 import shutil
 
 import h5py
@@ -7,6 +8,7 @@ import numpy as np
 import pytest
 
 from imaginejax.cli import main
+from imaginejax.data import layout
 from imaginejax.data.check import check_data
 from imaginejax.data.sample_world import DEFAULT_OUT as SAMPLE_WORLD
 from imaginejax.data.tokenizer import load_bert_tokenizer
@@ -50,12 +52,6 @@ def _np_record(data, iid):
     return next(r for r in data if r["instruction_id"] == iid)
 
 
-def _n_tokens(root, iid):
-    path_id, j = iid.rsplit("_", 1)
-    rec = next(r for r in json.loads((root / "R2R" / f"R2R_{SPLIT}.json").read_text()) if str(r["path_id"]) == path_id)
-    return len(load_bert_tokenizer().encode(rec["instructions"][int(j)]))
-
-
 def _h5(path, edit):
     with h5py.File(path, "r+") as f:
         edit(f)
@@ -97,8 +93,12 @@ IMAGINE = f"features/imaginations_{SPLIT}.hdf5"
 NPS = f"noun_phrases/noun_phrases_{SPLIT}.json"
 
 
-def NP_FILE(root):
-    return root / NPS
+NP = f"problem: {SPLIT}: {NPS}"
+
+
+def _np_edit(iid, edit, field="noun_phrase_indices"):
+    """A break of the noun-phrase file: ``edit`` applied to one record's field."""
+    return lambda root: _edit_json(root / NPS, lambda data: edit(_np_record(data, iid)[field]))
 
 
 def _first_vp(root):
@@ -133,31 +133,23 @@ CASES = [
      f"problem: {SPLIT}: {IMAGINE}: no imaginations for instruction '2956_0' (3 flagged 'True')", []),
     ("imaginations narrower than imagination_dim", lambda r: None, ["--imagination-dim", "65"],
      f"problem: {SPLIT}: {IMAGINE}: all 21 of 21 keys read are 64 wide, narrower than imagination_dim 65", []),
-    ("noun-phrase span out of range",
-     lambda r: _edit_json(NP_FILE(r), lambda d: _np_record(d, "1188_0")["noun_phrase_indices"][1].__setitem__(0, [-1, 10])),
-     [], f"problem: {SPLIT}: {NPS}: record 0 (1188_0): sub-instruction 1: noun-phrase span [-1, 10] is out of range", []),
-    ("noun-phrase span reversed",
-     lambda r: _edit_json(NP_FILE(r), lambda d: _np_record(d, "1188_0")["noun_phrase_indices"][1].__setitem__(0, [10, 8])),
-     [], f"problem: {SPLIT}: {NPS}: record 0 (1188_0): sub-instruction 1: noun-phrase span [10, 8] is reversed", []),
-    ("noun-phrase spans out of order",
-     lambda r: _edit_json(NP_FILE(r), lambda d: _np_record(d, "1188_0")["noun_phrase_indices"].__setitem__(
-         2, [[16, 16], [15, 15]])),
-     [], f"problem: {SPLIT}: {NPS}: record 0 (1188_0): sub-instruction 2: noun-phrase span [15, 15] comes after [16, 16]",
-     []),
-    ("fewer noun-phrase lists than flags",
-     lambda r: _edit_json(NP_FILE(r), lambda d: _np_record(d, "1188_1")["noun_phrase_indices"].pop()),
-     [], f"problem: {SPLIT}: {NPS}: record 1 (1188_1): 6 noun-phrase lists for 7 sub-instruction flags", []),
-    ("noun-phrase span into padding",
-     lambda r: _edit_json(NP_FILE(r), lambda d: _np_record(d, "1188_2")["noun_phrase_indices"][2].__setitem__(
-         1, [_n_tokens(r, "1188_2") - 1, _n_tokens(r, "1188_2")])),
-     [], f"problem: {SPLIT}: {NPS}: record 2 (1188_2): sub-instruction 2: noun-phrase span", ["into padding",
-                                                                                             "real tokens"]),
+    ("noun-phrase span out of range", _np_edit("1188_0", lambda nps: nps[1].__setitem__(0, [-1, 10])), [],
+     f"{NP}: record 0 (1188_0): sub-instruction 1: noun-phrase span [-1, 10] is out of range", []),
+    ("noun-phrase span reversed", _np_edit("1188_0", lambda nps: nps[1].__setitem__(0, [10, 8])), [],
+     f"{NP}: record 0 (1188_0): sub-instruction 1: noun-phrase span [10, 8] is reversed", []),
+    ("noun-phrase spans out of order", _np_edit("1188_0", lambda nps: nps.__setitem__(2, [[16, 16], [15, 15]])), [],
+     f"{NP}: record 0 (1188_0): sub-instruction 2: noun-phrase span [15, 15] comes after [16, 16]", []),
+    ("fewer noun-phrase lists than flags", _np_edit("1188_1", lambda nps: nps.pop()), [],
+     f"{NP}: record 1 (1188_1): 6 noun-phrase lists for 7 sub-instruction flags", []),
+    # 1188_2 has 30 tokens ([CLS] = 0 ... [SEP] = 29): [29, 30] ends in the padding after them
+    ("noun-phrase span into padding", _np_edit("1188_2", lambda nps: nps[2].__setitem__(1, [29, 30])), [],
+     f"{NP}: record 2 (1188_2): sub-instruction 2: noun-phrase span [29, 30] points past the instruction's 30 real "
+     "tokens ([CLS] = 0 ... [SEP] = 29), into padding", []),
     ("sub-instruction span past the tokens",
-     lambda r: _edit_json(NP_FILE(r), lambda d: _np_record(d, "1188_0")["instr_segmentation_indices"].__setitem__(
-         4, [22, 99])),
-     [], f"problem: {SPLIT}: {NPS}: record 0 (1188_0): instr_segmentation_indices: sub-instruction 4: span [22, 99]", []),
-    ("noun-phrase record missing", lambda r: _edit_json(NP_FILE(r), lambda d: d.remove(_np_record(d, "2956_0"))), [],
-     f"problem: {SPLIT}: {NPS}: no record for instruction '2956_0'", []),
+     _np_edit("1188_0", lambda spans: spans.__setitem__(4, [22, 99]), field="instr_segmentation_indices"), [],
+     f"{NP}: record 0 (1188_0): instr_segmentation_indices: sub-instruction 4: span [22, 99]", []),
+    ("noun-phrase record missing", lambda r: _edit_json(r / NPS, lambda d: d.remove(_np_record(d, "2956_0"))), [],
+     f"{NP}: no record for instruction '2956_0'", []),
     ("wrong instr_encoding", _wrong_encoding, [],
      f"problem: {SPLIT}: R2R/R2R_{SPLIT}.json: record 0 (1188_1): instr_encoding differs from the bert-base-uncased "
      "tokenizer's at token 3", []),
@@ -233,7 +225,7 @@ def test_report_collects_every_problem_and_raises_them_all(world):
     """Several faults at once: all reported (none stops the check), and raise_if_problems lists them."""
     (world / "connectivity" / f"{SCAN}_connectivity.json").unlink()
     _h5(world / IMAGINE, lambda f: f.__delitem__("2956_0"))
-    _edit_json(NP_FILE(world), lambda d: _np_record(d, "1188_1")["noun_phrase_indices"].pop())
+    _edit_json(world / NPS, lambda d: _np_record(d, "1188_1")["noun_phrase_indices"].pop())
     report = check_data(world, splits=[SPLIT], view_features=world / VIEWS,
                         imaginations={SPLIT: world / IMAGINE}, noun_phrases=world / NPS, feat_dim=64)
     assert not report.ok
@@ -254,19 +246,15 @@ def test_official_names_are_the_defaults(tmp_path, capsys):
     root = tmp_path / "official"
     shutil.copytree(SAMPLE_WORLD, root, ignore=shutil.ignore_patterns("features", "noun_phrases", "REVERIE",
                                                                      "lexicon"))
-    feats = root / "features"
-    (feats / "vit-off-the-shelf-imagination-features-v2").mkdir(parents=True)
-    shutil.copy(SAMPLE_WORLD / "features" / "view_features.hdf5", feats / "pth_vit_base_patch16_224_imagenet.hdf5")
-    shutil.copy(SAMPLE_WORLD / IMAGINE, feats / "vit-off-the-shelf-imagination-features-v2" /
-                f"pth_vit_base_patch16_224_imagenet_imagine_{SPLIT}.hdf5")
-    (root / "FGR2R_nounphrase_segmentations").mkdir()
-    shutil.copy(SAMPLE_WORLD / NPS, root / "FGR2R_nounphrase_segmentations" /
-                f"fgr2r_nounphrase_segmentation_data_{SPLIT}.json")
+    for src, dst in ((VIEWS, layout.view_features(root, "duet")), (IMAGINE, layout.imaginations(root, SPLIT)),
+                     (NPS, layout.noun_phrases(root, SPLIT))):
+        os.makedirs(os.path.dirname(dst), exist_ok=True)
+        shutil.copy(SAMPLE_WORLD / src, dst)
     rc, out, problems = _cli(root, capsys, stores=lambda r: [])
     assert (rc, problems) == (0, []), out
     rc, out, problems = _cli(root, capsys, "--model", "hamt", stores=lambda r: [])
-    assert rc == 1 and problems == [f"problem: {SPLIT}: features/pth_vit_base_patch16_224_imagenet_r2r.e2e.ft.22k.hdf5: "
-                                    "not found (view features of the hamt model)"]
+    hamt = os.path.relpath(layout.view_features(root, "hamt"), root)
+    assert rc == 1 and problems == [f"problem: {SPLIT}: {hamt}: not found (view features of the hamt model)"]
     rc, out, problems = _cli(root, capsys, "--model", "hamt", "--skip", "view-features", stores=lambda r: [])
     assert (rc, problems) == (0, [])
 
