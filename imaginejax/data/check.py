@@ -173,11 +173,14 @@ class _Checker:
                 stored = [rec["instr_encoding"]]
             if stored is None:
                 continue
+            if not isinstance(stored, list):
+                self.problem(split, path, f"record {k} ({rec.get(id_field, '?')}): instr_encodings is not a list")
+                continue
             for j, (instr, enc) in enumerate(zip(rec["instructions"], stored)):
                 if isinstance(instr, str):
                     n += 1
                     self._compare_encoding(split, path, f"record {k} ({rec.get(id_field, '?')}_{j})", instr, enc)
-            if isinstance(stored, list) and len(stored) != len(rec["instructions"]):
+            if len(stored) != len(rec["instructions"]):
                 self.problem(split, path, f"record {k} ({rec.get(id_field, '?')}): {len(stored)} instr_encodings "
                                           f"for {len(rec['instructions'])} instructions")
         if n:
