@@ -15,8 +15,8 @@ For each task and split it checks, and reports every fault it finds (it does not
 * noun phrases (R2R): one list of spans per sub-instruction flag, each span an inclusive [start, end]
   with start <= end inside the instruction's real tokens ([CLS] = 0 ... [SEP] = n - 1, not the
   padding after them), in order; the sub-instruction spans (instr_segmentation_indices) likewise;
-* stored instruction encodings (``instr_encodings`` of DUET's annotation files, ``instr_encoding`` of a
-  record): equal to the bundled bert-base-uncased tokenizer's;
+* stored instruction encodings (``instr_encodings`` of DUET's annotation records, ``instr_encoding`` of
+  a noun-phrase record): equal to the bundled bert-base-uncased tokenizer's, token for token;
 * REVERIE: the object-feature store has the target object at every goal viewpoint, all finite.
 
 Stores default to the official file names of ``imaginejax.data.layout``; a store given explicitly is
@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 from dataclasses import dataclass, field
 from typing import Mapping
 
@@ -124,7 +125,7 @@ class _Checker:
         if msg.startswith(path + ": "):
             msg = msg[len(path) + 2:]
         # other files the message names (an episode's source) relative to the data folder, as the report
-        msg = msg.replace(os.path.join(self.d, ""), "")
+        msg = re.sub(r"(?<![^\s('\"])" + re.escape(os.path.join(self.d, "")), "", msg)
         self.problem(split, path, msg)
 
     def checked(self, split, path, what) -> None:
@@ -169,8 +170,6 @@ class _Checker:
             if not isinstance(rec, dict) or not isinstance(rec.get("instructions"), list):
                 continue  # reported by the loader
             stored = rec.get("instr_encodings")
-            if stored is None and "instr_encoding" in rec:
-                stored = [rec["instr_encoding"]]
             if stored is None:
                 continue
             if not isinstance(stored, list):
