@@ -150,6 +150,10 @@ CASES = [
      f"{NP}: record 0 (1188_0): instr_segmentation_indices: sub-instruction 4: span [22, 99]", []),
     ("noun-phrase record missing", lambda r: _edit_json(r / NPS, lambda d: d.remove(_np_record(d, "2956_0"))), [],
      f"{NP}: no record for instruction '2956_0'", []),
+    ("wrong instr_encoding of a noun-phrase record",
+     lambda r: _edit_json(r / NPS, lambda d: _np_record(d, "1188_0").__setitem__("instr_encoding", [101, 102])), [],
+     f"{NP}: record 0 (1188_0): instr_encoding differs from the bert-base-uncased tokenizer's at token 1 (2 stored "
+     "tokens, the tokenizer gives 29)", []),
     ("wrong instr_encoding", _wrong_encoding, [],
      f"problem: {SPLIT}: R2R/R2R_{SPLIT}.json: record 0 (1188_1): instr_encoding differs from the bert-base-uncased "
      "tokenizer's at token 3", []),
