@@ -638,8 +638,18 @@ def _check_reverie(c: _Checker, splits, view_features, imaginations, noun_phrase
 # ------------------------------------------------------------------------------------------------
 # Command line
 # ------------------------------------------------------------------------------------------------
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The module docstring as written; every option's default in its help (when it has one to show)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if action.default not in (None, argparse.SUPPRESS, []) and "%(default)" not in text and action.option_strings:
+            text += " (default: %(default)s)"
+        return text
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.formatter_class = argparse.ArgumentDefaultsHelpFormatter
+    p.formatter_class = _HelpFormatter
     p.add_argument("--data-dir", required=True,
                    help="data folder laid out like the released data (e.g. ../shared/data)")
     p.add_argument("--task", choices=TASKS, default="r2r", help="which task's files to check")
