@@ -201,7 +201,7 @@ def parse_args(argv=None):
                         "else every JSON list of {instr_id, trajectory} records there)")
     p.add_argument("--predict-command", default="imaginejax predict",
                    help="the command to time (a stand-in can be given to check this script quickly)")
-    p.add_argument("--extra", default="", help="more options for predict, e.g. '--num-threads 2'")
+    p.add_argument("--extra", default="", help="more options for predict, given with '=': --extra='--no-progress'")
     p.add_argument("--timeout-s", type=float, default=None, help="kill a predict run after this many seconds")
     p.add_argument("--out", default=None, help="JSON record path (default: benchmarks/results/<host>-<date>-<time>.json)")
     p.add_argument("--no-write", action="store_true", help="print the record, do not write it")
