@@ -1,0 +1,194 @@
+"""`imaginejax predict` end to end on the bundled sample world (tiny random DUET-Imagine / HAMT-Imagine in
+the original PyTorch layout): the files it writes, their agreement with `imaginejax evaluate`, sharding
+over 1 vs 4 devices and two batch sizes (identical trajectories, equal metrics), a test split's
+validated submission, and one-line errors for a wrong setting.
+
+The argmax programs are shared: every DUET run here compiles at most the three global batch shapes
+(8 on one device, 3 on one device, 8 x 4 on four devices), and later calls in the module reuse them.
+"""
+import json
+import pathlib
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+from checkpoints_convert.duet import export_duet_checkpoint
+from checkpoints_convert.hamt import export_hamt_checkpoint
+from imaginejax import cli
+from imaginejax.agents import hamt_agent as H
+from imaginejax.data.features import ImaginationStore, write_h5_atomic
+from imaginejax.data.sample_world import load_sample_world
+from imaginejax.models import duet
+from train import hamt_task as HT
+from train.duet_task import tiny_model_config
+
+SPLIT = "val_unseen"
+
+
+@pytest.fixture(scope="module")
+def world():
+    return load_sample_world()
+
+
+def _stores(world, split=SPLIT):
+    return ["--view-features", str(world.view_features_path), "--imaginations", str(world.imagination_path(split)),
+            "--noun-phrases", str(world.noun_phrases_path(split))]
+
+
+@pytest.fixture(scope="module")
+def duet_ckpt(tmp_path_factory, world):
+    cfg = tiny_model_config(world.feat_dim)
+    params = duet.init_duet(jax.random.PRNGKey(3), cfg)
+    path = tmp_path_factory.mktemp("duet") / "best_val_unseen"
+    export_duet_checkpoint(path, jax.tree.map(np.asarray, params), cfg)
+    return path
+
+
+def _predict(ckpt, world, out, *extra, split=SPLIT, data_dir=None, stores=None):
+    # the tiny models have 4 heads of 16 (a file alone says hidden 64: 1 head by the hidden / 64 rule)
+    argv = ["predict", "--checkpoint", str(ckpt), "--num-heads", "4", "--split", split,
+            "--data-dir", str(data_dir or world.root),
+            *(stores if stores is not None else _stores(world, split)), "--out", str(out), "--no-progress", *extra]
+    return cli.main(argv)
+
+
+def _read(path):
+    return json.loads(pathlib.Path(path).read_text())
+
+
+def _assert_same_metrics(got, want):
+    """Equal to 1e-12: the same per-episode values, averaged in another episode order."""
+    assert got.keys() == want.keys()
+    for k in got:
+        assert abs(got[k] - want[k]) <= 1e-12, (k, got[k], want[k])
+
+
+@pytest.fixture(scope="module")
+def duet_run(tmp_path_factory, duet_ckpt, world):
+    out = tmp_path_factory.mktemp("pred1")
+    assert _predict(duet_ckpt, world, out, "--devices", "1", "--batch-size", "8") == 0
+    return out
+
+
+def test_predict_writes_the_three_files_and_evaluate_agrees(duet_run, world, tmp_path, capsys):
+    traj = _read(duet_run / f"trajectories_{SPLIT}.json")
+    metrics = _read(duet_run / f"metrics_{SPLIT}.json")
+    per_ep = _read(duet_run / f"per_episode_{SPLIT}.json")
+    log = _read(duet_run / "predict_log.json")
+    eps = world.episodes(SPLIT)
+    assert sorted(r["instr_id"] for r in traj) == sorted(e.instr_id for e in eps)
+    # DUET format: a list of per-step viewpoint lists, starting at the start viewpoint
+    start = {e.instr_id: e.path[0] for e in eps}
+    for r in traj:
+        assert set(r) == {"instr_id", "trajectory"}
+        assert r["trajectory"][0] == [start[r["instr_id"]]]
+        assert all(isinstance(seg, list) and seg for seg in r["trajectory"])
+    assert log["episodes"] == len(eps) and log["global_batch"] == 8 and log["devices"] == 1
+    assert log["checkpoint"]["family"] == "duet_imagine" and log["imaginations_mode"] == "normal"
+    assert sorted(per_ep["instr_id"]) == sorted(e.instr_id for e in eps)
+    # the same numbers from the evaluator command on the written trajectories
+    capsys.readouterr()
+    out = tmp_path / "per_episode.json"
+    assert cli.main(["evaluate", "--task", "r2r", "--split", SPLIT, "--preds", str(duet_run / f"trajectories_{SPLIT}.json"),
+                     "--data-dir", str(world.root), "--per-episode", str(out)]) == 0
+    assert _read(out) == per_ep
+    printed = capsys.readouterr().out
+    summary = json.loads(printed[printed.index("{"):printed.index("}") + 1])
+    assert summary == metrics
+
+
+def test_one_and_four_devices_and_batch_sizes_give_identical_trajectories(duet_run, duet_ckpt, world, tmp_path):
+    assert len(jax.devices()) == 4
+    want = {r["instr_id"]: r["trajectory"] for r in _read(duet_run / f"trajectories_{SPLIT}.json")}
+    want_metrics = _read(duet_run / f"metrics_{SPLIT}.json")
+    want_per_ep = _read(duet_run / f"per_episode_{SPLIT}.json")
+    for extra, batch in ((["--devices", "4", "--batch-size", "8"], 32), (["--devices", "1", "--batch-size", "3"], 3)):
+        out = tmp_path / f"b{batch}"
+        assert _predict(duet_ckpt, world, out, *extra) == 0
+        got = {r["instr_id"]: r["trajectory"] for r in _read(out / f"trajectories_{SPLIT}.json")}
+        assert got == want
+        assert _read(out / "predict_log.json")["global_batch"] == batch
+        _assert_same_metrics(_read(out / f"metrics_{SPLIT}.json"), want_metrics)
+        per_ep = _read(out / f"per_episode_{SPLIT}.json")
+        order = [per_ep["instr_id"].index(i) for i in want_per_ep["instr_id"]]
+        for k, values in want_per_ep.items():
+            if k != "instr_id":
+                np.testing.assert_allclose(np.asarray(per_ep[k], float)[order], np.asarray(values, float),
+                                           rtol=0, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def test_split_dir(tmp_path_factory, world):
+    """The sample world with a 'test' split: val_unseen's annotations with the paths cut to the start
+    viewpoint (as the public R2R test file), its flags, noun phrases and imaginations."""
+    root = tmp_path_factory.mktemp("with_test") / "data"
+    shutil.copytree(world.root, root)
+    for sub, name in (("R2R", "R2R_{}.json"), ("FGR2R", "FGR2R_{}.json")):
+        recs = _read(root / sub / name.format(SPLIT))
+        for r in recs:
+            r["path"] = r["path"][:1]
+            r.pop("chunk_view", None)   # the public FG-R2R test file has no sub-paths
+        (root / sub / name.format("test")).write_text(json.dumps(recs))
+    shutil.copy(root / "R2R-Imagine" / f"generated_flags_{SPLIT}.json", root / "R2R-Imagine" / "generated_flags_test.json")
+    return root
+
+
+def test_test_split_writes_a_validated_submission(duet_ckpt, world, test_split_dir, tmp_path):
+    stores = ["--view-features", str(world.view_features_path), "--imaginations", str(world.imagination_path(SPLIT)),
+              "--noun-phrases", str(world.noun_phrases_path(SPLIT))]
+    out = tmp_path / "test"
+    assert _predict(duet_ckpt, world, out, "--devices", "1", split="test", data_dir=test_split_dir, stores=stores) == 0
+    assert not (out / "metrics_test.json").exists()
+    sub = out / "submission_test.json"
+    assert cli.main(["submission", "validate", "--task", "r2r", "--split", "test", "--submission", str(sub),
+                     "--data-dir", str(test_split_dir)]) == 0
+    records = _read(sub)
+    # leaderboard rows [viewpoint, heading, elevation] with the same viewpoints as the DUET trajectories
+    traj = {r["instr_id"]: [vp for seg in r["trajectory"] for vp in seg] for r in _read(out / "trajectories_test.json")}
+    assert {r["instr_id"]: [row[0] for row in r["trajectory"]] for r in records} == traj
+
+
+def test_predict_errors_are_one_line(duet_ckpt, duet_run, world, tmp_path, capsys):
+    capsys.readouterr()
+    # the output exists: refused without --overwrite, naming the file
+    assert _predict(duet_ckpt, world, duet_run, "--devices", "1") == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --out") and "--overwrite" in err and len(err.splitlines()) == 1
+    # a REVERIE task for an R2R checkpoint
+    assert _predict(duet_ckpt, world, tmp_path / "x", "--task", "reverie") == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "error: --task reverie: the checkpoint (duet_imagine) is a r2r model"
+    # a missing imagination store is found by the data check before anything compiles
+    stores = _stores(world)
+    stores[3] = str(tmp_path / "missing.hdf5")
+    assert _predict(duet_ckpt, world, tmp_path / "y", stores=stores) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "missing.hdf5" in err
+    assert not (tmp_path / "y").exists()
+
+
+@pytest.fixture(scope="module")
+def hamt_ckpt(tmp_path_factory, world):
+    cfg = HT.tiny_hamt_config(world.feat_dim)
+    vln_bert, critic = H.split_agent_params(HT.init_params(jax.random.PRNGKey(4), cfg))
+    path = tmp_path_factory.mktemp("hamt") / "best_val_unseen"
+    export_hamt_checkpoint(jax.tree.map(np.asarray, vln_bert), jax.tree.map(np.asarray, critic), cfg, path)
+    return path
+
+
+def test_hamt_imagine_predict_matches_the_task_rollout(hamt_ckpt, world, tmp_path):
+    """The command on an original-layout HAMT-Imagine file = the HamtTask's own argmax evaluation of the
+    parameters it was written from (the critic never applied)."""
+    out = tmp_path / "hamt"
+    assert _predict(hamt_ckpt, world, out, "--devices", "1") == 0
+    traj = _read(out / f"trajectories_{SPLIT}.json")
+    log = _read(out / "predict_log.json")
+    assert log["checkpoint"]["family"] == "hamt_imagine" and log["episodes"] == len(world.episodes(SPLIT))
+    cfg = HT.tiny_hamt_config(world.feat_dim)
+    task = HT.HamtTask.from_sample_world(world, cfg, splits=(SPLIT,))
+    params = HT.init_params(jax.random.PRNGKey(4), cfg)
+    want = task.predict(params, SPLIT)
+    assert sorted(traj, key=lambda r: r["instr_id"]) == sorted(want, key=lambda r: r["instr_id"])
+    _assert_same_metrics(_read(out / f"metrics_{SPLIT}.json"), task.score(want, SPLIT)[0])
