@@ -3,7 +3,8 @@
 A fixture directory holds `state_dict.pt` (original agent layout), `inputs_outputs.npz` with every
 recorded model call named `<run>.<cc>.<mode>.<in|out|derived>.<name>`, optionally
 `reverie_og_head.pt` (object-grounding head tensors for the REVERIE runs), `config.json` (for the
-number of attention heads) and `episodes.json` (python-list inputs). Each call is replayed in
+number of attention heads, and ``start_heading``: 'unsnapped' when the recording's mock simulator kept the
+continuous start heading, see ``fixture_start_heading``) and `episodes.json` (python-list inputs). Each call is replayed in
 isolation from its recorded inputs; the per-episode tensors a call references (text, imaginations,
 the panorama of the same step) are the recorded outputs of the earlier calls of the same run.
 Nothing here depends on the particular fixture: sizes, runs and call order are read from the files.
@@ -22,7 +23,7 @@ import numpy as np
 
 from checkpoints_convert.compare import Comparison, compare
 from checkpoints_convert.duet import import_duet_checkpoint
-from imaginejax.errors import CheckpointError
+from imaginejax.errors import CheckpointError, DataError
 from imaginejax.models import duet, imagination
 
 # Compiled once per (config, shapes); faster than op-by-op dispatch even with a few shapes per run.
@@ -84,6 +85,31 @@ def _num_heads(d: pathlib.Path, override: int | None) -> int | None:
     if cfg.is_file():
         return json.loads(cfg.read_text()).get("num_attention_heads")
     return None
+
+
+def start_heading_flag(cfg_json, where: str) -> str:
+    """The start-heading rule a fixture was recorded with: its config.json ``start_heading``
+    ('unsnapped': a mock simulator kept the continuous start heading until the first move); a fixture
+    without the key was recorded as the simulator does ('snapped'). Pass it as the agent config's
+    ``start_heading`` when replaying the fixture's rollouts. DataError for another value."""
+    from imaginejax.env.environment import START_HEADINGS
+
+    flag = cfg_json.get("start_heading", "snapped") if isinstance(cfg_json, dict) else "snapped"
+    if flag not in START_HEADINGS:
+        raise DataError(f"{where}: start_heading must be one of {' | '.join(START_HEADINGS)}, got {flag!r}")
+    return flag
+
+
+def fixture_start_heading(fixture_dir) -> str:
+    """``start_heading_flag`` of the fixture folder's config.json ('snapped' when it has none)."""
+    cfg = pathlib.Path(fixture_dir) / "config.json"
+    if not cfg.is_file():
+        return "snapped"
+    try:
+        obj = json.loads(cfg.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DataError(f"{cfg}: cannot read as JSON: {exc}") from exc
+    return start_heading_flag(obj, str(cfg))
 
 
 def _ce_sum(logits: np.ndarray, targets: np.ndarray, ignore: int = -100) -> float:

@@ -23,6 +23,7 @@ import jax
 import numpy as np
 
 from checkpoints_convert.compare import Comparison, compare
+from checkpoints_convert.duet_fixture import start_heading_flag
 from checkpoints_convert.hamt import import_hamt_checkpoint, load_config_json
 from imaginejax.errors import DataError
 from imaginejax.models import hamt
@@ -430,7 +431,8 @@ def fixture_batch(arrays: dict[str, np.ndarray], world, *, hidden_size: int):
 
 
 def fixture_agent_config(cfg_json: dict, run_cfg: dict):
-    """The HamtAgentConfig of one fixture run, from `agent_args` and the run's flags."""
+    """The HamtAgentConfig of one fixture run, from `agent_args`, the run's flags and the fixture's
+    `start_heading` ('snapped' unless config.json says 'unsnapped')."""
     from imaginejax.agents.hamt_agent import HamtAgentConfig
 
     a = cfg_json.get("agent_args", {})
@@ -441,6 +443,7 @@ def fixture_agent_config(cfg_json: dict, run_cfg: dict):
         normalize_loss=str(a.get("normalize_loss", "total")), feat_dropout=float(a.get("feat_dropout", 0.4)),
         critic_dropout=float(a.get("dropout", 0.5)), imagination=bool(run_cfg.get("imagine_on", True)),
         concat_imagine_with=run_cfg.get("concat_imagine_with"),
+        start_heading=start_heading_flag(cfg_json, "fixture config.json"),
     )
 
 

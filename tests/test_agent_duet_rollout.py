@@ -12,6 +12,8 @@ object-grounding loss, pred_objid) is reproduced the same way, with the objects 
 """
 import dataclasses
 import json
+import math
+import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +21,7 @@ import numpy as np
 import pytest
 
 from checkpoints_convert.duet import import_duet_checkpoint
+from checkpoints_convert.duet_fixture import fixture_start_heading
 from imaginejax.agents import batching as BT
 from imaginejax.agents import duet_agent as A
 from imaginejax.data.r2r import Episode
@@ -33,9 +36,11 @@ SCANS = ["8194nk5LbLH", "zsNo4HB9uLZ"]
 BUCKETS = BT.BucketConfig(batch_size=4, text_lengths=(24, 32), imagination_counts=(4,), max_path_len=8)
 # the GraphMap can hold every node a 15-step rollout can see in these scans (53: all of zsNo4HB9uLZ)
 N_MAX = 53
+# the fixture's mock simulator kept the continuous start heading (config.json "start_heading")
+START = fixture_start_heading(pathlib.Path(__file__).resolve().parent / "data" / "reference" / "duet_tiny")
 # view buckets below the fixture world's longest panorama (38 views), so the panorama / fine-encoder
 # switch is exercised by every replay of this module
-AGENT = A.AgentConfig(n_max=N_MAX, view_buckets=(36, 37))
+AGENT = A.AgentConfig(n_max=N_MAX, view_buckets=(36, 37), start_heading=START)
 
 
 @pytest.fixture(scope="module")
@@ -204,7 +209,8 @@ def test_same_bucket_reuses_the_compilation_and_items_are_independent(fx, teache
 
 # ------------------------------------------------------------------ speed options change nothing
 
-PLAIN = A.AgentConfig(n_max=N_MAX, map_buckets=(), view_buckets=(), early_exit=False)  # full widths, every step run
+PLAIN = A.AgentConfig(n_max=N_MAX, map_buckets=(), view_buckets=(), early_exit=False,  # full widths, every step run
+                      start_heading=START)
 
 
 def test_gmap_widths():
@@ -390,12 +396,39 @@ def test_unrolled_training_rollout_matches_the_rolled_scan(fx):
 
 @pytest.mark.slow
 def test_force_max_steps_makes_every_episode_decide_each_step(fx):
-    agent = A.AgentConfig(n_max=N_MAX, max_action_len=4, force_max_steps=True)
+    agent = A.AgentConfig(n_max=N_MAX, max_action_len=4, force_max_steps=True, start_heading=START)
     out = _run(fx, "argmax", agent=agent)
     # the real items act at every one of the 4 steps (these scans always leave an unvisited node)
     assert out.active[:, :3].all() and not out.active[:, 3].any()
     assert (out.actions[:3, :3] > 0).all()  # never STOP before the last step
     A.check_output(out, fx["meta"])
+
+
+@pytest.mark.slow  # its own compilation (a snapped one-step program)
+def test_start_heading_is_snapped_at_t0(fx, argmax):
+    """The simulator snaps the episode's start heading to the 30 deg grid, so the step-0 decision (the
+    GraphMap / viewpoint position features are relative to the agent's heading) of the fixture's
+    continuous start headings equals that of the same batch with the headings already snapped, and
+    differs under start_heading 'unsnapped' (the fixture's mock simulator, which the replays follow)."""
+    assert START == "unsnapped"
+    batch = fx["batch"]
+    cont = np.asarray(batch.heading, np.float64)
+    n = fx["meta"].size
+    step = np.floor(np.mod(cont, 2 * math.pi) / math.radians(30) + 0.5).astype(int) % 12
+    snapped_batch = batch._replace(heading=(step * math.radians(30)).astype(np.float32))
+    assert np.abs(snapped_batch.heading[:n] - cont[:n]).min() > 0.05   # the fixture's headings are off the grid
+    snap = dataclasses.replace(PLAIN, max_action_len=1, start_heading="snapped")   # one cheap step
+    a = _run(fx, "argmax", agent=snap).logits[0, :n]
+    b = _run(fx, "argmax", batch=snapped_batch, agent=snap).logits[0, :n]
+    c = _run(fx, "argmax", batch=snapped_batch).logits[0, :n]   # AGENT: unsnapped, as the replays
+    d = argmax.logits[0, :n]                                      # unsnapped, continuous headings
+    np.testing.assert_array_equal(a, b)
+    fin = np.isfinite(a)
+    np.testing.assert_array_equal(np.isfinite(c), fin)
+    assert np.abs(a[fin] - c[fin]).max() <= 1e-5   # a snapped start heading given as such: the same
+    assert np.abs(a[fin] - d[fin]).max() > 1e-2    # the continuous one changes the decision inputs
+    with pytest.raises(ConfigError, match="start_heading"):
+        A.AgentConfig(start_heading="continuous")
 
 
 def _expert_reference(graph, gmap_ids, unvisited, cur, goal, stats):
@@ -540,8 +573,9 @@ def test_dagger_loss_gradients(fx):
 
 def _rebuild_reverie_env(fx, ep, z):
     """View features and objects of the REVERIE run. An object's recorded angle feature is relative to
-    the agent's continuous heading / elevation at that step (the episode's heading until the first
-    move, then the view through which the previous node saw the target), so adding that pose back
+    the agent's heading / elevation at that step (the episode's start heading until the first move,
+    continuous as the fixture's mock simulator kept it, then the view through which the previous node
+    saw the target), so adding that pose back
     gives the absolute direction; box features [h/480, w/640, area] give the pixel size."""
     world, graphs = fx["world"], fx["graphs"]
     W = world.arrays
@@ -599,7 +633,7 @@ def reverie(fx, data_dir):
                            imagine_flags=(True,), obj_id=it["objId"], goal_viewpoints=tuple(it["end_vps"])))
         imags[it["instr_id"]] = feats[b]
     batch, meta = BT.make_batch(eps, fx["world"], BUCKETS, imaginations=imags, imagination_dim=64, task="reverie")
-    agent = A.AgentConfig(n_max=N_MAX, detach_text=False)  # the REVERIE script does not detach the text
+    agent = A.AgentConfig(n_max=N_MAX, detach_text=False, start_heading=START)  # the REVERIE script does not detach the text
     out = A.jit_rollout(params, batch, None, env=env, model_config=cfg, agent_config=agent, mode="teacher",
                         train=False, train_ml=1.0)
     return dict(ep=ep, batch=batch, meta=meta, out=jax.tree.map(np.asarray, out), env=env, cfg=cfg, params=params)

@@ -239,6 +239,38 @@ def test_jit_equals_eager(fx, outs):
     assert np.isfinite(float(eager.rl_loss)) and float(eager.total) == float(np.sum(jitted.masks[0]))
 
 
+def test_start_heading_is_snapped(fx, outs):
+    """The simulator snaps the start heading: hamt_tiny's episodes have continuous headings (0.5, 2.0,
+    4.4 rad) and no start_heading flag, and its recorded trajectories start at the snapped ones (the
+    replays check them). HAMT's observations are relative to the camera's view, so the batch with the
+    headings already snapped gives the same rollout; under 'unsnapped' (a fixture recorded with the
+    continuous heading) only the trajectory's start heading changes, to the continuous one."""
+    out, agent_config = outs["argmax"]
+    assert agent_config.start_heading == "snapped"
+    heads = np.asarray(fx["batch"].heading, np.float64)
+    n = fx["meta"].size
+    ref = [r["path"][0] for r in json.loads(str(fx["arrays"]["argmax/trajectory"]))]
+    assert np.abs(heads[:n] - [r[1] for r in ref]).min() > 0.02   # continuous, off the grid
+    snapped = fx["batch"]._replace(heading=np.asarray(heads, np.float32).copy())
+    snapped.heading[:n] = [r[1] for r in ref]
+    kw = dict(env=fx["env"], model_config=fx["config"], mode="argmax", train=False)
+    mine = HA.jit_rollout(fx["params"], fx["critic"], snapped, None, agent_config=agent_config, **kw)
+    np.testing.assert_array_equal(np.asarray(mine.logits), np.asarray(out.logits))
+    assert HA.trajectories(mine, fx["world"], fx["meta"]) == HA.trajectories(out, fx["world"], fx["meta"])
+    assert not np.asarray(out.start_turn).any()
+    # 'unsnapped': one step of the lean program is enough (the observations do not depend on it)
+    short = dataclasses.replace(agent_config, max_action_len=1, start_heading="unsnapped")
+    one = HA.jit_rollout(fx["params"], None, fx["batch"], None, agent_config=short, **kw)
+    logits_1, logits_j = np.asarray(one.logits), np.asarray(out.logits)[:1]
+    np.testing.assert_array_equal(np.isneginf(logits_1), np.isneginf(logits_j))
+    assert np.max(np.abs(logits_1[np.isfinite(logits_j)] - logits_j[np.isfinite(logits_j)])) <= 1e-5
+    starts = [t[0] for t in HA.trajectories(one, fx["world"], fx["meta"])]
+    assert [s[0] for s in starts] == [r[0] for r in ref] and [s[2] for s in starts] == [r[2] for r in ref]
+    np.testing.assert_allclose([s[1] for s in starts], heads[:n], atol=1e-6, rtol=0)
+    with pytest.raises(ConfigError, match="start_heading"):
+        HA.HamtAgentConfig(start_heading="continuous")
+
+
 @pytest.fixture(scope="module")
 def train_step(fx, outs):
     """One training iteration (feedback 'sample', dropout on): value, gradient and both rollouts."""

@@ -8,9 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from checkpoints_convert.duet_fixture import fixture_start_heading, start_heading_flag
 from imaginejax.env import environment as E
 from imaginejax.env import graphs as G
-from imaginejax.errors import DataError
+from imaginejax.errors import ConfigError, DataError
 
 DATA = pathlib.Path(__file__).resolve().parent / "data"
 DUET = DATA / "reference" / "duet_tiny"
@@ -226,6 +227,8 @@ def test_hamt_observations_and_history_inputs(hamt, run):
 
 
 def test_hamt_start_heading_is_snapped(hamt):
+    # hamt_tiny carries no start_heading flag: recorded as the simulator, snapped (duet_tiny says unsnapped)
+    assert fixture_start_heading(HAMT) == "snapped" and fixture_start_heading(DUET) == "unsnapped"
     traj = json.loads(str(hamt["z"]["tf/trajectory"]))
     heads = [e["heading"] for e in hamt["episodes"]]
     v = np.asarray(E.snap_view_index(jnp.asarray(heads)))
@@ -301,6 +304,16 @@ def test_encode_episodes_and_camera_angles(duet):
     # 1.968 rad -> 120 deg, 1.245 -> 60 deg, 0.245 -> 0 deg; horizon
     np.testing.assert_allclose(np.asarray(h), np.radians([120, 60, 0]), atol=1e-6)
     np.testing.assert_array_equal(np.asarray(e), [0, 0, 0])
+    # the agent's heading at t = 0: the simulator's snapped one, or the continuous one of a fixture
+    # recorded by a mock simulator that kept it
+    for rule, want in (("snapped", np.radians([120, 60, 0])), ("unsnapped", heads)):
+        h0, e0 = E.start_angles(st, heads, rule)
+        np.testing.assert_allclose(np.asarray(h0), want, atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(e0), [0, 0, 0])
+    with pytest.raises(ConfigError, match=r"start_heading must be one of snapped \| unsnapped, got 'continuous'"):
+        E.start_angles(st, heads, "continuous")
+    with pytest.raises(DataError, match="config.json: start_heading must be"):
+        start_heading_flag({"start_heading": "x"}, "config.json")
     with pytest.raises(DataError, match="episodes.json: record 1000_0: .*'bogus'"):
         E.encode_episodes(world, [Ep(items[0], path=[items[0]["path"][0], "bogus"])])
 

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from checkpoints_convert.duet_fixture import fixture_start_heading
 from imaginejax.env import graph_map as gm
 from imaginejax.env.graphs import load_graphs, neighbour_candidate, view_elevation, view_heading
 from imaginejax.errors import ConfigError, DataError
@@ -41,6 +42,7 @@ def fixture(data_dir):
         episodes = json.load(f)
     arrays = dict(np.load(ref / "inputs_outputs.npz"))
     graphs = load_graphs(data_dir / "connectivity", ["8194nk5LbLH", "zsNo4HB9uLZ"])
+    assert fixture_start_heading(ref) == "unsnapped"   # the replays below follow the fixture's mock simulator
     return episodes, arrays, graphs
 
 
@@ -75,8 +77,9 @@ def _build_run(episodes, arrays, graphs, task, run, prefix_run):
         "stop_prob": np.zeros((T_PAD, B), np.float32),
         "og": np.full((T_PAD, B), -1, np.int32),
     }
-    # agent pose: reset heading of the episode, elevation 0; after a move, the view through which
-    # the previous node of the path saw the target (make_equiv_action + scanvp_cands pointId)
+    # agent pose: the episode's start heading (continuous: the fixture's mock simulator did not snap
+    # it), elevation 0; after a move, the view through which the previous node of the path saw the
+    # target (make_equiv_action + scanvp_cands pointId)
     cur = [it["path"][0] for it in items]
     heading = [float(it["heading"]) for it in items]
     elevation = [0.0] * B
@@ -504,7 +507,8 @@ def env_replays(fixture):
         pano_masks = jnp.arange(n_views)[None, :] < o.view_lens[:, None]
         m = gm.update_graph(m, W.positions[st.scan], st.node, o.candidates.nodes, active)
         m = gm.update_node_embeds(m, x["t"], x["pano"], pano_masks, active)
-        # gmap/vp position features use the continuous heading: the episode's until the first move
+        # gmap/vp position features use the agent's heading: under the fixture's 'unsnapped' start
+        # heading the episode's continuous one until the first move (start_angles)
         nav = gm.navigation_inputs(m, heading, elevation, x["pano"], pano_masks, o.nav_types)
         m = gm.record_stop_scores(m, x["t"], x["stop_prob"], active)
         out = gm.act(m, nav, x["action"], x["action"] <= 0, active)
@@ -529,6 +533,7 @@ def env_replays(fixture):
         enc = [world.encode(it["scan"], it["path"][0]) for it in items]
         heading = jnp.asarray([it["heading"] for it in items], jnp.float32)
         st = E.reset(W, [e[0] for e in enc], [e[1] for e in enc], heading)
+        heading, _ = E.start_angles(st, heading, "unsnapped")
         pano = np.zeros(x["pano"].shape[:2] + (n_views, x["pano"].shape[-1]), np.float32)
         w = min(V_PAD, n_views)  # the env's panorama width is the world's longest panorama
         assert not x["pano"][:, :, w:].any()

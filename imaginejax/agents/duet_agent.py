@@ -3,7 +3,8 @@
 Public API (stable; the train loop codes against it):
 
   AgentConfig                 frozen dataclass: max_action_len, ml_weight, cosine_weight, feat_dropout,
-                              expert, n_max (GraphMap node slots), alignment options, null_imaginations
+                              expert, n_max (GraphMap node slots), alignment options, null_imaginations,
+                              start_heading (snapped, as the simulator; unsnapped for fixture replays)
   AgentEnv(world, view_feats) the device-resident world (environment.WorldArrays) + (R, 36, D) view
                               features in ``World.feature_keys`` row order (``ViewFeatureStore.table``);
                               build it with make_env(world, table, model_config)
@@ -128,6 +129,11 @@ class AgentConfig:
     # rollouts then run only those steps, each coarse encoder on that width, and a batch that needs
     # more is flagged (``RolloutOutput.plan_exceeded``, a ConfigError in check_output). R2R only.
     teacher_map_widths: tuple[int, ...] | None = None
+    # Model behaviour: the agent's heading at t = 0 (GraphMap / viewpoint position features, REVERIE's
+    # object angles). 'snapped': the simulator's, which snaps the episode's start heading to the 30 deg
+    # grid (discretized views); 'unsnapped': the continuous start heading until the first move, only for
+    # replaying a fixture recorded that way (its config.json says "start_heading": "unsnapped").
+    start_heading: str = "snapped"
 
     def __post_init__(self):
         if self.max_action_len < 1:
@@ -138,6 +144,8 @@ class AgentConfig:
             raise ConfigError(f"AgentConfig.alignment_loss must be cosine | infonce | none, got {self.alignment_loss!r}")
         if not 0.0 <= self.feat_dropout < 1.0:
             raise ConfigError(f"AgentConfig.feat_dropout must be in [0, 1), got {self.feat_dropout}")
+        if self.start_heading not in E.START_HEADINGS:
+            raise ConfigError(f"AgentConfig.start_heading must be snapped | unsnapped, got {self.start_heading!r}")
         if self.n_max < 2:
             raise ConfigError(f"AgentConfig.n_max must be >= 2, got {self.n_max}")
         for name in ("map_buckets", "view_buckets"):
@@ -392,7 +400,7 @@ def _check_reverie(env: AgentEnv, batch: AgentBatch, model_config: duet.DuetConf
 def _observe_objects(objects: ObjectTable, world: E.WorldArrays, st: E.EnvState, o: E.DuetObservation,
                      heading, elevation, angle_feat_size: int):
     """REVERIE panorama: views then the viewpoint's objects. Object angle features are relative to the
-    agent's (continuous) heading / elevation. Returns (obj_feats, obj_lens, obj_ids, loc_fts, nav_types)
+    agent's heading / elevation (``environment.start_angles`` before the first move). Returns (obj_feats, obj_lens, obj_ids, loc_fts, nav_types)
     with loc_fts / nav_types over the V_views + M token slots."""
     rows = world.feat_rows[st.scan, st.node]
     obj_fts = objects.feats[rows]
@@ -707,8 +715,8 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
     ctx = duet.cache_context_kv(params, ctx, model_config)
     lad_imaginations = ctx.tokens[:, batch.txt_ids.shape[1]:] if model_config.lad_fusion else None
 
-    heading0 = jnp.asarray(batch.heading, jnp.float32)
-    st = E.reset(W, scan, jnp.asarray(batch.start, jnp.int32), heading0)
+    st = E.reset(W, scan, jnp.asarray(batch.start, jnp.int32), jnp.asarray(batch.heading, jnp.float32))
+    heading0, elevation0 = E.start_angles(st, batch.heading, agent_config.start_heading)
     st = st._replace(ended=~item_mask)
     m = gm.init_graph_map(B, agent_config.n_max, model_config.hidden_size, W.cand_nodes.shape[-1])
 
@@ -744,7 +752,8 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
                                         remat=agent_config.remats_buckets(train))
         m = gm.update_graph(m, W.positions[st.scan], st.node, o.candidates.nodes, active)
         m = gm.update_node_embeds(m, t, pano, pano_masks, active)
-        # gmap / vp position features use the continuous heading: the episode's until the first move
+        # gmap / vp position features use the agent's heading: the camera's (the snapped start heading
+        # before the first move), or under start_heading 'unsnapped' the episode's until the first move
         nav = gm.navigation_inputs(m, heading, elevation, pano, pano_masks, nav_types)
         if plan is not None:   # the plan's width of this step (of every step in a rolled loop)
             width_cap = min(full_width, plan[t] if isinstance(t, int) else max(plan))
@@ -805,7 +814,7 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
         }
         return (m, st, heading, elevation, moved), ys
 
-    carry = (m, st, heading0, jnp.zeros((B,), jnp.float32), jnp.zeros((B,), bool))
+    carry = (m, st, heading0, elevation0, jnp.zeros((B,), bool))
     xs = (jnp.arange(K, dtype=jnp.int32), step_keys[:K])
     if agent_config.skips_ended_steps(train):
         # The original breaks out of its loop once every episode has ended; a step with no active

@@ -5,7 +5,7 @@ Public API (the train loop codes against it):
   HamtAgentConfig             frozen dataclass of the original's run args: max_action_len, ml_weight,
                               teacher_weight, cosine_weight, entropy_weight, critic_weight, gamma,
                               normalize_loss, feedback, feat_dropout, critic_dropout, imagination,
-                              concat_imagine_with, success_distance, ndtw_threshold
+                              concat_imagine_with, success_distance, ndtw_threshold, start_heading
   HamtEnv(world, view_feats)  the device-resident world (environment.WorldArrays) + the (R, 36, D) view
                               features in ``World.feature_keys`` row order; build it with
                               make_hamt_env(world, view_feats, model_config)
@@ -100,6 +100,11 @@ class HamtAgentConfig:
     concat_imagine_with: str | None = None  # 'language' | 'visual'; None: the model config's
     success_distance: float = 3.0     # the reward's "dist < 3" (metres)
     ndtw_threshold: float = 3.0       # cal_dtw threshold
+    # Model behaviour, as DUET's AgentConfig.start_heading: 'snapped' (the simulator snaps the start
+    # heading to the 30 deg grid) or 'unsnapped' (a fixture recorded with the continuous start heading).
+    # HAMT's observation is relative to the camera's view (always snapped), so it changes only the start
+    # heading the trajectory reports.
+    start_heading: str = "snapped"
 
     def __post_init__(self):
         if self.max_action_len < 1:
@@ -117,6 +122,8 @@ class HamtAgentConfig:
                 raise ConfigError(f"HamtAgentConfig.{name} must be in [0, 1), got {getattr(self, name)}")
         if not 0.0 <= self.gamma <= 1.0:
             raise ConfigError(f"HamtAgentConfig.gamma must be in [0, 1], got {self.gamma}")
+        if self.start_heading not in E.START_HEADINGS:
+            raise ConfigError(f"HamtAgentConfig.start_heading must be snapped | unsnapped, got {self.start_heading!r}")
 
 
 class HamtEnv(NamedTuple):
@@ -170,6 +177,7 @@ class HamtRolloutOutput(NamedTuple):
     step_hist_lens: jax.Array  # (T, B) int32 hist_lens of the visual pass of each step
     start_node: jax.Array    # (B,) int32
     start_view: jax.Array    # (B,) int32 start view (the snapped heading)
+    start_turn: jax.Array    # (B,) float32 start heading (environment.start_angles) minus the start view's: 0 when snapped
     final_node: jax.Array    # (B,) int32
     ended: jax.Array         # (B,) bool stopped within max_action_len
     invalid: jax.Array       # (B,) bool an impossible move was requested
@@ -414,6 +422,7 @@ def _rollout(params, critic_params, batch: AgentBatch, rng, replay, mode_code, t
     st = E.reset(W, scan, jnp.asarray(batch.start, jnp.int32), jnp.asarray(batch.heading, jnp.float32))
     st = st._replace(ended=~item_mask)
     start_node, start_view = st.node, st.view_index
+    start_turn = E.start_angles(st, batch.heading, agent_config.start_heading)[0] - E.camera_angles(st)[0]
 
     # reward shaping state: distance to the goal and the DTW row of the trajectory so far
     P = gt_path.shape[1]
@@ -510,7 +519,7 @@ def _rollout(params, critic_params, batch: AgentBatch, rng, replay, mode_code, t
         logits=ys["logits"], targets=ys["targets"], actions=ys["actions"], env_actions=ys["env_actions"],
         active=ys["active"], ce=ys["ce"], states=ys["states"], nodes=ys["nodes"], view_index=ys["view_index"],
         moved=ys["moved"], history=history, hist_lens=hist_lens, step_hist_lens=ys["step_hist_lens"],
-        start_node=start_node, start_view=start_view,
+        start_node=start_node, start_view=start_view, start_turn=start_turn,
         final_node=st.node, ended=st.ended & item_mask, invalid=st.invalid, target_missing=missing,
         zero_move=zero_move, il_loss=il_loss, align_loss=align_loss, contrastive_loss=contrastive,
         loss=il_loss + rl["rl_loss"] + contrastive, **rl,
@@ -693,10 +702,14 @@ def trajectories(output: HamtRolloutOutput, world: E.World, meta: BatchMeta) -> 
     check_output(output, meta)
     nodes, views, moved = (np.asarray(x) for x in (output.nodes, output.view_index, output.moved))
     start_node, start_view = np.asarray(output.start_node), np.asarray(output.start_view)
+    start_turn = np.asarray(output.start_turn, np.float64)
     scans = [world.scan_index[s] for s in meta.scans]
     out = []
     for b in range(meta.size):
-        path = [[world.viewpoint(scans[b], start_node[b]), *_camera(int(start_view[b]))]]
+        # the start heading as the simulator reports it: the start view's (exact), plus the turn a
+        # fixture recorded with the continuous start heading kept
+        h, e = _camera(int(start_view[b]))
+        path = [[world.viewpoint(scans[b], start_node[b]), h + float(start_turn[b]), e]]
         for t in range(nodes.shape[0]):
             if moved[t, b]:
                 path.append([world.viewpoint(scans[b], nodes[t, b]), *_camera(int(views[t, b]))])

@@ -7,7 +7,8 @@ feature table rows) lives in :class:`World`.
 
 Conventions (EVAL_SPEC §5.3, MatterSim ``setHeadingElevation`` with discretized views):
 * the agent's camera is always at one of the 36 discretized views (``view_index``); a start heading is
-  snapped to the nearest 30 deg step (``lround``), the elevation to -30/0/+30 deg;
+  snapped to the nearest 30 deg step (``lround``), the elevation to -30/0/+30 deg, so the agent's
+  heading at t = 0 is the snapped one (``start_angles``);
 * moving to a candidate turns the camera to the candidate's ``pointId`` first, so the next base view is
   that pointId (DUET ``make_equiv_action`` / HAMT ``make_equiv_action``);
 * angle features are [sin h, cos h, sin e, cos e] relative to the base view; HAMT keeps the elevation
@@ -24,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from imaginejax.env import graphs as G
-from imaginejax.errors import DataError
+from imaginejax.errors import ConfigError, DataError
 
 NUM_VIEWS = G.NUM_VIEWS
 
@@ -196,6 +197,22 @@ def reset(world: WorldArrays, scan, node, heading, elevation=0.0) -> EnvState:
     invalid = ~world.node_mask[scan, jnp.clip(node, 0, world.node_mask.shape[1] - 1)] | (node < 0)
     return EnvState(scan, node, snap_view_index(heading, elevation), jnp.zeros(b, bool),
                     jnp.zeros(b, jnp.int32), invalid)
+
+
+START_HEADINGS = ("snapped", "unsnapped")
+
+
+def start_angles(state: EnvState, heading, start_heading: str = "snapped"):
+    """The agent's (heading, elevation) at t = 0 from a ``reset`` state. The simulator snaps the
+    episode's start heading to the 30 deg grid (elevation 0), so ``'snapped'`` gives the camera's
+    angles, heading in [0, 2pi); ``'unsnapped'`` keeps the continuous ``heading`` (elevation 0), as the
+    mock simulator of a fixture recorded with ``"start_heading": "unsnapped"`` did."""
+    if start_heading == "snapped":
+        return camera_angles(state)
+    if start_heading == "unsnapped":
+        h = jnp.broadcast_to(jnp.asarray(heading, jnp.float32), state.view_index.shape)
+        return h, jnp.zeros_like(h)
+    raise ConfigError(f"start_heading must be one of {' | '.join(START_HEADINGS)}, got {start_heading!r}")
 
 
 def step(world: WorldArrays, state: EnvState, action) -> EnvState:

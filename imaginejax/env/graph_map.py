@@ -447,7 +447,8 @@ def _nav_inputs_one(state, heading, elevation, pano_embeds, pano_masks, nav_type
 def navigation_inputs(state: GraphMapState, heading, elevation, pano_embeds, pano_masks, nav_types) -> dict:
     """The ``'navigation'`` batch of ``_nav_gmap_variable`` + ``_nav_vp_variable`` at fixed shapes.
 
-    heading, elevation (B,): the agent's continuous ``ob['heading'/'elevation']`` (radians);
+    heading, elevation (B,): the agent's ``ob['heading'/'elevation']`` (radians; on the 30 deg grid in the
+    simulator, the start heading too, see ``environment.start_angles``);
     pano_embeds (B, V, H), pano_masks (B, V), nav_types (B, V) of the same step.
     Returns arrays with gmap width N+1 = n_max + 1 and local width V + 1; cropping to the original
     widths gives the original tensors. Extra keys: ``gmap_slots`` (slot of gmap index g, -1 for
