@@ -93,7 +93,7 @@ class DuetTask:
                       view_features, imagination_files: Mapping[str, Any] | None,
                       noun_phrase_files: Mapping[str, Any] | None,
                       splits=("train", "val_unseen"), batch_size: int = 8, seed: int = 0,
-                      single_text_bucket: bool = False, candidate_order: str = "mattersim") -> "DuetTask":
+                      single_text_bucket: bool = False, candidate_order: str = "mattersim", scans=None) -> "DuetTask":
         """A data folder laid out like the public data (connectivity/, R2R/, FGR2R/, R2R-Imagine/), the
         view-feature HDF5 ("{scan}_{vp}" -> (36, >= D)), one imagination store per split ("{path_id}_{j}"
         -> (n_true, D)) and one noun-phrase segmentation file per split (the official
@@ -105,6 +105,8 @@ class DuetTask:
         imagination_files / noun_phrase_files None: no imaginations loaded (a base DUET; only the
         imagination mode 'none' runs). A split without ground-truth paths (test) gets no evaluator.
         candidate_order: 'mattersim' (the simulator's); 'viewpoint_id' only for a mock-simulator fixture.
+        scans: the scans of the world (default: every connectivity file); predict loads only its split's,
+        so only their view features are read (results do not depend on the other scans).
         """
         import os
 
@@ -115,7 +117,7 @@ class DuetTask:
         from imaginejax.eval.evaluator import R2REvaluator
 
         feat_dim = model_config.image_feat_size
-        graphs = load_graphs(os.path.join(os.fspath(data_dir), "connectivity"))
+        graphs = load_graphs(os.path.join(os.fspath(data_dir), "connectivity"), scans)
         env_world = build_world(graphs, candidate_order)
         episodes, imaginations, nps, evaluators, subs = {}, {}, {}, {}, {}
         with ViewFeatureStore(view_features, feat_dim) as views:
@@ -155,7 +157,7 @@ class DuetTask:
                               *, view_features, object_features, imagination_files: Mapping[str, Any],
                               splits=("train", "val_unseen"), versions: Mapping[str, str] | None = None,
                               bbox_file=None, batch_size: int = 8, seed: int = 0, max_objects: int | None = 20,
-                              single_text_bucket: bool = False, candidate_order: str = "mattersim") -> "DuetTask":
+                              single_text_bucket: bool = False, candidate_order: str = "mattersim", scans=None) -> "DuetTask":
         """REVERIE on a data folder laid out like the public data (connectivity/, REVERIE/data_{v1,v2}/,
         REVERIE/BBoxes.json or ``bbox_file``): the view-feature HDF5, DUET's object-feature HDF5
         (``imaginejax.data.reverie.ObjectFeatureStore``) and one goal-imagination store per split
@@ -176,7 +178,7 @@ class DuetTask:
         versions = dict(versions or {})
         bbox_file = bbox_file or os.path.join(os.fspath(data_dir), "REVERIE", "BBoxes.json")
         obj2vps = load_obj2vps(bbox_file)
-        graphs = load_graphs(os.path.join(os.fspath(data_dir), "connectivity"))
+        graphs = load_graphs(os.path.join(os.fspath(data_dir), "connectivity"), scans)
         env_world = build_world(graphs, candidate_order)
         episodes, imaginations, evaluators = {}, {}, {}
         with ViewFeatureStore(view_features, model_config.image_feat_size) as views, \

@@ -198,7 +198,7 @@ class HamtTask:
                       imagination_files: Mapping[str, Any] | None = None,
                       noun_phrase_files: Mapping[str, Any] | None = None, splits=("train", "val_unseen"),
                       batch_size: int = 8, seed: int = 0, single_text_bucket: bool = False,
-                      max_instr_len: int | None = None, candidate_order: str = "mattersim") -> "HamtTask":
+                      max_instr_len: int | None = None, candidate_order: str = "mattersim", scans=None) -> "HamtTask":
         """A folder laid out like the public data (connectivity/, R2R/, FGR2R/, R2R-Imagine/), the HAMT
         view features ("{scan}_{vp}" -> (36, >= D), e.g. vitbase_r2rfte2e; only the first D columns are
         read, as `ImageFeaturesDB`), and for HAMT-Imagine one imagination store per split ("{path_id}_{j}"
@@ -225,7 +225,7 @@ class HamtTask:
             raise ConfigError("HamtTask: imagination files given for a model without imaginations (imagine=False)")
         with_imag = imagination_files is not None
         feat_dim = model_config.image_feat_size
-        graphs = load_graphs(os.path.join(os.fspath(data_dir), "connectivity"))
+        graphs = load_graphs(os.path.join(os.fspath(data_dir), "connectivity"), scans)
         env_world = build_world(graphs, candidate_order)
         episodes, imaginations, nps, evaluators = {}, {}, {}, {}
         with ViewFeatureStore(view_features, feat_dim) as views:

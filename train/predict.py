@@ -171,10 +171,21 @@ def check_data(data: PredictData, agent) -> None:
     report.raise_if_problems()
 
 
+def split_scans(data: PredictData) -> list[str]:
+    """The scans the split's episodes are in: the world is built from these only, so only their view
+    features are read (a whole R2R view store is 2.7 GB; val_unseen needs 11 of its 90 scans)."""
+    from imaginejax.jsonio import read_json
+
+    path = (layout.reverie_annotations(data.data_dir, data.split, data.reverie_version) if data.task == "reverie"
+            else layout.r2r_annotations(data.data_dir, data.split))
+    return sorted({str(r["scan"]) for r in read_json(path, "annotation file")})
+
+
 def build_task(agent, data: PredictData, *, batch_size: int, seed: int, start_heading: str = "snapped",
                candidate_order: str = "mattersim"):
     """The DuetTask / HamtTask of one split with the checkpoint's model and an evaluation agent config."""
     split = data.split
+    scans = split_scans(data)
     imag_files = None if data.imaginations is None else {split: data.imaginations}
     np_files = None if data.noun_phrases is None else {split: data.noun_phrases}
     settings = agent.settings or {}
@@ -187,7 +198,7 @@ def build_task(agent, data: PredictData, *, batch_size: int, seed: int, start_he
             data.data_dir, agent.config, agent_config, view_features=data.view_features,
             imagination_files=imag_files, noun_phrase_files=np_files, splits=(split,), batch_size=batch_size,
             seed=seed, max_instr_len=None if agent.config.imagine else settings.get("max_instr_len", 60),
-            candidate_order=candidate_order)
+            candidate_order=candidate_order, scans=scans)
     from imaginejax.agents import duet_agent as A
     from train.duet_task import DuetTask
 
@@ -198,11 +209,12 @@ def build_task(agent, data: PredictData, *, batch_size: int, seed: int, start_he
             data.data_dir, agent.config, dataclasses.replace(agent_config, detach_text=False),
             view_features=data.view_features, object_features=data.object_features,
             imagination_files=imag_files, splits=(split,), versions={split: data.reverie_version},
-            bbox_file=data.bbox_file, batch_size=batch_size, seed=seed, candidate_order=candidate_order)
+            bbox_file=data.bbox_file, batch_size=batch_size, seed=seed, candidate_order=candidate_order,
+            scans=scans)
     return DuetTask.from_data_dir(
         data.data_dir, agent.config, agent_config, view_features=data.view_features,
         imagination_files=imag_files, noun_phrase_files=np_files, splits=(split,), batch_size=batch_size,
-        seed=seed, candidate_order=candidate_order)
+        seed=seed, candidate_order=candidate_order, scans=scans)
 
 
 # ----------------------------------------------------------------------------------------------------
