@@ -319,3 +319,27 @@ def test_the_data_check_stops_the_setup_before_the_task(world, tmp_path, monkeyp
         with pytest.raises(DataError, match=str(missing)):
             _run(name, overrides)
     assert built == []
+
+
+def test_store_settings_default_to_the_official_names_under_data_dir():
+    d = os.path.join("..", "shared", "data")
+    duet = configs._with_data_defaults(configs.get_experiment("duet_imagine_r2r", [f"settings.data_dir={d}"]), "duet")
+    assert {k: duet.settings[k] for k in ("view_features", "imagination_dir", "noun_phrase_dir")} == {
+        "view_features": os.path.join(d, "features", "pth_vit_base_patch16_224_imagenet.hdf5"),
+        "imagination_dir": os.path.join(d, "features", "vit-off-the-shelf-imagination-features-v2"),
+        "noun_phrase_dir": os.path.join(d, "FGR2R_nounphrase_segmentations")}
+    # with imagine_features_type the folder holding the official store folders; a setting given is kept
+    typed = configs._with_data_defaults(configs.get_experiment("duet_imagine_r2r", [
+        f"settings.data_dir={d}", "settings.imagine_features_type=hamt-vit", "settings.view_features=v.hdf5"]), "duet")
+    assert typed.settings["imagination_dir"] == os.path.join(d, "features")
+    assert typed.settings["view_features"] == "v.hdf5"
+    hamt = configs._with_data_defaults(configs.get_experiment("hamt_imagine_r2r", [f"settings.data_dir={d}"]), "hamt")
+    assert hamt.settings["view_features"] == os.path.join(d, "features",
+                                                          "pth_vit_base_patch16_224_imagenet_r2r.e2e.ft.22k.hdf5")
+    reverie = configs._with_data_defaults(configs.get_experiment("duet_imagine_reverie", [f"settings.data_dir={d}"]),
+                                          "duet")
+    assert reverie.settings["object_features"] == os.path.join(
+        d, "features", "obj.avg.top3.min80_vit_base_patch16_224_imagenet.hdf5")
+    assert reverie.settings["imagination_dir"] is None   # no public name: never defaulted
+    # no data_dir: nothing is made up
+    assert configs._with_data_defaults(configs.get_experiment("duet_imagine_r2r"), "duet").settings["view_features"] is None

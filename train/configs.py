@@ -17,8 +17,10 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import os
 from typing import Any, Callable, Mapping
 
+from imaginejax.data import layout
 from imaginejax.errors import ConfigError
 from imaginejax.optim.three_stage import ThreeStageConfig
 from train.loop import Sweep, TrainConfig
@@ -48,8 +50,7 @@ class Experiment:
 # The real-data R2R layout both paper configs read (official file names; paths given by the user).
 _R2R_DATA_SETTINGS = {
     "data_dir": None, "view_features": None, "imagination_dir": None, "noun_phrase_dir": None,
-    "imagination_pattern": "pth_vit_base_patch16_224_imagenet_imagine_{split}.hdf5",
-    "noun_phrase_pattern": "fgr2r_nounphrase_segmentation_data_{split}.json",
+    "imagination_pattern": layout.IMAGINATION_PATTERN, "noun_phrase_pattern": layout.NOUN_PHRASE_PATTERN,
     "init_checkpoint": None, "num_heads": 12, "splits": ("train", "val_seen", "val_unseen"),
 }
 
@@ -143,6 +144,27 @@ def _check_real_data(experiment: Experiment, **kwargs) -> None:
     check_data(experiment.settings["data_dir"], **kwargs).raise_if_problems()
 
 
+def _with_data_defaults(experiment: Experiment, model: str) -> Experiment:
+    """The experiment with its unset store settings at the official names under settings.data_dir
+    (imaginejax/data/layout.py): view_features, noun_phrase_dir, object_features (REVERIE), and
+    imagination_dir (the off-the-shelf ViT store folder; with imagine_features_type, the features folder
+    holding the store folders). REVERIE's imagination stores have no public name: never defaulted."""
+    s = dict(experiment.settings)
+    d = s.get("data_dir")
+    if not d:
+        return experiment
+    defaults = {"view_features": layout.view_features(d, model),
+                "noun_phrase_dir": os.path.join(d, layout.NOUN_PHRASE_DIR),
+                "object_features": layout.object_features(d)}
+    if s.get("imagination_pattern") == layout.IMAGINATION_PATTERN:
+        defaults["imagination_dir"] = (os.path.join(d, layout.FEATURES_DIR) if s.get("imagine_features_type")
+                                       else os.path.join(d, layout.FEATURES_DIR, layout.IMAGINATION_DIR))
+    for k, v in defaults.items():
+        if k in s and not s[k]:
+            s[k] = v
+    return dataclasses.replace(experiment, settings=s)
+
+
 def _require_settings(experiment: Experiment, keys) -> None:
     """One ConfigError naming every real-data setting the experiment still lacks."""
     missing = [k for k in keys if not experiment.settings.get(k)]
@@ -219,10 +241,11 @@ def duet_imagine_r2r() -> Experiment:
     """DUET-Imagine finetuning on R2R with the three-stage schedule (the paper's R2R result).
 
     Command:  imaginejax train --config duet_imagine_r2r --workdir runs/duet_imagine_r2r --override \
-                settings.data_dir=DATA settings.view_features=DATA/features/pth_vit_base_patch16_224_imagenet.hdf5 \
-                settings.imagination_dir=DATA/features/vit-off-the-shelf-imagination-features-v2 \
-                settings.noun_phrase_dir=DATA/FGR2R_nounphrase_segmentations \
-                settings.init_checkpoint=ckpts/duet_r2r/best_val_unseen
+                settings.data_dir=DATA settings.init_checkpoint=ckpts/duet_r2r/best_val_unseen
+              The stores default to the official names under DATA (imaginejax/data/layout.py; set
+              settings.view_features / imagination_dir / noun_phrase_dir to use others):
+              DATA/features/pth_vit_base_patch16_224_imagenet.hdf5,
+              DATA/features/vit-off-the-shelf-imagination-features-v2/, DATA/FGR2R_nounphrase_segmentations/.
               DATA is laid out like the public data (connectivity/, R2R/, FGR2R/ with FGR2R_train.json,
               R2R-Imagine/generated_flags_{split}.json); imagination stores are
               pth_vit_base_patch16_224_imagenet_imagine_{split}.hdf5 and noun phrases
@@ -291,6 +314,7 @@ def _duet_setup(experiment: Experiment) -> Setup:
     from train.duet_task import DuetTask
     from train.loop import initial_params
 
+    experiment = _with_data_defaults(experiment, "duet")
     s = experiment.settings
     _check_duet_r2r_settings(experiment)
     _require_settings(experiment, ("data_dir", "view_features", "imagination_dir", "noun_phrase_dir",
@@ -596,10 +620,10 @@ def duet_imagine_reverie() -> Experiment:
     """DUET-Imagine finetuning on REVERIE with the three-stage schedule (the paper's REVERIE result).
 
     Command:  imaginejax train --config duet_imagine_reverie --workdir runs/duet_imagine_reverie --override \\
-                settings.data_dir=DATA settings.view_features=DATA/features/pth_vit_base_patch16_224_imagenet.hdf5 \\
-                settings.object_features=DATA/features/obj.avg.top3.min80_vit_base_patch16_224_imagenet.hdf5 \\
-                settings.imagination_dir=DIR settings.imagination_pattern=NAME_{split}.hdf5 \\
+                settings.data_dir=DATA settings.imagination_dir=DIR settings.imagination_pattern=NAME_{split}.hdf5 \\
                 settings.init_checkpoint=ckpts/duet_reverie/best_val_unseen
+              view_features / object_features default to the official names under DATA
+              (features/pth_vit_base_patch16_224_imagenet.hdf5, features/obj.avg.top3.min80_vit_base_patch16_224_imagenet.hdf5).
               DATA is laid out like the public data (connectivity/, REVERIE/data_v1/REVERIE_{split}.json,
               REVERIE/BBoxes.json); the goal-imagination stores hold "{path_id}_{objId}_{j}" -> exactly
               one row (VLN-Imagine's AlignWithContrastiveLossReverie); the released file names are not
@@ -653,6 +677,7 @@ def _duet_reverie_setup(experiment: Experiment) -> Setup:
     from train.duet_task import DuetTask
     from train.loop import initial_params
 
+    experiment = _with_data_defaults(experiment, "duet")
     s = experiment.settings
     _check_imagination_modes(experiment, reverie=True)
     for name in ("detach_text", "unroll_steps"):
@@ -707,11 +732,11 @@ def hamt_imagine_r2r() -> Experiment:
     """HAMT-Imagine finetuning on R2R with the three-stage schedule (the paper's HAMT result).
 
     Command:  imaginejax train --config hamt_imagine_r2r --workdir runs/hamt_imagine_r2r --override \\
-                settings.data_dir=DATA \\
-                settings.view_features=DATA/features/pth_vit_base_patch16_224_imagenet_r2r.e2e.ft.22k.hdf5 \\
-                settings.imagination_dir=DATA/features/vit-off-the-shelf-imagination-features-v2 \\
-                settings.noun_phrase_dir=DATA/FGR2R_nounphrase_segmentations \\
-                settings.init_checkpoint=ckpts/hamt_r2r_e2e/best_val_unseen
+                settings.data_dir=DATA settings.init_checkpoint=ckpts/hamt_r2r_e2e/best_val_unseen
+              The stores default to the official names under DATA (set settings.view_features /
+              imagination_dir / noun_phrase_dir to use others):
+              DATA/features/pth_vit_base_patch16_224_imagenet_r2r.e2e.ft.22k.hdf5,
+              DATA/features/vit-off-the-shelf-imagination-features-v2/, DATA/FGR2R_nounphrase_segmentations/.
               DATA is laid out like the public data (connectivity/, R2R/, FGR2R/, R2R-Imagine/). The view
               features are HAMT's end-to-end finetuned ViT ('vitbase_r2rfte2e', the first 768 of the
               768 + 1000 columns are read), the imagination stores the off-the-shelf ViT-B/16
@@ -771,6 +796,7 @@ def _hamt_r2r_setup(experiment: Experiment) -> Setup:
     from imaginejax.agents import hamt_agent as H
     from train import hamt_task as HT
 
+    experiment = _with_data_defaults(experiment, "hamt")
     s = experiment.settings
     _check_hamt_r2r_settings(experiment)
     _require_settings(experiment, ("data_dir", "view_features", "imagination_dir", "noun_phrase_dir",
