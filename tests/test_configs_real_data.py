@@ -10,6 +10,7 @@ runs in the configs' end-to-end setup tests (test_demo_task, test_duet_ablations
 test_reverie_sample) and in `test_the_data_check_stops_the_setup_before_the_task` below.
 """
 import dataclasses
+import json
 import os
 import sys
 import types
@@ -343,3 +344,16 @@ def test_store_settings_default_to_the_official_names_under_data_dir():
     assert reverie.settings["imagination_dir"] is None   # no public name: never defaulted
     # no data_dir: nothing is made up
     assert configs._with_data_defaults(configs.get_experiment("duet_imagine_r2r"), "duet").settings["view_features"] is None
+
+
+def test_train_show_prints_the_docstring_and_the_resolved_values(capsys):
+    from imaginejax import cli
+
+    assert cli.main(["train", "--config", "hamt_imagine_r2r", "--show", "--override", "iters=10",
+                     "settings.data_dir=DATA"]) == 0
+    out = capsys.readouterr().out
+    doc = configs.hamt_imagine_r2r.__doc__.strip().splitlines()[0]
+    assert out.startswith(doc + "\n")
+    resolved = json.loads(out[out.index("\n{") + 1:])
+    assert resolved["train"]["iters"] == 10 and resolved["train"]["optimizer"]["iters"] == 10
+    assert resolved["settings"]["data_dir"] == "DATA" and resolved["sweep"] is None

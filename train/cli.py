@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
+import inspect
 import json
 import pathlib
 
@@ -34,6 +36,8 @@ def register(subparsers) -> None:
     p.add_argument("--distributed", action="store_true",
                    help="initialise jax.distributed from the cluster environment (SLURM, TPU pod, ...)")
     p.add_argument("--list", action="store_true", help="list the configs with the first line of their docstring")
+    p.add_argument("--show", action="store_true",
+                   help="print the config's whole docstring and its resolved values (overrides applied), then exit")
     p.set_defaults(func=run)
 
 
@@ -62,6 +66,13 @@ def run(args: argparse.Namespace) -> int:
     if not args.config:
         raise SystemExit("imaginejax train: --config NAME is required (see --list)")
     experiment = configs.get_experiment(args.config, _flatten(args.override))
+    if args.show:
+        print(inspect.cleandoc(configs.CONFIGS[experiment.name].__doc__ or ""))
+        print()
+        print(json.dumps({"train": experiment.train.to_dict(), "settings": dict(experiment.settings),
+                          "sweep": None if experiment.sweep is None else dataclasses.asdict(experiment.sweep)},
+                         indent=1, sort_keys=True, default=str))
+        return 0
     workdir = pathlib.Path(args.workdir or pathlib.Path("runs") / experiment.name)
     # one writer per run: the lock is taken before the data are read or anything compiles (in a
     # multi-host run by process 0, which writes the checkpoints and logs)
