@@ -27,6 +27,31 @@ SUBCOMMANDS = {
 }
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Descriptions as written (they hold example commands); every option's default shown once (not for
+    flags, unset options, or a help text that already states it)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if (not action.option_strings or action.default in (None, False, argparse.SUPPRESS)
+                or "default" in text.lower()):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+def _uniform_help(parser: argparse.ArgumentParser) -> None:
+    """Every sub-command's --help in one style: a description (its one-line help when it has none) and
+    the defaults (HelpFormatter), whatever module defined the sub-command."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            helps = {a.dest: a.help for a in action._choices_actions}
+            for name, sub in action.choices.items():
+                sub.formatter_class = HelpFormatter
+                if not sub.description:
+                    sub.description = helps.get(name)
+                _uniform_help(sub)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="imaginejax", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true",
@@ -41,6 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.register(subparsers)
+    _uniform_help(parser)
     return parser
 
 

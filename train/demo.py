@@ -61,11 +61,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="base DUET checkpoint in the original PyTorch layout (default: the bundled one)")
     p.add_argument("--base-iters", type=int, default=400, help="--train-base: DAgger iterations (no imaginations)")
     p.add_argument("--imagine-iters", type=int, default=150, help="three-stage DUET-Imagine finetuning iterations")
-    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--batch-size", type=int, default=8, help="episodes per training batch")
     p.add_argument("--base-lr", type=float, default=1e-3, help="AdamW lr of the base DUET and base HAMT (--train-base)")
     p.add_argument("--lr", type=float, default=1e-4,
                    help="base lr of the three-stage schedule (new parts 10x / 5x, the rest 0.1x)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of initialisation, dropout and data order")
     p.add_argument("--train-map-nodes", type=int, default=48,
                    help="GraphMap node slots in training (the cost grows with it; overflowing episodes stop "
                         "adding nodes and are counted in the logs); evaluation always uses an overflow-free size")
@@ -77,9 +77,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="three-stage HAMT-Imagine finetuning iterations")
     p.add_argument("--hamt-base-checkpoint", default=None,
                    help="base HAMT checkpoint in the original PyTorch layout (default: the bundled one)")
-    p.add_argument("--eval-split", default="val_unseen")
+    p.add_argument("--eval-split", default="val_unseen", help="split the table is evaluated on")
     p.add_argument("--overwrite", action="store_true", help="start from scratch even if WORKDIR has a run")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def _log(msg: str) -> None:

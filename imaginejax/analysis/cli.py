@@ -34,7 +34,7 @@ def register(subparsers) -> None:
     a.add_argument("--num-heads", type=int, help="attention heads (default: RECORDING/config.json, or hidden/64)")
     a.add_argument("--scale", choices=("viewpoint", "graph_map"), default="viewpoint",
                    help="whose cross-attention projections define the imagination -> text probe")
-    a.add_argument("--top-k", type=int, default=3)
+    a.add_argument("--top-k", type=int, default=3, help="text and viewpoint tokens kept per imagination (its top-k)")
     a.add_argument("--chunk-views", help="JSON list, per item, of FG-R2R chunk_view spans")
     a.add_argument("--out", required=True, help="output JSON")
     a.set_defaults(func=run_attention)

@@ -22,7 +22,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "evaluate", help="evaluate predictions with the original R2R / REVERIE metrics",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", choices=("r2r", "reverie"), required=True)
+    p.add_argument("--task", choices=("r2r", "reverie"), required=True, help="which evaluator: R2R or REVERIE")
     p.add_argument("--split", required=True, help="val_seen, val_unseen, train (test has no gt)")
     p.add_argument("--preds", required=True, help="prediction JSON (DUET or leaderboard format)")
     p.add_argument("--data-dir", required=True, help="folder with connectivity/, R2R/, REVERIE/")

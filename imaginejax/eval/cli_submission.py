@@ -16,10 +16,10 @@ from imaginejax.errors import ImagineJaxError
 
 
 def _common(p) -> None:
-    p.add_argument("--task", choices=("r2r", "reverie"), required=True)
+    p.add_argument("--task", choices=("r2r", "reverie"), required=True, help="leaderboard: R2R or REVERIE")
     p.add_argument("--split", required=True, help="test, val_seen, val_unseen, train")
     p.add_argument("--data-dir", required=True, help="folder with connectivity/, R2R/, REVERIE/")
-    p.add_argument("--reverie-version", choices=("v1", "v2"), default="v1")
+    p.add_argument("--reverie-version", choices=("v1", "v2"), default="v1", help="REVERIE annotation release")
 
 
 def register(subparsers) -> None:

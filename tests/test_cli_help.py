@@ -1,0 +1,39 @@
+"""Every `imaginejax` sub-command's --help has a description, a help text for every option, and shows
+the defaults (imaginejax.cli.HelpFormatter)."""
+import argparse
+
+from imaginejax.cli import build_parser
+
+
+def _parsers(parser, path=("imaginejax",)):
+    yield path, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _parsers(sub, path + (name,))
+
+
+def test_every_subcommand_has_a_description_help_texts_and_defaults():
+    parsers = dict(_parsers(build_parser()))
+    for must in (("imaginejax", "predict"), ("imaginejax", "export"), ("imaginejax", "data", "check"),
+                 ("imaginejax", "data", "synthesize"), ("imaginejax", "train"), ("imaginejax", "evaluate")):
+        assert must in parsers, must
+    for path, parser in parsers.items():
+        assert (parser.description or "").strip(), path
+        text = parser.format_help()
+        for action in parser._actions:
+            if not action.option_strings or action.dest == "help" or isinstance(action, argparse._SubParsersAction):
+                continue
+            assert action.help, (path, action.option_strings)
+            if action.default not in (None, False, argparse.SUPPRESS):
+                # the default appears in the option's help (once, stated by the text or by the formatter)
+                shown = " ".join(parser._get_formatter()._format_action(action).split())
+                assert "default" in shown.lower(), (path, action.option_strings, shown)
+        assert "(default: None)" not in text, path
+
+
+def test_predict_help_shows_its_defaults():
+    parsers = dict(_parsers(build_parser()))
+    text = " ".join(parsers[("imaginejax", "predict")].format_help().split())
+    assert "episodes per device and batch (default: 8)" in text
+    assert "for a run workdir: best | latest | an iteration number (default: best)" in text
