@@ -10,9 +10,12 @@ from __future__ import annotations
 
 import json
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from imaginejax.data.r2r import Episode
+from imaginejax.env import environment as E
 
 DUET_SCANS = ["8194nk5LbLH", "zsNo4HB9uLZ"]
 
@@ -31,19 +34,50 @@ def duet_tiny_episodes(items, imagine_feats: np.ndarray):
     return eps, imags, nps
 
 
+def rebuild_view_table(world, items, runs, z, dim):
+    """(R, 36, D) view features: slot j of a recorded panorama at viewpoint v shows view view_ids[j] of v.
+    The viewpoint of item b at step t follows from the recorded env actions; the slot -> view map does not
+    depend on the agent's heading, so a reset state at v gives it."""
+    W = world.arrays
+    observe = jax.jit(E.observe_duet)
+    zeros = jnp.zeros((len(world.feature_keys), 36, dim), jnp.float32)
+    table = np.zeros((len(world.feature_keys), 36, dim), np.float32)
+    filled = {}
+    for run in ("teacher", "argmax"):
+        rec = runs[run]
+        cur = [it["path"][0] for it in items]
+        for call in (c for c in rec["calls"] if c["mode"] == "panorama"):
+            t = call["step"]
+            vf = z[call["prefix"] + ".in.view_img_fts"]
+            for b, it in enumerate(items):
+                if not rec["active_per_step"][t][b]:
+                    continue
+                s, n = world.encode(it["scan"], cur[b])
+                o = observe(W, zeros, E.reset(W, [s], [n], [0.0]))
+                L = int(o.view_lens[0])
+                row = int(W.feat_rows[s, n])
+                for j, v in enumerate(np.asarray(o.view_ids[0, :L]).tolist()):
+                    if (row, v) in filled:  # a view seen twice (repeats, revisits) must be one vector
+                        np.testing.assert_array_equal(filled[(row, v)], vf[b, j])
+                    filled[(row, v)] = table[row, v] = vf[b, j]
+            for b, a in enumerate(rec["env_actions_per_step"][t]):
+                if a is not None:
+                    cur[b] = a
+    assert len({r for r, _ in filled}) >= 10
+    return table
+
+
 def duet_tiny_world(data_dir, image_feat_size: int):
     """(world, view table (R, 36, D), episodes.json's 'r2r' part, inputs_outputs arrays, episodes,
     imaginations, noun phrases) of duet_tiny, the table in ``World.feature_keys`` row order."""
-    from imaginejax.env import environment as E
     from imaginejax.env.graphs import load_graphs
-    from test_agent_duet_rollout import _rebuild_view_table
 
     ref = data_dir / "reference" / "duet_tiny"
     r2r = json.loads((ref / "episodes.json").read_text())["r2r"]
     z = dict(np.load(ref / "inputs_outputs.npz"))
     world = E.build_world(load_graphs(data_dir / "connectivity", DUET_SCANS), candidate_order="viewpoint_id")
     feats = z["teacher.01.imagine.in.imagine_feats"]
-    table = _rebuild_view_table(world, r2r["items"], r2r["runs"], z, image_feat_size)
+    table = rebuild_view_table(world, r2r["items"], r2r["runs"], z, image_feat_size)
     eps, imags, nps = duet_tiny_episodes(r2r["items"], feats)
     return dict(world=world, table=table, r2r=r2r, z=z, episodes=eps, imaginations=imags, noun_phrases=nps)
 

@@ -22,6 +22,7 @@ import pytest
 
 from checkpoints_convert.duet import import_duet_checkpoint
 from checkpoints_convert.duet_fixture import fixture_start_heading
+from fixture_worlds import duet_tiny_episodes, rebuild_view_table
 from imaginejax.agents import batching as BT
 from imaginejax.agents import duet_agent as A
 from imaginejax.data.r2r import Episode
@@ -52,16 +53,9 @@ def fx(data_dir):
     graphs = load_graphs(data_dir / "connectivity", SCANS)
     world = E.build_world(graphs, candidate_order="viewpoint_id")  # the fixture's env sorted candidates
     items = episodes["items"]
-    table = _rebuild_view_table(world, items, episodes["runs"], z, cfg.image_feat_size)
+    table = rebuild_view_table(world, items, episodes["runs"], z, cfg.image_feat_size)
     feats = z["teacher.01.imagine.in.imagine_feats"]
-    eps, imags, nps = [], {}, {}
-    for b, it in enumerate(items):
-        flags = tuple(f == "True" for f in it["flags"])
-        eps.append(Episode(it["instr_id"], it["path_id"], it["scan"], tuple(it["path"]), float(it["heading"]),
-                           it["instruction"], int(it["instr_id"].rsplit("_", 1)[1]), source="duet_tiny",
-                           instr_encoding=tuple(it["instr_encoding"]), imagine_flags=flags))
-        imags[it["instr_id"]] = feats[b, [k for k, f in enumerate(flags) if f]]
-        nps[it["instr_id"]] = it["noun_phrase_segs"]
+    eps, imags, nps = duet_tiny_episodes(items, feats)
     batch, meta = BT.make_batch(eps, world, BUCKETS, imaginations=imags, noun_phrase_segs=nps,
                                 imagination_dim=cfg.imagination_feat_size)
     assert A.safe_n_max(world, AGENT.max_action_len) == N_MAX
@@ -74,39 +68,6 @@ def fx(data_dir):
     env = A.make_env(world, table, cfg)
     return dict(episodes=episodes, z=z, params=params, cfg=cfg, graphs=graphs, world=world, env=env,
                 batch=batch, meta=meta, eps=eps, imags=imags, nps=nps)
-
-
-def _rebuild_view_table(world, items, runs, z, dim):
-    """(R, 36, D) view features: slot j of a recorded panorama at viewpoint v shows view view_ids[j] of v.
-    The viewpoint of item b at step t follows from the recorded env actions; the slot -> view map does not
-    depend on the agent's heading, so a reset state at v gives it."""
-    W = world.arrays
-    observe = jax.jit(E.observe_duet)
-    zeros = jnp.zeros((len(world.feature_keys), 36, dim), jnp.float32)
-    table = np.zeros((len(world.feature_keys), 36, dim), np.float32)
-    filled = {}
-    for run in ("teacher", "argmax"):
-        rec = runs[run]
-        cur = [it["path"][0] for it in items]
-        for call in (c for c in rec["calls"] if c["mode"] == "panorama"):
-            t = call["step"]
-            vf = z[call["prefix"] + ".in.view_img_fts"]
-            for b, it in enumerate(items):
-                if not rec["active_per_step"][t][b]:
-                    continue
-                s, n = world.encode(it["scan"], cur[b])
-                o = observe(W, zeros, E.reset(W, [s], [n], [0.0]))
-                L = int(o.view_lens[0])
-                row = int(W.feat_rows[s, n])
-                for j, v in enumerate(np.asarray(o.view_ids[0, :L]).tolist()):
-                    if (row, v) in filled:  # a view seen twice (repeats, revisits) must be one vector
-                        np.testing.assert_array_equal(filled[(row, v)], vf[b, j])
-                    filled[(row, v)] = table[row, v] = vf[b, j]
-            for b, a in enumerate(rec["env_actions_per_step"][t]):
-                if a is not None:
-                    cur[b] = a
-    assert len({r for r, _ in filled}) >= 10
-    return table
 
 
 def _run(fx, mode, batch=None, rng=None, train=False, train_ml=1.0, agent=AGENT):
