@@ -30,10 +30,21 @@ def load_torch_file(path: str | os.PathLike) -> Any:
     except pickle.UnpicklingError as exc:
         raise CheckpointError(
             f"{path}: refused to load: the file is not a plain tensor checkpoint "
-            f"(torch.load(weights_only=True) rejected it; nothing in it was executed): {exc}"
+            f"(torch.load(weights_only=True) rejected it; nothing in it was executed): {_unpickler_reason(exc)}"
         ) from exc
     except (RuntimeError, EOFError, OSError, ValueError) as exc:
-        raise CheckpointError(f"{path}: cannot read as a PyTorch checkpoint: {exc}") from exc
+        raise CheckpointError(f"{path}: cannot read as a PyTorch checkpoint: {' '.join(str(exc).split())}") from exc
+
+
+def _unpickler_reason(exc: Exception) -> str:
+    """The one line of torch's weights-only refusal that says why (e.g. 'Unsupported global: GLOBAL
+    os.system'), not its paragraphs of advice."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    for i, ln in enumerate(lines):
+        if "WeightsUnpickler error" in ln:
+            rest = ln.split("WeightsUnpickler error:", 1)[-1].strip()
+            return rest or (lines[i + 1] if i + 1 < len(lines) else ln)
+    return lines[0] if lines else type(exc).__name__
 
 
 def to_numpy_state_dict(sd: Mapping[str, Any], *, where: str) -> dict[str, np.ndarray]:

@@ -95,6 +95,13 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"{getattr(exc, 'prefix', 'error')}: {exc}", file=sys.stderr)
         return int(getattr(exc, "exit_status", 2))
+    except OSError as exc:
+        # an I/O error on a path the user gave (unwritable output, full disk, missing folder): one line
+        # naming it; an OSError without a file name is no user path, and keeps its traceback
+        if debug or not exc.filename:
+            raise
+        print(f"error: {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -214,7 +214,8 @@ def test_cli_evaluate(tmp_path, eval_dir, r2r, capsys):
     rc = cli_main(["evaluate", "--task", "r2r", "--split", "val_unseen", "--preds", str(preds),
                    "--data-dir", str(eval_dir)])
     err = capsys.readouterr().err
-    assert rc == 1 and f"{preds}: record 90" in err and "duplicate instruction id" in err
+    assert rc == 2 and err.startswith(f"error: {preds}: record 90") and "duplicate instruction id" in err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_cli_evaluate_reverie(tmp_path, eval_dir, reverie, capsys):

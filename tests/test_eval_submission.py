@@ -147,5 +147,5 @@ def test_cli_write_and_validate(tmp_path, eval_dir, r2r_setup, capsys):
     rc = cli_main(["submission", "validate", "--task", "r2r", "--split", "val_unseen", "--submission", str(out),
                    "--data-dir", str(eval_dir)])
     err = capsys.readouterr().err
-    assert rc == 1 and f"{out}: malformed JSON" in err
+    assert rc == 2 and err.startswith(f"error: {out}: malformed JSON") and len(err.strip().splitlines()) == 1
     assert not list(tmp_path.glob(".*tmp*"))  # atomic write left no temp file

@@ -12,10 +12,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 
-from imaginejax.errors import ConfigError, ImagineJaxError
+from imaginejax.errors import ConfigError
 
 
 def register(subparsers) -> None:
@@ -40,24 +39,21 @@ def run(args) -> int:
     from imaginejax.eval.evaluator import (
         R2REvaluator, ReverieEvaluator, load_predictions, write_json_atomic)
 
-    try:
-        if args.official and args.allow_subset:
-            raise ConfigError("--allow-subset cannot be combined with --official "
-                                  "(the official evaluation requires every instruction id)")
-        t0 = time.perf_counter()
-        if args.task == "r2r":
-            evaluator = R2REvaluator.from_data_dir(args.data_dir, args.split, official=args.official)
-        else:
-            evaluator = ReverieEvaluator.from_data_dir(args.data_dir, args.split, official=args.official,
-                                                       version=args.reverie_version)
-        preds = load_predictions(args.preds)
-        result = evaluator.evaluate(preds, require_all=not args.allow_subset)
-        elapsed = time.perf_counter() - t0
-        if args.per_episode:
-            write_json_atomic(args.per_episode, result.per_episode)
-    except ImagineJaxError as e:
-        print(f"imaginejax evaluate: error: {e}", file=sys.stderr)
-        return 1
+    # bad input is a project error: one `error:` line and exit 2 (imaginejax.cli)
+    if args.official and args.allow_subset:
+        raise ConfigError("--allow-subset cannot be combined with --official "
+                          "(the official evaluation requires every instruction id)")
+    t0 = time.perf_counter()
+    if args.task == "r2r":
+        evaluator = R2REvaluator.from_data_dir(args.data_dir, args.split, official=args.official)
+    else:
+        evaluator = ReverieEvaluator.from_data_dir(args.data_dir, args.split, official=args.official,
+                                                   version=args.reverie_version)
+    preds = load_predictions(args.preds)
+    result = evaluator.evaluate(preds, require_all=not args.allow_subset)
+    elapsed = time.perf_counter() - t0
+    if args.per_episode:
+        write_json_atomic(args.per_episode, result.per_episode)
     mode = "official" if args.official else "DUET/HAMT"
     print(f"{args.task} {args.split}: {len(preds)} episodes ({result.format} format, {mode} rules), "
           f"{elapsed:.2f} s")

@@ -10,9 +10,7 @@ file naming the offending record (exit status 1).
 from __future__ import annotations
 
 import argparse
-import sys
 
-from imaginejax.errors import ImagineJaxError
 
 
 def _common(p) -> None:
@@ -42,12 +40,9 @@ def register(subparsers) -> None:
 def run_write(args) -> int:
     from imaginejax.eval.submission import write_submission
 
-    try:
-        info = write_submission(args.preds, args.out, args.task, args.split, args.data_dir,
-                                version=args.reverie_version, missing_obj_id=args.missing_obj_id)
-    except ImagineJaxError as e:
-        print(f"imaginejax submission write: error: {e}", file=sys.stderr)
-        return 1
+    # a bad file is a project error: one `error:` line and exit 2 (imaginejax.cli)
+    info = write_submission(args.preds, args.out, args.task, args.split, args.data_dir,
+                            version=args.reverie_version, missing_obj_id=args.missing_obj_id)
     print(f"wrote {args.out}: {info['records']} records ({args.task} {args.split}, {info['scans']} scans), valid")
     return 0
 
@@ -55,12 +50,7 @@ def run_write(args) -> int:
 def run_validate(args) -> int:
     from imaginejax.eval.submission import validate_submission
 
-    try:
-        info = validate_submission(args.submission, args.task, args.split, args.data_dir,
-                                   version=args.reverie_version)
-    except ImagineJaxError as e:
-        print(f"imaginejax submission validate: error: {e}", file=sys.stderr)
-        return 1
+    info = validate_submission(args.submission, args.task, args.split, args.data_dir, version=args.reverie_version)
     print(f"{args.submission}: valid {args.task} {args.split} submission, {info['records']} records, "
           f"{info['scans']} scans, at most {info['max_steps']} moves")
     return 0

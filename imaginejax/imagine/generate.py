@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from imaginejax import jsonio
 from imaginejax.errors import ConfigError, DataError
 from imaginejax.imagine.prompts import PromptConfig, make_prompt
 from imaginejax.imagine.segment import SubInstructions
@@ -227,6 +228,10 @@ def load_pipeline(model_dir: str | Path, *, device: str = "auto", dtype: str = "
                           "model_index.json, e.g. stable-diffusion-xl-base-1.0)")
     if not (model_dir / "model_index.json").is_file():
         raise ConfigError(f"model directory {model_dir} has no model_index.json: not a diffusers pipeline folder")
+    index = jsonio.read_json(model_dir / "model_index.json", "diffusers model index")
+    if not isinstance(index, dict) or not isinstance(index.get("_class_name"), str):
+        raise ConfigError(f"{model_dir / 'model_index.json'}: no '_class_name' (the pipeline class): not a diffusers "
+                          "pipeline folder")
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     if dtype == "auto":
