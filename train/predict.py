@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as _dt
-import json
 import os
 import pathlib
 import platform
@@ -85,6 +84,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--overwrite", action="store_true", help="replace this split's files in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--max-action-len", type=int, default=15,
+                   help="decisions per episode before a forced stop (the original's --max_action_len)")
     # replaying a recording of a mock simulator (reference fixtures), never for real data
     p.add_argument("--start-heading", choices=("snapped", "unsnapped"), default="snapped",
                    help="the agent's heading at t = 0: the simulator's 30-degree snapped one; 'unsnapped' only "
@@ -182,7 +183,7 @@ def split_scans(data: PredictData) -> list[str]:
 
 
 def build_task(agent, data: PredictData, *, batch_size: int, seed: int, start_heading: str = "snapped",
-               candidate_order: str = "mattersim"):
+               candidate_order: str = "mattersim", max_action_len: int = 15):
     """The DuetTask / HamtTask of one split with the checkpoint's model and an evaluation agent config."""
     split = data.split
     scans = split_scans(data)
@@ -193,7 +194,8 @@ def build_task(agent, data: PredictData, *, batch_size: int, seed: int, start_he
         from imaginejax.agents import hamt_agent as H
         from train.hamt_task import HamtTask
 
-        agent_config = H.HamtAgentConfig(imagination=imag_files is not None, start_heading=start_heading)
+        agent_config = H.HamtAgentConfig(imagination=imag_files is not None, start_heading=start_heading,
+                                         max_action_len=max_action_len)
         return HamtTask.from_data_dir(
             data.data_dir, agent.config, agent_config, view_features=data.view_features,
             imagination_files=imag_files, noun_phrase_files=np_files, splits=(split,), batch_size=batch_size,
@@ -202,7 +204,7 @@ def build_task(agent, data: PredictData, *, batch_size: int, seed: int, start_he
     from imaginejax.agents import duet_agent as A
     from train.duet_task import DuetTask
 
-    agent_config = A.AgentConfig(start_heading=start_heading,
+    agent_config = A.AgentConfig(start_heading=start_heading, max_action_len=max_action_len,
                                  sub_instruction_text=bool(settings.get("sub_instruction_text", False)))
     if data.task == "reverie":
         return DuetTask.from_reverie_data_dir(
@@ -275,7 +277,7 @@ def _predict(args, agent, data, mode, out, files, t_start) -> int:
     from imaginejax import jsonio, parallel
 
     task = build_task(agent, data, batch_size=args.batch_size, seed=args.seed, start_heading=args.start_heading,
-                      candidate_order=args.candidate_order)
+                      candidate_order=args.candidate_order, max_action_len=args.max_action_len)
     mesh = parallel.data_mesh(args.devices)
     records, stats = task.predict(agent.params, args.split, mode, mesh=mesh, per_device_batch=args.batch_size,
                                   progress=not args.no_progress, with_stats=True)
