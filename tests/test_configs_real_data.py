@@ -132,6 +132,10 @@ class _Task:
     def loss_fn(self, *args):
         raise AssertionError("no loss in these tests")
 
+    def loss_fn_for(self, mode):
+        self.events.append(("loss", mode))
+        return self.loss_fn
+
     def batches(self, split, mode):
         self.events.append(("batches", split, mode))
         return "batches"
@@ -255,7 +259,8 @@ def test_hamt_r2r_ablations_reach_the_task_after_the_data_check(world, recorded,
     for field, value in model_fields.items():
         assert getattr(model_config, field) == value, field
     assert kw["imagination_files"] == imaginations and kw["noun_phrase_files"] == noun_phrases
-    assert rest == [("batches", "train", train_mode), ("eval_fn", "val_unseen", eval_mode)]
+    # the loss of the training batches' mode ('none': the base HAMT path, as its evaluation)
+    assert rest == [("loss", train_mode), ("batches", "train", train_mode), ("eval_fn", "val_unseen", eval_mode)]
     assert setup.model_meta["config"] == dataclasses.asdict(model_config)
 
 

@@ -821,7 +821,8 @@ def _hamt_r2r_setup(experiment: Experiment) -> Setup:
         noun_phrase_files=noun_phrase_files, splits=splits, batch_size=experiment.train.batch_size,
         seed=experiment.train.seed)
     params, _ = HT.imagine_params_from_base(jax.random.PRNGKey(experiment.train.seed), cfg, base)
-    return Setup(loss_fn=task.loss_fn, data=task.batches("train", s["train_imaginations"]), init_params=params,
+    return Setup(loss_fn=task.loss_fn_for(s["train_imaginations"]), data=task.batches("train", s["train_imaginations"]),
+                 init_params=params,
                  eval_fn=task.eval_fn(str(s["eval_split"]), s["eval_imaginations"]), device_inputs=task.env,
                  model_meta={"model": "hamt", "config": dc.asdict(cfg), "agent": dc.asdict(agent)})
 
@@ -886,7 +887,8 @@ def _hamt_sample_setup(experiment: Experiment) -> Setup:
                                          seed=experiment.train.seed)
     base, _ = HT.import_base_checkpoint(s["base_checkpoint"] or HT.bundled_base_checkpoint(), cfg)
     params, _ = HT.imagine_params_from_base(jax.random.PRNGKey(experiment.train.seed), cfg, base)
-    return Setup(loss_fn=task.loss_fn, data=task.batches("train", str(s["train_imaginations"])), init_params=params,
+    return Setup(loss_fn=task.loss_fn_for(str(s["train_imaginations"])),
+                 data=task.batches("train", str(s["train_imaginations"])), init_params=params,
                  eval_fn=task.eval_fn("val_unseen", str(s["eval_imaginations"])), device_inputs=task.env,
                  model_meta={"model": "hamt", "config": dc.asdict(cfg), "agent": dc.asdict(task.agent_config)})
 

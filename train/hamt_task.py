@@ -332,6 +332,17 @@ class HamtTask:
         return hamt_loss(params, batch, rng, env=env, model_config=self.model_config,
                          agent_config=self.agent_for("normal"))
 
+    def loss_fn_for(self, imaginations: str):
+        """The loss of training batches made with ``batches(split, imaginations)``: 'none' trains the
+        base HAMT path (no imagination tokens, no alignment loss), as evaluation with 'none' runs it."""
+        if imaginations == "normal":
+            return self.loss_fn
+        agent_config = self.agent_for(imaginations)
+
+        def loss_fn(params, batch, rng, env):
+            return hamt_loss(params, batch, rng, env=env, model_config=self.model_config, agent_config=agent_config)
+        return loss_fn
+
     # -------------------------------------------------------------------------------- evaluation
 
     def predict(self, params, split: str, imaginations: str = "normal", *, mesh=None,
