@@ -34,7 +34,7 @@ from imaginejax.agents import duet_agent as A
 from imaginejax.data.r2r import Episode
 from imaginejax.errors import ConfigError
 from imaginejax.models import duet
-from train.evaluation import has_ground_truth, predict_episodes, reads_flags
+from train.evaluation import has_ground_truth, predict_episodes, reads_flags, score_records
 from train.loop import BucketedBatches
 
 IMAGINATION_MODES = ("normal", "none", "null", "wrong", "goal")
@@ -320,16 +320,7 @@ class DuetTask:
 
     def score(self, records, split: str, imaginations: str = "normal"):
         """(summary, EvalResult) of DUET-format records on ``split`` (the original's metrics, x100)."""
-        from imaginejax.eval.evaluator import parse_predictions
-
-        if split not in self.evaluators:
-            raise ConfigError(f"split {split!r} has no ground truth to score (scored splits: {sorted(self.evaluators)})")
-        preds = parse_predictions(records, source=f"{split} predictions ({imaginations} imaginations)")
-        result = self.evaluators[split].evaluate(preds)
-        summary = dict(result.summary)
-        if self.task == "reverie":  # DUET's REVERIE summary has no NE; eval_release.py's nav_error
-            summary["nav_error"] = float(np.mean(result.per_episode["nav_error"]))
-        return summary, result
+        return score_records(self.evaluators, records, split, imaginations, reverie=self.task == "reverie")
 
     def eval_fn(self, split: str = "val_unseen", imaginations: str = "normal"):
         """For train.loop.train: validation on `split` every eval_every iterations, over the run's mesh."""

@@ -22,10 +22,12 @@ import time
 from typing import Any, Callable, Sequence
 
 import jax
+import numpy as np
 
 from imaginejax import parallel
 from imaginejax.agents import batching as BT
 from imaginejax.data import layout
+from imaginejax.errors import ConfigError
 from imaginejax.runtime import CompileClock
 
 
@@ -94,6 +96,22 @@ def predict_episodes(episodes: Sequence, buckets: BT.BucketConfig, *,
                          devices=devices, wall_s=time.perf_counter() - t0, compile_s=clock.seconds,
                          text_buckets=tuple(sorted(lengths)))
     return records, stats
+
+
+def score_records(evaluators, records: list[dict], split: str, imaginations: str = "normal", *,
+                  reverie: bool = False):
+    """(summary, EvalResult) of prediction records on ``split`` with the task's evaluator (the original's
+    metrics, x100); REVERIE's summary gains NE (the official eval_release.py nav_error, which DUET omits)."""
+    from imaginejax.eval.evaluator import parse_predictions
+
+    if split not in evaluators:
+        raise ConfigError(f"split {split!r} has no ground truth to score (scored splits: {sorted(evaluators)})")
+    preds = parse_predictions(records, source=f"{split} predictions ({imaginations} imaginations)")
+    result = evaluators[split].evaluate(preds)
+    summary = dict(result.summary)
+    if reverie:
+        summary["nav_error"] = float(np.mean(result.per_episode["nav_error"]))
+    return summary, result
 
 
 def has_ground_truth(episodes: Sequence) -> bool:

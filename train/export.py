@@ -26,13 +26,10 @@ ORIGINAL_CRITIC_SIZES = (768, 512)
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("export", help="a run's (or model folder's) parameters in the original PyTorch layout",
-                              description=__doc__, formatter_class=_Formatter)
+                              description=__doc__)
     add_arguments(p)
     p.set_defaults(func=run)
 
-
-class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    pass
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -43,7 +43,7 @@ from imaginejax.errors import ConfigError
 from imaginejax.models import hamt
 from imaginejax.optim.three_stage import ThreeStageConfig
 from train.duet_task import IMAGINATION_MODES, goal_only, wrong_imaginations
-from train.evaluation import has_ground_truth, predict_episodes, reads_flags
+from train.evaluation import has_ground_truth, predict_episodes, reads_flags, score_records
 from train.loop import BucketedBatches
 
 # The parts VLN-Imagine adds to HAMT: the only leaves a base HAMT checkpoint may lack.
@@ -377,13 +377,7 @@ class HamtTask:
 
     def score(self, records, split: str, imaginations: str = "normal"):
         """(summary, EvalResult) of HAMT-format records on ``split`` (the original's metrics, x100)."""
-        from imaginejax.eval.evaluator import parse_predictions
-
-        if split not in self.evaluators:
-            raise ConfigError(f"split {split!r} has no ground truth to score (scored splits: {sorted(self.evaluators)})")
-        preds = parse_predictions(records, source=f"{split} predictions ({imaginations} imaginations)")
-        result = self.evaluators[split].evaluate(preds)
-        return dict(result.summary), result
+        return score_records(self.evaluators, records, split, imaginations)
 
     def eval_fn(self, split: str = "val_unseen", imaginations: str = "normal"):
         """For train.loop.train: validation on `split` every eval_every iterations, over the run's mesh."""

@@ -49,13 +49,10 @@ IMAGINATION_MODES = ("normal", "null", "wrong", "goal", "none")
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("predict", help="run an agent on a split: trajectories, metrics, test submission",
-                              description=__doc__, formatter_class=_Formatter)
+                              description=__doc__)
     add_arguments(p)
     p.set_defaults(func=run)
 
-
-class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    pass
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
