@@ -42,9 +42,13 @@ def cmd_import(args) -> int:
         from checkpoints_convert.hamt import import_hamt_checkpoint
 
         params, critic, config = import_hamt_checkpoint(src, num_heads=args.num_heads, loaded=loaded)
-    out = save_model(args.out, tree_to_numpy(params), model=model, config=dataclasses.asdict(config),
-                     critic=None if critic is None else tree_to_numpy(critic), source=str(src),
-                     overwrite=args.overwrite)
+    from imaginejax.locking import output_lock
+
+    # one writer per model folder; the lock sits beside it (--overwrite swaps the whole folder)
+    with output_lock(args.out, "checkpoints_convert import --out", inside=False):
+        out = save_model(args.out, tree_to_numpy(params), model=model, config=dataclasses.asdict(config),
+                         critic=None if critic is None else tree_to_numpy(critic), source=str(src),
+                         overwrite=args.overwrite)
     import jax
 
     n = sum(x.size for x in jax.tree_util.tree_leaves(params))
