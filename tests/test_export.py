@@ -217,7 +217,8 @@ def test_overwrite_replaces_the_whole_model_folder(reference_dir, tmp_path):
     assert (model / "critic").is_dir()
     assert convert_main(["import", str(src / "no_critic.pt"), "--out", str(model), "--overwrite"]) == 0
     assert not (model / "critic").exists() and load_agent(model).critic is None
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["fx", "model"]  # no temp or old folder left
+    # no temp or old folder left (the import's lock file sits beside the folder it writes)
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.endswith(".imaginejax.lock")) == ["fx", "model"]
 
 
 def test_original_files_of_the_fixtures(reference_dir):

@@ -171,9 +171,11 @@ def test_generate_kill_resume_encode_store(world, capsys):
 
     # a changed image is caught by its manifest hash
     (out / first.image_relpath).write_bytes(b"not a png")
-    with pytest.raises(DataError, match="does not match its manifest sha256"):
-        main(["imagine", "encode", "--images", str(out), "--flags", str(flags_path), "--vit", str(world["vit_dir"]),
-              "--out", str(world["root"] / "bad.hdf5")])
+    capsys.readouterr()
+    assert main(["imagine", "encode", "--images", str(out), "--flags", str(flags_path), "--vit", str(world["vit_dir"]),
+                 "--out", str(world["root"] / "bad.hdf5")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and err.endswith("does not match its manifest sha256") and "\n" not in err
     assert not (world["root"] / "bad.hdf5").exists()
 
 

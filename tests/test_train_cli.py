@@ -4,7 +4,7 @@ import json
 import pytest
 
 from imaginejax import cli
-from imaginejax.errors import CheckpointError, ConfigError
+from imaginejax.errors import ConfigError
 from train import configs
 from train.metrics_log import read_records
 
@@ -60,8 +60,10 @@ def test_train_toy_from_the_command_line_and_resume(tmp_path, capsys):
     assert [r["iteration"] for r in records if r["split"] == "train"] == [2, 4]
     assert sorted(p.name for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())[-1] == "4"
     # another schedule in the same workdir is refused; the same config resumes at 4 and has nothing left to do
-    with pytest.raises(CheckpointError, match="cannot resume"):
-        cli.main(["train", "--config", "toy", "--workdir", str(workdir), "--override", *SHORT, "iters=6"])
+    assert cli.main(["train", "--config", "toy", "--workdir", str(workdir), "--override", *SHORT, "iters=6"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "cannot resume, the run's config changed (iters: checkpoint 4 vs now 6;" in err
+    assert len(err.splitlines()) == 1
     assert cli.main(["train", "--config", "toy", "--workdir", str(workdir), "--override", *SHORT]) == 0
     assert json.loads(capsys.readouterr().out)["iteration"] == 4
 

@@ -99,10 +99,13 @@ def test_never_trained_parameters_are_exactly_those_without_a_gradient():
     grads = jax.jit(jax.grad(_one_step_loss), static_argnums=2)(params, inputs, cfg, jax.random.PRNGKey(2))
     _, never = _labels(HT.hamt_imagine_optimizer(10, 1e-4, cfg), params)
     flat = dict(zip(parameter_names(grads), jax.tree.leaves(grads)))
+    # the action head's output bias shifts every logit alike, so its gradient is a sum of softmax
+    # gradients, zero up to float32 rounding (exactly 0.0 or a few 1e-8, depending on the compiled sum
+    # order); torch gives it a zero tensor, not None: it is trained and decayed
+    bias = "action_head/out/bias"
+    assert np.abs(np.asarray(flat.pop(bias))).max() <= 1e-6
     no_grad = sorted(n for n, g in flat.items() if not np.any(np.asarray(g)))
-    # the action head's output bias shifts every logit alike, so the softmax gives it an exact zero
-    # (torch: a zero tensor, not None: it is trained and decayed)
-    assert no_grad == sorted([n for n, v in never.items() if v] + ["action_head/out/bias"])
+    assert no_grad == sorted(n for n, v in never.items() if v)
     assert len(no_grad) > 20 and "text_embeddings/token_type/embedding" not in no_grad
 
 
