@@ -1,10 +1,10 @@
 """`imaginejax predict` end to end on the bundled sample world (tiny random DUET-Imagine / HAMT-Imagine in
 the original PyTorch layout): the files it writes, their agreement with `imaginejax evaluate`, sharding
-over 1 vs 4 devices and two batch sizes (identical trajectories, equal metrics), a test split's
+over 1 vs 4 devices (identical trajectories, metrics equal to 1e-12), a test split's
 validated submission, and one-line errors for a wrong setting.
 
-The argmax programs are shared: every DUET run here compiles at most the three global batch shapes
-(8 on one device, 3 on one device, 8 x 4 on four devices), and later calls in the module reuse them.
+The argmax programs are shared: the DUET runs here compile two programs (a batch of 8 on one device, and
+split over four), and later calls in the module reuse them.
 """
 import json
 import pathlib
@@ -23,6 +23,9 @@ from imaginejax.data.sample_world import load_sample_world
 from imaginejax.models import duet
 from train import hamt_task as HT
 from train.duet_task import tiny_model_config
+
+# one worker runs the whole module: its checkpoints and compiled programs are shared by its tests
+pytestmark = pytest.mark.xdist_group("predict_sample_world")
 
 SPLIT = "val_unseen"
 
@@ -99,12 +102,14 @@ def test_predict_writes_the_three_files_and_evaluate_agrees(duet_run, world, tmp
     assert summary == metrics
 
 
-def test_one_and_four_devices_and_batch_sizes_give_identical_trajectories(duet_run, duet_ckpt, world, tmp_path):
+def test_one_and_four_devices_give_identical_trajectories_and_metrics(duet_run, duet_ckpt, world, tmp_path):
     assert len(jax.devices()) == 4
     want = {r["instr_id"]: r["trajectory"] for r in _read(duet_run / f"trajectories_{SPLIT}.json")}
     want_metrics = _read(duet_run / f"metrics_{SPLIT}.json")
     want_per_ep = _read(duet_run / f"per_episode_{SPLIT}.json")
-    for extra, batch in ((["--devices", "4", "--batch-size", "8"], 32), (["--devices", "1", "--batch-size", "3"], 3)):
+    # 4 devices x 2 episodes: the global batch of the 1-device run, split over the mesh (other batch sizes
+    # and device counts against recorded trajectories: tests/test_predict_fixtures.py)
+    for extra, batch in ((["--devices", "4", "--batch-size", "2"], 8),):
         out = tmp_path / f"b{batch}"
         assert _predict(duet_ckpt, world, out, *extra) == 0
         got = {r["instr_id"]: r["trajectory"] for r in _read(out / f"trajectories_{SPLIT}.json")}

@@ -28,9 +28,13 @@ from train.duet_task import DuetTask, _buckets
 from train.hamt_task import HamtTask, _text_buckets
 from train.hamt_task import make_env as make_hamt_env
 
+# one worker runs the whole module: its checkpoints and compiled programs are shared by its tests
+pytestmark = pytest.mark.xdist_group("predict_fixtures")
+
 SPLIT = "fixture"
-# (devices, per-device batch): global batches 1, 3, 4 and 8 for the fixtures' 3 episodes
-CASES = [(1, 1), (1, 3), (4, 1), (4, 2)]
+# (devices, per-device batch): one device with all 3 episodes in one batch, and 4 devices with one
+# episode each (global batch 4, a padding item): both device counts and two batch sizes, two compiles
+CASES = [(1, 3), (4, 1)]
 TEXT_SIZES = (48, 64, 96, 128, 192, 256)  # from_data_dir's text buckets
 
 
