@@ -91,3 +91,23 @@ def test_two_train_runs_on_one_workdir(tmp_path, capsys):
     assert sorted(int(p.name) for p in (work / "checkpoints").iterdir() if p.name.isdigit())[-1] == 20
     records = [json.loads(line) for line in (work / "metrics.jsonl").read_text().splitlines()]
     assert {r["iteration"] for r in records if r.get("split") == "train"} == {10, 20}
+
+
+def test_a_second_generate_on_the_same_shard_is_refused(tmp_path, capsys):
+    """`imagine generate` holds the lock of its shard of --out before it loads any model."""
+    from pathlib import Path
+
+    data = Path(__file__).parent / "data" / "imagine"
+    out = tmp_path / "imag"
+    p = _holder(out, "shard0of2")
+    try:
+        capsys.readouterr()
+        assert cli.main(["imagine", "generate", "--fgr2r", str(data / "fgr2r_val_seen_first100.json"),
+                         "--flags", str(data / "generated_flags_val_seen_first100.json"), "--model-dir",
+                         str(tmp_path / "no_model"), "--out", str(out), "--shard", "0/2"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"error: {out}: imagine generate --out is being written by pid {p.pid} on ")
+        assert sorted(x.name for x in out.iterdir()) == [".imaginejax.shard0of2.lock"]   # nothing written
+    finally:
+        p.kill()
+        p.wait()

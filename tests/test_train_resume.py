@@ -189,3 +189,24 @@ def test_sigterm_writes_a_checkpoint_and_the_resume_is_bit_identical(tmp_path):
     resumed = train_toy(workdir)
     assert min(resumed.losses) == stopped + 1
     assert_bit_identical(resumed.state, train_toy(tmp_path / "uninterrupted").state)
+
+
+def test_a_checkpoint_that_cannot_fit_is_refused_before_writing(problem, tmp_path, monkeypatch):
+    import collections
+    import shutil
+
+    usage = collections.namedtuple("usage", "total used free")
+    free = {"bytes": 10 << 30}
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(100 << 30, 0, free["bytes"]))
+
+    def fill_disk(iteration, state):
+        if iteration == 4:
+            free["bytes"] = 1 << 20   # the disk fills up during the run
+    with pytest.raises(CheckpointError, match=r"1 MiB free, one checkpoint needs about \d+ MiB \(before the "
+                                              r"checkpoint of iteration 6\); free some space or use another workdir"):
+        run(problem, tmp_path, callback=fill_disk)
+    # the checkpoint before stays whole and resumable; nothing of iteration 6 was written
+    assert sorted(int(p.name) for p in (tmp_path / "checkpoints").iterdir() if p.name.isdigit()) == [3]
+    free["bytes"] = 1 << 20
+    with pytest.raises(CheckpointError, match=r"\(at the start\)"):
+        run(problem, tmp_path / "new")
