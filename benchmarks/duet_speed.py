@@ -126,15 +126,16 @@ def current_rss_mb() -> float | None:
     return None
 
 
-def git_info() -> dict:
+def git_info(paths=("imaginejax", "train", "benchmarks/duet_speed.py")) -> dict:
+    """The commit and the uncommitted files under ``paths`` (what the measured code is made of; train/:
+    the train and teacher runs read the paper config's settings)."""
     def git(*a):
         try:
             return subprocess.run(["git", "-C", str(REPO), *a], capture_output=True, text=True, timeout=20).stdout
         except (OSError, subprocess.SubprocessError):
             return ""
     # porcelain lines are "XY path": keep the leading blank of an unstaged change
-    # (train/: the train and teacher runs read the paper config's settings)
-    dirty = git("status", "--porcelain", "--", "imaginejax", "train", "benchmarks/duet_speed.py")
+    dirty = git("status", "--porcelain", "--", *paths)
     return {"commit": git("rev-parse", "HEAD").strip(),
             "dirty_files": [line[3:] for line in dirty.splitlines() if line.strip()]}
 

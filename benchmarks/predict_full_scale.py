@@ -48,18 +48,6 @@ VAL_UNSEEN_EPISODES = 2349
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-def git_info() -> dict:
-    def git(*a):
-        try:
-            return subprocess.run(["git", "-C", str(REPO), *a], capture_output=True, text=True, timeout=20).stdout
-        except (OSError, subprocess.SubprocessError):
-            return ""
-    dirty = git("status", "--porcelain", "--", "imaginejax", "train", "checkpoints_convert",
-                "benchmarks/predict_full_scale.py")
-    return {"commit": git("rev-parse", "HEAD").strip(),
-            "dirty_files": [line[3:] for line in dirty.splitlines() if line.strip()]}
-
-
 def write_checkpoint(path: Path, seed: int) -> dict:
     """A full-size DUET-Imagine with random weights, in the original `Seq2SeqAgent.save` layout."""
     import jax
@@ -224,13 +212,14 @@ def main(argv=None) -> int:
         info = write_checkpoint(Path(args.write_checkpoint), args.seed)
         Path(args.write_checkpoint + ".json").write_text(json.dumps(info))
         return 0
-    from duet_speed import load_average, machine_info, write_json_atomic
+    from duet_speed import git_info, load_average, machine_info, write_json_atomic
 
     started = _dt.datetime.now(_dt.timezone.utc)
     load_start = load_average()
     data_dir = Path(args.data_dir)
     record: dict = {"schema": "imaginejax.benchmarks.predict_full_scale/1",
-                    "created_utc": started.isoformat(timespec="seconds"), "git": git_info(),
+                    "created_utc": started.isoformat(timespec="seconds"),
+                    "git": git_info(("imaginejax", "train", "checkpoints_convert", "benchmarks/predict_full_scale.py")),
                     "command": " ".join([Path(sys.argv[0]).name] + (sys.argv[1:] if argv is None else list(argv))),
                     "options": {k: v for k, v in vars(args).items()},
                     "original_pytorch": {"episodes_per_s": ORIGINAL_EPISODES_PER_S, "batch_size": 8,
