@@ -24,8 +24,6 @@ from imaginejax.models import duet
 from train import hamt_task as HT
 from train.duet_task import tiny_model_config
 
-# one worker runs the whole module: its checkpoints and compiled programs are shared by its tests
-pytestmark = pytest.mark.xdist_group("predict_sample_world")
 
 SPLIT = "val_unseen"
 

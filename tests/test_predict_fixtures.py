@@ -28,8 +28,6 @@ from train.duet_task import DuetTask, _buckets
 from train.hamt_task import HamtTask, _text_buckets
 from train.hamt_task import make_env as make_hamt_env
 
-# one worker runs the whole module: its checkpoints and compiled programs are shared by its tests
-pytestmark = pytest.mark.xdist_group("predict_fixtures")
 
 SPLIT = "fixture"
 # (devices, per-device batch): one device with all 3 episodes in one batch, and 4 devices with one
