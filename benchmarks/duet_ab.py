@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""In-process A/B timing of DUET rollout / train-step variants (issue 10).
+"""In-process A/B timing of DUET rollout / train-step variants (the speed work on the train step and rollouts).
 
 Separate benchmark runs on a shared 2-core VM drift by +-15% over minutes, more than most single
 changes are worth. This script compiles every variant in ONE process and then alternates them call by

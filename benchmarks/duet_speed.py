@@ -1,7 +1,7 @@
 #!/usr/bin/env python
-"""Speed / memory benchmark of the compiled DUET-Imagine rollout and train step (issue 10, issue 7 part 5).
+"""Speed / memory benchmark of the compiled DUET-Imagine rollout and train step against the original PyTorch figures.
 
-Reproduces the five runs of issue 10's table with the project's own code path (``imaginejax.agents``):
+Reproduces the five runs the original code was timed on with the project's own code path (``imaginejax.agents``):
 
   1 full_argmax   DuetConfig() (768; 9 language / 2 panorama / 4 cross layers), argmax, 15-step cap
   2 full_teacher  the same model, teacher forcing, 6 steps, no gradient, no dropout
@@ -16,7 +16,7 @@ Reproduces the five runs of issue 10's table with the project's own code path (`
 plus, with ``--eval N``, the time to evaluate N val_unseen-sized episodes end to end (host batching,
 compiled argmax rollout, trajectory decoding) at full and tiny size.
 
-Shapes (the issue's): batch 8, 80-token instructions (every token real), 4 sub-instructions with 3
+Shapes (those of the original's timing): batch 8, 80-token instructions (every token real), 4 sub-instructions with 3
 imaginations each, ground-truth paths of 5-6 viewpoints (real R2R paths of the bundled sample world, on
 its real Matterport3D graphs), random view features of the model's ``image_feat_size``, random weights
 (``init_duet``). Batches are built by ``imaginejax.agents.batching.make_batch``.
@@ -46,7 +46,7 @@ from imaginejax.runtime import CompileClock, allocator_in_use, reexec_with_jemal
 REPO = Path(__file__).resolve().parent.parent
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
-# The original PyTorch DUET-Imagine on these machines (issue 10): ms per batch of 8, episodes/s.
+# The original PyTorch DUET-Imagine on these machines: ms per batch of 8, episodes/s.
 ORIGINAL = {
     "full_argmax": {"ms_per_batch": 4750.0, "episodes_per_s": 1.68},
     "full_teacher": {"ms_per_batch": 1990.0, "episodes_per_s": 4.0},
@@ -58,7 +58,7 @@ ORIGINAL = {
 # The forced-15-step runs compare with the original's argmax figures (its agents ran ~15 steps).
 ORIGINAL["full_argmax_15"] = ORIGINAL["full_argmax"]
 ORIGINAL["tiny_argmax_15"] = ORIGINAL["tiny_argmax"]
-# Acceptance of issue 10 (episodes/s, on the project's 2-core CPUs).
+# Speed targets (episodes/s, on the project's 2-core CPUs).
 TARGETS = {"full_argmax": 1.68, "full_train": 0.99, "tiny_argmax": 400.0,
            "full_argmax_15": 1.68, "tiny_argmax_15": 400.0}
 

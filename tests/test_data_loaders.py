@@ -233,11 +233,11 @@ def test_imagination_arrays_match_duet_fixture():
         F.imagination_arrays(flags, [rows[0][:1]] + rows[1:])
 
 
-SHARED = pathlib.Path("/work/shared/data")
+SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data"  # ../shared/data beside the repo
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not SHARED.is_dir(), reason="needs the full annotation files of /work/shared/data")
+@pytest.mark.skipif(not SHARED.is_dir(), reason="needs the full annotation files of ../shared/data")
 def test_full_splits_counts():
     """Split sizes of EVAL_SPEC §3.2 / shared/data/README, every path on the graphs, flags aligned."""
     gs = G.load_graphs(SHARED / "connectivity")

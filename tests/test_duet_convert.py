@@ -160,17 +160,21 @@ def test_default_heads_are_64_dimensional(tiny_sd):
 
 
 class _Boom:
+    """Unpickling it would run a shell command that creates ``marker``."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
     def __reduce__(self):
         import os
-        return (os.system, ("touch /tmp/imaginejax_pwned_marker",))
+        return (os.system, (f"touch {self.marker}",))
 
 
 def test_pickle_that_runs_code_is_refused(tmp_path):
-    marker = pathlib.Path("/tmp/imaginejax_pwned_marker")
-    marker.unlink(missing_ok=True)
+    marker = tmp_path / "pwned_marker"
     evil = tmp_path / "evil.pt"
     with open(evil, "wb") as f:
-        pickle.dump({"vln_bert": {"state_dict": _Boom()}}, f)
+        pickle.dump({"vln_bert": {"state_dict": _Boom(marker)}}, f)
     with pytest.raises(CheckpointError, match="refused"):
         conv.import_duet_checkpoint(evil)
     assert not marker.exists()

@@ -13,7 +13,7 @@ from imaginejax.errors import DataError
 
 CONN = pathlib.Path(__file__).resolve().parent / "data" / "connectivity"
 SCANS = ["8194nk5LbLH", "zsNo4HB9uLZ"]
-SHARED_CONN = pathlib.Path("/work/shared/data/connectivity")
+SHARED_CONN = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "connectivity"  # ../shared beside the repo
 
 
 @pytest.fixture(scope="module")
@@ -193,7 +193,7 @@ def test_pointid_and_mattersim_order_on_a_star():
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not SHARED_CONN.is_dir(), reason="needs the 90 scans of /work/shared/data/connectivity")
+@pytest.mark.skipif(not SHARED_CONN.is_dir(), reason="needs the 90 scans of ../shared/data/connectivity")
 def test_all_90_scans_load_in_seconds():
     t0 = time.perf_counter()
     gs = G.load_graphs(SHARED_CONN)

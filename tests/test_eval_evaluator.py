@@ -12,7 +12,7 @@ from imaginejax.eval.evaluator import (
     LEADERBOARD_FORMAT, Prediction, R2REvaluator, ReverieEvaluator, load_predictions, load_r2r_ground_truth,
     parse_predictions, shortest_path_predictions)
 
-SHARED_DATA = pathlib.Path("/work/shared/data")
+SHARED_DATA = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data"  # ../shared/data beside the repo
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ from imaginejax.imagine.landmarks import LandmarkFilter, agreement
 from imaginejax.imagine.segment import rule_based_segment, segment_fgr2r_file
 
 DATA = Path(__file__).parent / "data" / "imagine"
-SHARED = Path("/work/shared/data")
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"  # ../shared/data beside the repo
 
 
 @pytest.fixture(scope="module")

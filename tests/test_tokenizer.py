@@ -10,7 +10,7 @@ from imaginejax.data.tokenizer import BUNDLED_VOCAB, load_bert_tokenizer, basic_
 from imaginejax.errors import DataError
 
 DATA = Path(__file__).parent / "data" / "imagine"
-SHARED_R2R = Path("/work/shared/data/R2R")
+SHARED_R2R = Path(__file__).resolve().parents[2] / "shared" / "data" / "R2R"  # ../shared beside the repo
 
 TRICKY = [
     "Walk past the pool table and turn left into the kitchen with blue walls.",

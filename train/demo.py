@@ -30,7 +30,7 @@ Hardware: runs on the 2-core CPU of the project machines; `--base-iters/--imagin
 `--hamt-imagine-iters`) trade time for agent quality; `--models duet` skips HAMT. Measured (2-core CPU,
 fresh work directory, mostly quiet, jax 0.10.2): both models 5 min 37 s wall (150 DUET-Imagine
 iterations 194 s, 30 HAMT-Imagine iterations 73 s, both incl. compiling); 12.6 min with other jobs on the
-machine (measured before the dropout hash and panorama width of issue 10). Compilation is cached in WORKDIR/jax_cache, so a second run starts faster.
+machine (measured before the dropout hash and the panorama width cap). Compilation is cached in WORKDIR/jax_cache, so a second run starts faster.
 """
 from __future__ import annotations
 

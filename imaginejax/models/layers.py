@@ -54,7 +54,7 @@ def keyed_bits(rng: jax.Array, shape: Sequence[int]) -> jax.Array:
     draws the full-width encoder's dropout masks (agents/duet_agent.py, ``map_width_cap``).
 
     Why not ``jax.random.bits``: threefry costs 11-18 ns per element on XLA:CPU and dropout draws
-    ~90 M of them per full-size DUET train rollout (seconds per step, issue 10); this costs about
+    ~90 M of them per full-size DUET train rollout (seconds per step); this costs about
     1 ns. The bits are only used for dropout masks (Bernoulli at a fixed rate), where a keyed hash
     of the element index is as good as a cipher; keys still come from ``jax.random.split`` / fold_in,
     so streams of different keys are independent and everything stays a pure function of the key.
