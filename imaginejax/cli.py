@@ -24,6 +24,7 @@ SUBCOMMANDS = {
     "export": "train.export",
     "data": "imaginejax.data.cli",
     "demo": "train.demo",
+    "show": "imaginejax.viz.cli",
 }
 
 
@@ -56,6 +57,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="imaginejax", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true",
                         help="show the traceback of a project error (also: IMAGINEJAX_DEBUG=1)")
+    parser.add_argument("--no-compile-cache", action="store_true",
+                        help="do not use JAX's persistent compilation cache (by default compiled programs are "
+                             "kept in $IMAGINEJAX_CACHE_DIR, else $XDG_CACHE_HOME/imaginejax/jax, else "
+                             "~/.cache/imaginejax/jax, or in a set JAX_COMPILATION_CACHE_DIR, so a second run "
+                             "of the same config starts warm)")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module_name in SUBCOMMANDS.items():
         try:
@@ -86,6 +92,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     debug = args.debug or os.environ.get("IMAGINEJAX_DEBUG", "") not in ("", "0")
+    # before anything compiles: JAX's persistent compilation cache in the per-user folder (runtime.py)
+    from imaginejax.runtime import use_compile_cache
+    use_compile_cache(not args.no_compile_cache)
     try:
         return int(args.func(args) or 0)
     except ImagineJaxError as exc:

@@ -149,3 +149,70 @@ class CompileClock:
         out = {k: round(v, 3) for k, v in self.totals.items()}
         out["compile_s"] = round(self.seconds, 3)
         return out
+
+
+# ----------------------------------------------------------------------------------------------
+# JAX's persistent compilation cache, on by default for the `imaginejax` command
+
+CACHE_DIR_ENV = "IMAGINEJAX_CACHE_DIR"
+JAX_CACHE_DIR_ENV = "JAX_COMPILATION_CACHE_DIR"
+JAX_CACHE_ENABLE_ENV = "JAX_ENABLE_COMPILATION_CACHE"
+
+
+def default_compile_cache_dir(environ: Mapping[str, str] = os.environ) -> tuple[str, str]:
+    """The per-user cache folder and what chose it: ``$IMAGINEJAX_CACHE_DIR`` as it is, else
+    ``$XDG_CACHE_HOME/imaginejax/jax``, else ``~/.cache/imaginejax/jax``."""
+    if environ.get(CACHE_DIR_ENV):
+        return os.path.abspath(os.path.expanduser(environ[CACHE_DIR_ENV])), CACHE_DIR_ENV
+    if environ.get("XDG_CACHE_HOME"):
+        return os.path.abspath(os.path.join(environ["XDG_CACHE_HOME"], "imaginejax", "jax")), "XDG_CACHE_HOME"
+    home = environ.get("HOME") or os.path.expanduser("~")
+    return os.path.abspath(os.path.join(home, ".cache", "imaginejax", "jax")), "home"
+
+
+def compile_cache_plan(enabled: bool = True, environ: Mapping[str, str] = os.environ) -> dict:
+    """Where this command's compiled programs are cached: ``{'enabled', 'dir', 'source'}``.
+
+    ``enabled=False`` (``--no-compile-cache``) turns JAX's persistent cache off, also one that
+    ``JAX_COMPILATION_CACHE_DIR`` names; a set ``JAX_COMPILATION_CACHE_DIR`` is used as it is (JAX reads
+    it itself; the test suite gives each run its own that way); else the per-user folder of
+    :func:`default_compile_cache_dir`."""
+    if not enabled:
+        return {"enabled": False, "dir": None, "source": "--no-compile-cache"}
+    if environ.get(JAX_CACHE_ENABLE_ENV, "").strip().lower() in ("0", "false", "no", "off"):
+        return {"enabled": False, "dir": None, "source": JAX_CACHE_ENABLE_ENV}
+    if environ.get(JAX_CACHE_DIR_ENV):
+        return {"enabled": True, "dir": environ[JAX_CACHE_DIR_ENV], "source": JAX_CACHE_DIR_ENV}
+    path, source = default_compile_cache_dir(environ)
+    return {"enabled": True, "dir": path, "source": source}
+
+
+def use_compile_cache(enabled: bool = True, environ=os.environ) -> dict:
+    """Apply :func:`compile_cache_plan` to this process before anything compiles, and return the plan.
+
+    Sets the environment (JAX reads it when it is imported; subprocesses of the command inherit it) and,
+    when JAX is imported already, its config. A per-user folder that cannot be made is reported on
+    stderr and the command runs without the cache (``'enabled': False``, ``'error'``). JAX caches a
+    program whose compile took at least ``jax_persistent_cache_min_compile_time_secs`` (1 s by default;
+    ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS``); the folder has no size limit unless
+    ``JAX_COMPILATION_CACHE_MAX_SIZE`` (bytes, needs the ``filelock`` package) is set, and may be
+    deleted at any time."""
+    plan = compile_cache_plan(enabled, environ)
+    if plan["enabled"] and plan["source"] != JAX_CACHE_DIR_ENV:
+        try:
+            os.makedirs(plan["dir"], exist_ok=True)
+        except OSError as e:
+            print(f"imaginejax: warning: compilation cache {plan['dir']} cannot be made ({e.strerror or e}); "
+                  "running without it", file=sys.stderr)
+            plan = {"enabled": False, "dir": None, "source": plan["source"], "error": str(e)}
+    if plan["enabled"]:
+        environ[JAX_CACHE_DIR_ENV] = plan["dir"]
+    else:
+        environ[JAX_CACHE_ENABLE_ENV] = "false"
+    if "jax" in sys.modules:
+        import jax
+
+        jax.config.update("jax_enable_compilation_cache", plan["enabled"])
+        if plan["enabled"]:
+            jax.config.update("jax_compilation_cache_dir", plan["dir"])
+    return plan

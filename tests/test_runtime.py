@@ -60,3 +60,73 @@ def test_reexec_runs_the_same_command_on_jemalloc():
     proc = subprocess.run([sys.executable, "-c", code, "a", "b c"], env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == f"['a', 'b c'] jemalloc {R.DEFAULT_MALLOC_CONF}"
+
+
+# ---------------------------------------------------------------------------- the compilation cache
+
+
+def test_compile_cache_plan_chooses_the_per_user_folder_in_order(tmp_path):
+    home = str(tmp_path / "home")
+    assert R.default_compile_cache_dir({"HOME": home}) == (f"{home}/.cache/imaginejax/jax", "home")
+    assert R.default_compile_cache_dir({"HOME": home, "XDG_CACHE_HOME": "/xdg"}) == ("/xdg/imaginejax/jax",
+                                                                                   "XDG_CACHE_HOME")
+    env = {"HOME": home, "XDG_CACHE_HOME": "/xdg", R.CACHE_DIR_ENV: "/mine/c"}
+    assert R.compile_cache_plan(True, env) == {"enabled": True, "dir": "/mine/c", "source": R.CACHE_DIR_ENV}
+    # a JAX_COMPILATION_CACHE_DIR already set (the test suite's own) is used as it is
+    env[R.JAX_CACHE_DIR_ENV] = "/tests/c"
+    assert R.compile_cache_plan(True, env) == {"enabled": True, "dir": "/tests/c", "source": R.JAX_CACHE_DIR_ENV}
+    # --no-compile-cache turns off every cache, that one too; so does JAX's own switch
+    assert R.compile_cache_plan(False, env) == {"enabled": False, "dir": None, "source": "--no-compile-cache"}
+    assert R.compile_cache_plan(True, {**env, R.JAX_CACHE_ENABLE_ENV: "false"})["enabled"] is False
+
+
+def test_use_compile_cache_sets_the_environment_and_makes_the_folder(tmp_path):
+    env = {"HOME": str(tmp_path)}
+    plan = R.use_compile_cache(True, env)
+    assert plan == {"enabled": True, "dir": f"{tmp_path}/.cache/imaginejax/jax", "source": "home"}
+    assert env[R.JAX_CACHE_DIR_ENV] == plan["dir"] and os.path.isdir(plan["dir"])
+    off = {"HOME": str(tmp_path / "other")}
+    assert R.use_compile_cache(False, off)["enabled"] is False
+    assert off[R.JAX_CACHE_ENABLE_ENV] == "false" and R.JAX_CACHE_DIR_ENV not in off
+    assert not (tmp_path / "other").exists()
+    # a folder that cannot be made: a warning, and the command runs without the cache
+    (tmp_path / "file").write_text("")
+    bad = {R.CACHE_DIR_ENV: str(tmp_path / "file" / "c")}
+    plan = R.use_compile_cache(True, bad)
+    assert plan["enabled"] is False and "error" in plan and bad[R.JAX_CACHE_ENABLE_ENV] == "false"
+
+
+def _attention_command(tmp_path, reference_dir, name, *flags, cache=None):
+    """`imaginejax [flags] analyze attention` on the duet_tiny recording (a small command that compiles ~45
+    programs) in a fresh process, every compile cached (min compile time 0), compiles and cache hits logged."""
+    env = {k: v for k, v in os.environ.items() if k not in (R.JAX_CACHE_DIR_ENV, R.JAX_CACHE_ENABLE_ENV)}
+    env.update({R.CACHE_DIR_ENV: str(cache or tmp_path / "cache"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+                "JAX_LOG_COMPILES": "1"})
+    out = tmp_path / f"{name}.json"
+    cmd = [sys.executable, "-m", "imaginejax.cli", *flags, "analyze", "attention", "--recording",
+           str(reference_dir / "duet_tiny"), "--run", "teacher", "--out", str(out)]
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), out
+
+
+def _finish(proc):
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 0, stderr[-2000:]
+    return stderr.count("Persistent compilation cache hit")
+
+
+@pytest.mark.slow   # three runs of a real command (~40 s on 2 busy cores)
+def test_cli_second_run_is_a_cache_hit_and_no_compile_cache_writes_nothing(tmp_path, reference_dir):
+    cache = tmp_path / "cache"
+    first, out1 = _attention_command(tmp_path, reference_dir, "first")
+    off_cache = tmp_path / "off_cache"
+    off, out_off = _attention_command(tmp_path, reference_dir, "off", "--no-compile-cache", cache=off_cache)  # alongside the first
+    assert _finish(first) == 0
+    entries = sorted(p.name for p in cache.iterdir())
+    assert len(entries) > 10 and all(e.endswith("-cache") for e in entries)
+    second, out2 = _attention_command(tmp_path, reference_dir, "second")
+    hits = _finish(second)
+    assert hits == len(entries)                                 # every program loaded, none compiled again
+    assert sorted(p.name for p in cache.iterdir()) == entries   # and nothing new written
+    assert out2.read_bytes() == out1.read_bytes()
+    assert _finish(off) == 0 and not off_cache.exists()
+    assert out_off.read_bytes() == out1.read_bytes()

@@ -30,15 +30,19 @@ Hardware: runs on the 2-core CPU of the project machines; `--base-iters/--imagin
 `--hamt-imagine-iters`) trade time for agent quality; `--models duet` skips HAMT. Measured (2-core CPU,
 fresh work directory, mostly quiet, jax 0.10.2): both models 5 min 37 s wall (150 DUET-Imagine
 iterations 194 s, 30 HAMT-Imagine iterations 73 s, both incl. compiling); 12.6 min with other jobs on the
-machine (measured before the dropout hash and the panorama width cap). Compilation is cached in WORKDIR/jax_cache, so a second run starts faster.
+machine (measured before the dropout hash and the panorama width cap). Compiled programs are kept in the
+`imaginejax` command's per-user compilation cache (imaginejax/runtime.py: $IMAGINEJAX_CACHE_DIR, else
+$XDG_CACHE_HOME/imaginejax/jax, else ~/.cache/imaginejax/jax), so a second run, in any work directory,
+starts warm; `imaginejax --no-compile-cache demo` compiles everything again and writes no cache.
 """
 from __future__ import annotations
 
 import argparse
-import os
 import pathlib
 import sys
 import time
+
+from imaginejax.atomic import atomic_path
 
 METRICS = (("sr", "SR"), ("spl", "SPL"), ("nav_error", "NE"), ("lengths", "TL"), ("nDTW", "nDTW"))
 MODELS = ("duet", "hamt")
@@ -96,10 +100,7 @@ def run(args: argparse.Namespace) -> int:
         shutil.rmtree(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
 
-    import jax
-
-    jax.config.update("jax_compilation_cache_dir", str(workdir / "jax_cache"))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+    import jax   # the compilation cache is set up by the `imaginejax` command (cli.main), not here
 
     from imaginejax.data.sample_world import load_sample_world
 
@@ -381,10 +382,9 @@ def _plot(results, run_dirs, path: pathlib.Path):
     ax2.set_title("unseen sample scans")
     ax2.legend()
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
     plt.close(fig)
-    os.replace(tmp, path)
     return path
 
 
