@@ -41,6 +41,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from imaginejax.atomic import atomic_write_json
 from imaginejax.runtime import CompileClock, allocator_in_use, reexec_with_jemalloc
 
 REPO = Path(__file__).resolve().parent.parent
@@ -634,19 +635,8 @@ def run_isolated(run_id: str, args) -> dict:
 
 
 def write_json_atomic(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1, sort_keys=False)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    """A benchmark record: indent 1, a final newline, written atomically (imaginejax.atomic)."""
+    atomic_write_json(path, obj, indent=1, newline=True)
 
 
 def fmt(x, nd=0):

@@ -11,11 +11,11 @@ from __future__ import annotations
 import os
 import pathlib
 import pickle
-import tempfile
 from typing import Any, Mapping
 
 import numpy as np
 
+from imaginejax.atomic import atomic_path
 from imaginejax.errors import CheckpointError
 
 
@@ -134,13 +134,5 @@ def save_agent_checkpoint(
     obj = {"vln_bert": {"epoch": epoch, "state_dict": tensors(model_sd, prefix), "optimizer": {}}}
     if critic_sd:
         obj["critic"] = {"epoch": epoch, "state_dict": tensors(critic_sd, ""), "optimizer": {}}
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)

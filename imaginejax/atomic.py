@@ -160,16 +160,27 @@ def _siblings(folder: pathlib.Path, kinds) -> list[pathlib.Path]:
     return sorted(p for p in folder.parent.iterdir() if is_temp_of(p.name, folder.name, kinds))
 
 
+def _only_locks(folder: pathlib.Path) -> bool:
+    return all(_LOCK.fullmatch(p.name) for p in folder.iterdir())
+
+
+_LOCK = re.compile(r"\.imaginejax(\.[\w-]+)?\.lock")
+
+
 def recover_folder(folder) -> None:
     """Tidy what a killed :func:`replacing_folder` of ``folder`` left beside it (call it holding the
     folder's lock): when the process died between the two renames of the fallback swap (``folder``
-    absent, the old one moved aside), the old folder is put back; then every leftover temp or old
-    sibling is deleted."""
+    absent, or made again only to hold its lock, and the old one moved aside), the old folder is put
+    back; then every leftover temp or old sibling is deleted."""
     folder = pathlib.Path(folder).absolute()
-    if not os.path.lexists(folder):
-        old = [p for p in _siblings(folder, ("old",)) if p.is_dir()]
-        if old:
-            os.replace(max(old, key=lambda p: p.stat().st_mtime), folder)
+    old = [p for p in _siblings(folder, ("old",)) if p.is_dir() and not p.is_symlink()]
+    if old and not os.path.lexists(folder):
+        os.replace(max(old, key=lambda p: p.stat().st_mtime), folder)
+    elif old and folder.is_dir() and _only_locks(folder):
+        newest = max(old, key=lambda p: p.stat().st_mtime)
+        for entry in newest.iterdir():
+            if not _LOCK.fullmatch(entry.name):
+                os.replace(entry, folder / entry.name)
     for p in _siblings(folder, ("tmp", "old")):
         if p.is_dir() and not p.is_symlink():
             shutil.rmtree(p, ignore_errors=True)

@@ -12,13 +12,12 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import shutil
-import uuid
 from typing import Any
 
 import numpy as np
 
 from imaginejax import jsonio
+from imaginejax.atomic import replacing_folder
 from imaginejax.errors import CheckpointError
 
 
@@ -35,39 +34,22 @@ def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
 def save_model(directory: str | os.PathLike, params: Any, *, model: str, config: dict,
                critic: Any = None, source: str | None = None, overwrite: bool = False) -> pathlib.Path:
     """Write a model directory. The whole directory is built in a temporary sibling and then swapped
-    in, so a killed save leaves the old directory (or none), and `overwrite` replaces it as a whole:
-    nothing of the old one (e.g. a critic/ the new model lacks) survives."""
+    in (``imaginejax.atomic.replacing_folder``), so a killed save leaves the old directory (or none), and
+    `overwrite` replaces it as a whole: nothing of the old one (e.g. a critic/ the new model lacks)
+    survives. A caller that may run beside another writer holds the lock beside the directory
+    (``output_lock(directory, inside=False)``)."""
     directory = pathlib.Path(directory).absolute()
     if directory.exists() and not directory.is_dir():
         raise CheckpointError(f"{directory}: exists and is not a directory")
     if directory.exists() and any(directory.iterdir()) and not overwrite:
         raise CheckpointError(f"{directory}: output directory exists and is not empty (use --overwrite)")
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    tag = f"{os.getpid()}.{uuid.uuid4().hex[:8]}"
-    tmp = directory.with_name(f".{directory.name}.{tag}.tmp")
-    tmp.mkdir()  # (mkdir, unlike mkdtemp, gives the umask's permissions the directory keeps)
-    try:
+    with replacing_folder(directory) as tmp:
         ck = _checkpointer()
         for name, tree in (("params", params), ("critic", critic)):
             if tree is not None:
                 ck.save(tmp / name, tree)
         ck.wait_until_finished()
         write_json_atomic(tmp / "config.json", {"model": model, "config": config, "source": source})
-        old = None
-        if directory.exists():
-            old = directory.with_name(f".{directory.name}.{tag}.old")
-            os.replace(directory, old)
-        try:
-            os.replace(tmp, directory)
-        except OSError:
-            if old is not None:
-                os.replace(old, directory)
-            raise
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return directory
 
 

@@ -1,9 +1,10 @@
-"""JSON files: reading with an error naming the file, writing atomically (temp file + os.replace)."""
+"""JSON files: reading with an error naming the file, writing atomically (imaginejax.atomic)."""
 from __future__ import annotations
 
 import json
 import os
 
+from imaginejax.atomic import atomic_write_json
 from imaginejax.errors import DataError
 
 
@@ -22,18 +23,6 @@ def read_json(path, what: str = "JSON file"):
 
 
 def write_json_atomic(path, obj, **dump_kwargs) -> None:
-    """Write JSON to ``path`` through a temp file in the same folder and ``os.replace``, so a killed
-    writer never leaves a half-written file under the final name."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(obj, f, **dump_kwargs)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    """Write JSON to ``path`` atomically (``imaginejax.atomic``: a temp file in the same folder, fsynced,
+    then ``os.replace``), so a killed writer never leaves a half-written file under the final name."""
+    atomic_write_json(path, obj, **dump_kwargs)

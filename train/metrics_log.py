@@ -15,10 +15,10 @@ import json
 import math
 import os
 import pathlib
-import tempfile
 import time
 from typing import Any, Mapping
 
+from imaginejax.atomic import atomic_write_text
 from imaginejax.errors import DataError
 
 METRICS_FILE = "metrics.jsonl"
@@ -76,14 +76,7 @@ def truncate_records(path: str | os.PathLike, last_iteration: int) -> int:
             kept.append(line if line.endswith("\n") else line + "\n")
         else:
             dropped += 1
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.writelines(kept)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_write_text(path, "".join(kept))
     return dropped
 
 

@@ -11,11 +11,11 @@ does not match the flags, or a feature of the wrong shape is a DataError naming 
 from __future__ import annotations
 
 import os
-import tempfile
 from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from imaginejax.atomic import atomic_path
 from imaginejax.errors import ConfigError, DataError
 
 NUM_VIEWS = 36
@@ -178,19 +178,11 @@ def imagination_arrays(flags: Sequence[Sequence[bool]], feats: Sequence[np.ndarr
 
 
 def write_h5_atomic(path, arrays: Mapping[str, np.ndarray], dtype=None) -> None:
-    """Write ``{key: array}`` to an HDF5 file atomically (temp file in the same folder, then os.replace)."""
+    """Write ``{key: array}`` to an HDF5 file atomically (``imaginejax.atomic``: a temp file in the same
+    folder, fsynced, then os.replace)."""
     import h5py
 
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(suffix=".h5.tmp", dir=folder)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             for k, v in arrays.items():
                 f.create_dataset(k, data=np.asarray(v, dtype=dtype))
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise

@@ -18,6 +18,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from imaginejax.atomic import atomic_path
 from imaginejax.data.r2r import Episode, _check_path_field, _require, check_unique_ids, encode_instructions, read_json
 from imaginejax.data.features import H5Store
 from imaginejax.errors import DataError
@@ -225,17 +226,10 @@ class ObjectFeatureStore(H5Store):
 
 def write_object_features_atomic(path, objects: dict) -> None:
     """Write ``{key: {'feats': (n, D), 'obj_ids': (n,), 'directions': (n, 2), 'sizes': (n, 2)}}`` in the
-    :class:`ObjectFeatureStore` layout (keys sorted; temp file in the same folder, then os.replace)."""
-    import tempfile
-
+    :class:`ObjectFeatureStore` layout (keys sorted; atomically, ``imaginejax.atomic``)."""
     import h5py
 
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".h5.tmp", dir=folder)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             for key in sorted(objects):
                 o = objects[key]
@@ -243,11 +237,6 @@ def write_object_features_atomic(path, objects: dict) -> None:
                 ds.attrs["obj_ids"] = np.asarray(o["obj_ids"], np.int64)
                 ds.attrs["directions"] = np.asarray(o["directions"], np.float32).reshape(-1, 2)
                 ds.attrs["sizes"] = np.asarray(o["sizes"], np.float32).reshape(-1, 2)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 def with_goal_imagination(episodes) -> list[Episode]:

@@ -55,17 +55,15 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
-import os
 import re
 import sys
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from imaginejax.atomic import atomic_copy, atomic_write_bytes, atomic_write_json
 from imaginejax.errors import ConfigError, DataError
 from imaginejax.jsonio import read_json
 
@@ -296,22 +294,9 @@ def imagination_features_for(instr_id: str, flags: Sequence[bool], words_per_sub
 # ------------------------------------------------------------------------------------------------
 # File helpers
 # ------------------------------------------------------------------------------------------------
-def _write_bytes_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
 def _write_json_atomic(path: Path, obj, indent: int | None = None) -> None:
-    text = json.dumps(obj, indent=indent, ensure_ascii=False)
-    _write_bytes_atomic(path, (text + "\n").encode("utf-8"))
+    """The sample world's JSON style: UTF-8 as written (no escapes), one final newline."""
+    atomic_write_json(path, obj, indent=indent, ensure_ascii=False, newline=True)
 
 
 def _read_json(path: Path, what: str):
@@ -321,7 +306,7 @@ def _read_json(path: Path, what: str):
 def _copy_atomic(src: Path, dst: Path) -> None:
     if not src.is_file():
         raise DataError(f"source file not found: {src}")
-    _write_bytes_atomic(dst, src.read_bytes())
+    atomic_copy(src, dst)
 
 
 def _md5(path: Path) -> str:
@@ -419,7 +404,7 @@ def stage_select(data_dir: Path, out: Path, config: BuildConfig) -> dict:
     conn = data_dir / "connectivity"
     for s in scans:
         _copy_atomic(conn / f"{s}_connectivity.json", out / "connectivity" / f"{s}_connectivity.json")
-    _write_bytes_atomic(out / "connectivity" / "scans.txt", ("\n".join(scans) + "\n").encode())
+    atomic_write_bytes(out / "connectivity" / "scans.txt", ("\n".join(scans) + "\n").encode())
     for src, dst in ((conn / "LICENSE", out / "connectivity" / "LICENSE"),
                      (conn / "README_upstream.md", out / "connectivity" / "README_upstream.md"),
                      (data_dir / "FGR2R" / "LICENSE", out / "FGR2R" / "LICENSE"),
@@ -1348,7 +1333,7 @@ def write_readme(out: Path, manifest: Mapping) -> None:
         **{k: c[k] for k in ("heldout_min_paths", "unseen_paths_per_scan", "dim", "area_power", "view_noise",
                              "lexicon_word_weight", "imagination_scale", "imagination_noise", "object_noise",
                              "reverie_train_items", "reverie_val_seen_items", "reverie_unseen_items_per_scan")})
-    _write_bytes_atomic(Path(out) / "README.md", text.encode("utf-8"))
+    atomic_write_bytes(Path(out) / "README.md", text.encode("utf-8"))
 
 
 HASH_EXCLUDED = ("manifest.json", "README.md")  # written from the manifest, after the hashes

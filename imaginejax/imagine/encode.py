@@ -13,12 +13,12 @@ per "True" flag. Instructions without a "True" flag get no key (they get no imag
 from __future__ import annotations
 
 import hashlib
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from imaginejax.atomic import atomic_path
 from imaginejax.errors import CheckpointError, DataError
 from imaginejax.imagine.generate import read_manifests
 
@@ -136,10 +136,7 @@ def write_imagination_store(path: str | Path, features: dict[str, np.ndarray], *
     """Atomically write `{instr_id: (n, D)}` as HDF5 datasets."""
     import h5py
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             for key, arr in features.items():
                 arr = np.asarray(arr, np.float32)
@@ -148,10 +145,6 @@ def write_imagination_store(path: str | Path, features: dict[str, np.ndarray], *
                 f.create_dataset(key, data=arr)
             for k, v in (attrs or {}).items():
                 f.attrs[k] = v
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def read_imagination_store(path: str | Path, image_feat_size: int = 768) -> dict[str, np.ndarray]:

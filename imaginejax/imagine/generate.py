@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Callable
 
 from imaginejax import jsonio
+from imaginejax.atomic import atomic_write_bytes, is_temp_of
 from imaginejax.errors import ConfigError, DataError
 from imaginejax.imagine.prompts import PromptConfig, make_prompt
 from imaginejax.imagine.segment import SubInstructions
@@ -132,14 +133,20 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def atomic_write_bytes(path: Path, data: bytes):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+def _remove_orphans(out_dir: Path, items) -> None:
+    """Delete the temp files a killed writer left of these items' images (``imaginejax.atomic`` temp
+    names, and the ``.NAME.tmp-PID`` names of earlier versions)."""
+    by_folder: dict[Path, set[str]] = {}
+    for it in items:
+        image = out_dir / it.image_relpath
+        by_folder.setdefault(image.parent, set()).add(image.name)
+    for folder, names in by_folder.items():
+        if not folder.is_dir():
+            continue
+        for p in folder.iterdir():
+            if p.name.startswith(".") and any(is_temp_of(p.name, n) or p.name.startswith(f".{n}.tmp-")
+                                              for n in names):
+                p.unlink()
 
 
 def model_fingerprint(model_dir: str | Path) -> tuple[str, str]:
@@ -278,11 +285,10 @@ def generate_imaginations(items: list[ImaginationItem], out_dir: str | Path, *, 
     manifest = Manifest(out_dir, shard)
     manifest.repair()
     records = read_manifests(out_dir)
-    # Orphan temporary files from a killed write are never counted; remove them.
-    for tmp in (out_dir / "images").glob("*/.*.tmp-*") if (out_dir / "images").is_dir() else ():
-        tmp.unlink()
-
     mine = shard_items(items, shard)
+    # Orphan temporary files from a killed write of this shard's images are never counted; remove them
+    # (only this shard's: another shard may be writing its own beside them)
+    _remove_orphans(out_dir, mine)
     todo, done = [], 0
     for it in mine:
         rec = records.get(it.key)
