@@ -46,6 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="PNG file of the one episode")
     p.add_argument("--html", default=None, help="folder for a static page: index.html + episodes/*.png")
     p.add_argument("--images", default=None, help="imagination images: an `imaginejax imagine generate --out` folder")
+    p.add_argument("--dpi", type=int, default=80, help="pixels per inch of the figures (14 inches wide)")
     # predict's options
     p.add_argument("--which", default="best", help="for a run workdir: best | latest | an iteration number")
     p.add_argument("--num-heads", type=int, default=None, help="attention heads (default: hidden / 64)")
@@ -81,6 +82,8 @@ def run(args) -> int:
 
     if not args.out and not args.html:
         raise ConfigError("give --out FILE.png (one episode) and / or --html DIR (a page of many)")
+    if not 20 <= args.dpi <= 600:
+        raise ConfigError(f"--dpi must be within 20 ... 600, got {args.dpi}")
     if args.batch_size < 1:
         raise ConfigError(f"--batch-size must be >= 1, got {args.batch_size}")
     ids = parse_ids(args.instr_id)
@@ -101,12 +104,12 @@ def run(args) -> int:
 
     if args.out:
         r = shown.records[0]
-        save_episode_figure(r, shown.graphs[r.scan], args.out, images_of(r))
+        save_episode_figure(r, shown.graphs[r.scan], args.out, images_of(r), dpi=args.dpi)
         print(f"{r.instr_id}: wrote {args.out}")
     if args.html:
         with output_lock(args.html, "show episode --html"):
             title = f"{args.split}: {len(shown.records)} episodes ({shown.records[0].source})"
-            index = write_page(args.html, shown.records, shown.graphs, images_of, title=title)
+            index = write_page(args.html, shown.records, shown.graphs, images_of, title=title, dpi=args.dpi)
         print(f"{len(shown.records)} episodes: wrote {index}")
     return 0
 

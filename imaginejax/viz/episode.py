@@ -153,10 +153,13 @@ def mark_start_goal(ax, graph, gt_path: Sequence[str], *, zorder: float = 2.5):
     ax.scatter(*g, s=170, marker="*", color="gold", edgecolor="k", lw=0.6, zorder=zorder, label="goal")
 
 
-def focus(ax, graph, vps: Sequence[str], margin: float = 1.5):
-    """Limit the axes to the box around ``vps`` plus ``margin`` metres."""
+def focus(ax, graph, vps: Sequence[str], margin: float = 1.5, min_span: float = 8.0):
+    """Limit the axes to the box around ``vps`` plus ``margin`` metres (at least ``min_span`` metres wide
+    and high, centred)."""
     xy = positions(graph, list(dict.fromkeys(vps)))
     lo, hi = xy.min(0) - margin, xy.max(0) + margin
+    grow = np.maximum(min_span - (hi - lo), 0.0) / 2
+    lo, hi = lo - grow, hi + grow
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
 
@@ -244,7 +247,7 @@ def metrics_text(metrics: dict) -> str:
 
 
 def episode_figure(record: EpisodeRecord, graph, images: dict[int, np.ndarray | None] | None = None,
-                   *, gmap_columns: int = 6):
+                   *, gmap_columns: int = 6, dpi: int = DPI):
     """The episode's figure (a matplotlib Figure on the Agg canvas; nothing is shown or kept by pyplot)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -259,7 +262,7 @@ def episode_figure(record: EpisodeRecord, graph, images: dict[int, np.ndarray | 
     map_h = 6.2
     gmap_h = 2.25 * n_gmap_rows
     height = map_h + text_h + img_h + gmap_h + 0.6
-    fig = Figure(figsize=(14, height), dpi=DPI)
+    fig = Figure(figsize=(14, height), dpi=dpi)
     FigureCanvasAgg(fig)
     heights = [text_h, img_h, map_h, gmap_h]
     keep = [h > 0 for h in heights]
@@ -312,7 +315,8 @@ def episode_figure(record: EpisodeRecord, graph, images: dict[int, np.ndarray | 
     draw_path(ax_map, graph, path, color=AGENT_COLOR, label="agent", lw=2, marker_size=6, numbers=True,
               zorder=4)
     focus(ax_map, graph, sorted(seen))
-    ax_map.legend(fontsize=7, loc="best", framealpha=0.85)
+    # below the map, so that no node hides behind it
+    ax_map.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.005), ncol=6, frameon=False)
     ax_map.set_title("navigation graph from above (x, y in metres; agent nodes numbered along its path)",
                      fontsize=9)
 
@@ -372,9 +376,9 @@ def save_figure(fig, out: str | os.PathLike, metadata: dict | None = None) -> No
 
 
 def save_episode_figure(record: EpisodeRecord, graph, out: str | os.PathLike,
-                        images: dict[int, np.ndarray | None] | None = None) -> dict:
+                        images: dict[int, np.ndarray | None] | None = None, *, dpi: int = DPI) -> dict:
     """Draw and write the episode's PNG; returns the map geometry (also in the PNG's ``imaginejax:map``)."""
-    fig = episode_figure(record, graph, images)
+    fig = episode_figure(record, graph, images, dpi=dpi)
     geometry = map_geometry(fig)
     save_figure(fig, out, {MAP_KEY: json.dumps(geometry), "Software": "imaginejax show episode"})
     return geometry

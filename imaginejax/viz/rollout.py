@@ -212,7 +212,7 @@ def records_from_checkpoint(args, instr_ids: Sequence[str] | None, limit: int | 
     # the chosen ids are checked against the episodes the task runs, before anything compiles
     ids = select_ids(task.episodes[data.split], instr_ids, limit, where=f"split {data.split} of {data.data_dir}")
     mesh = parallel.data_mesh(args.devices)
-    source = f"{os.path.basename(os.path.normpath(str(args.checkpoint)))}: {agent.family}, {mode} imaginations"
+    source = f"{os.path.basename(os.path.normpath(str(args.checkpoint)))}: {agent.family}, imaginations: {mode}"
     episodes = {e.instr_id: e for e in task.episodes[data.split]}
     nps = task.noun_phrases.get(data.split) or {}
     if agent.model == "duet":
