@@ -118,14 +118,17 @@ images = pipe(prompt=[p for p, _ in prompts], negative_prompt=[n for _, n in pro
               guidance_scale=5.0, height=64, width=64, output_type="np",
               generator=[torch.Generator().manual_seed(item_seed(episode.instr_id, k)) for k in true_k]).images
 
-fig, axes = plt.subplots(1, len(true_k), figsize=(2.2 * len(true_k), 2.6), squeeze=False)
-for ax, k, img, (prompt, _) in zip(axes[0], true_k, images, prompts):
-    ax.imshow(img)
-    ax.set_title(f"sub-instr. {k}\n{texts[k][:28]}", fontsize=8)
-    ax.axis("off")
-fig.suptitle("imaginations (tiny random-weight SDXL)")
-fig.tight_layout()
-plt.show()
+# drawn as `imaginejax imagine show` draws an `imagine generate` folder (imaginejax.viz.grid): the
+# sub-instructions, their noun phrases, and the image of each imagined one
+from IPython.display import display
+
+from imaginejax.viz.grid import GridEntry, imagination_grid
+from imaginejax.viz.rollout import phrase_text
+
+entry = GridEntry(episode.instr_id, episode.instruction, texts, [bool(f) for f in episode.imagine_flags],
+                  noun_phrases=[[phrase_text(tokens, sp) for sp in (nps[k] if k < len(nps) else [])] for k in range(len(texts))],
+                  images={k: (img * 255).round().astype(np.uint8) for k, img in zip(true_k, images)})
+display(imagination_grid([entry], title="imaginations (tiny random-weight SDXL)"))
 
 # %% [markdown]
 # ## The imagination features and their nearest views

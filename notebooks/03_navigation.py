@@ -61,37 +61,9 @@ for it in items:
 
 
 # %%
-def flatten(trajectory):
-    """DUET trajectory (a list of per-step viewpoint segments) -> the visited viewpoint sequence."""
-    path = []
-    for segment in trajectory:
-        for vp in segment:
-            if not path or path[-1] != vp:
-                path.append(vp)
-    return path
-
-
-def draw_graph(ax, graph):
-    xy = graph.positions[:, :2]
-    ii, jj = np.nonzero(np.triu(graph.adjacency))
-    for i, j in zip(ii, jj):
-        ax.plot(xy[[i, j], 0], xy[[i, j], 1], color="0.85", lw=0.8, zorder=1)
-    ax.scatter(xy[:, 0], xy[:, 1], s=8, color="0.6", zorder=2)
-    ax.set_aspect("equal")
-    ax.set_xticks([])
-    ax.set_yticks([])
-
-
-def draw_path(ax, graph, path, *, color, label, lw=2.0, offset=0.0, ls="-"):
-    xy = np.array([graph.positions[graph.row(vp), :2] for vp in path]) + offset
-    ax.plot(xy[:, 0], xy[:, 1], color=color, lw=lw, ls=ls, label=label, zorder=3)
-    ax.scatter(xy[-1:, 0], xy[-1:, 1], color=color, s=40, marker="s", zorder=4)
-
-
-def mark_start_goal(ax, graph, gt):
-    s, g = graph.positions[graph.row(gt[0]), :2], graph.positions[graph.row(gt[-1]), :2]
-    ax.scatter(*s, s=90, marker="o", facecolor="none", edgecolor="k", lw=1.5, zorder=5, label="start")
-    ax.scatter(*g, s=140, marker="*", color="gold", edgecolor="k", zorder=5, label="goal")
+# The drawing pieces of `imaginejax show episode` (imaginejax/viz/episode.py): the graph from above, paths,
+# start / goal, and a DUET trajectory (per-step viewpoint segments) flattened to the viewpoints stood on.
+from imaginejax.viz.episode import draw_graph, draw_path, flatten_trajectory as flatten, mark_start_goal
 
 
 # %% [markdown]
@@ -222,3 +194,29 @@ for ax, (name, out) in zip(axes, outputs.items()):
     ax.legend(fontsize=7, loc="lower right")
 fig.colorbar(im, ax=axes, label="action probability")
 plt.show()
+
+# %% [markdown]
+# ## One episode as `imaginejax show episode` draws it
+# The same rollout decoded step by step (`imaginejax.viz.rollout.duet_steps`: the stop probability, the
+# chosen GraphMap node, the map's visited and frontier nodes at every decision) and drawn by
+# `imaginejax.viz.episode.episode_figure`, with the episode's metrics from `imaginejax.eval`.
+
+# %%
+from IPython.display import display
+
+from imaginejax.eval.metrics import r2r_episode_scores
+from imaginejax.viz.episode import EpisodeRecord, episode_figure
+from imaginejax.viz.rollout import duet_steps
+
+out = outputs["with imaginations"]
+traj = trajectories["with imaginations"][b]
+it = items[b]
+path = [vp for seg in traj for vp in seg]
+metrics = r2r_episode_scores(g.distances, [g.row(v) for v in path], [g.row(v) for v in it["path"]], len(traj) - 1)
+shown = EpisodeRecord(instr_id=it["instr_id"], scan=it["scan"], instruction=it["instruction"], gt_path=tuple(it["path"]),
+                      trajectory=traj, steps=duet_steps(out, b, g, it["path"][0]), metrics=metrics,
+                      flags=[f == "True" for f in it["flags"]], source="duet_tiny, JAX rollout, with imaginations")
+for s in shown.steps:
+    print(f"t={s.t}: at {s.node[:6]} p(stop)={s.stop_prob:.3f} -> {s.decision} {s.target and s.target[:6]}; "
+          f"GraphMap {len(s.visited)} visited, {len(s.frontier)} frontier")
+display(episode_figure(shown, g))
