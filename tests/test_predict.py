@@ -20,9 +20,10 @@ from imaginejax import cli
 from imaginejax.agents import hamt_agent as H
 from imaginejax.data.features import ImaginationStore, write_h5_atomic
 from imaginejax.data.sample_world import load_sample_world
+from imaginejax.errors import ConfigError
 from imaginejax.models import duet
 from train import hamt_task as HT
-from train.duet_task import tiny_model_config
+from train.duet_task import DuetTask, tiny_model_config
 
 
 SPLIT = "val_unseen"
@@ -170,6 +171,36 @@ def test_predict_errors_are_one_line(duet_ckpt, duet_run, world, tmp_path, capsy
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "missing.hdf5" in err
     assert not (tmp_path / "y").exists()
+
+
+def test_overwrite_replaces_the_splits_files_together_and_keeps_the_rest(duet_ckpt, duet_run, world, tmp_path,
+                                                                        monkeypatch):
+    """--overwrite: the split's files are the new run's (a stale file of the split is gone), every other
+    file stays the same file, nothing is left beside the folder, and a failing run leaves it untouched."""
+    out = tmp_path / "out"
+    shutil.copytree(duet_run, out)
+    (out / f"submission_{SPLIT}.json").write_text("[]")          # stale: this split has ground truth
+    (out / "trajectories_val_seen.json").write_text("[1]")       # another split's: kept
+    (out / "notes").mkdir()
+    (out / "notes" / "a.txt").write_text("mine")
+    kept = {p: p.stat().st_ino for p in (out / "trajectories_val_seen.json", out / "notes" / "a.txt")}
+    want = {name: (duet_run / name).read_bytes() for name in
+            (f"trajectories_{SPLIT}.json", f"metrics_{SPLIT}.json", f"per_episode_{SPLIT}.json")}
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    # a run that fails after the rollout, while writing (here: scoring): nothing changes
+    def broken_score(self, *a, **k):
+        raise ConfigError("scoring failed")
+    with monkeypatch.context() as m:
+        m.setattr(DuetTask, "score", broken_score)
+        assert _predict(duet_ckpt, world, out, "--devices", "1", "--batch-size", "8", "--overwrite") == 2
+    assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert _predict(duet_ckpt, world, out, "--devices", "1", "--batch-size", "8", "--overwrite") == 0
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        [".imaginejax.lock", "notes", "predict_log.json", "trajectories_val_seen.json", *want])
+    assert {name: (out / name).read_bytes() for name in want} == want
+    assert {p: p.stat().st_ino for p in kept} == kept and (out / "trajectories_val_seen.json").read_text() == "[1]"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
 
 
 @pytest.fixture(scope="module")

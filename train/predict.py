@@ -40,6 +40,7 @@ import platform
 import sys
 import time
 
+from imaginejax.atomic import replacing_folder
 from imaginejax.data import layout
 from imaginejax.errors import ConfigError
 from imaginejax.locking import output_lock
@@ -79,7 +80,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--devices", type=int, default=None, help="use the first N devices (default: all)")
     p.add_argument("--seed", type=int, default=0, help="seed of the 'wrong' imaginations' derangement")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--overwrite", action="store_true", help="replace this split's files in --out")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace this split's files in --out (together, at the end; the other files are kept)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--max-action-len", type=int, default=15,
                    help="decisions per episode before a forced stop (the original's --max_action_len)")
@@ -282,31 +284,35 @@ def _predict(args, agent, data, mode, out, files, t_start) -> int:
     written = {}
     summary = None
     if main_process:
-        out.mkdir(parents=True, exist_ok=True)
-        jsonio.write_json_atomic(files["trajectories"], records)
-        written["trajectories"] = str(files["trajectories"])
-        if args.split in task.evaluators:
-            summary, result = task.score(records, args.split, mode)
-            jsonio.write_json_atomic(files["metrics"], summary, indent=1)
-            jsonio.write_json_atomic(files["per_episode"], result.per_episode)
-            written.update(metrics=str(files["metrics"]), per_episode=str(files["per_episode"]))
-        else:
-            sub = submission_records(records, task, data, agent.model)
-            jsonio.write_json_atomic(files["submission"], sub, indent=1)
-            written["submission"] = str(files["submission"])
-        log = {
-            "command": "imaginejax predict", "argv": sys.argv[1:],
-            "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-            "checkpoint": {"path": str(args.checkpoint), "family": agent.family, "model": agent.model,
-                           "iteration": agent.iteration, "source": agent.source},
-            "data": dataclasses.asdict(data), "imaginations_mode": mode, "split": args.split,
-            "batch_size": args.batch_size, **stats.as_dict(),
-            "total_wall_s": round(time.perf_counter() - t_start, 3),
-            "machine": {"host": platform.node(), "backend": parallel.jax.default_backend(),
-                        "devices": [str(d) for d in parallel.jax.devices()]},
-            "summary": summary, "files": written,
-        }
-        jsonio.write_json_atomic(out / "predict_log.json", log, indent=1)
+        # this split's files are replaced together: --out is rebuilt beside it with every other entry
+        # (and its lock) carried over, then swapped in whole, so a crash leaves the old files or the new
+        # ones and no stale file of this split survives (imaginejax.atomic.replacing_folder)
+        replaced = {f.name for f in files.values()} | {"predict_log.json"}
+        with replacing_folder(out, carry=lambda name: name not in replaced) as stage:
+            jsonio.write_json_atomic(stage / files["trajectories"].name, records)
+            written["trajectories"] = str(files["trajectories"])
+            if args.split in task.evaluators:
+                summary, result = task.score(records, args.split, mode)
+                jsonio.write_json_atomic(stage / files["metrics"].name, summary, indent=1)
+                jsonio.write_json_atomic(stage / files["per_episode"].name, result.per_episode)
+                written.update(metrics=str(files["metrics"]), per_episode=str(files["per_episode"]))
+            else:
+                sub = submission_records(records, task, data, agent.model)
+                jsonio.write_json_atomic(stage / files["submission"].name, sub, indent=1)
+                written["submission"] = str(files["submission"])
+            log = {
+                "command": "imaginejax predict", "argv": sys.argv[1:],
+                "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                "checkpoint": {"path": str(args.checkpoint), "family": agent.family, "model": agent.model,
+                               "iteration": agent.iteration, "source": agent.source},
+                "data": dataclasses.asdict(data), "imaginations_mode": mode, "split": args.split,
+                "batch_size": args.batch_size, **stats.as_dict(),
+                "total_wall_s": round(time.perf_counter() - t_start, 3),
+                "machine": {"host": platform.node(), "backend": parallel.jax.default_backend(),
+                            "devices": [str(d) for d in parallel.jax.devices()]},
+                "summary": summary, "files": written,
+            }
+            jsonio.write_json_atomic(stage / "predict_log.json", log, indent=1)
         if summary is not None:
             print_summary(summary, args.split, mode, stats)
         print(f"{stats.episodes} episodes in {stats.wall_s:.1f} s ({stats.episodes_per_s:.2f} episodes/s, "
