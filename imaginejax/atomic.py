@@ -70,8 +70,9 @@ def _fsync_dir(path) -> None:
 @contextlib.contextmanager
 def atomic_path(path, *, fsync: bool = True) -> Iterator[pathlib.Path]:
     """A temp file beside ``path`` (created empty, with the umask's permissions) for a writer to fill; it
-    becomes ``path`` when the block ends without an error (fsynced first), and is removed otherwise. The
-    folder of ``path`` is created if missing. Writers that pick a format from the file name need it
+    becomes ``path`` when the block ends without an error (fsynced first), and is removed otherwise (an
+    OSError naming no file, as a full disk's, is raised again naming ``path``). The folder of ``path`` is
+    created if missing. Writers that pick a format from the file name need it
     spelled out (``fig.savefig(tmp, format="png")``): the temp name ends in ``.tmp``."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -87,6 +88,10 @@ def atomic_path(path, *, fsync: bool = True) -> Iterator[pathlib.Path]:
         if fsync:
             _fsync_path(tmp)
         os.replace(tmp, path)
+    except OSError as exc:
+        if exc.filename is None:  # a failed write (a full disk) names no file: name the one being written
+            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
+        raise
     finally:
         if os.path.lexists(tmp):
             os.unlink(tmp)

@@ -44,12 +44,13 @@ def test_a_failed_write_keeps_the_old_file_and_leaves_no_temp(tmp_path, monkeypa
     def full_disk(path, mode="r", *a, **k):   # the disk fills up during the write
         f = real_open(path, mode, *a, **k)
         if "w" in mode:
-            f.write = lambda data: (_ for _ in ()).throw(OSError(errno.ENOSPC, "No space left on device", str(path)))
+            f.write = lambda data: (_ for _ in ()).throw(OSError(errno.ENOSPC, "No space left on device"))
         return f
     monkeypatch.setattr("builtins.open", full_disk)
-    with pytest.raises(OSError, match="No space left"):
+    with pytest.raises(OSError, match="No space left") as e:
         atomic.atomic_write_bytes(p, b"new")
     monkeypatch.undo()
+    assert e.value.errno == errno.ENOSPC and e.value.filename == str(p)   # the error names the file written
     assert p.read_text() == "old" and _names(tmp_path) == ["out.json"]
 
 
@@ -107,6 +108,12 @@ def test_carried_entries_and_what_a_killed_swap_left(tmp_path):
     half.mkdir()
     atomic.recover_folder(out)
     assert _names(tmp_path) == ["pred"] and (out / "trajectories_val_unseen.json").read_text() == "new"
+    # the same, and the folder made again since, only to hold its lock (a lock inside it): entries moved back
+    want = _names(out)
+    os.replace(out, atomic.temp_sibling(out, "old"))
+    with output_lock(out, "predict --out"):
+        atomic.recover_folder(out)
+        assert _names(out) == sorted(want + [".imaginejax.lock"]) and _names(tmp_path) == ["pred"]
     with pytest.raises(NotADirectoryError, match="exists and is not a folder"):
         with atomic.replacing_folder(out / "sub" / "x"):
             pass

@@ -204,8 +204,12 @@ def test_refuses_and_resumes(built, source, tmp_path):
                                                 noun_phrases="sub-instruction"), resume=True, **quiet)
     S.synthesize(source, out, cfg, resume=True, **quiet)
     assert store.read_bytes() == before and not (store.parent / ".half.hdf5.tmp").exists()
+    (out / "stale.txt").write_text("not in the new build")
     S.synthesize(source, out, cfg, overwrite=True, **quiet)
     assert store.read_bytes() == before
+    # rebuilt beside and swapped in whole: nothing of the old folder, nothing left beside it but the lock
+    assert not (out / "stale.txt").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.imaginejax.lock", ".r.imaginejax.lock", "other", "r"]
 
 
 @pytest.mark.skipif(not (SHARED / "R2R" / "R2R_test.json").is_file(), reason="needs ../shared/data")

@@ -27,19 +27,17 @@ memory at full scale (90 scans, 10,567 viewpoints, every R2R episode), not to le
 
 Every file is written atomically (temp file in the same folder, then ``os.replace``), so an interrupted run
 never leaves a half-written store under its final name; ``--resume`` finishes an interrupted build with the
-same options (files already there are kept), ``--overwrite`` rebuilds a folder this command wrote. The
-folder gets a README.md saying what is synthetic and a manifest.json with every count.
+same options (files already there are kept), ``--overwrite`` rebuilds a folder this command wrote (beside it,
+swapped in whole at the end: a killed rebuild leaves the old folder). The folder gets a README.md saying
+what is synthetic and a manifest.json with every count.
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
 import hashlib
-import json
 import os
-import shutil
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -47,9 +45,11 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from imaginejax.atomic import atomic_copy, atomic_path, atomic_write_text, recover_folder, replacing_folder
 from imaginejax.data import layout
 from imaginejax.errors import ConfigError, DataError
 from imaginejax.jsonio import read_json, write_json_atomic
+from imaginejax.locking import output_lock
 
 NUM_VIEWS = 36
 VIT_DIM = 768  # ViT-B/16 feature
@@ -135,30 +135,15 @@ def _h5_atomic(path: Path):
     without an error (so a store under its final name is always complete)."""
     import h5py
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             yield f
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 def _copy_atomic(src: Path, dst: Path) -> None:
     if not src.is_file():
         raise DataError(f"source file not found: {src}")
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent)
-    os.close(fd)
-    try:
-        shutil.copyfile(src, tmp)
-        os.replace(tmp, dst)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    atomic_copy(src, dst)
 
 
 def _write_json(path: Path, obj) -> None:
@@ -166,15 +151,7 @@ def _write_json(path: Path, obj) -> None:
 
 
 def _write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    atomic_write_text(path, text)
 
 
 def _progress(iterable, total: int, desc: str, unit: str, enabled: bool):
@@ -594,7 +571,9 @@ def verify_folder(root, splits: Sequence[str], *, check_features: bool = True) -
 
 def synthesize(source, out, config: SynthConfig = SynthConfig(), *, overwrite: bool = False, resume: bool = False,
                progress: bool = True, log=print) -> dict:
-    """Build the folder (see the module docstring); returns the manifest it writes."""
+    """Build the folder (see the module docstring); returns the manifest it writes. ``overwrite`` builds
+    the new folder beside the old one and swaps it in at the end (``imaginejax.atomic.replacing_folder``):
+    a killed rebuild leaves the old folder whole (run it again), and nothing of the old one survives."""
     source, out = Path(source), Path(out)
     if not source.is_dir():
         raise DataError(f"source data folder not found: {source}")
@@ -604,26 +583,35 @@ def synthesize(source, out, config: SynthConfig = SynthConfig(), *, overwrite: b
     options = {"config": config.to_json()}
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out} is a file")
-    if out.is_dir() and any(out.iterdir()):
-        ours = opts_path.is_file()
-        if resume:
-            if not ours:
-                raise ConfigError(f"--resume: {out} was not written by `data synthesize` (no {OPTIONS_FILE})")
-            before = read_json(opts_path, "synthesize options")
-            if before != options:
-                raise ConfigError(f"--resume: {out} was started with other options {before['config']}, "
-                                  f"not {options['config']}")
-            for p in out.rglob(".*.tmp"):  # a killed writer's temp file (never under a final name)
-                p.unlink()
-        elif overwrite:
-            if not ours:
-                raise ConfigError(f"--overwrite: {out} is not empty and was not written by `data synthesize` "
-                                  f"(no {OPTIONS_FILE}); remove it yourself")
-            shutil.rmtree(out)
-        else:
-            raise ConfigError(f"--out {out} is not empty (--overwrite to rebuild it, --resume to finish it)")
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(opts_path, options)
+    # one writer per folder; the lock sits beside it (--overwrite swaps the whole folder)
+    with output_lock(out, "data synthesize --out", inside=False, announce=log):
+        recover_folder(out)
+        if out.is_dir() and any(out.iterdir()):
+            ours = opts_path.is_file()
+            if resume:
+                if not ours:
+                    raise ConfigError(f"--resume: {out} was not written by `data synthesize` (no {OPTIONS_FILE})")
+                before = read_json(opts_path, "synthesize options")
+                if before != options:
+                    raise ConfigError(f"--resume: {out} was started with other options {before['config']}, "
+                                      f"not {options['config']}")
+                for p in out.rglob(".*.tmp"):  # a killed writer's temp file (never under a final name)
+                    p.unlink()
+            elif overwrite:
+                if not ours:
+                    raise ConfigError(f"--overwrite: {out} is not empty and was not written by `data synthesize` "
+                                      f"(no {OPTIONS_FILE}); remove it yourself")
+                with replacing_folder(out) as new:
+                    return _build(source, new, config, options, resume=False, progress=progress, log=log)
+            else:
+                raise ConfigError(f"--out {out} is not empty (--overwrite to rebuild it, --resume to finish it)")
+        out.mkdir(parents=True, exist_ok=True)
+        return _build(source, out, config, options, resume=resume, progress=progress, log=log)
+
+
+def _build(source: Path, out: Path, config: SynthConfig, options: dict, *, resume: bool, progress: bool,
+           log) -> dict:
+    write_json_atomic(out / OPTIONS_FILE, options)
     if config.noun_phrases == "auto":
         use_spacy = spacy_available()
     elif config.noun_phrases == "spacy":
@@ -760,7 +748,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="noun-phrase spans: the landmark filter (spacy), one span per 'True' sub-instruction "
                         "(sub-instruction), or spacy when it is installed (auto); also decides how missing "
                         "flags are derived")
-    p.add_argument("--overwrite", action="store_true", help="rebuild an --out that this command wrote before")
+    p.add_argument("--overwrite", action="store_true",
+                   help="rebuild an --out that this command wrote before (built beside it and swapped in at the end: "
+                        "a killed rebuild leaves the old folder whole; needs the space of both meanwhile)")
     p.add_argument("--resume", action="store_true",
                    help="finish an interrupted build with the same options (complete files are kept)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
