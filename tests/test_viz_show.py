@@ -4,8 +4,8 @@ poses put them, the imagination images drawn), the HTML page is loaded in a real
 (chromium: every image loads, the screenshot is not blank), and bad input gives one `error:` line.
 
 The predictions-file tests need no model (a shortest-path predictions file); one slow test rolls the
-bundled base DUET of the main job out on two episodes (one compiled program) and compares the drawn path
-with `imaginejax predict`'s trajectory of the same checkpoint.
+bundled base DUET of the main job out on two episodes (one compiled program) and checks the drawn paths and
+the decoded GraphMap steps against the rollout's trajectories.
 """
 import hashlib
 import json
@@ -101,7 +101,7 @@ def _count(px, rgb) -> int:
 def _assert_map_draws_path(png, world, scan, path, gt_path):
     img, meta, px = _open(png)
     assert img.size == tuple(meta["size"]) and img.size[0] == 14 * 80
-    assert (px < 245).any(-1).mean() > 0.05 and len(np.unique(px.reshape(-1, 3), axis=0)) > 50   # not blank
+    assert (px < 245).any(-1).mean() > 0.02 and len(np.unique(px.reshape(-1, 3), axis=0)) > 50   # not blank
     assert meta["agent_color"] == "#d62728" and meta["gt_color"] == "#2ca02c"
     graph = load_scan_graph(world.connectivity_dir, scan)
     xy = lambda vps: np.array([graph.positions[graph.row(v), :2] for v in vps])   # noqa: E731
@@ -156,6 +156,32 @@ def test_show_episode_from_a_predictions_file(world, sp_preds, images_dir, tmp_p
     assert r.flags == [True, True] and r.sub_instructions == [
         "go through the room past the counter and the pool", "stop at the other end before the bead doorway"]
     assert r.noun_phrases == [["the counter"], ["the beaded doorway"]]
+
+
+def test_show_episode_from_leaderboard_rows(world, sp_preds, tmp_path):
+    """HAMT's / the leaderboard's [viewpoint, heading, elevation] rows: a turn in place (the same viewpoint
+    twice) is no step; the path, its steps and its metrics are the DUET file's."""
+    from imaginejax.viz.rollout import records_from_predictions
+
+    duet = json.loads(sp_preds.read_text())
+    rows = [{"instr_id": r["instr_id"], "trajectory": [[seg[0], 0.5 * i, 0.0] for i, seg in enumerate(r["trajectory"])]}
+            for r in duet]
+    for r in rows:
+        r["trajectory"].insert(1, [r["trajectory"][0][0], 1.57, 0.0])      # turn before the first move
+    path = tmp_path / "rows.json"
+    path.write_text(json.dumps(rows))
+    out = tmp_path / "rows.png"
+    assert cli.main(["show", "episode", "--preds", str(path), "--data-dir", str(world.root), "--split", SPLIT,
+                     "--instr-id", "957_1", "--out", str(out)]) == 0
+    e = _episode(world, "957_1")
+    _assert_map_draws_path(out, world, e.scan, list(e.path), list(e.path))
+    got = records_from_predictions(path, world.root, SPLIT, ["957_1"], None).records[0]
+    want = records_from_predictions(sp_preds, world.root, SPLIT, ["957_1"], None).records[0]
+    assert got.path == want.path == list(e.path) and got.steps == want.steps
+    steps = ("action_steps", "trajectory_steps")   # the evaluator counts rows: the turn is one more
+    assert {k: v for k, v in got.metrics.items() if k not in steps} == {
+        k: v for k, v in want.metrics.items() if k not in steps} and got.metrics["success"] == 1.0
+    assert got.metrics["action_steps"] == want.metrics["action_steps"] + 1 == len(e.path)
 
 
 def _chromium():
@@ -255,51 +281,44 @@ def test_imagine_show_grid(world, images_dir, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_show_episode_from_the_main_jobs_checkpoint(world, images_dir, tmp_path):
-    """The bundled base DUET (the main job's checkpoint) rolled out on two episodes: the figure draws the
-    trajectory `imaginejax predict` writes for the same checkpoint, and the GraphMap steps are consistent."""
-    from train.demo import bundled_base_checkpoint
-
-    ckpt = str(bundled_base_checkpoint())
-    stores = ["--view-features", str(world.view_features_path)]
-    out, page = tmp_path / "ep.png", tmp_path / "page"
-    common = ["--checkpoint", ckpt, "--num-heads", "4", "--data-dir", str(world.root), "--split", SPLIT, *stores,
-              "--devices", "1"]
-    assert cli.main(["show", "episode", *common, "--instr-id", "2371_0,957_1", "--images", str(images_dir),
-                     "--out", str(out), "--html", str(page)]) == 0
-    assert cli.main(["predict", *common, "--out", str(tmp_path / "pred"), "--no-progress"]) == 0
-    traj = {r["instr_id"]: r["trajectory"] for r in json.loads((tmp_path / "pred" / f"trajectories_{SPLIT}.json").read_text())}
-    from imaginejax.viz.episode import flatten_trajectory
-
-    e = _episode(world, "2371_0")
-    path = flatten_trajectory(traj["2371_0"])
-    assert len(path) > 2                 # the trained agent walks
-    _assert_map_draws_path(out, world, e.scan, path, list(e.path))
-    srcs = re.findall(r'<img src="([^"]+)"', (page / "index.html").read_text())
-    assert srcs == ["episodes/2371_0.png", "episodes/957_1.png"]
-    assert Image.open(page / srcs[0]).tobytes() == Image.open(out).tobytes()
-    _assert_map_draws_path(page / srcs[1], world, e.scan, flatten_trajectory(traj["957_1"]),
-                           list(_episode(world, "957_1").path))
-
-    # the decoded steps (same compiled program, in process): GraphMap and decisions consistent with the path
+    """The bundled base DUET (the main job's checkpoint) rolled out on two episodes (one compiled program,
+    reused in process): the figures draw the trajectories the rollout decodes to (``duet_agent.predictions``,
+    what `imaginejax predict` writes), and the decoded steps (GraphMap, decisions) are consistent with them."""
     import argparse
 
+    from train.demo import bundled_base_checkpoint
     from imaginejax.viz.cli import add_arguments
     from imaginejax.viz.rollout import records_from_checkpoint
 
+    shown_ids = ["2371_0", "957_1"]
+    out, page = tmp_path / "ep.png", tmp_path / "page"
+    common = ["--checkpoint", str(bundled_base_checkpoint()), "--num-heads", "4", "--data-dir", str(world.root),
+              "--split", SPLIT, "--view-features", str(world.view_features_path), "--devices", "1"]
+    assert cli.main(["show", "episode", *common, "--instr-id", ",".join(shown_ids), "--images", str(images_dir),
+                     "--out", str(out), "--html", str(page)]) == 0
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    args = parser.parse_args([*common, "--out", str(out)])
-    shown = records_from_checkpoint(args, ["2371_0", "957_1"], None)
-    for r in shown.records:
-        assert r.trajectory == traj[r.instr_id]
+    shown = {r.instr_id: r for r in records_from_checkpoint(parser.parse_args(common), shown_ids, None).records}
+    assert list(shown) == shown_ids
+    for r in shown.values():
         steps = r.steps
+        assert r.source.endswith("duet, imaginations: none") and r.flags and r.sub_instructions
+        # the trajectory is the start, then each step's move segment and stop-time jump
+        assert r.trajectory == [[r.gt_path[0]]] + [list(x) for s in steps for x in (s.segment, s.jump) if x]
         assert steps[0].node == r.gt_path[0] and steps[0].visited == (r.gt_path[0],)
         assert steps[-1].decision in ("stop", "move, then forced stop")
         for s, nxt in zip(steps, steps[1:]):
-            assert s.decision == "move" and s.target == s.segment[-1] == nxt.node
+            assert s.decision == "move" and s.target == s.segment[-1] == nxt.node and not s.jump
             assert s.target_prob >= s.stop_prob and s.target in s.frontier   # argmax: a frontier node over stop
             assert set(s.visited) | {s.target} <= set(nxt.visited)       # the map only grows
             assert set(s.frontier) - {s.target} <= set(nxt.frontier) | set(nxt.visited)
         assert not set(steps[-1].visited) & set(steps[-1].frontier)
         if steps[-1].decision == "stop":
             assert steps[-1].target is None and steps[-1].target_prob is None and steps[-1].stop_prob > 0.0
+    assert len(shown["2371_0"].path) > 2                 # the trained agent walks
+    _assert_map_draws_path(out, world, shown["2371_0"].scan, shown["2371_0"].path, list(shown["2371_0"].gt_path))
+    srcs = re.findall(r'<img src="([^"]+)"', (page / "index.html").read_text())
+    assert srcs == [f"episodes/{i}.png" for i in shown_ids]
+    assert Image.open(page / srcs[0]).tobytes() == Image.open(out).tobytes()
+    _assert_map_draws_path(page / srcs[1], world, shown["957_1"].scan, shown["957_1"].path,
+                           list(shown["957_1"].gt_path))

@@ -1,10 +1,10 @@
 """`imaginejax show episode`: pictures of episodes, from a checkpoint's rollout or a predictions file.
 
-    imaginejax show episode --checkpoint CKPT --data-dir DATA --split val_unseen --instr-id 4332_0 --out ep.png \\
+    imaginejax show episode --checkpoint CKPT --data-dir DATA --split val_unseen --instr-id ID --out ep.png \\
         [--view-features FILE] [--imaginations FILE] [--noun-phrases FILE] [--imaginations-mode MODE] \\
         [--images IMAGINATION_DIR]
     imaginejax show episode --preds preds/trajectories_val_unseen.json --data-dir DATA --split val_unseen \\
-        --instr-id 4332_0 --out ep.png
+        --instr-id ID --out ep.png
     imaginejax show episode --checkpoint CKPT --data-dir DATA --split val_unseen --limit 20 --html page/
 
 One figure per episode: the scan's navigation graph from above (the connectivity files' poses), the
