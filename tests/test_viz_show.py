@@ -9,7 +9,6 @@ the decoded GraphMap steps against the rollout's trajectories.
 """
 import hashlib
 import json
-import pathlib
 import re
 import shutil
 import subprocess
