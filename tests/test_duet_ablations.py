@@ -284,8 +284,12 @@ def test_imagination_store_is_a_setting(world, tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
     exp = configs.get_experiment("duet_imagine_sample", [f"settings.imagination_dir={empty}"])
-    with pytest.raises(DataError, match=f"not found: {empty}/imaginations_train.hdf5"):
+    with pytest.raises(DataError) as e:   # the data check, before the task is built
         exp.setup(exp)
+    assert str(e.value).splitlines() == [
+        f"data check of {world.root} (task r2r, splits train, val_unseen): 2 problems",
+        f"train: {empty}/imaginations_train.hdf5: not found (imagination features)",
+        f"val_unseen: {empty}/imaginations_val_unseen.hdf5: not found (imagination features)"]
 
 
 def test_r2r_config_picks_the_official_store_folder(world, tmp_path):

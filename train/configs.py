@@ -144,6 +144,33 @@ def _check_real_data(experiment: Experiment, **kwargs) -> None:
     check_data(experiment.settings["data_dir"], **kwargs).raise_if_problems()
 
 
+def _check_sample_data(world, *, task: str = "r2r", model: str = "duet", splits=("train", "val_unseen"),
+                       imaginations=None, noun_phrases: bool = True, feat_dim: int,
+                       imagination_dim: int | None = None) -> None:
+    """The sample-world configs' data check: the same `imaginejax data check` as the real-data configs
+    (:func:`_check_real_data`), of the bundled files the task reads, before it is built and anything
+    compiled. imaginations: ``{split: store}`` (default: the bundled stores), False for a model without."""
+    from imaginejax.data.check import check_data
+
+    splits = tuple(splits)
+    common = dict(model=model, view_features=world.view_features_path, feat_dim=feat_dim,
+                  imagination_dim=imagination_dim)
+    if task == "reverie":
+        # one check per REVERIE version (the sample's train split is v2, its validation v1)
+        for version in sorted({world.reverie_version(sp) for sp in splits}):
+            group = tuple(sp for sp in splits if world.reverie_version(sp) == version)
+            check_data(world.root, task="reverie", splits=group, **common,
+                       imaginations={sp: world.reverie_imagination_path(sp) for sp in group}, noun_phrases=False,
+                       object_features=world.object_features_path, reverie_version=version,
+                       bbox_file=world.bbox_path).raise_if_problems()
+        return
+    if imaginations is None:
+        imaginations = {sp: world.imagination_path(sp) for sp in splits}
+    check_data(world.root, task="r2r", splits=splits, **common, imaginations=imaginations,
+               noun_phrases={sp: world.noun_phrases_path(sp) for sp in splits} if noun_phrases else False,
+               ).raise_if_problems()
+
+
 def _with_data_defaults(experiment: Experiment, model: str) -> Experiment:
     """The experiment with its unset store settings at the official names under settings.data_dir
     (imaginejax/data/layout.py): view_features, noun_phrase_dir, object_features (REVERIE), and
@@ -521,6 +548,8 @@ def _duet_sample_setup(experiment: Experiment) -> Setup:
 
         stores = {sp: os.path.join(s["imagination_dir"], s["imagination_pattern"].format(split=sp))
                   for sp in ("train", "val_unseen")}
+    _check_sample_data(world, imaginations=stores, feat_dim=cfg.image_feat_size,
+                       imagination_dim=cfg.imagination_feat_size)
     task = DuetTask.from_sample_world(world, cfg, agent, batch_size=experiment.train.batch_size,
                                       seed=experiment.train.seed, imagination_files=stores)
     init = duet.init_duet(jax.random.PRNGKey(experiment.train.seed), cfg)
@@ -599,6 +628,8 @@ def _duet_reverie_sample_setup(experiment: Experiment) -> Setup:
     agent = A.AgentConfig(n_max=int(s["train_map_nodes"]), alignment_loss=str(s["alignment_loss"]),
                           detach_text=bool(s["detach_text"]))
     split = str(s["eval_split"])
+    _check_sample_data(world, task="reverie", splits=("train", split), feat_dim=cfg.image_feat_size,
+                       imagination_dim=cfg.imagination_feat_size)
     task = DuetTask.from_sample_world(world, cfg, agent, splits=("train", split), batch_size=experiment.train.batch_size,
                                       seed=experiment.train.seed, task="reverie")
     init = duet.init_duet(jax.random.PRNGKey(experiment.train.seed), cfg)
@@ -883,6 +914,8 @@ def _hamt_sample_setup(experiment: Experiment) -> Setup:
     world = load_sample_world()
     cfg = HT.tiny_hamt_config(world.feat_dim)
     _check_hamt_groups(experiment, cfg)
+    _check_sample_data(world, model="hamt", imaginations=None if cfg.imagine else False, noun_phrases=cfg.imagine,
+                       feat_dim=cfg.image_feat_size, imagination_dim=cfg.imagine_feat_size if cfg.imagine else None)
     task = HT.HamtTask.from_sample_world(world, cfg, batch_size=experiment.train.batch_size,
                                          seed=experiment.train.seed)
     base, _ = HT.import_base_checkpoint(s["base_checkpoint"] or HT.bundled_base_checkpoint(), cfg)
