@@ -180,6 +180,7 @@ def test_overwrite_replaces_the_splits_files_together_and_keeps_the_rest(duet_ck
     out = tmp_path / "out"
     shutil.copytree(duet_run, out)
     (out / f"submission_{SPLIT}.json").write_text("[]")          # stale: this split has ground truth
+    (out / f".trajectories_{SPLIT}.json.99.0123abcd.tmp").write_text("[")   # a killed writer's temp file
     (out / "trajectories_val_seen.json").write_text("[1]")       # another split's: kept
     (out / "notes").mkdir()
     (out / "notes" / "a.txt").write_text("mine")

@@ -40,7 +40,7 @@ import platform
 import sys
 import time
 
-from imaginejax.atomic import replacing_folder
+from imaginejax.atomic import is_temp_of, replacing_folder
 from imaginejax.data import layout
 from imaginejax.errors import ConfigError
 from imaginejax.locking import output_lock
@@ -288,7 +288,10 @@ def _predict(args, agent, data, mode, out, files, t_start) -> int:
         # (and its lock) carried over, then swapped in whole, so a crash leaves the old files or the new
         # ones and no stale file of this split survives (imaginejax.atomic.replacing_folder)
         replaced = {f.name for f in files.values()} | {"predict_log.json"}
-        with replacing_folder(out, carry=lambda name: name not in replaced) as stage:
+
+        def carry(name):   # every other entry, not this split's files nor a killed writer's temp files of them
+            return name not in replaced and not any(is_temp_of(name, r) for r in replaced)
+        with replacing_folder(out, carry=carry) as stage:
             jsonio.write_json_atomic(stage / files["trajectories"].name, records)
             written["trajectories"] = str(files["trajectories"])
             if args.split in task.evaluators:
