@@ -118,9 +118,9 @@ def _stores(np_file=None, imaginations=None):
             "--noun-phrases", str(np_file or WORLD / "noun_phrases" / f"noun_phrases_{SPLIT}.json")]
 
 
-def _predict(ctx, *stores, checkpoint=None):
+def _predict(ctx, *stores, checkpoint=None, out=None):
     return ["predict", "--checkpoint", str(checkpoint or DUET_TINY / "state_dict.pt"), "--split", SPLIT,
-            "--data-dir", str(WORLD), *(stores or _stores()), "--out", str(ctx.tmp / "out"), "--no-progress"]
+            "--data-dir", str(WORLD), *(stores or _stores()), "--out", str(out or ctx.tmp / "out"), "--no-progress"]
 
 
 def _noun_phrases(ctx, iid, edit):
@@ -368,6 +368,15 @@ CASES = [
          ("error: {tmp}/model: checkpoints_convert import --out is being written by pid {pid} on {*}; wait for it "
           "to finish or use another folder",),
          main=convert_main),
+    Case("predict: a second writer of --out",
+         lambda c: _predict(c, out=_held(c, "out")),
+         ("error: {tmp}/out: predict --out is being written by pid {pid} on {*}; wait for it to finish or use "
+          "another folder",)),
+    Case("data synthesize: a second writer of --out (its lock beside it)",
+         lambda c: ["data", "synthesize", "--source", str(c.file("src/x", "").parent), "--out",
+                    str(_held(c, "synth", inside=False)), "--no-progress"],
+         ("error: {tmp}/synth: data synthesize --out is being written by pid {pid} on {*}; wait for it to finish "
+          "or use another folder",)),
     # ---- a full disk: one line naming the file, the old file kept, no temp file left
     Case("evaluate: the disk is full when the per-episode file is written",
          lambda c: ["evaluate", "--task", "r2r", "--split", SPLIT, "--data-dir", str(WORLD),
