@@ -210,6 +210,18 @@ def _carry(src: pathlib.Path, dst: pathlib.Path) -> None:
             shutil.copy2(src, dst)
 
 
+def check_replaceable(folder) -> None:
+    """Raise PermissionError (naming the folder it concerns) when :func:`replacing_folder` could not make
+    its temp folder beside ``folder``: for a command that replaces its folder only at the end of a long
+    run, to fail at the start instead."""
+    parent = pathlib.Path(folder).absolute().parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise PermissionError(errno.EACCES, "Permission denied (the output folder is replaced whole, beside it: "
+                              "this folder must be writable)", str(parent))
+
+
 @contextlib.contextmanager
 def replacing_folder(folder, *, carry: Callable[[str], bool] | None = None) -> Iterator[pathlib.Path]:
     """Build the new ``folder`` in a temp folder beside it (yielded) and swap it in when the block ends

@@ -3,6 +3,7 @@ new one, never a mix, with nothing of the old one left; a lock inside a folder s
 import errno
 import json
 import os
+import pathlib
 import subprocess
 import sys
 import textwrap
@@ -151,3 +152,11 @@ def test_a_lock_inside_the_folder_is_held_across_the_swap(tmp_path):
                 pass
     finally:
         p.communicate("\n")
+
+
+def test_a_folder_that_cannot_be_replaced_is_refused_up_front(tmp_path, monkeypatch):
+    atomic.check_replaceable(tmp_path / "a" / "b" / "out")   # (missing folders: their existing ancestor counts)
+    monkeypatch.setattr(os, "access", lambda path, mode: pathlib.Path(path) != tmp_path)
+    with pytest.raises(PermissionError) as e:
+        atomic.check_replaceable(tmp_path / "a" / "b" / "out")
+    assert e.value.filename == str(tmp_path) and "replaced whole" in e.value.strerror

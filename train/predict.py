@@ -40,7 +40,7 @@ import platform
 import sys
 import time
 
-from imaginejax.atomic import is_temp_of, replacing_folder
+from imaginejax.atomic import check_replaceable, is_temp_of, replacing_folder
 from imaginejax.data import layout
 from imaginejax.errors import ConfigError
 from imaginejax.locking import output_lock
@@ -261,6 +261,7 @@ def run(args) -> int:
     existing = [str(f) for f in files.values() if f.exists()]
     if existing and not args.overwrite:
         raise ConfigError(f"--out {out}: already holds {', '.join(existing)} (use --overwrite)")
+    check_replaceable(out)   # (the files are swapped in at the end: refuse now, not after the rollout)
     agent = load_agent(args.checkpoint, which=args.which, num_heads=args.num_heads, og_head=args.og_head)
     task_name = resolve_task(agent, args.task)
     mode = resolve_mode(agent, args.imaginations_mode)
