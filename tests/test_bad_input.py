@@ -88,7 +88,11 @@ class Ctx:
 
     def close(self):
         for p in self.procs:
-            p.communicate("\n", timeout=30)
+            try:
+                p.communicate("\n", timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,9 +116,9 @@ def _pattern(line, ctx, pid):
 # ---- the rows' inputs
 
 
-def _stores(np_file=None, imaginations=None):
+def _stores(np_file=None):
     return ["--view-features", str(WORLD / "features" / "view_features.hdf5"),
-            "--imaginations", str(imaginations or WORLD / "features" / f"imaginations_{SPLIT}.hdf5"),
+            "--imaginations", str(WORLD / "features" / f"imaginations_{SPLIT}.hdf5"),
             "--noun-phrases", str(np_file or WORLD / "noun_phrases" / f"noun_phrases_{SPLIT}.json")]
 
 
