@@ -72,8 +72,8 @@ def atomic_path(path, *, fsync: bool = True) -> Iterator[pathlib.Path]:
     """A temp file beside ``path`` (created empty, with the umask's permissions) for a writer to fill; it
     becomes ``path`` when the block ends without an error (fsynced first), and is removed otherwise (an
     OSError naming no file, as a full disk's, is raised again naming ``path``). The folder of ``path`` is
-    created if missing. Writers that pick a format from the file name need it
-    spelled out (``fig.savefig(tmp, format="png")``): the temp name ends in ``.tmp``."""
+    created if missing. Writers that pick a format from the file name need it spelled out
+    (``fig.savefig(tmp, format="png")``): the temp name ends in ``.tmp``."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     while True:
