@@ -44,6 +44,9 @@ from pathlib import Path
 from imaginejax.atomic import atomic_write_json
 from imaginejax.runtime import CompileClock, allocator_in_use, reexec_with_jemalloc
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import flops as F  # noqa: E402  (benchmarks/flops.py, beside this script)
+
 REPO = Path(__file__).resolve().parent.parent
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
@@ -80,6 +83,7 @@ RUNS = {
     "5": RunSpec("tiny_train", "tiny", "train", "tiny config, teacher forcing + backward + AdamW"),
     "6": RunSpec("full_argmax_15", "full", "argmax", "full config, argmax, STOP masked: every episode 15 steps"),
     "7": RunSpec("tiny_argmax_15", "tiny", "argmax", "tiny config, argmax, STOP masked: every episode 15 steps"),
+    "8": RunSpec("tiny_teacher", "tiny", "teacher", "tiny config, teacher forcing, 6 steps, no grad"),
     "eval_full": RunSpec("eval_full", "full", "eval", "full config, evaluate N episodes (argmax, end to end)"),
     "eval_tiny": RunSpec("eval_tiny", "tiny", "eval", "tiny config, evaluate N episodes (argmax, end to end)"),
 }
@@ -393,7 +397,7 @@ def run_rollout(spec: RunSpec, args, clock) -> dict:
     """Runs 1, 2, 4, 6, 7: ``duet_agent.jit_rollout`` (argmax: no dropout; teacher: train=False, no grad)."""
     from imaginejax.agents import duet_agent as A
 
-    T = 15 if spec.kind == "argmax" else args.teacher_steps
+    T = args.argmax_steps if spec.kind == "argmax" else args.teacher_steps
     lengths = (5, 6)
     su = Setup(spec.size, args, pool=4 * BATCH, path_lengths=lengths, max_action_len=T)
     if spec.name.endswith("_15"):
@@ -407,7 +411,8 @@ def run_rollout(spec: RunSpec, args, clock) -> dict:
         return A.jit_rollout(su.params, su.device_batches[i % nb], None, **kw)
 
     res = timed(fn, args.repeats_for(spec), args.warmup, clock)
-    out = fn(0)
+    with F.LastCall(A, "_rollout_jit") as call:   # the compiled program's arguments, for its cost analysis
+        out = fn(0)
     A.check_output(out, su.host_batches[0][1], where=spec.name)
     stats = rollout_stats(out, su.agent.n_max)
     plan = su.agent.teacher_map_widths if spec.kind == "teacher" else None
@@ -416,7 +421,41 @@ def run_rollout(spec: RunSpec, args, clock) -> dict:
     stats["gmap_widths"] = list(su.agent.gmap_widths(cap=cap))
     if plan is not None:
         stats["teacher_plan"] = list(plan)
-    return {"setup": su.describe(), "timing": res, "rollout": stats}
+    steps = rollout_flop_steps(out, su, stats["gmap_widths"], plan)
+    analytic = F.duet_rollout_flops(su.cfg, BATCH, args.text_len, NUM_SUB, steps)
+    flops = {"xla": call.cost(), "analytic": analytic, "per_call": analytic["total"],
+             "per_call_source": "analytic (XLA counts a rolled step loop's body once: see benchmarks/flops.py)"}
+    # XLA's static count = the per-episode part + ONE step with its costliest branches (the widest
+    # compiled GraphMap and the full panorama): the analytic count of that program, to check it against
+    static = F.duet_rollout_flops(su.cfg, BATCH, args.text_len, NUM_SUB, [(panorama_width(su), stats["gmap_widths"][-1])])
+    flops["analytic_static_program"] = static["total"]
+    flops["xla_over_analytic"] = F.agreement(flops["xla"].get("xla_flops"), static["total"])
+    flops["xla_over_analytic_what"] = ("XLA's count of the program / the analytic count of the per-episode part + "
+                                       "one step at the widest compiled widths")
+    return {"setup": su.describe(), "timing": res, "rollout": stats, "flops": flops}
+
+
+def panorama_width(su) -> int:
+    """P: the longest panorama of the world (the full width of the panorama and fine-scale encoders)."""
+    return int(su.world.arrays.pano_view_ids.shape[-1])
+
+
+def rollout_flop_steps(out, su, map_widths, plan) -> list[tuple[int, int]]:
+    """(view width, map width) of every step the rollout computed: a teacher plan's widths, else the smallest
+    compiled GraphMap width that holds the step's used entries ([stop] + nodes, the widest episode of the
+    batch). The view width is taken as the full panorama P (an upper bound: a step whose batch has <= 38
+    views runs the 38-wide bucket, 5% fewer panorama / fine-scale FLOPs on the sample world's P = 40)."""
+    import numpy as np
+
+    P = panorama_width(su)
+    active = np.asarray(out.active).any(1)
+    if plan is not None:
+        return [(P, int(w)) for w in plan[:int(active.sum())]]
+    used = (np.asarray(out.gmap_vp_ids) >= 0).sum(-1).max(-1) + 1   # (T,) entries incl. [stop]
+    steps = []
+    for t in np.flatnonzero(active):
+        steps.append((P, int(next((w for w in map_widths if w >= used[t]), map_widths[-1]))))
+    return steps
 
 
 def paper_training_agent(su, args):
@@ -471,10 +510,18 @@ def run_train(spec: RunSpec, args, clock) -> dict:
     opt, opt_name = make_optimizer(args)
     cfg, agent = su.cfg, su.agent
 
+    dtype = args.dtype
+
     def loss_fn(params, batch, rng, env):
+        if dtype != "float32":
+            # as train/loop.make_train_step: params and the batch's floating leaves cast, float32 master
+            # weights, gradients and optimizer (the cast's transpose returns float32 gradients)
+            from train.loop import COMPUTE_DTYPES, cast_floating
+
+            params, batch = cast_floating(params, COMPUTE_DTYPES[dtype]), cast_floating(batch, COMPUTE_DTYPES[dtype])
         out = A.rollout(params, batch, rng, env=env, model_config=cfg, agent_config=agent, mode="teacher",
                         train=True)
-        return out.loss, out.il_loss
+        return out.loss.astype("float32"), out.il_loss
 
     def train_step(params, opt_state, batch, rng, env):
         (loss, il), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, rng, env)
@@ -495,12 +542,37 @@ def run_train(spec: RunSpec, args, clock) -> dict:
 
     res = timed(fn, args.repeats_for(spec), args.warmup, clock)
     loss_values = [float(x) for x in losses]
-    record = {"setup": su.describe(), "timing": res, "optimizer": opt_name,
+    record = {"setup": su.describe(), "timing": res, "optimizer": opt_name, "compute_dtype": dtype,
               "losses": [round(x, 5) for x in loss_values],
               "loss_finite": all(math.isfinite(x) for x in loss_values)}
+    record["flops"] = train_flops(step, state, su, key, args)
     if args.breakdown:
         record["breakdown"] = train_breakdown(su, state, loss_fn, opt, args, spec, clock, key)
     return record
+
+
+def train_flops(step, state, su, key, args) -> dict:
+    """XLA's cost analysis of the compiled train step (the executable already built: nothing compiles
+    again) against the analytic count of its teacher rollout x 3 (forward + backward). With the unrolled
+    step loop the program is straight-line code, so XLA's count is the FLOPs of a call; a rolled loop's
+    body is counted once, and the analytic count is used instead."""
+    agent = su.agent
+    cost = F.compiled_cost(step, state["params"], state["opt"], su.device_batches[0], key, su.env)
+    P = panorama_width(su)
+    if agent.teacher_map_widths:
+        steps = [(P, int(w)) for w in agent.teacher_map_widths]
+    else:
+        from imaginejax.agents import duet_agent as A
+
+        full = agent.n_max + 1
+        steps = [(P, A.map_width_cap(t, su.world.max_candidates, full) if agent.unrolls_steps(True) else full)
+                 for t in range(agent.max_action_len)]
+    analytic = F.duet_rollout_flops(su.cfg, BATCH, args.text_len, NUM_SUB, steps, backward=True)
+    whole = agent.unrolls_steps(True)
+    return {"xla": cost, "analytic": analytic, "xla_over_analytic": F.agreement(cost.get("xla_flops"), analytic["total"]),
+            "per_call": cost.get("xla_flops") if whole else analytic["total"],
+            "per_call_source": "xla (straight-line program)" if whole else
+            "analytic (XLA counts a rolled step loop's body once)"}
 
 
 def train_breakdown(su, state, loss_fn, opt, args, spec, clock, key) -> dict:
@@ -571,6 +643,13 @@ def run_eval(spec: RunSpec, args, clock) -> dict:
 def run_one(run_id: str, args) -> dict:
     spec = RUNS[run_id]
     clock = CompileClock()
+    # on a CPU the matmul peak is measured before and after the run (the best of both: a busy phase of a
+    # shared machine lowers one of them); on an accelerator after the run only, once its peak device
+    # memory is read (the peak loop's buffers would count in it)
+    import jax
+
+    peak0 = F.matmul_peak(dtype=args.peak_dtype, seconds=args.peak_s) \
+        if spec.kind != "eval" and jax.default_backend() == "cpu" else None
     la0 = load_average()
     rss0 = peak_rss_mb()
     t0 = time.perf_counter()
@@ -599,6 +678,19 @@ def run_one(run_id: str, args) -> dict:
             rec["device_memory"] = {k: stats[k] for k in ("peak_bytes_in_use", "bytes_limit") if k in stats}
     except Exception:  # noqa: BLE001 - CPU backends may not report memory stats
         pass
+    rec["compile_s"] = rec.get("timing", {}).get("compile_s")
+    if "flops" in rec:
+        add_roofline(rec, F.matmul_peak(dtype=args.peak_dtype, seconds=args.peak_s, before=peak0))
+    return rec
+
+
+def add_roofline(rec: dict, peak: dict) -> dict:
+    """``rec['flops']`` += the device's dense-matmul peak (measured in this process) and the run's achieved
+    FLOP/s (its per-call FLOPs / its median time) as a fraction of it; the table's ``FLOP frac``."""
+    fl = rec["flops"]
+    seconds = rec.get("summary", {}).get("ms_per_batch")
+    fl["matmul_peak"] = peak
+    fl.update(F.roofline(fl.get("per_call"), None if seconds is None else seconds / 1e3, peak))
     return rec
 
 
@@ -606,7 +698,10 @@ def child_argv(run_id: str, args, out: str) -> list[str]:
     argv = [sys.executable, str(Path(__file__).resolve()), "--runs", run_id, "--child-out", out,
             "--warmup", str(args.warmup), "--seed", str(args.seed), "--split", args.split,
             "--text-len", str(args.text_len), "--teacher-steps", str(args.teacher_steps),
-            "--n-max", str(args.n_max), "--optimizer", args.optimizer, "--eval", str(args.eval or 0)]
+            "--argmax-steps", str(args.argmax_steps),
+            "--n-max", str(args.n_max), "--optimizer", args.optimizer, "--eval", str(args.eval or 0),
+            "--peak-s", str(args.peak_s), "--peak-dtype", args.peak_dtype, "--batch", str(args.batch),
+            "--dtype", args.dtype]
     if args.repeats is not None:
         argv += ["--repeats", str(args.repeats)]
     if args.quick:
@@ -619,11 +714,16 @@ def child_argv(run_id: str, args, out: str) -> list[str]:
     return argv
 
 
-def run_isolated(run_id: str, args) -> dict:
+def run_isolated(run_id: str, args, timeout_s: float | None = None, env: dict | None = None) -> dict:
+    """Run ``run_id`` in a child process of its own (its peak RSS / device memory are its own); the child's
+    record, or ``{'error'}`` when it failed or ran past ``timeout_s``."""
     fd, path = tempfile.mkstemp(prefix=f"duet_speed_{run_id}_", suffix=".json")
     os.close(fd)
     try:
-        proc = subprocess.run(child_argv(run_id, args, path), cwd=str(REPO))
+        try:
+            proc = subprocess.run(child_argv(run_id, args, path), cwd=str(REPO), timeout=timeout_s, env=env)
+        except subprocess.TimeoutExpired:
+            return {"run": run_id, "name": RUNS[run_id].name, "error": f"killed after {timeout_s} s"}
         if proc.returncode != 0:
             return {"run": run_id, "name": RUNS[run_id].name, "error": f"child exited with {proc.returncode}"}
         return json.loads(Path(path).read_text())
@@ -652,7 +752,7 @@ def print_table(records: dict, load_start, load_end) -> None:
     print(f"load average (1/5/15 min): start {load_start}, end {load_end}   "
           "(the original's figures were taken on these 2-core CPUs; compare on a quiet machine)")
     head = f"{'run':<14}{'ms/batch':>10}{'IQR':>8}{'eps/s':>9}{'compile s':>11}{'peak RSS MB':>13}" \
-           f"{'orig ms':>9}{'orig eps/s':>11}{'speed-up':>10}{'target':>9}  ok"
+           f"{'GFLOP':>8}{'FLOP frac':>10}{'orig ms':>9}{'orig eps/s':>11}{'speed-up':>10}{'target':>9}  ok"
     print(head)
     print("-" * len(head))
     for rec in records.values():
@@ -671,8 +771,11 @@ def print_table(records: dict, load_start, load_end) -> None:
         speed = orig["ms_per_batch"] / ms if orig else None
         target = TARGETS.get(name)
         ok = "" if target is None else ("yes" if eps >= target else "no")
+        fl = rec.get("flops", {})
+        gflop = fl["per_call"] / 1e9 if fl.get("per_call") else None
         print(f"{name:<14}{fmt(ms):>10}{fmt(iqr):>8}{fmt(eps, 2):>9}{fmt(rec['timing'].get('compile_s'), 1):>11}"
-              f"{fmt(rec['peak_rss_mb']):>13}{fmt(orig.get('ms_per_batch')):>9}{fmt(orig.get('episodes_per_s'), 2):>11}"
+              f"{fmt(rec['peak_rss_mb']):>13}{fmt(gflop, 1):>8}{fmt(fl.get('fraction_of_peak'), 3):>10}"
+              f"{fmt(orig.get('ms_per_batch')):>9}{fmt(orig.get('episodes_per_s'), 2):>11}"
               f"{(fmt(speed, 2) + 'x') if speed else '-':>10}{fmt(target, 2) if target else '-':>9}  {ok}")
     for rec in records.values():
         if "breakdown" in rec:
@@ -694,13 +797,24 @@ def print_table(records: dict, load_start, load_end) -> None:
             print(f"  {rec['name']}: {rec['episodes']} episodes in {rec['total_s']} s "
                   f"(make_batch {rec['make_batch_s']} s, rollout + decode {rec['rollout_and_decode_s']} s); "
                   f"{VAL_UNSEEN_EPISODES} val_unseen episodes ~ {rec['projected_val_unseen_s']} s")
+    peaks = [r["flops"]["matmul_peak"]["gflops"] for r in records.values() if r.get("flops", {}).get("matmul_peak")]
+    for rec in records.values():
+        fl = rec.get("flops")
+        if fl and fl.get("analytic"):
+            print(f"  {rec['name']}: {fmt(fl['per_call'] / 1e9, 2)} GFLOP per call ({fl['per_call_source']}); "
+                  f"XLA / analytic matmul count {fl.get('xla_over_analytic')}"
+                  + (" (the static program: one step at the widest widths)" if "analytic_static_program" in fl else "")
+                  + f"; {fmt(fl.get('achieved_gflops'), 1)} GFLOP/s")
     print("ms/batch: median over the timed repeats after warm-up; eps/s = 8 / median; compile s: JAX trace + "
-          "lowering + XLA compile of the first call; peak RSS: ru_maxrss of the process that ran the run.")
+          "lowering + XLA compile of the first call; peak RSS: ru_maxrss of the process that ran the run; "
+          "GFLOP: per call (benchmarks/flops.py); FLOP frac: achieved FLOP/s / the dense f32 matmul peak "
+          f"measured in the run's process ({', '.join(fmt(p, 0) for p in peaks)} GFLOP/s).")
 
 
 def parse_args(argv=None):
+    global BATCH
     p = argparse.ArgumentParser(
-        description="Issue 10 benchmark: compiled DUET-Imagine rollouts and train step vs the original PyTorch figures.",
+        description="Benchmark: compiled DUET-Imagine rollouts and train step vs the original PyTorch figures.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--runs", default="1,2,3,4,5,6,7",
                    help="comma list of runs: 1-7, names (" + ", ".join(s.name for s in RUNS.values()) + ") or none")
@@ -714,12 +828,21 @@ def parse_args(argv=None):
     p.add_argument("--breakdown", action="store_true",
                    help="train runs: also time forward, forward+backward and the optimizer as separate programs")
     p.add_argument("--teacher-steps", type=int, default=6, help="max_action_len of the teacher / train runs")
+    p.add_argument("--argmax-steps", type=int, default=15,
+                   help="max_action_len of the argmax runs (15: the original's timing; fewer only for smoke checks)")
     p.add_argument("--text-len", type=int, default=80, help="instruction tokens (all real, no padding)")
     p.add_argument("--n-max", default="auto",
                    help="GraphMap slots; auto: the bound a rollout can never overflow on the episodes' scans")
     p.add_argument("--split", default="val_unseen", help="sample-world split whose real paths are used")
     p.add_argument("--optimizer", choices=("adamw", "three_stage"), default="adamw")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch", type=int, default=BATCH, help="episodes per batch (the original was timed at 8)")
+    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
+                   help="compute dtype of the train runs (train/loop.py's compute_dtype: bf16 forward / backward, "
+                        "float32 master weights and optimizer); the rollouts have no dtype switch (float32 only)")
+    p.add_argument("--peak-s", type=float, default=1.0,
+                   help="seconds of the dense-matmul loop that measures the device's peak FLOP/s after each run")
+    p.add_argument("--peak-dtype", default="float32", help="dtype of that matmul loop (the models run in float32)")
     p.add_argument("--full-set", action="append", metavar="KEY=VALUE", help="override a DuetConfig field (full size)")
     p.add_argument("--tiny-set", action="append", metavar="KEY=VALUE", help="override a DuetConfig field (tiny size)")
     p.add_argument("--agent-set", action="append", metavar="KEY=VALUE", help="override an AgentConfig field (all runs)")
@@ -746,6 +869,11 @@ def parse_args(argv=None):
             if rid not in ids:
                 ids.append(rid)
     args.run_ids = list(dict.fromkeys(ids))
+    if args.dtype != "float32" and any(RUNS[r].kind != "train" for r in args.run_ids):
+        p.error(f"--dtype {args.dtype}: only the train runs have a dtype switch (the rollouts run in float32)")
+    if args.batch < 1:
+        p.error("--batch must be >= 1")
+    BATCH = args.batch
     if not args.run_ids:
         p.error("nothing to run (--runs none needs --eval)")
     if args.quick:
@@ -803,7 +931,7 @@ def main(argv=None) -> int:
         "load_avg_start": load_start, "load_avg_end": load_end,
         "git": git_info(),
         "command": " ".join([Path(sys.argv[0]).name] + (sys.argv[1:] if argv is None else list(argv))),
-        "options": {"quick": args.quick, "warmup": args.warmup, "repeats": args.repeats, "eval": args.eval,
+        "options": {"argmax_steps": args.argmax_steps, "batch": args.batch, "dtype": args.dtype, "quick": args.quick, "warmup": args.warmup, "repeats": args.repeats, "eval": args.eval,
                     "teacher_steps": args.teacher_steps, "text_len": args.text_len, "n_max": args.n_max,
                     "split": args.split, "optimizer": args.optimizer, "seed": args.seed,
                     "isolated_processes": isolate, "full_set": args.full_set, "tiny_set": args.tiny_set,

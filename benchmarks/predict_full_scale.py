@@ -48,19 +48,37 @@ VAL_UNSEEN_EPISODES = 2349
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-def write_checkpoint(path: Path, seed: int) -> dict:
-    """A full-size DUET-Imagine with random weights, in the original `Seq2SeqAgent.save` layout."""
+CHECKPOINT_SIZES = ("full", "smoke")
+
+
+def checkpoint_config(size: str = "full"):
+    """full: DuetConfig() (DUET-Imagine, 768); smoke: a plain DUET (no imaginations: the synthetic folder's
+    imaginations are 768-wide, DUET-Imagine's must equal its hidden size) of the tiny fixture's shape with
+    the real bert-base vocabulary, which predicts a small synthetic split on a CPU in seconds (4 heads:
+    predict needs ``--num-heads 4``)."""
+    from imaginejax.models.duet import DuetConfig
+
+    if size == "full":
+        return DuetConfig()
+    if size == "smoke":
+        return DuetConfig.tiny(vocab_size=DuetConfig().vocab_size, use_imagination=False)
+    raise ValueError(f"checkpoint size must be one of {CHECKPOINT_SIZES}, got {size!r}")
+
+
+def write_checkpoint(path: Path, seed: int, size: str = "full") -> dict:
+    """A DUET(-Imagine) of ``checkpoint_config(size)`` with random weights, in the original
+    `Seq2SeqAgent.save` layout."""
     import jax
 
     from checkpoints_convert.duet import export_duet_checkpoint
-    from imaginejax.models.duet import DuetConfig, init_duet
+    from imaginejax.models.duet import init_duet
 
-    cfg = DuetConfig()
+    cfg = checkpoint_config(size)
     params = init_duet(jax.random.PRNGKey(seed), cfg)
     path.parent.mkdir(parents=True, exist_ok=True)
     export_duet_checkpoint(path, params, cfg)
     n = sum(int(x.size) for x in jax.tree_util.tree_leaves(params))
-    return {"path": str(path), "bytes": path.stat().st_size, "parameters": n, "seed": seed,
+    return {"path": str(path), "bytes": path.stat().st_size, "parameters": n, "seed": seed, "size": size,
             "config": json.loads(cfg.to_json())}
 
 
@@ -193,6 +211,8 @@ def parse_args(argv=None):
     p.add_argument("--timeout-s", type=float, default=None, help="kill a predict run after this many seconds")
     p.add_argument("--out", default=None, help="JSON record path (default: benchmarks/results/<host>-<date>-<time>.json)")
     p.add_argument("--no-write", action="store_true", help="print the record, do not write it")
+    p.add_argument("--checkpoint-size", choices=CHECKPOINT_SIZES, default="full",
+                   help="with --write-checkpoint: the model written (see checkpoint_config)")
     p.add_argument("--write-checkpoint", default=None, metavar="PATH",
                    help="only write the random full-size checkpoint to PATH (+ PATH.json) and exit (the script "
                         "runs itself so to keep JAX out of the measuring process)")
@@ -209,7 +229,7 @@ def parse_args(argv=None):
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.write_checkpoint:
-        info = write_checkpoint(Path(args.write_checkpoint), args.seed)
+        info = write_checkpoint(Path(args.write_checkpoint), args.seed, args.checkpoint_size)
         Path(args.write_checkpoint + ".json").write_text(json.dumps(info))
         return 0
     from duet_speed import git_info, load_average, machine_info, write_json_atomic
