@@ -31,6 +31,7 @@ import numpy as np
 
 from imaginejax.agents import batching as BT
 from imaginejax.agents import duet_agent as A
+from imaginejax.agents.continuous import ContinuousArgmax
 from imaginejax.data.r2r import Episode
 from imaginejax.errors import ConfigError
 from imaginejax.models import duet
@@ -38,6 +39,7 @@ from train.evaluation import has_ground_truth, predict_episodes, reads_flags, sc
 from train.loop import BucketedBatches
 
 IMAGINATION_MODES = ("normal", "none", "null", "wrong", "goal")
+BATCHING = ("continuous", "static")   # DuetTask.predict's schedules
 
 
 def wrong_imaginations(episodes: Sequence[Episode], features: Mapping[str, np.ndarray], seed: int) -> dict[str, np.ndarray]:
@@ -290,9 +292,14 @@ class DuetTask:
     # -------------------------------------------------------------------------------- evaluation
 
     def predict(self, params, split: str, imaginations: str = "normal", *, mesh=None,
-                per_device_batch: int | None = None, progress: bool = False, with_stats: bool = False):
+                per_device_batch: int | None = None, progress: bool = False, with_stats: bool = False,
+                batching: str = "continuous"):
         """Argmax rollouts of ``split`` -> DUET-format records (``predObjId`` for REVERIE), data-parallel
-        over ``mesh`` (train/evaluation.py; default one device); ``with_stats``: also the PredictStats."""
+        over ``mesh`` (train/evaluation.py; default one device); ``with_stats``: also the PredictStats.
+        batching: 'continuous' (a finished episode's slot takes the next episode: agents/continuous.py)
+        or 'static' (one rollout per batch, until its longest episode stops, as the original)."""
+        if batching not in BATCHING:
+            raise ConfigError(f"batching must be one of {BATCHING}, got {batching!r}")
         eps, feats = self._episodes_and_features(split, imaginations)
         # evaluation always uses a GraphMap that cannot overflow (check_output would refuse otherwise)
         agent = dataclasses.replace(self.agent_config, null_imaginations=(imaginations == "null"),
@@ -307,10 +314,15 @@ class DuetTask:
             A.check_output(out, meta, where=where)
             return A.predictions(out, self.world, meta, reverie=self.task == "reverie")
 
+        def continuous(p, batches, env, place):
+            runner = ContinuousArgmax(env=env, model_config=self.model_config, agent_config=agent, place=place)
+            return runner.run(p, batches)
+
         records, stats = predict_episodes(
             eps, self.buckets, make_batch=lambda group, buckets: self.make_batch(group, feats, split, buckets), rollout=rollout,
             decode=decode, params=params, device_inputs=self.eval_env or self.env, mesh=mesh,
-            per_device_batch=per_device_batch, progress=progress, desc=f"predict {split}")
+            per_device_batch=per_device_batch, progress=progress, desc=f"predict {split}",
+            continuous=continuous if batching == "continuous" else None)
         return (records, stats) if with_stats else records
 
     def evaluate(self, params, split: str, imaginations: str = "normal", *, mesh=None,

@@ -60,12 +60,17 @@ def predict_episodes(episodes: Sequence, buckets: BT.BucketConfig, *,
                      rollout: Callable[[Any, Any, Any], Any],
                      decode: Callable[[Any, BT.BatchMeta], list[dict]],
                      params: Any, device_inputs: Any, mesh=None, per_device_batch: int | None = None,
-                     progress: bool = False, desc: str = "predict") -> tuple[list[dict], PredictStats]:
+                     progress: bool = False, desc: str = "predict",
+                     continuous: Callable | None = None) -> tuple[list[dict], PredictStats]:
     """Run ``rollout(params, batch, device_inputs)`` over ``episodes`` on ``mesh`` (default: one device).
 
     make_batch(episodes, buckets) -> (host batch padded to ``buckets.batch_size``, the global batch, meta); decode(host output, meta) ->
     one record per real episode (it checks the output). per_device_batch: default ``buckets.batch_size``.
-    Returns the records in bucket order and the pass's :class:`PredictStats`.
+    continuous: instead of one rollout per batch, continuous batching (imaginejax/agents/continuous.py):
+    ``continuous(params, batches, device_inputs, place)`` yields (meta, host output) per finished episode
+    for an iterable of same-shape batches; each text bucket is one such run, its batches padded to the
+    bucket's largest imagination count.
+    Returns the records in bucket order (whatever the schedule) and the pass's :class:`PredictStats`.
     """
     mesh = mesh if mesh is not None else parallel.data_mesh(1)
     devices = parallel.data_size(mesh)
@@ -83,19 +88,48 @@ def predict_episodes(episodes: Sequence, buckets: BT.BucketConfig, *,
     with CompileClock() as clock:
         params = parallel.replicate(params, mesh)
         device_inputs = parallel.replicate(device_inputs, mesh)
-        for group in groups:
-            batch, meta = make_batch(group, global_buckets)
-            lengths.add(meta.text_len)
-            out = rollout(params, parallel.shard_batch(batch, mesh), device_inputs)
-            records += decode(parallel.to_host(out), meta)
-            if bar is not None:
-                bar.update(len(group))
+        if continuous is None:
+            for group in groups:
+                batch, meta = make_batch(group, global_buckets)
+                lengths.add(meta.text_len)
+                out = rollout(params, parallel.shard_batch(batch, mesh), device_inputs)
+                records += decode(parallel.to_host(out), meta)
+                if bar is not None:
+                    bar.update(len(group))
+        else:
+            order = {e.instr_id: i for i, e in enumerate(e for group in groups for e in group)}
+            for text_len, runs in _same_shape_runs(groups, global_buckets):
+                lengths.add(text_len)
+                batches = (make_batch(group, run_buckets) for group, run_buckets in runs)
+                for meta, out in continuous(params, batches, device_inputs,
+                                            lambda b: parallel.shard_batch(b, mesh)):
+                    records += decode(out, meta)
+                    if bar is not None:
+                        bar.update(meta.size)
+            records.sort(key=lambda r: order[r["instr_id"]])
     if bar is not None:
         bar.close()
     stats = PredictStats(episodes=len(records), batches=len(groups), global_batch=global_buckets.batch_size,
                          devices=devices, wall_s=time.perf_counter() - t0, compile_s=clock.seconds,
                          text_buckets=tuple(sorted(lengths)))
     return records, stats
+
+
+def _same_shape_runs(groups: list[list], buckets: BT.BucketConfig):
+    """The batches of ``groups`` (``bucketed_batches``: text bucket, then file order) as one run per text
+    bucket: [(text_len, [(group, buckets forcing that text length and the bucket's largest imagination
+    count), ...]), ...], so every batch of a run has the same shapes."""
+    runs: dict[int, list] = {}
+    for group in groups:
+        text_len = BT.pick_bucket(max(len(e.instr_encoding) for e in group), buckets.text_lengths,
+                                  "instruction length")
+        runs.setdefault(text_len, []).append(group)
+    out = []
+    for text_len, gs in runs.items():
+        count = BT.imagination_bucket([e for g in gs for e in g], buckets)
+        forced = dataclasses.replace(buckets, text_lengths=(text_len,), imagination_counts=(count,))
+        out.append((text_len, [(g, forced) for g in gs]))
+    return out
 
 
 def score_records(evaluators, records: list[dict], split: str, imaginations: str = "normal", *,

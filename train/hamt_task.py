@@ -346,10 +346,15 @@ class HamtTask:
     # -------------------------------------------------------------------------------- evaluation
 
     def predict(self, params, split: str, imaginations: str = "normal", *, mesh=None,
-                per_device_batch: int | None = None, progress: bool = False, with_stats: bool = False):
+                per_device_batch: int | None = None, progress: bool = False, with_stats: bool = False,
+                batching: str = "static"):
         """Argmax rollouts of ``split`` -> HAMT-format records, data-parallel over ``mesh``
         (train/evaluation.py). ``params``: the agent tree (VLN-BERT + 'critic') or the VLN-BERT params
-        alone; the critic is never applied here (a checkpoint's critic need not even fit the model)."""
+        alone; the critic is never applied here (a checkpoint's critic need not even fit the model).
+        batching: 'static' only (one rollout per batch; continuous batching is DUET's for now)."""
+        if batching != "static":
+            raise ConfigError(f"batching {batching!r}: HAMT predicts with static batching only (continuous "
+                              "batching is implemented for DUET)")
         eps, feats = self._episodes_and_features(split, imaginations)
         agent_config = self.agent_for(imaginations)
         vln_bert = H.split_agent_params(params)[0] if H.CRITIC_KEY in params else params

@@ -145,6 +145,13 @@ def load_sub_instruction_spans(path) -> dict[str, list[list[int]]]:
     return out
 
 
+def imagination_bucket(episodes: Sequence[Episode], buckets: BucketConfig) -> int:
+    """The imagination slots a batch of ``episodes`` needs: the smallest imagination bucket that holds the
+    flags of every episode with at least one imagination (the first bucket when none has)."""
+    need = max((len(e.imagine_flags) for e in episodes if e.imagine_flags and any(e.imagine_flags)), default=0)
+    return pick_bucket(max(need, 1), buckets.imagination_counts, "number of sub-instructions")
+
+
 def _is_span(s) -> bool:
     return isinstance(s, (list, tuple)) and len(s) == 2 and all(isinstance(x, int) and not isinstance(x, bool) for x in s)
 
@@ -271,8 +278,7 @@ def make_batch(
             flags.append(tuple(bool(f) for f in e.imagine_flags))
         feats = [_imagination_features(e, imaginations, imagination_dim) for e in episodes]
         feats = [f if f.shape[0] else np.zeros((0, imagination_dim), np.float32) for f in feats]
-        need = max((len(f) for f in flags if any(f)), default=0)
-        K = pick_bucket(max(need, 1), buckets.imagination_counts, "number of sub-instructions")
+        K = imagination_bucket(episodes, buckets)
         imag, imag_masks = imagination_arrays(flags, feats, pad_to=K)
     if imaginations is not None and task == "reverie":
         for e, fl in zip(episodes, flags):

@@ -472,7 +472,9 @@ def episode_context(params, batch: AgentBatch, *, model_config: duet.DuetConfig,
 def teacher_targets(nav: dict, t, gt_path, gt_len) -> jax.Array:
     """``_teacher_action_r4r`` with imitation learning: the gmap index of the next ground-truth
     viewpoint, 0 on the last ground-truth step (-100 when the viewpoint is not on the map)."""
-    nxt = gt_path[:, jnp.minimum(t + 1, gt_path.shape[1] - 1)]
+    # t: one step for the batch, or one per item (the continuous-batching runner)
+    nxt_index = jnp.broadcast_to(jnp.minimum(t + 1, gt_path.shape[1] - 1), gt_path.shape[:1])
+    nxt = jnp.take_along_axis(gt_path, nxt_index[:, None], 1)[:, 0]
     ids = nav["gmap_vp_ids"]
     g = jnp.arange(ids.shape[1])[None, :]
     match = (ids == nxt[:, None]) & (nxt[:, None] >= 0) & (g > 0)
@@ -689,132 +691,195 @@ def _teacher_plan(env: AgentEnv, agent_config: AgentConfig, mode: str) -> tuple[
     return agent_config.teacher_map_widths
 
 
-def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentEnv,
-             model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool,
-             plan: tuple[int, ...] | None = None) -> RolloutOutput:
-    """The rollout with the mode (index into MODES) and the IL weight as traced scalars.
+class EpisodeInputs(NamedTuple):
+    """What every step of an episode reads and never changes (per batch item): the text + imagination
+    context, LAD's imagination tokens, and the episode's geometry."""
 
-    plan: the teacher plan (``AgentConfig.teacher_map_widths``), only for teacher mode (``_teacher_plan``):
-    len(plan) steps are run (the outputs padded to max_action_len like skipped steps), step t's coarse
-    encoder on plan[t] GraphMap slots."""
-    W, view_feats, objects = env.world, env.view_feats, env.objects
-    reverie = objects is not None
-    T = agent_config.max_action_len
-    K = T if plan is None else len(plan)   # steps run
-    full_width = agent_config.n_max + 1
-    is_teacher, is_argmax = mode_code == 0, mode_code == 1
+    ctx: Any                 # duet.EpisodeContext with the cross-attention keys / values cached
+    lad_imaginations: Any    # (B, K, H) imagination tokens for LAD fusion, else None
+    item_mask: jax.Array     # (B,) bool real episode
+    scan: jax.Array          # (B,) int32
+    gt_path: jax.Array       # (B, P) int32 ground-truth nodes, -1 padded
+    gt_len: jax.Array        # (B,) int32
+    goal: jax.Array          # (B,) int32 goal node
+    end_vps: Any = None      # (B, G) int32 REVERIE goal viewpoints
+    obj_id: Any = None       # (B,) int32 REVERIE target object
+
+
+class StepState(NamedTuple):
+    """What a step changes: the GraphMap, the environment, the agent's heading / elevation (the
+    camera's once it moved) and whether it moved yet."""
+
+    graph_map: gm.GraphMapState
+    env: E.EnvState
+    heading: jax.Array
+    elevation: jax.Array
+    moved: jax.Array
+
+
+def begin_episodes(params, batch: AgentBatch, rng, *, env: AgentEnv, model_config: duet.DuetConfig,
+                   agent_config: AgentConfig, train: bool) -> tuple[EpisodeInputs, StepState, jax.Array]:
+    """Once per episode, before the first step: language + imagine + align (the context), the
+    environment at the start viewpoint and an empty GraphMap. Returns (inputs, first state, unweighted
+    alignment loss); padding items start ended."""
     item_mask, scan, gt_path, gt_len, goal = episode_geometry(batch)
-    B = item_mask.shape[0]
-
-    r_ctx, r_steps = jax.random.split(rng)
-    step_keys = jax.random.split(r_steps, T)
     ctx, align_loss = episode_context(params, batch, model_config=model_config, agent_config=agent_config,
-                                      rng=r_ctx if train else None)
+                                      rng=rng if train else None)
     # The text + imagination context is fixed through the episode: its cross-attention keys and values
     # are computed once here instead of at every step (the original recomputes them each step).
     ctx = duet.cache_context_kv(params, ctx, model_config)
     lad_imaginations = ctx.tokens[:, batch.txt_ids.shape[1]:] if model_config.lad_fusion else None
-
-    st = E.reset(W, scan, jnp.asarray(batch.start, jnp.int32), jnp.asarray(batch.heading, jnp.float32))
+    reverie = env.objects is not None
+    inputs = EpisodeInputs(ctx, lad_imaginations, item_mask, scan, gt_path, gt_len, goal,
+                           end_vps=batch.end_vps if reverie else None, obj_id=batch.obj_id if reverie else None)
+    st = E.reset(env.world, scan, jnp.asarray(batch.start, jnp.int32), jnp.asarray(batch.heading, jnp.float32))
     heading0, elevation0 = E.start_angles(st, batch.heading, agent_config.start_heading)
     st = st._replace(ended=~item_mask)
-    m = gm.init_graph_map(B, agent_config.n_max, model_config.hidden_size, W.cand_nodes.shape[-1])
+    m = gm.init_graph_map(item_mask.shape[0], agent_config.n_max, model_config.hidden_size,
+                          env.world.cand_nodes.shape[-1])
+    return inputs, StepState(m, st, heading0, elevation0, jnp.zeros(item_mask.shape, bool)), align_loss
+
+
+def navigation_step(params, ep: EpisodeInputs, state: StepState, t, key, mode_code, *, env: AgentEnv,
+                    model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool,
+                    plan: tuple[int, ...] | None = None) -> tuple[StepState, dict]:
+    """One decision of DUET-Imagine for every episode of the batch (paper Sec. 3 with DUET's steps):
+    observe the panorama -> encode it -> update the GraphMap -> the coarse (GraphMap) and fine
+    (viewpoint) cross-modal encoders attend to text + imaginations -> fused decision logits -> targets
+    -> action -> move. Episodes already ended change nothing.
+
+    t: the step index, a Python int (unrolled loop), a traced scalar (scan) or one per item (B,) (the
+    continuous-batching runner, where every slot is at its own step). key: the step's PRNG key (None
+    without dropout and sampling). mode_code: index into MODES. Returns (next state, step outputs)."""
+    W, view_feats, objects = env.world, env.view_feats, env.objects
+    reverie = objects is not None
+    T = agent_config.max_action_len
+    full_width = agent_config.n_max + 1
+    is_teacher, is_argmax = mode_code == 0, mode_code == 1
+    ctx = ep.ctx
+    m, st, heading, elevation, moved = state
+    B = st.node.shape[0]
+    if key is None:
+        k_drop = k_pano = k_nav = k_sample = None
+    else:
+        k_drop, k_pano, k_nav, k_sample = jax.random.split(key, 4)
+    if not train:
+        k_drop = k_pano = k_nav = None
+    active = ~st.ended
+    o = E.observe_duet(W, view_feats, st, model_config.angle_feat_size)
+    view_fts = layers.dropout(o.view_img_fts, agent_config.feat_dropout, k_drop)
+    if reverie:
+        view_index = 0   # REVERIE panoramas (views + objects) keep their full width
+        k_drop_obj = None if k_drop is None else jax.random.fold_in(k_drop, 1)
+        obj_fts, obj_lens, obj_ids, loc_fts, nav_types = _observe_objects(
+            objects, W, st, o, heading, elevation, model_config.angle_feat_size)
+        obj_fts = layers.dropout(obj_fts, agent_config.feat_dropout, k_drop_obj)  # drop_env on objects too
+        pano, pano_masks = duet.encode_panorama(params, view_fts, loc_fts, nav_types, o.view_lens,
+                                                model_config, obj_img_fts=obj_fts, obj_lens=obj_lens, rng=k_pano)
+    else:
+        nav_types = o.nav_types
+        # the panorama (and below the fine encoder) on the smallest compiled width that holds the
+        # batch's views; the padded rows come back as zeros (masked everywhere downstream)
+        view_widths = agent_config.view_widths(o.loc_fts.shape[1], train)
+        view_index = _bucket_index(_across_batch_max(o.view_lens), view_widths)
+
+        def panorama(width, view_fts, loc_fts, nav_types, view_lens, rng):
+            return duet.encode_panorama(params, view_fts[:, :width], loc_fts[:, :width], nav_types[:, :width],
+                                        view_lens, model_config, rng=rng)
+        pano, pano_masks = _cropped(panorama, view_widths, view_index, o.loc_fts.shape[1],
+                                    (view_fts, o.loc_fts, nav_types, o.view_lens, k_pano),
+                                    remat=agent_config.remats_buckets(train))
+    m = gm.update_graph(m, W.positions[st.scan], st.node, o.candidates.nodes, active)
+    m = gm.update_node_embeds(m, t, pano, pano_masks, active)
+    # gmap / vp position features use the agent's heading: the camera's (the snapped start heading
+    # before the first move), or under start_heading 'unsnapped' the episode's until the first move
+    nav = gm.navigation_inputs(m, heading, elevation, pano, pano_masks, nav_types)
+    if plan is not None:   # the plan's width of this step (of every step in a rolled loop)
+        width_cap = min(full_width, plan[t] if isinstance(t, int) else max(plan))
+    else:
+        width_cap = map_width_cap(t, W.cand_nodes.shape[-1], full_width) if isinstance(t, int) else None
+    # a width below the batch's nodes would crop used nodes: flagged, never silent
+    beyond_plan = active & (1 + m.num_nodes > (full_width if width_cap is None else width_cap))
+    logits, obj_logits = _navigate_bucketed(params, ctx, nav, m.num_nodes, view_index, ep.lad_imaginations, k_nav,
+                                            reverie=reverie, model_config=model_config,
+                                            agent_config=agent_config, train=train, width_cap=width_cap)
+    frozen = jax.lax.stop_gradient(logits)
+    if reverie:
+        # the predicted object at this node: argmax of the object logits over its objects
+        # obj_logits: -inf off the object slots 1 + view_len + k
+        k_best = jnp.argmax(jax.lax.stop_gradient(obj_logits), -1) - 1 - o.view_lens
+        k_best = jnp.clip(k_best, 0, obj_ids.shape[1] - 1)
+        og = jnp.where(obj_lens > 0, jnp.take_along_axis(obj_ids, k_best[:, None], 1)[:, 0], -1)
+        m = gm.record_stop_scores(m, t, jax.nn.softmax(frozen, -1)[:, 0], active, og=og)
+        obj_tgt = jnp.where(active, object_targets(st.node, ep.end_vps, ep.obj_id, obj_ids, obj_lens,
+                                                   o.view_lens), IGNORE_ID)
+        og_ce = cross_entropy_sum(obj_logits, obj_tgt)
+        at_goal = jnp.any((ep.end_vps == st.node[:, None]) & (ep.end_vps >= 0), -1)
+        # REVERIE's _teacher_action: the spl expert under teacher forcing too
+        targets = spl_expert_targets(nav, W, st.scan, st.node, ep.goal)
+    else:
+        m = gm.record_stop_scores(m, t, jax.nn.softmax(frozen, -1)[:, 0], active)
+        obj_tgt = jnp.full((B,), IGNORE_ID, jnp.int32)
+        og_ce = jnp.zeros((), logits.dtype)
+        at_goal = st.node == ep.goal
+        # teacher: the next ground-truth viewpoint; sample / argmax: the spl expert
+        targets = jnp.where(is_teacher, teacher_targets(nav, t, ep.gt_path, ep.gt_len),
+                            spl_expert_targets(nav, W, st.scan, st.node, ep.goal))
+    targets = jnp.where(active, targets, IGNORE_ID)
+    ce = cross_entropy_sum(logits, targets)
+
+    if agent_config.force_max_steps:
+        frozen_greedy = frozen.at[:, 0].set(jnp.where(t < T - 1, -jnp.inf, frozen[:, 0]))
+    else:
+        frozen_greedy = frozen
+    greedy = jnp.argmax(frozen_greedy, -1).astype(jnp.int32)
+    if k_sample is None:   # no key: argmax only (a sampled action would need one)
+        sampled = greedy
+    else:
+        sampled = jax.random.categorical(k_sample, frozen, -1).astype(jnp.int32)
+    actions = jnp.where(is_teacher, targets, jnp.where(is_argmax, greedy, sampled))
+    actions = jnp.where(active, jnp.maximum(actions, 0), 0)
+    # argmax (evaluation) stops at action 0; training rollouts stop at the ground-truth goal
+    a_t_stop = jnp.where(is_argmax, actions == 0, at_goal)
+    stop = a_t_stop | nav["no_vp_left"] | (t == T - 1)
+    res = gm.act(m, nav, actions, stop, active)
+    st = E.move_to(W, st, res["target_ids"], res["prev_ids"])
+    moved = moved | (res["target_ids"] >= 0)
+    cam_h, cam_e = E.camera_angles(st)
+    heading = jnp.where(moved, cam_h, heading)
+    elevation = jnp.where(moved, cam_e, elevation)
+    ys = {
+        "logits": logits, "targets": targets, "actions": actions, "active": active, "ce": ce,
+        "move_ids": res["move_ids"], "jump_ids": res["jump_ids"], "stop_ids": res["stop_ids"],
+        "gmap_vp_ids": nav["gmap_vp_ids"], "obj_targets": obj_tgt, "og_ce": og_ce, "stop_og": res["stop_og"],
+        "beyond_plan": beyond_plan,
+    }
+    return StepState(m, st, heading, elevation, moved), ys
+
+
+def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentEnv,
+             model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool,
+             plan: tuple[int, ...] | None = None) -> RolloutOutput:
+    """The rollout with the mode (index into MODES) and the IL weight as traced scalars: begin_episodes,
+    then navigation_step over the steps (how the step loop is compiled: ``AgentConfig``'s speed options),
+    then the losses.
+
+    plan: the teacher plan (``AgentConfig.teacher_map_widths``), only for teacher mode (``_teacher_plan``):
+    len(plan) steps are run (the outputs padded to max_action_len like skipped steps), step t's coarse
+    encoder on plan[t] GraphMap slots."""
+    T = agent_config.max_action_len
+    K = T if plan is None else len(plan)   # steps run
+    r_ctx, r_steps = jax.random.split(rng)
+    step_keys = jax.random.split(r_steps, T)
+    ep, carry, align_loss = begin_episodes(params, batch, r_ctx, env=env, model_config=model_config,
+                                           agent_config=agent_config, train=train)
+    item_mask = ep.item_mask
 
     def step(carry, xs):
-        m, st, heading, elevation, moved = carry
         t, key = xs
-        k_drop, k_pano, k_nav, k_sample = jax.random.split(key, 4)
-        if not train:
-            k_drop = k_pano = k_nav = None
-        active = ~st.ended
-        o = E.observe_duet(W, view_feats, st, model_config.angle_feat_size)
-        view_fts = layers.dropout(o.view_img_fts, agent_config.feat_dropout, k_drop)
-        if reverie:
-            view_index = 0   # REVERIE panoramas (views + objects) keep their full width
-            k_drop_obj = None if k_drop is None else jax.random.fold_in(k_drop, 1)
-            obj_fts, obj_lens, obj_ids, loc_fts, nav_types = _observe_objects(
-                objects, W, st, o, heading, elevation, model_config.angle_feat_size)
-            obj_fts = layers.dropout(obj_fts, agent_config.feat_dropout, k_drop_obj)  # drop_env on objects too
-            pano, pano_masks = duet.encode_panorama(params, view_fts, loc_fts, nav_types, o.view_lens,
-                                                    model_config, obj_img_fts=obj_fts, obj_lens=obj_lens, rng=k_pano)
-        else:
-            nav_types = o.nav_types
-            # the panorama (and below the fine encoder) on the smallest compiled width that holds the
-            # batch's views; the padded rows come back as zeros (masked everywhere downstream)
-            view_widths = agent_config.view_widths(o.loc_fts.shape[1], train)
-            view_index = _bucket_index(_across_batch_max(o.view_lens), view_widths)
+        return navigation_step(params, ep, carry, t, key, mode_code, env=env, model_config=model_config,
+                               agent_config=agent_config, train=train, plan=plan)
 
-            def panorama(width, view_fts, loc_fts, nav_types, view_lens, rng):
-                return duet.encode_panorama(params, view_fts[:, :width], loc_fts[:, :width], nav_types[:, :width],
-                                            view_lens, model_config, rng=rng)
-            pano, pano_masks = _cropped(panorama, view_widths, view_index, o.loc_fts.shape[1],
-                                        (view_fts, o.loc_fts, nav_types, o.view_lens, k_pano),
-                                        remat=agent_config.remats_buckets(train))
-        m = gm.update_graph(m, W.positions[st.scan], st.node, o.candidates.nodes, active)
-        m = gm.update_node_embeds(m, t, pano, pano_masks, active)
-        # gmap / vp position features use the agent's heading: the camera's (the snapped start heading
-        # before the first move), or under start_heading 'unsnapped' the episode's until the first move
-        nav = gm.navigation_inputs(m, heading, elevation, pano, pano_masks, nav_types)
-        if plan is not None:   # the plan's width of this step (of every step in a rolled loop)
-            width_cap = min(full_width, plan[t] if isinstance(t, int) else max(plan))
-        else:
-            width_cap = map_width_cap(t, W.cand_nodes.shape[-1], full_width) if isinstance(t, int) else None
-        # a width below the batch's nodes would crop used nodes: flagged, never silent
-        beyond_plan = active & (1 + m.num_nodes > (full_width if width_cap is None else width_cap))
-        logits, obj_logits = _navigate_bucketed(params, ctx, nav, m.num_nodes, view_index, lad_imaginations, k_nav,
-                                                reverie=reverie, model_config=model_config,
-                                                agent_config=agent_config, train=train, width_cap=width_cap)
-        frozen = jax.lax.stop_gradient(logits)
-        if reverie:
-            # the predicted object at this node: argmax of the object logits over its objects
-            # obj_logits: -inf off the object slots 1 + view_len + k
-            k_best = jnp.argmax(jax.lax.stop_gradient(obj_logits), -1) - 1 - o.view_lens
-            k_best = jnp.clip(k_best, 0, obj_ids.shape[1] - 1)
-            og = jnp.where(obj_lens > 0, jnp.take_along_axis(obj_ids, k_best[:, None], 1)[:, 0], -1)
-            m = gm.record_stop_scores(m, t, jax.nn.softmax(frozen, -1)[:, 0], active, og=og)
-            obj_tgt = jnp.where(active, object_targets(st.node, batch.end_vps, batch.obj_id, obj_ids, obj_lens,
-                                                       o.view_lens), IGNORE_ID)
-            og_ce = cross_entropy_sum(obj_logits, obj_tgt)
-            at_goal = jnp.any((batch.end_vps == st.node[:, None]) & (batch.end_vps >= 0), -1)
-            # REVERIE's _teacher_action: the spl expert under teacher forcing too
-            targets = spl_expert_targets(nav, W, st.scan, st.node, goal)
-        else:
-            m = gm.record_stop_scores(m, t, jax.nn.softmax(frozen, -1)[:, 0], active)
-            obj_tgt = jnp.full((B,), IGNORE_ID, jnp.int32)
-            og_ce = jnp.zeros((), logits.dtype)
-            at_goal = st.node == goal
-            # teacher: the next ground-truth viewpoint; sample / argmax: the spl expert
-            targets = jnp.where(is_teacher, teacher_targets(nav, t, gt_path, gt_len),
-                                spl_expert_targets(nav, W, st.scan, st.node, goal))
-        targets = jnp.where(active, targets, IGNORE_ID)
-        ce = cross_entropy_sum(logits, targets)
-
-        if agent_config.force_max_steps:
-            frozen_greedy = frozen.at[:, 0].set(jnp.where(t < T - 1, -jnp.inf, frozen[:, 0]))
-        else:
-            frozen_greedy = frozen
-        greedy = jnp.argmax(frozen_greedy, -1).astype(jnp.int32)
-        sampled = jax.random.categorical(k_sample, frozen, -1).astype(jnp.int32)
-        actions = jnp.where(is_teacher, targets, jnp.where(is_argmax, greedy, sampled))
-        actions = jnp.where(active, jnp.maximum(actions, 0), 0)
-        # argmax (evaluation) stops at action 0; training rollouts stop at the ground-truth goal
-        a_t_stop = jnp.where(is_argmax, actions == 0, at_goal)
-        stop = a_t_stop | nav["no_vp_left"] | (t == T - 1)
-        res = gm.act(m, nav, actions, stop, active)
-        st = E.move_to(W, st, res["target_ids"], res["prev_ids"])
-        moved = moved | (res["target_ids"] >= 0)
-        cam_h, cam_e = E.camera_angles(st)
-        heading = jnp.where(moved, cam_h, heading)
-        elevation = jnp.where(moved, cam_e, elevation)
-        ys = {
-            "logits": logits, "targets": targets, "actions": actions, "active": active, "ce": ce,
-            "move_ids": res["move_ids"], "jump_ids": res["jump_ids"], "stop_ids": res["stop_ids"],
-            "gmap_vp_ids": nav["gmap_vp_ids"], "obj_targets": obj_tgt, "og_ce": og_ce, "stop_og": res["stop_og"],
-            "beyond_plan": beyond_plan,
-        }
-        return (m, st, heading, elevation, moved), ys
-
-    carry = (m, st, heading0, elevation0, jnp.zeros((B,), bool))
     xs = (jnp.arange(K, dtype=jnp.int32), step_keys[:K])
     if agent_config.skips_ended_steps(train):
         # The original breaks out of its loop once every episode has ended; a step with no active
@@ -827,7 +892,7 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
 
         def step_fn(carry, x):
             t, key = x   # t closed over, not an operand: a Python int stays static in the unrolled loop
-            return jax.lax.cond(_across_batch_any(~carry[1].ended), lambda c, k: step(c, (t, k)),
+            return jax.lax.cond(_across_batch_any(~carry.env.ended), lambda c, k: step(c, (t, k)),
                                 lambda c, k: skip(c, None), carry, key)
     else:
         step_fn = step
@@ -840,9 +905,10 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
         for t in range(K):
             carry, y = step_fn(carry, (t, step_keys[t]))
             per_step.append(y)
-        (m, st, _, _, _), ys = carry, jax.tree.map(lambda *y: jnp.stack(y), *per_step)
+        ys = jax.tree.map(lambda *y: jnp.stack(y), *per_step)
     else:
-        (m, st, _, _, _), ys = jax.lax.scan(step_fn, carry, xs)
+        carry, ys = jax.lax.scan(step_fn, carry, xs)
+    m, st = carry.graph_map, carry.env
     # the plan: an episode still going after its last step, or a step wider than planned
     plan_exceeded = jnp.any(ys.pop("beyond_plan"), 0) | (item_mask & ~st.ended)
     if K < T:   # steps the plan does not run: what a skipped step outputs

@@ -1,0 +1,181 @@
+"""Continuous batching of DUET-Imagine's argmax rollouts: a finished episode's slot takes the next episode
+at once, so no step is spent on episodes that have already stopped.
+
+    runner = ContinuousArgmax(env=env, model_config=config, agent_config=agent)
+    for meta, output in runner.run(params, batches):   # batches: (AgentBatch, BatchMeta) of one shape
+        records += duet_agent.predictions(output, world, meta)
+
+Why: a batched rollout (``duet_agent.rollout``) runs until the longest episode of its batch stops, as
+the original does; an episode takes 1 to 15 decisions (on R2R val_unseen a random DUET-Imagine makes 6.1
+on average, the longest of a batch of 8 11.2), so about half of a batch's step work is for episodes that
+already ended. Here the batch is a pool of slots: every slot is at its own step (``navigation_step``
+with one step index per item), and between two steps the host hands the slots whose episode ended to
+the next episodes. Each episode's context (language + imaginations + alignment, ``begin_episodes``) is
+still computed once, in full batches: the next batch is begun as soon as the previous one's episodes
+have all been given a slot.
+
+What an episode computes does not depend on the schedule: the same ``begin_episodes`` and
+``navigation_step`` on its own inputs, padded to the same text / imagination widths (every batch a
+runner gets has one shape; ``train/evaluation.py`` groups a split by text bucket). The bucketed
+encoders (``AgentConfig.map_buckets`` / ``view_buckets``) choose their widths from the pool's current
+slots instead of a fixed batch, as they choose them from a batch in the batched rollout: results are the
+same (tests/test_predict.py compares every trajectory of a split with the batched rollout's).
+
+Argmax (evaluation) only: training rollouts have a gradient through the whole episode.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Iterable, Iterator
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from imaginejax.agents import duet_agent as A
+from imaginejax.agents.batching import AgentBatch, BatchMeta
+from imaginejax.errors import ConfigError
+from imaginejax.models import duet
+
+ARGMAX = A.MODES.index("argmax")
+
+
+def _begin(params, batch, *, env, model_config, agent_config):
+    ep, state, _ = A.begin_episodes(params, batch, None, env=env, model_config=model_config,
+                                    agent_config=agent_config, train=False)
+    return ep, state
+
+
+def _step(params, ep, state, t, *, env, model_config, agent_config):
+    state, ys = A.navigation_step(params, ep, state, t, None, ARGMAX, env=env, model_config=model_config,
+                                  agent_config=agent_config, train=False)
+    out = {k: ys[k] for k in ("move_ids", "jump_ids", "stop_ids", "stop_og", "active")}
+    out.update(ended=state.env.ended, overflow=state.graph_map.overflow, invalid=state.env.invalid,
+               node=state.env.node)
+    return state, out
+
+
+def _refill(pool, new, src, fresh):
+    """Slot s takes row src[s] of ``new`` where fresh[s]; every leaf has the slots as its first axis."""
+    def one(p, n):
+        f = fresh.reshape(fresh.shape + (1,) * (p.ndim - 1))
+        return jnp.where(f, jnp.take(n, src, axis=0), p)
+    return jax.tree.map(one, pool, new)
+
+
+# env is an argument, not a closure: it is a pytree of device arrays (hashing it would be wrong)
+_begin_jit = jax.jit(_begin, static_argnames=("model_config", "agent_config"))
+_step_jit = jax.jit(_step, static_argnames=("model_config", "agent_config"))
+_refill_jit = jax.jit(_refill)
+
+
+@dataclasses.dataclass
+class _Episode:
+    """One episode's per-step outputs, collected on the host while it holds a slot."""
+
+    batch_meta: BatchMeta
+    row: int                     # its row in the batch it was begun in
+    move_ids: list = dataclasses.field(default_factory=list)
+    jump_ids: list = dataclasses.field(default_factory=list)
+    stop_ids: list = dataclasses.field(default_factory=list)
+    stop_og: list = dataclasses.field(default_factory=list)
+    active: list = dataclasses.field(default_factory=list)
+
+
+class ContinuousArgmax:
+    """Argmax rollouts of many batches of one shape through a pool of ``batch_size`` slots."""
+
+    def __init__(self, *, env: A.AgentEnv, model_config: duet.DuetConfig, agent_config: A.AgentConfig,
+                 place: Callable[[AgentBatch], AgentBatch] | None = None):
+        A._check_static(model_config, agent_config, "argmax")
+        self.env, self.model_config, self.agent_config = env, model_config, agent_config
+        self.place = place or (lambda b: b)   # e.g. parallel.shard_batch over a mesh
+
+    def _kw(self):
+        return dict(env=self.env, model_config=self.model_config, agent_config=self.agent_config)
+
+    def run(self, params, batches: Iterable[tuple[AgentBatch, BatchMeta]]) -> Iterator[tuple[BatchMeta, A.RolloutOutput]]:
+        """Yield (meta, output) per finished episode: a one-episode BatchMeta and a host RolloutOutput of
+        shape (T, 1, ...) holding what decoding needs (moves, jumps, stop node, predicted object, the
+        overflow / invalid flags); episodes come out in the order they finish."""
+        T = self.agent_config.max_action_len
+        batches = iter(batches)
+        shape = None
+
+        def begin_next():
+            nonlocal shape
+            try:
+                batch, meta = next(batches)
+            except StopIteration:
+                return None
+            A._check_reverie(self.env, batch, self.model_config)
+            A.check_token_ids(batch, self.model_config)
+            this = tuple(np.shape(x) for x in batch)
+            if shape is not None and this != shape:
+                raise ConfigError("ContinuousArgmax.run: every batch of one run must have the same shapes "
+                                  f"(first {shape}, now {this}); group the episodes by bucket first")
+            shape = this
+            ep, state = _begin_jit(params, self.place(batch), **self._kw())
+            # [device inputs, device state, rows not yet given a slot, meta]
+            return [ep, state, list(range(meta.size)), meta]
+
+        queue = begin_next()
+        if queue is None:
+            return
+        # the first begun batch is the pool; its padding rows are ended slots, refilled below
+        pool_ep, pool_state, rows, meta0 = queue
+        B = shape[0][0]   # slots: the batch size (txt_ids is (B, L))
+        slots = [_Episode(meta0, r) if r < meta0.size else None for r in range(B)]
+        queue = begin_next()
+        t = np.zeros((B,), np.int32)
+        while True:
+            # hand free slots to the next episodes, beginning further batches as needed
+            free = [s for s in range(B) if slots[s] is None]
+            while free and queue is not None:
+                ep_new, st_new, rows, meta = queue
+                take = min(len(free), len(rows))
+                src = np.zeros((B,), np.int32)
+                fresh = np.zeros((B,), bool)
+                for s, r in zip(free[:take], rows[:take]):
+                    src[s], fresh[s] = r, True
+                    slots[s] = _Episode(meta, r)
+                    t[s] = 0
+                pool_ep, pool_state = _refill_jit((pool_ep, pool_state), (ep_new, st_new), src, fresh)
+                free, queue[2] = free[take:], rows[take:]
+                if not queue[2]:
+                    queue = begin_next()
+            if all(s is None for s in slots):
+                return
+            pool_state, out = _step_jit(params, pool_ep, pool_state, jnp.asarray(t), **self._kw())
+            out = jax.tree.map(np.asarray, jax.device_get(out))
+            for s, e in enumerate(slots):
+                if e is None:
+                    continue
+                for k in ("move_ids", "jump_ids", "stop_ids", "stop_og", "active"):
+                    getattr(e, k).append(out[k][s])
+                t[s] += 1
+                if out["ended"][s] or t[s] >= T:
+                    yield self._finish(e, out, s, T)
+                    slots[s] = None
+
+    @staticmethod
+    def _finish(e: _Episode, out: dict, s: int, T: int) -> tuple[BatchMeta, A.RolloutOutput]:
+        n = len(e.move_ids)
+
+        def steps(values, fill):
+            a = np.stack(values)[:, None]
+            pad = np.full((T - n,) + a.shape[1:], fill, a.dtype)
+            return np.concatenate([a, pad])
+
+        m = e.batch_meta
+        meta = BatchMeta(instr_ids=(m.instr_ids[e.row],), scans=(m.scans[e.row],), start_vps=(m.start_vps[e.row],),
+                         text_len=m.text_len, num_imaginations=m.num_imaginations)
+        stop_ids, stop_og = steps(e.stop_ids, -1), steps(e.stop_og, -1)
+        output = A.RolloutOutput(
+            logits=None, targets=None, actions=None, active=steps(e.active, False), ce=None,
+            move_ids=steps(e.move_ids, -1), jump_ids=steps(e.jump_ids, -1), gmap_vp_ids=None,
+            final_node=out["node"][s:s + 1], stop_node=np.max(stop_ids, 0),
+            overflow=out["overflow"][s:s + 1], plan_exceeded=np.zeros((1,), bool), invalid=out["invalid"][s:s + 1],
+            obj_targets=None, og_ce=None, pred_objid=np.max(stop_og, 0),
+            il_loss=None, og_loss=None, align_loss=None, contrastive_loss=None, loss=None)
+        return meta, output
