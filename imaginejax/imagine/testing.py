@@ -1,4 +1,5 @@
-"""A tiny, random-weight SDXL pipeline built from configs, fully offline (tests and demos).
+"""A tiny, random-weight SDXL pipeline and a tiny OWLv2 detector built from configs, fully offline (tests
+and demos).
 
 Nothing is downloaded: the two CLIP BPE tokenizers get a byte-level vocabulary written here (the 256
 byte-unicode symbols, the same with the end-of-word mark, a few merges and the two special tokens),
@@ -80,4 +81,39 @@ def build_tiny_sdxl(seed: int = 0):
 def save_tiny_sdxl(folder: str | Path, seed: int = 0) -> Path:
     folder = Path(folder)
     build_tiny_sdxl(seed).save_pretrained(folder)
+    return folder
+
+
+def save_tiny_owlv2(folder: str | Path, seed: int = 0, *, image_size: int = 64) -> Path:
+    """A random-weight Owlv2ForObjectDetection (1-layer 32-wide towers, 16x16 patches) with its
+    Owlv2Processor (the byte-level CLIP BPE above, 16-token queries, images resized to ``image_size``),
+    saved with ``save_pretrained`` as ``imagine fidelity --detector`` opens real OWLv2 weights. Weights are
+    drawn at a tenth of the usual scale so the detection probabilities stay off 0 and 1."""
+    import tempfile
+
+    import torch
+    from transformers import CLIPTokenizer, Owlv2Config, Owlv2ForObjectDetection, Owlv2Processor
+    from transformers.models.owlv2 import Owlv2ImageProcessorPil
+
+    folder = Path(folder)
+    torch.manual_seed(seed)
+    with tempfile.TemporaryDirectory() as tmp:
+        vocab, merges = write_clip_bpe(Path(tmp))
+        # OWL-ViT / OWLv2 pad queries with "!", 16 tokens at most
+        tokenizer = CLIPTokenizer(vocab=str(vocab), merges=str(merges), pad_token="!", model_max_length=16)
+    if len(tokenizer) < 500:
+        raise RuntimeError(f"tiny CLIP tokenizer has only {len(tokenizer)} tokens: vocabulary not loaded")
+    config = Owlv2Config(
+        text_config=dict(hidden_size=32, intermediate_size=37, num_attention_heads=4, num_hidden_layers=1,
+                         vocab_size=len(tokenizer), max_position_embeddings=16,
+                         bos_token_id=tokenizer.bos_token_id, eos_token_id=tokenizer.eos_token_id,
+                         pad_token_id=tokenizer.pad_token_id),
+        vision_config=dict(hidden_size=32, intermediate_size=37, num_attention_heads=4, num_hidden_layers=1,
+                           image_size=image_size, patch_size=16),
+        projection_dim=32, initializer_factor=0.1)
+    model = Owlv2ForObjectDetection(config).eval()
+    processor = Owlv2Processor(image_processor=Owlv2ImageProcessorPil(size={"height": image_size, "width": image_size}),
+                               tokenizer=tokenizer)
+    model.save_pretrained(folder)
+    processor.save_pretrained(folder)
     return folder
