@@ -2,7 +2,7 @@
 """The device check: one command for the first lent accelerator (an H100: < 8 minutes), one JSON record.
 
     python benchmarks/device_check.py                 # on the accelerator: full size, writes benchmarks/results/
-    python benchmarks/device_check.py --smoke --out rec.json    # the same code paths on a CPU, tiny, in seconds
+    python benchmarks/device_check.py --smoke --out rec.json    # the same code paths on a CPU, tiny
 
 What it runs (each benchmark run in a process of its own, by benchmarks/duet_speed.py's own functions, so
 peak device memory and RSS are per run):
@@ -30,7 +30,8 @@ default: ``imaginejax data synthesize``'s own default, ``$IMAGINEJAX_DATA`` or `
 ``--smoke``: tiny configs, 3 argmax / 2 teacher steps, every kind at batch 8 in float32 and the bf16 train
 step at batch 16, a 2-scan synthetic val_unseen built from the bundled sample
 world and a tiny random plain DUET (benchmarks/predict_full_scale.py ``checkpoint_config('smoke')``), so
-every code path above runs on a CPU in seconds (tests/test_device_check.py). This is a script, not a test.
+every code path above runs on a CPU (tests/test_device_check.py; 6 minutes on the 2 shared cores at load 7,
+almost all of it compiling: the two tiny train steps ~80 s each). This is a script, not a test.
 """
 from __future__ import annotations
 
@@ -219,7 +220,7 @@ def print_table(runs: dict) -> None:
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--smoke", action="store_true", help="tiny configs, small data: the same code paths on a CPU in seconds")
+    p.add_argument("--smoke", action="store_true", help="tiny configs, small data: the same code paths on a CPU (minutes, mostly compiling)")
     p.add_argument("--large-batch", type=int, default=None, help="the second batch size (default 32; --smoke 16)")
     p.add_argument("--dtypes", default="float32,bfloat16", help="compute dtypes of the train runs")
     p.add_argument("--kinds", default="argmax,teacher,train", help="which runs (argmax, teacher, train)")
