@@ -56,8 +56,8 @@ def world(tmp_path_factory):
     assert len(first) == len(second) == 3
     (root / "generated_flags_val_seen.json").write_text(json.dumps(first))
     (root / "second.json").write_text(json.dumps(second))
-    phrases = {i: [list(dict.fromkeys(phrase_text(s.tokens, sp) for sp in spans)) for spans in filt.noun_phrase_spans(s)]
-               for i, s in segs.items()}
+    phrases = {i: [list(dict.fromkeys(phrase_text(s.tokens, sp) for sp in spans))
+                   for spans in filt.noun_phrase_spans(s)] for i, s in segs.items()}
     return {"root": root, "fgr2r": fgr2r, "segs": segs, "flags": flags, "first": first, "second": second,
             "imagined": imagined, "never": never, "lost": lost, "phrases": phrases,
             "detector": save_tiny_owlv2(root / "tiny-owlv2")}
@@ -165,8 +165,10 @@ def test_limit_kill_and_torn_record_resume_to_the_same_report(world, one_shot, t
     assert main(argv(world, out, "--batch-size", "2", "--limit", "3")) == 0
     partial = json.loads(out.read_text())
     assert partial["complete"] is False and partial["overall"]["scored"] == 3
-    assert partial["overall"]["pending"] == 9 and partial["overall"]["rate"] == 100.0 * partial["overall"]["detected"] / 3
-    assert [e["reason"] for e in partial["imaginations"] if e["status"] == "pending"] == [fidelity.REASONS["pending"]] * 9
+    c = partial["overall"]
+    assert c["pending"] == 9 and c["rate"] == 100.0 * c["detected"] / 3
+    pending = [e["reason"] for e in partial["imaginations"] if e["status"] == "pending"]
+    assert pending == [fidelity.REASONS["pending"]] * 9
     assert len(_records(out)) == 3
 
     n = [0]
@@ -236,7 +238,8 @@ def test_bad_input_is_one_error_line(world, tmp_path, capsys):
         (argv(world, out, flags=flags(tmp_path / "broken.json")), "cannot read flags file"),
         (argv(world, out, flags=flags(tmp_path / "unknown.json")), "instruction 9999_0 is not in the sub-instruction"),
         (argv(world, out, flags=flags(tmp_path / "short.json")),
-         f"instruction {some} has {len(world['flags'][some]) - 1} flags but {len(world['flags'][some])} sub-instructions"),
+         f"instruction {some} has {len(world['flags'][some]) - 1} flags but {len(world['flags'][some])} "
+         "sub-instructions"),
         (argv(world, tmp_path / "report.txt"), "--out " + str(tmp_path / "report.txt") + ": a FILE.json name"),
         (argv(world, out, "--threshold", "1.5"), "--threshold 1.5: a probability in [0, 1]"),
         (argv(world, out, "--query-template", "a photo"), "has no '{phrase}' placeholder"),

@@ -7,10 +7,12 @@ table: the share of imaginations in which an open-vocabulary detector finds the 
 For every imagination (a sub-instruction flagged 'True' in a flags file, drawn by `imagine generate`), the
 detector is asked for each of the sub-instruction's noun phrases; a phrase's score is the detector's highest
 probability for it over all its boxes, the imagination's score the highest over its phrases (the phrase is
-recorded), and the noun phrase counts as present when that score is >= ``--threshold``. Per split (one
-flags file each) the report gives the rate of the paper's table, ``100 * detected / scored`` (a
-percentage), with the counts, and every imagination of every flags file once, with its phrases, scores,
-the best box, or the reason it was not scored:
+recorded), and the noun phrase counts as present when that score is >= ``--threshold`` (that score is
+the top box score of transformers' ``post_process_object_detection``, the phrase that box's label; it
+keeps boxes > threshold, this counts >= threshold). Per split (one flags file each) the report gives the
+rate of the paper's table, ``100 * detected / scored`` (a percentage), with the counts, and every
+imagination of every flags file once, with its phrases, scores, the best box, or the reason it was not
+scored:
 
 * ``no_image``: the folder's manifests have no record of it (its shard not generated yet, or failed);
 * ``image_file_missing``: a manifest records it but the file is gone;
@@ -496,12 +498,12 @@ def format_table(report: dict) -> str:
 
 def add_arguments(p) -> None:
     g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--fgr2r", action="append", metavar="FILE", help="FG-R2R annotation file (new_instructions); repeat for "
-                   "several splits")
-    g.add_argument("--reverie", action="append", metavar="FILE", help="REVERIE annotation file (whole instruction = one "
-                   "sub-instruction); repeatable")
-    g.add_argument("--instructions", action="append", metavar="FILE", help="JSON {instr_id: text}, segmented by the rule-based "
-                   "segmenter; repeatable")
+    g.add_argument("--fgr2r", action="append", metavar="FILE",
+                   help="FG-R2R annotation file (new_instructions); repeat for several splits")
+    g.add_argument("--reverie", action="append", metavar="FILE",
+                   help="REVERIE annotation file (whole instruction = one sub-instruction); repeatable")
+    g.add_argument("--instructions", action="append", metavar="FILE",
+                   help="JSON {instr_id: text}, segmented by the rule-based segmenter; repeatable")
     p.add_argument("--images", required=True, help="output folder of `imagine generate`")
     p.add_argument("--flags", required=True, action="append", metavar="[SPLIT=]FILE",
                    help="flags JSON the images were generated for, one per split (the split: SPLIT=, else read "
