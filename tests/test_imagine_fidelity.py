@@ -184,7 +184,7 @@ def test_limit_kill_and_torn_record_resume_to_the_same_report(world, one_shot, t
     with open(fidelity.records_path(out), "a") as f:
         f.write('{"instr_id": "5593_1", "ind')                     # a kill during the append
     capsys.readouterr()
-    assert main(argv(world, out, "--batch-size", "2")) == 0
+    assert main(argv(world, out, "--batch-size", "2", "--workers", "3")) == 0    # threads: the same pixels
     assert "7 scored now, 5 from" in capsys.readouterr().out
     assert out.read_bytes() == one_shot.read_bytes()
     assert _records(out) == _records(one_shot)                         # torn line dropped, nothing twice
@@ -243,6 +243,9 @@ def test_bad_input_is_one_error_line(world, tmp_path, capsys):
         (argv(world, tmp_path / "report.txt"), "--out " + str(tmp_path / "report.txt") + ": a FILE.json name"),
         (argv(world, out, "--threshold", "1.5"), "--threshold 1.5: a probability in [0, 1]"),
         (argv(world, out, "--query-template", "a photo"), "has no '{phrase}' placeholder"),
+        (argv(world, out, "--batch-size", "0"), "--batch-size must be >= 1, got 0"),
+        (argv(world, out, "--workers", "0"), "--workers must be >= 1, got 0"),
+        (argv(world, out, "--limit", "0"), "--limit must be >= 1, got 0"),
     ]
     for args, says in cases:
         _fails(capsys, args, says, out if "report.txt" not in says else tmp_path / "report.txt")

@@ -65,6 +65,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -293,31 +294,44 @@ class OwlDetector:
             self._model = model.to(self.device).eval()
         return self._model
 
+    def pixels(self, image):
+        """(1, 3, S, S) pixel values of one PIL RGB image (the processor's padding to a square and resize);
+        an image's pixels do not depend on the other images of its batch, so threads make them apart."""
+        return self.processor.image_processor(images=[image], return_tensors="pt")["pixel_values"]
+
     def score(self, images: list, queries: list[list[str]]) -> list[tuple[list[float], list[list[float]]]]:
         """Per image (PIL, RGB): for each of its queries, (highest probability over the boxes, that box
         [x0, y0, x1, y1] in the image's pixels), as two lists."""
         import torch
 
+        return self.score_pixels(torch.cat([self.pixels(im) for im in images]),
+                                 [(im.width, im.height) for im in images], queries)
+
+    def score_pixels(self, pixel_values, sizes: list[tuple[int, int]],
+                     queries: list[list[str]]) -> list[tuple[list[float], list[list[float]]]]:
+        """:meth:`score` of images given as their stacked :meth:`pixels` and their (width, height)."""
+        import torch
+
         model = self.model
-        inputs = self.processor(text=queries, images=images, return_tensors="pt", truncation=True)
+        inputs = dict(self.processor(text=queries, return_tensors="pt", truncation=True))
         inputs = {k: v.to(self.device) for k, v in inputs.items()}
-        inputs["pixel_values"] = inputs["pixel_values"].to(model.dtype)
+        inputs["pixel_values"] = pixel_values.to(self.device, model.dtype)
         with torch.inference_mode():
             out = model(**inputs)
         probs = torch.sigmoid(out.logits.float())           # (B, boxes, max queries): padded queries past each image's
         best, arg = probs.max(dim=1)                        # (B, max queries)
         boxes = out.pred_boxes.float()                      # (B, boxes, 4): cx, cy, w, h of the padded square
         result = []
-        for b, (img, q) in enumerate(zip(images, queries)):
+        for b, ((width, height), q) in enumerate(zip(sizes, queries)):
             n = len(q)
             # the processor pads each image to a square at the bottom and the right before resizing it
-            side = float(max(img.width, img.height))
+            side = float(max(width, height))
             cx, cy, w, h = boxes[b, arg[b, :n]].unbind(-1)
             xyxy = torch.stack([(cx - w / 2).clamp(0, 1) * side, (cy - h / 2).clamp(0, 1) * side,
                                 (cx + w / 2).clamp(0, 1) * side, (cy + h / 2).clamp(0, 1) * side], -1)
-            xyxy[:, 0::2] = xyxy[:, 0::2].clamp(max=img.width)
-            xyxy[:, 1::2] = xyxy[:, 1::2].clamp(max=img.height)
-            result.append(([float(s) for s in best[b, :n].tolist()],
+            xyxy[:, 0::2] = xyxy[:, 0::2].clamp(max=width)
+            xyxy[:, 1::2] = xyxy[:, 1::2].clamp(max=height)
+            result.append(([float(v) for v in best[b, :n].tolist()],
                            [[round(float(v), 2) for v in row] for row in xyxy.tolist()]))
         return result
 
@@ -383,15 +397,28 @@ def _load_image(images, im: Imagination):
         raise DataError(f"{images.folder / im.image}: not a readable image ({exc})") from None
 
 
+def default_workers() -> int:
+    return max(1, min(8, os.cpu_count() or 1))
+
+
 def score_imaginations(imaginations: Sequence[Imagination], images, detector, log: RecordLog, *,
                        batch_size: int = DEFAULT_BATCH_SIZE, limit: int | None = None, progress: bool = True,
+                       workers: int | None = None,
                        after_record: Callable[[dict], None] | None = None) -> tuple[dict, dict]:
     """Score the ready imaginations that have no valid record yet (at most ``limit``), in the fixed batches
-    of the module docstring; returns (all records by key, this run's counts)."""
+    of the module docstring; returns (all records by key, this run's counts). ``workers`` threads read,
+    check and preprocess the images of the next two batches while the detector scores one."""
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    import torch
     from tqdm import tqdm
 
     if batch_size < 1:
         raise ConfigError(f"--batch-size must be >= 1, got {batch_size}")
+    workers = default_workers() if workers is None else workers
+    if workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
     log.repair()
     records = log.read()
     want = detector.settings
@@ -402,18 +429,34 @@ def score_imaginations(imaginations: Sequence[Imagination], images, detector, lo
                               f"detector settings {diff} (recorded, now); use another --out")
     ready = [im for im in imaginations if im.status == "ready"]
     done = sum(_valid(records.get(im.key), im) for im in ready)
+    # the whole batch of a missing record, the records it has included: the same batch as a run in one go
+    work = iter([b for b in (ready[i:i + batch_size] for i in range(0, len(ready), batch_size))
+                 if not all(_valid(records.get(im.key), im) for im in b)])
+
+    def prepare(im):
+        img = _load_image(images, im)
+        return (img.width, img.height), detector.pixels(img)
+
     made = 0
     bar = tqdm(total=len(ready), initial=done, unit="img", desc="imagine fidelity", disable=not progress,
                dynamic_ncols=True)
+    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="fidelity")
+    queue: deque = deque()
+
+    def submit():
+        batch = next(work, None)
+        if batch is not None:
+            queue.append((batch, [pool.submit(prepare, im) for im in batch]))
+
     try:
-        for start in range(0, len(ready), batch_size):
-            if limit is not None and made >= limit:
-                break
-            batch = ready[start:start + batch_size]
-            if all(_valid(records.get(im.key), im) for im in batch):
-                continue
-            # the whole batch, the records it has included: the same batch as a run in one go
-            results = detector.score([_load_image(images, im) for im in batch], [list(im.queries) for im in batch])
+        submit()
+        submit()
+        while queue and (limit is None or made < limit):
+            batch, futures = queue.popleft()
+            submit()
+            prepared = [f.result() for f in futures]
+            results = detector.score_pixels(torch.cat([p for _, p in prepared]), [s for s, _ in prepared],
+                                            [list(im.queries) for im in batch])
             for im, (scores, boxes) in zip(batch, results):
                 if _valid(records.get(im.key), im):
                     continue
@@ -428,6 +471,7 @@ def score_imaginations(imaginations: Sequence[Imagination], images, detector, lo
                 if after_record is not None:
                     after_record(rec)
     finally:
+        pool.shutdown(wait=True, cancel_futures=True)
         bar.close()
     return records, {"scored_now": made, "reused": done}
 
@@ -521,6 +565,8 @@ def add_arguments(p) -> None:
     p.add_argument("--query-template", default=DEFAULT_QUERY_TEMPLATE,
                    help="text asked for each noun phrase, with {phrase}")
     p.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE, help="images per detector call")
+    p.add_argument("--workers", type=int, default=None, help="threads that read and preprocess the next batches' "
+                   "images (default: the CPU count, at most 8)")
     p.add_argument("--limit", type=int, default=None,
                    help="score at most N imaginations in this run (the report lists the rest as pending)")
     p.add_argument("--device", default="auto", help="torch device (auto: cuda when available, else cpu)")
@@ -544,6 +590,8 @@ def run(args, *, after_record: Callable[[dict], None] | None = None) -> int:
         raise ConfigError(f"--batch-size must be >= 1, got {args.batch_size}")
     if args.limit is not None and args.limit < 1:
         raise ConfigError(f"--limit must be >= 1, got {args.limit}")
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
     if "{phrase}" not in args.query_template:
         raise ConfigError(f"--query-template {args.query_template!r} has no '{{phrase}}' placeholder")
     try:
@@ -572,7 +620,7 @@ def run(args, *, after_record: Callable[[dict], None] | None = None) -> int:
     with output_lock(out, "imagine fidelity --out", inside=False):
         records, counts = score_imaginations(imaginations, images, detector, log, batch_size=args.batch_size,
                                              limit=args.limit, progress=not args.no_progress,
-                                             after_record=after_record)
+                                             workers=args.workers, after_record=after_record)
         report = make_report(imaginations, records, threshold=args.threshold, flags=flags, meta=meta)
         atomic_write_json(out, report, indent=1)
     print(format_table(report))
