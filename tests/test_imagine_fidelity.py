@@ -270,3 +270,28 @@ def test_records_of_another_detector_are_refused(world, one_shot, tmp_path, caps
     args[args.index("--detector") + 1] = str(save_tiny_owlv2(tmp_path / "other", seed=1))
     _fails(capsys, args, "was scored with other detector settings", out)
     assert fidelity.records_path(out).read_bytes() == before
+
+
+def test_a_changed_image_and_a_second_writer_are_refused(world, one_shot, tmp_path, capsys):
+    import subprocess
+    import sys
+
+    folder = tmp_path / "imag"
+    shutil.copytree(world["root"] / "imag", folder)
+    scored = next(e for e in json.loads(one_shot.read_text())["imaginations"] if e["status"] == "scored")
+    (folder / scored["image"]).write_bytes((folder / scored["image"]).read_bytes()[:-1] + b"\0")
+    out = tmp_path / "report.json"
+    args = argv(world, out)
+    args[args.index("--images") + 1] = str(folder)
+    _fails(capsys, args, [str(folder / scored["image"]), "does not match its manifest sha256"], out)
+
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom imaginejax.locking import output_lock\n"
+                               f"with output_lock({str(out)!r}, 'holder', inside=False):\n"
+                               "    print('held', flush=True); time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        _fails(capsys, argv(world, out), [f"{out}: imagine fidelity --out is being written by pid {holder.pid}"], out)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert not fidelity.records_path(out).exists()
