@@ -39,7 +39,7 @@ def world(tmp_path_factory):
     all_flags.write_text(json.dumps(flags))
     assert main(["imagine", "generate", "--fgr2r", str(fgr2r), "--flags", str(all_flags), "--model-dir",
                  str(save_tiny_sdxl(root / "tiny-sdxl")), "--out", str(root / "imag"), "--steps", "2", "--height",
-                 "64", "--width", "64", "--device", "cpu", "--no-progress"]) == 0
+                 "64", "--width", "64", "--device", "cpu", "--batch-size", "16", "--no-progress"]) == 0   # one pipeline call
     imagined = [(i, k) for i, v in flags.items() for k, f in enumerate(v) if f == "True"]
     assert len(imagined) == 15 and sorted(read_manifests(root / "imag")) == sorted(imagined)
     # two imaginations never made (no manifest record, no file), one made and then lost (record, no file)
