@@ -37,9 +37,10 @@ def world(tmp_path_factory):
     flags = filt.flag_segmentations(list(segs.values()))
     all_flags = root / "all_flags.json"
     all_flags.write_text(json.dumps(flags))
+    # the 15 imaginations in one pipeline call
     assert main(["imagine", "generate", "--fgr2r", str(fgr2r), "--flags", str(all_flags), "--model-dir",
                  str(save_tiny_sdxl(root / "tiny-sdxl")), "--out", str(root / "imag"), "--steps", "2", "--height",
-                 "64", "--width", "64", "--device", "cpu", "--batch-size", "16", "--no-progress"]) == 0   # one pipeline call
+                 "64", "--width", "64", "--device", "cpu", "--batch-size", "16", "--no-progress"]) == 0
     imagined = [(i, k) for i, v in flags.items() for k, f in enumerate(v) if f == "True"]
     assert len(imagined) == 15 and sorted(read_manifests(root / "imag")) == sorted(imagined)
     # two imaginations never made (no manifest record, no file), one made and then lost (record, no file)
@@ -126,6 +127,13 @@ def test_every_imagination_reported_once_with_the_detectors_scores(world, one_sh
         probs = torch.sigmoid(model(**inputs).logits).amax(1)
     for b, e in enumerate(batch):
         assert e["scores"] == probs[b, :len(e["queries"])].tolist()
+
+    # a phrase's score does not depend on the other phrases asked with it (why OWLv2: the module docstring)
+    detector = fidelity.OwlDetector(world["detector"], device="cpu")
+    alone = detector.score(images, [[e["queries"][0]] for e in batch])
+    crowded = detector.score(images, [[e["queries"][0], "a red lamp", "the stairs"] for e in batch])
+    assert [a[0][0] for a in alone] == [c[0][0] for c in crowded] == [r["scores"][0] for r in recs[:2]]
+    assert [a[1][0] for a in alone] == [c[1][0] for c in crowded] == [r["boxes"][0] for r in recs[:2]]
 
     # the rates are the fraction of the records, per split and overall
     for name, c in list(report["splits"].items()) + [("all", report["overall"])]:

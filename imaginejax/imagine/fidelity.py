@@ -36,13 +36,14 @@ are maintained in transformers 5.x: the question is, per imagination and per nou
 in the image?", and OWLv2 answers exactly that. It scores every text query on its own: one sigmoid
 probability per (box, query), from a query embedding that sees no other query, so a phrase's score means
 the same whichever other phrases are asked with it, and the max over boxes is that phrase's detection
-score. Grounding DINO scores the tokens of one caption ("the sofa. a lamp."): its phrases attend to each
-other in its text encoder and fusion layers, so a phrase's score changes with the caption around it, and
-it needs a token-to-phrase mapping back (and a caption per phrase to avoid that, at one full image pass
-each). OWLv2 was also self-trained on web-scale image-text data with open-vocabulary noun-phrase
-pseudo-boxes, the kind of queries asked here. The detector the paper itself used is not named in the
-material this project has, so the threshold is a setting (``--threshold``, default 0.1: the transformers
-OWLv2 post-processing default).
+score. Grounding DINO scores the tokens of one caption ("the sofa. a lamp."): its box queries are picked
+by their similarity to any token of the caption and attend to the whole caption in its decoder, so a
+phrase's score changes with the other phrases asked with it; a phrase's score is then a max over its
+tokens, which needs a token-to-phrase map back; and a caption per phrase avoids both only at one full
+image pass per phrase. OWLv2 was also self-trained on web images with pseudo-boxes for the word n-grams
+of their captions, free-form phrases like the noun phrases asked here. The detector the paper itself
+used is not named in the material this project has, so the threshold is a setting (``--threshold``,
+default 0.1: the transformers OWLv2 post-processing default).
 
 **Resumable, crash-safe**: one JSON line per scored imagination is appended (and fsynced) to
 ``OUT.records.jsonl`` beside the report (``--out fidelity.json`` -> ``fidelity.records.jsonl``); a torn
