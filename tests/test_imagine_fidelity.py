@@ -191,10 +191,16 @@ def test_limit_kill_and_torn_record_resume_to_the_same_report(world, one_shot, t
     assert len(_records(out)) == 5
     with open(fidelity.records_path(out), "a") as f:
         f.write('{"instr_id": "5593_1", "ind')                     # a kill during the append
+    orphans = [tmp_path / ".report.json.12345.0123abcd.tmp", tmp_path / ".report.records.jsonl.12345.0123abcd.tmp"]
+    for p in orphans:                                               # a kill during an atomic write
+        p.write_text("{half")
+    keep = tmp_path / ".other.json.12345.0123abcd.tmp"
+    keep.write_text("not ours")
     capsys.readouterr()
     assert main(argv(world, out, "--batch-size", "2", "--workers", "3")) == 0    # threads: the same pixels
     assert "7 scored now, 5 from" in capsys.readouterr().out
     assert out.read_bytes() == one_shot.read_bytes()
+    assert not any(p.exists() for p in orphans) and keep.exists()
     assert _records(out) == _records(one_shot)                         # torn line dropped, nothing twice
 
 
