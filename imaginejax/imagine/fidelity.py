@@ -48,10 +48,9 @@ default 0.1: the transformers OWLv2 post-processing default).
 **Resumable, crash-safe**: one JSON line per scored imagination is appended (and fsynced) to
 ``OUT.records.jsonl`` beside the report (``--out fidelity.json`` -> ``fidelity.records.jsonl``); a torn
 last line (a kill during the append) and a killed write's temp files of the two are removed on the next
-run, and a run scores only the imaginations
-without a record, then writes the whole report atomically from all the records. A record holds the
-scores, not the threshold: another ``--threshold`` on a finished folder re-reads the records and scores
-nothing. A record is reused while its image's sha256 and its queries are the ones asked now (a
+run, and a run scores only the imaginations without a record, then writes the whole report atomically
+from all the records. A record holds the scores, not the threshold: another ``--threshold`` on a finished
+folder re-reads the records and scores nothing. A record is reused while its image's sha256 and its queries are the ones asked now (a
 regenerated image or other noun phrases are scored again); records of another detector (weights,
 configs), image processor or dtype are refused: use another ``--out``.
 
