@@ -569,10 +569,19 @@ def train_flops(step, state, su, key, args) -> dict:
                  for t in range(agent.max_action_len)]
     analytic = F.duet_rollout_flops(su.cfg, BATCH, args.text_len, NUM_SUB, steps, backward=True)
     whole = agent.unrolls_steps(True)
-    return {"xla": cost, "analytic": analytic, "xla_over_analytic": F.agreement(cost.get("xla_flops"), analytic["total"]),
-            "per_call": cost.get("xla_flops") if whole else analytic["total"],
-            "per_call_source": "xla (straight-line program)" if whole else
-            "analytic (XLA counts a rolled step loop's body once)"}
+    out = {"xla": cost, "analytic": analytic, "per_call": cost.get("xla_flops") if whole else analytic["total"],
+           "per_call_source": "xla (straight-line program)" if whole else
+           "analytic (XLA counts a rolled step loop's body once)"}
+    if whole:
+        out["xla_over_analytic"] = F.agreement(cost.get("xla_flops"), analytic["total"])
+    else:   # the rolled program: the per-batch part + one step at its widest width, x3
+        static = F.duet_rollout_flops(su.cfg, BATCH, args.text_len, NUM_SUB, [(P, max(n for _, n in steps))],
+                                      backward=True)
+        out["analytic_static_program"] = static["total"]
+        out["xla_over_analytic"] = F.agreement(cost.get("xla_flops"), static["total"])
+        out["xla_over_analytic_what"] = ("XLA's count of the program / the analytic count of the per-batch part + "
+                                         "one step at the widest width, x3")
+    return out
 
 
 def train_breakdown(su, state, loss_fn, opt, args, spec, clock, key) -> dict:
