@@ -261,6 +261,10 @@ def test_bad_input_is_one_error_line(world, tmp_path, capsys):
         (argv(world, out, "--workers", "0"), "--workers must be >= 1, got 0"),
         (argv(world, out, "--limit", "0"), "--limit must be >= 1, got 0"),
     ]
+    import torch
+
+    if not torch.cuda.is_available():
+        cases.append((argv(world, out, "--device", "cuda"), "--device cuda: torch sees no CUDA device here"))
     for args, says in cases:
         _fails(capsys, args, says, out if "report.txt" not in says else tmp_path / "report.txt")
     images = argv(world, out)

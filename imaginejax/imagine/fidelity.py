@@ -263,7 +263,13 @@ class OwlDetector:
 
         if dtype not in ("float32", "float16", "bfloat16"):
             raise ConfigError(f"--dtype {dtype!r}: use float32, float16 or bfloat16")
+        import torch
+
         self.folder = check_detector_folder(folder)
+        if device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise ConfigError(f"--device {device}: torch sees no CUDA device here (--device cpu, or auto)")
         self.device, self.dtype = device, dtype
         self.sha256 = model_fingerprint(self.folder)[1]
         from transformers import Owlv2Processor
@@ -285,8 +291,6 @@ class OwlDetector:
             import torch
             from transformers import Owlv2ForObjectDetection
 
-            if self.device == "auto":
-                self.device = "cuda" if torch.cuda.is_available() else "cpu"
             try:
                 model = Owlv2ForObjectDetection.from_pretrained(self.folder, local_files_only=True,
                                                                 dtype=getattr(torch, self.dtype))
