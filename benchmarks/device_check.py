@@ -125,7 +125,9 @@ def start_synthesize(args, work: Path, env: dict):
     if (data / "manifest.json").is_file():
         return data, None, None
     source = args.source or (DS.REPO / "imaginejax" / "data" / "assets" / "sample_world" if args.smoke else None)
-    cmd = [sys.executable, "-m", "imaginejax.cli", "data", "synthesize", "--out", str(data), "--splits", VAL_UNSEEN,
+    # JAX_PLATFORMS=cpu: the build never takes device memory from the benchmark runs beside it
+    cmd = ["env", "JAX_PLATFORMS=cpu", sys.executable, "-m", "imaginejax.cli", "data", "synthesize", "--out", str(data),
+           "--splits", VAL_UNSEEN,
            "--no-progress"] + (["--source", str(source)] if source else []) + (SMOKE_SYNTH if args.smoke else [])
     result: dict = {}
 
