@@ -19,9 +19,13 @@ Public API (stable; the train loop codes against it):
                                          vmapped program when both batches have the same shapes
   trajectories(output, world, meta) / predictions(output, world, meta)   host-side decoding
   check_output(output, meta)  ConfigError / DataError for map overflow or impossible moves
+  begin_episodes(params, batch, rng, ...) -> (EpisodeInputs, StepState, align loss)   before step 0
+  navigation_step(params, inputs, state, t, key, mode_code, ...) -> (StepState, step outputs)
+                              one decision; t may be one index per item (agents/continuous.py, where
+                              every slot of the batch is at its own step)
 
-One rollout = language + imagine + align once per episode, then ``lax.scan`` over ``max_action_len``
-steps of: observe (env) -> panorama (drop_env on view features in training) -> GraphMap update ->
+One rollout = ``begin_episodes`` (language + imagine + align once per episode), then ``lax.scan`` of
+``navigation_step`` over ``max_action_len`` steps of: observe (env) -> panorama (drop_env on view features in training) -> GraphMap update ->
 navigation inputs -> navigate -> decision logits -> record the stop probability -> targets
 (teacher: next ground-truth viewpoint, 0 at the goal; sample / argmax: the ``spl`` expert) -> action
 (teacher: the target; argmax; sample: categorical) -> act (teleport along the map path, the stop-time
