@@ -18,22 +18,25 @@ SCRIPT = REPO / "benchmarks" / "device_check.py"
 def record(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("device_check")
     out = tmp / "record.json"
-    proc = subprocess.run([sys.executable, str(SCRIPT), "--smoke", "--out", str(out), "--workdir", str(tmp / "work")],
+    # the fewest compiles that still take every code path: a rolled rollout (argmax; teacher is the same
+    # program with another mode), the straight-line train step in bf16 at the large batch, predict
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--smoke", "--kinds", "argmax,train", "--dtypes", "bfloat16",
+                           "--out", str(out), "--workdir", str(tmp / "work")],
                           cwd=str(REPO), capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert f"JSON record: {out}" in proc.stdout
     return json.loads(out.read_text())
 
 
-pytestmark = pytest.mark.slow   # four tiny DUET programs and a predict compile (~2-4 min on 2 cores)
+pytestmark = pytest.mark.slow   # two tiny DUET programs and a predict compile (~1.5-3 min on 2 cores)
 
 
 def test_record_has_every_run_with_its_figures(record):
     assert record["schema"] == "imaginejax.benchmarks.device_check/1" and record["smoke"] is True
     assert record["machine"]["backend"] == "cpu"
-    assert list(record["runs"]) == ["argmax_float32_b8", "teacher_float32_b8", "train_float32_b8", "train_bfloat16_b16"]
-    expected = {"argmax_float32_b8": ("tiny_argmax", 8, "float32"), "teacher_float32_b8": ("tiny_teacher", 8, "float32"),
-                "train_float32_b8": ("tiny_train", 8, "float32"), "train_bfloat16_b16": ("tiny_train", 16, "bfloat16")}
+    # --smoke runs float32 at batch 8 and bf16 at the large batch only: no float32 train step asked
+    assert list(record["runs"]) == ["argmax_float32_b8", "train_bfloat16_b16"]
+    expected = {"argmax_float32_b8": ("tiny_argmax", 8, "float32"), "train_bfloat16_b16": ("tiny_train", 16, "bfloat16")}
     for name, r in record["runs"].items():
         assert "error" not in r, (name, r)
         assert (r["run"], r["batch"], r["dtype"]) == expected[name]
@@ -48,11 +51,11 @@ def test_record_has_every_run_with_its_figures(record):
         assert full["flops"]["matmul_peak"]["dtype"] == r["dtype"]
         assert math.isclose(full["flops"]["per_call"] / 1e9, r["gflop_per_call"], rel_tol=1e-3)
     # the train step is straight-line code: XLA's count is the FLOPs of a call; the rollouts' loops are not
-    assert record["run_records"]["train_float32_b8"]["flops"]["per_call_source"].startswith("xla")
+    assert record["run_records"]["train_bfloat16_b16"]["flops"]["per_call_source"].startswith("xla")
     assert record["run_records"]["argmax_float32_b8"]["flops"]["per_call_source"].startswith("analytic")
     bf16 = record["run_records"]["train_bfloat16_b16"]
     assert bf16["compute_dtype"] == "bfloat16" and bf16["loss_finite"] is True
-    assert set(record["not_supported"]) == {"argmax_bfloat16", "teacher_bfloat16"}
+    assert set(record["not_supported"]) == {"argmax_bfloat16"}
 
 
 def test_record_has_predict_end_to_end_and_the_targets(record):
@@ -67,5 +70,5 @@ def test_record_has_predict_end_to_end_and_the_targets(record):
     t = record["targets"]
     assert set(t) == {"train_ms_at_batch_8", "bf16_train_device_gb", "predict_val_unseen_s"}
     assert all(v["met"] is None for v in t.values())            # smoke: nothing judged
-    assert t["train_ms_at_batch_8"]["value"] == record["runs"]["train_float32_b8"]["ms_per_batch"]
+    assert t["train_ms_at_batch_8"]["value"] is None                # no float32 train run at batch 8 here
     assert t["predict_val_unseen_s"]["value"] == p["predict_wall_s"]

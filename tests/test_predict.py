@@ -123,6 +123,19 @@ def test_one_and_four_devices_give_identical_trajectories_and_metrics(duet_run, 
                                            rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
+def test_static_batching_gives_the_continuous_trajectories(duet_run, duet_ckpt, world, tmp_path):
+    """--batching static (one rollout per batch until its longest episode stops, as the original) and the
+    default continuous batching (a stopped episode's slot takes the next one) write the same file: the
+    same trajectories, in the same order, and the same metrics."""
+    out = tmp_path / "static"
+    assert _predict(duet_ckpt, world, out, "--devices", "1", "--batch-size", "8", "--batching", "static") == 0
+    for name in (f"trajectories_{SPLIT}.json", f"metrics_{SPLIT}.json", f"per_episode_{SPLIT}.json"):
+        assert (out / name).read_bytes() == (duet_run / name).read_bytes(), name
+    assert _read(out / "predict_log.json")["batching"] == "static"
+    assert _read(duet_run / "predict_log.json")["batching"] == "continuous"
+
+
 @pytest.fixture(scope="module")
 def test_split_dir(tmp_path_factory, world):
     """The sample world with a 'test' split: val_unseen's annotations with the paths cut to the start

@@ -642,6 +642,32 @@ def _navigate_bucketed(params, ctx, nav: dict, num_nodes, view_index, lad_imagin
     return duet.decision_logits(out, model_config), (out["obj_logits"] if reverie else None)
 
 
+def _encode_panorama_bucketed(params, view_fts, o: E.DuetObservation, rng, *, model_config: duet.DuetConfig,
+                              agent_config: AgentConfig, train: bool):
+    """duet.encode_panorama (R2R) on the smallest compiled panorama width that holds the batch's views
+    (``AgentConfig.view_widths``); the padded rows come back as zeros, masked everywhere downstream.
+    Returns (panorama embeddings, masks, the chosen width's index, which the fine encoder reuses)."""
+    view_widths = agent_config.view_widths(o.loc_fts.shape[1], train)
+    view_index = _bucket_index(_across_batch_max(o.view_lens), view_widths)
+
+    def panorama(width, view_fts, loc_fts, nav_types, view_lens, rng):
+        return duet.encode_panorama(params, view_fts[:, :width], loc_fts[:, :width], nav_types[:, :width],
+                                    view_lens, model_config, rng=rng)
+    pano, pano_masks = _cropped(panorama, view_widths, view_index, o.loc_fts.shape[1],
+                                (view_fts, o.loc_fts, o.nav_types, o.view_lens, rng),
+                                remat=agent_config.remats_buckets(train))
+    return pano, pano_masks, view_index
+
+
+def _step_width_cap(t, plan, max_cands: int, full_width: int) -> int | None:
+    """The widest GraphMap the coarse encoder compiles for step ``t``: the teacher plan's width of the
+    step (of every step in a rolled loop), else in an unrolled loop (``t`` a Python int) the width the
+    step can reach (``map_width_cap``); None (full width) in a rolled loop without a plan."""
+    if plan is not None:
+        return min(full_width, plan[t] if isinstance(t, int) else max(plan))
+    return map_width_cap(t, max_cands, full_width) if isinstance(t, int) else None
+
+
 def episode_geometry(batch: AgentBatch):
     """The batch's episode arrays as device values: (item_mask, scan, gt_path, gt_len, goal node)."""
     item_mask = jnp.asarray(batch.item_mask, bool)
@@ -773,35 +799,23 @@ def navigation_step(params, ep: EpisodeInputs, state: StepState, t, key, mode_co
     o = E.observe_duet(W, view_feats, st, model_config.angle_feat_size)
     view_fts = layers.dropout(o.view_img_fts, agent_config.feat_dropout, k_drop)
     if reverie:
-        view_index = 0   # REVERIE panoramas (views + objects) keep their full width
         k_drop_obj = None if k_drop is None else jax.random.fold_in(k_drop, 1)
         obj_fts, obj_lens, obj_ids, loc_fts, nav_types = _observe_objects(
             objects, W, st, o, heading, elevation, model_config.angle_feat_size)
         obj_fts = layers.dropout(obj_fts, agent_config.feat_dropout, k_drop_obj)  # drop_env on objects too
         pano, pano_masks = duet.encode_panorama(params, view_fts, loc_fts, nav_types, o.view_lens,
                                                 model_config, obj_img_fts=obj_fts, obj_lens=obj_lens, rng=k_pano)
+        view_index = 0   # REVERIE panoramas (views + objects) keep their full width
     else:
         nav_types = o.nav_types
-        # the panorama (and below the fine encoder) on the smallest compiled width that holds the
-        # batch's views; the padded rows come back as zeros (masked everywhere downstream)
-        view_widths = agent_config.view_widths(o.loc_fts.shape[1], train)
-        view_index = _bucket_index(_across_batch_max(o.view_lens), view_widths)
-
-        def panorama(width, view_fts, loc_fts, nav_types, view_lens, rng):
-            return duet.encode_panorama(params, view_fts[:, :width], loc_fts[:, :width], nav_types[:, :width],
-                                        view_lens, model_config, rng=rng)
-        pano, pano_masks = _cropped(panorama, view_widths, view_index, o.loc_fts.shape[1],
-                                    (view_fts, o.loc_fts, nav_types, o.view_lens, k_pano),
-                                    remat=agent_config.remats_buckets(train))
+        pano, pano_masks, view_index = _encode_panorama_bucketed(params, view_fts, o, k_pano, model_config=model_config,
+                                                                 agent_config=agent_config, train=train)
     m = gm.update_graph(m, W.positions[st.scan], st.node, o.candidates.nodes, active)
     m = gm.update_node_embeds(m, t, pano, pano_masks, active)
     # gmap / vp position features use the agent's heading: the camera's (the snapped start heading
     # before the first move), or under start_heading 'unsnapped' the episode's until the first move
     nav = gm.navigation_inputs(m, heading, elevation, pano, pano_masks, nav_types)
-    if plan is not None:   # the plan's width of this step (of every step in a rolled loop)
-        width_cap = min(full_width, plan[t] if isinstance(t, int) else max(plan))
-    else:
-        width_cap = map_width_cap(t, W.cand_nodes.shape[-1], full_width) if isinstance(t, int) else None
+    width_cap = _step_width_cap(t, plan, W.cand_nodes.shape[-1], full_width)
     # a width below the batch's nodes would crop used nodes: flagged, never silent
     beyond_plan = active & (1 + m.num_nodes > (full_width if width_cap is None else width_cap))
     logits, obj_logits = _navigate_bucketed(params, ctx, nav, m.num_nodes, view_index, ep.lad_imaginations, k_nav,
