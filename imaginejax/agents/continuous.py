@@ -6,9 +6,9 @@ at once, so no step is spent on episodes that have already stopped.
         records += duet_agent.predictions(output, world, meta)
 
 Why: a batched rollout (``duet_agent.rollout``) runs until the longest episode of its batch stops, as
-the original does; an episode takes 1 to 15 decisions (on R2R val_unseen a random DUET-Imagine makes 6.1
-on average, the longest of a batch of 8 11.2), so about half of a batch's step work is for episodes that
-already ended. Here the batch is a pool of slots: every slot is at its own step (``navigation_step``
+the original does; an episode takes 1 to 15 decisions (on the full-scale synthetic val_unseen a random
+DUET-Imagine moves 5.1 times on average, the longest episode of a batch of 8 11.2 times), so about half
+of a batch's step work is for episodes that already ended. Here the batch is a pool of slots: every slot is at its own step (``navigation_step``
 with one step index per item), and between two steps the host hands the slots whose episode ended to
 the next episodes. Each episode's context (language + imaginations + alignment, ``begin_episodes``) is
 still computed once, in full batches: the next batch is begun as soon as the previous one's episodes
