@@ -75,6 +75,7 @@ def test_jit_equals_eager(params, eager):
         assert np.array_equal(np.isneginf(np.asarray(jitted[k])), np.isneginf(v)), k
 
 
+@pytest.mark.slow   # two more vmapped compiles (~20 s)
 def test_vmap_over_batches_and_over_params(params, eager):
     stacked = jax.tree_util.tree_map(lambda a, b: np.stack([a, b]), inputs(0), inputs(1))
     over_inputs = jax.jit(jax.vmap(episode, in_axes=(None, 0)))(params, stacked)

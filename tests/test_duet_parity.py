@@ -48,6 +48,7 @@ def test_noun_phrase_counts_rebuilt_from_python_inputs(results):
     assert len(rebuilt) >= 2 and all(r.ok for r in rebuilt)
 
 
+@pytest.mark.slow   # three CLI subprocesses, each importing and compiling (~27 s)
 def test_check_fixture_cli_exit_codes(duet_tiny, tmp_path):
     ok = subprocess.run([sys.executable, "-m", "checkpoints_convert", "check-fixture", str(duet_tiny)],
                         capture_output=True, text=True)

@@ -101,6 +101,7 @@ def test_predict_writes_the_three_files_and_evaluate_agrees(duet_run, world, tmp
     assert summary == metrics
 
 
+@pytest.mark.slow   # compiles the continuous programs for a 4-device mesh (~100 s on 2 cores)
 def test_one_and_four_devices_give_identical_trajectories_and_metrics(duet_run, duet_ckpt, world, tmp_path):
     assert len(jax.devices()) == 4
     want = {r["instr_id"]: r["trajectory"] for r in _read(duet_run / f"trajectories_{SPLIT}.json")}
@@ -226,6 +227,7 @@ def hamt_ckpt(tmp_path_factory, world):
     return path
 
 
+@pytest.mark.slow   # a second model family's compile (~50 s)
 def test_hamt_imagine_predict_matches_the_task_rollout(hamt_ckpt, world, tmp_path):
     """The command on an original-layout HAMT-Imagine file = the HamtTask's own argmax evaluation of the
     parameters it was written from (the critic never applied)."""
