@@ -143,6 +143,7 @@ def encoder_params(encoder_cfg):
     return duet.init_duet(jax.random.PRNGKey(0), encoder_cfg)
 
 
+@pytest.mark.slow   # its own rollout compile with the encoder (~14 s)
 def test_transformer_imagination_encoder(task, batch, params, encoder_cfg, encoder_params):
     enc = encoder_params["imagination_encoder"]
     assert enc["position"]["embedding"].shape == (20, 64) and len(enc["pano_encoder"]) == 2
@@ -227,6 +228,7 @@ def _navigate_both(params, ctx_l, ctx_v, nav):
             duet.navigate(params, ctx_v, config=cfg_v, **nav))
 
 
+@pytest.mark.slow   # its own rollout compile, imaginations in the visual streams (~18 s)
 def test_visual_concatenation(task, batch, params):
     cfg_v = dataclasses.replace(task.model_config, concat_imagine_with="visual")
     ctx_v, loss_v = _context(params, batch, model_config=cfg_v, agent_config=DEFAULT)

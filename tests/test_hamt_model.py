@@ -87,6 +87,7 @@ def test_dropout_only_with_rng(model, arrays, navigate_jit):
     assert np.array_equal(np.isneginf(np.asarray(c)), np.isneginf(np.asarray(a)))  # -inf pattern kept
 
 
+@pytest.mark.slow   # a gradient compile of the HAMT model (~15 s)
 def test_what_is_trained(model, arrays):
     """Text and history paths are detached; the ob tokens train the shared token-type table."""
     params, critic, config = model

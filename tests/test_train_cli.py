@@ -68,6 +68,7 @@ def test_train_toy_from_the_command_line_and_resume(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["iteration"] == 4
 
 
+@pytest.mark.slow   # a sweep of train CLI runs (~13 s)
 def test_sweep_from_the_command_line(tmp_path, capsys):
     assert cli.main(["train", "--config", "toy", "--workdir", str(tmp_path / "sweep"), "--devices", "1",
                      "--override", *SHORT, "sweep.seeds=0,1"]) == 0
