@@ -300,15 +300,7 @@ class DuetTask:
         or 'static' (one rollout per batch, until its longest episode stops, as the original)."""
         if batching not in BATCHING:
             raise ConfigError(f"batching must be one of {BATCHING}, got {batching!r}")
-        eps, feats = self._episodes_and_features(split, imaginations)
-        # evaluation always uses a GraphMap that cannot overflow (check_output would refuse otherwise)
-        agent = dataclasses.replace(self.agent_config, null_imaginations=(imaginations == "null"),
-                                    n_max=max(self.agent_config.n_max, self.eval_n_max))
-        where = f"{split} ({imaginations} imaginations)"
-
-        def rollout(p, batch, env):
-            return A.jit_rollout(p, batch, None, env=env, model_config=self.model_config, agent_config=agent,
-                                 mode="argmax")
+        eps, feats, agent, rollout, where = self.argmax_pass(split, imaginations)
 
         def decode(out, meta):
             A.check_output(out, meta, where=where)
@@ -324,6 +316,20 @@ class DuetTask:
             per_device_batch=per_device_batch, progress=progress, desc=f"predict {split}",
             continuous=continuous if batching == "continuous" else None)
         return (records, stats) if with_stats else records
+
+    def argmax_pass(self, split: str, imaginations: str = "normal"):
+        """What an argmax pass over ``split`` runs, as ``predict`` runs it: (episodes, imagination features,
+        the evaluation AgentConfig, ``rollout(params, batch, env)`` one static batch, the name used in
+        errors)."""
+        eps, feats = self._episodes_and_features(split, imaginations)
+        # evaluation always uses a GraphMap that cannot overflow (check_output would refuse otherwise)
+        agent = dataclasses.replace(self.agent_config, null_imaginations=(imaginations == "null"),
+                                    n_max=max(self.agent_config.n_max, self.eval_n_max))
+
+        def rollout(p, batch, env):
+            return A.jit_rollout(p, batch, None, env=env, model_config=self.model_config, agent_config=agent,
+                                 mode="argmax")
+        return eps, feats, agent, rollout, f"{split} ({imaginations} imaginations)"
 
     def evaluate(self, params, split: str, imaginations: str = "normal", *, mesh=None,
                  progress: bool = False) -> dict[str, float]:

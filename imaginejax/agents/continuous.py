@@ -109,7 +109,6 @@ class ContinuousArgmax:
             except StopIteration:
                 return None
             A._check_reverie(self.env, batch, self.model_config)
-            A.check_token_ids(batch, self.model_config)
             this = tuple(np.shape(x) for x in batch)
             if shape is not None and this != shape:
                 raise ConfigError("ContinuousArgmax.run: every batch of one run must have the same shapes "

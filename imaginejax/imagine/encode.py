@@ -12,7 +12,6 @@ per "True" flag. Instructions without a "True" flag get no key (they get no imag
 """
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,7 +19,7 @@ import numpy as np
 
 from imaginejax.atomic import atomic_path
 from imaginejax.errors import CheckpointError, DataError
-from imaginejax.imagine.generate import read_manifests
+from imaginejax.imagine.generate import read_image, read_manifests
 
 
 @dataclass(frozen=True)
@@ -187,14 +186,8 @@ def build_imagination_store(images_dir: str | Path, flags: dict[str, list[str]],
         arrays = []
         for instr_id, k in order[s:s + encoder.batch_size]:
             rec = records[(instr_id, k)]
-            img_path = images_dir / rec["image"]
-            try:
-                data = img_path.read_bytes()
-            except OSError as exc:
-                raise DataError(f"cannot read image {img_path} ({instr_id} sub-instruction {k}): {exc}") from exc
-            if hashlib.sha256(data).hexdigest() != rec["sha256"]:
-                raise DataError(f"{img_path} ({instr_id} sub-instruction {k}) does not match its manifest sha256")
-            arrays.append(preprocess_bgr(decode_image(data, source=str(img_path)), encoder.preprocess))
+            data = read_image(images_dir, rec, instr_id, k)
+            arrays.append(preprocess_bgr(decode_image(data, source=str(images_dir / rec["image"])), encoder.preprocess))
         rows.append(encoder.encode_arrays(np.stack(arrays)))
     feats = np.concatenate(rows) if rows else np.zeros((0, encoder.config.hidden_size), np.float32)
     store: dict[str, list[np.ndarray]] = {}

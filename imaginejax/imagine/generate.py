@@ -193,6 +193,19 @@ class Manifest:
             os.fsync(f.fileno())
 
 
+def read_image(out_dir: str | Path, record: dict, instr_id: str, k: int) -> bytes:
+    """The PNG bytes of one manifest record's image, checked against its recorded sha256 (DataError naming
+    the file when it cannot be read or does not match)."""
+    path = Path(out_dir) / record["image"]
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise DataError(f"cannot read image {path} ({instr_id} sub-instruction {k}): {exc.strerror or exc}") from None
+    if hashlib.sha256(data).hexdigest() != record["sha256"]:
+        raise DataError(f"{path} ({instr_id} sub-instruction {k}) does not match its manifest sha256")
+    return data
+
+
 def read_manifests(out_dir: str | Path, *, ignore_torn_tail: bool = True) -> dict[tuple[str, int], dict]:
     """All records of all shard manifests in `out_dir`, keyed by (instr_id, index).
 

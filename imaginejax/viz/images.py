@@ -8,7 +8,6 @@ a record whose file is missing or changed is a DataError.
 """
 from __future__ import annotations
 
-import hashlib
 import io
 from pathlib import Path
 
@@ -40,17 +39,10 @@ class ImageFolder:
 
     def read_bytes(self, instr_id: str, k: int) -> bytes | None:
         """The PNG bytes of sub-instruction ``k``'s image, checked against the manifest (None: no record)."""
+        from imaginejax.imagine.generate import read_image
+
         rec = self.records.get((str(instr_id), int(k)))
-        if rec is None:
-            return None
-        path = self.folder / rec["image"]
-        try:
-            data = path.read_bytes()
-        except OSError as exc:
-            raise DataError(f"cannot read image {path} ({instr_id} sub-instruction {k}): {exc.strerror or exc}") from None
-        if hashlib.sha256(data).hexdigest() != rec["sha256"]:
-            raise DataError(f"{path} ({instr_id} sub-instruction {k}) does not match its manifest sha256")
-        return data
+        return None if rec is None else read_image(self.folder, rec, instr_id, k)
 
     def load(self, instr_id: str, k: int) -> np.ndarray | None:
         """(H, W, 3 | 4) uint8 RGB(A) array of the image, or None when the folder has no record of it."""

@@ -155,16 +155,9 @@ def duet_rollout(task, params, split: str, mode: str, instr_ids: Sequence[str], 
     from imaginejax.agents import duet_agent as A
     from train.evaluation import predict_episodes
 
-    eps, feats = task._episodes_and_features(split, mode)
+    eps, feats, _, rollout, where = task.argmax_pass(split, mode)
     wanted = set(instr_ids)
     eps = [e for e in eps if e.instr_id in wanted]
-    agent = dataclasses.replace(task.agent_config, null_imaginations=(mode == "null"),
-                                n_max=max(task.agent_config.n_max, task.eval_n_max))
-    where = f"{split} ({mode} imaginations)"
-
-    def rollout(p, batch, env):
-        return A.jit_rollout(p, batch, None, env=env, model_config=task.model_config, agent_config=agent,
-                             mode="argmax")
 
     def decode(out, meta):
         A.check_output(out, meta, where=where)
