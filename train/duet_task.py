@@ -306,9 +306,9 @@ class DuetTask:
             A.check_output(out, meta, where=where)
             return A.predictions(out, self.world, meta, reverie=self.task == "reverie")
 
-        def continuous(p, batches, env, place):
+        def continuous(p, batches, env, place, context_width):
             runner = ContinuousArgmax(env=env, model_config=self.model_config, agent_config=agent, place=place)
-            return runner.run(p, batches)
+            return runner.run(p, batches, context_width)
 
         records, stats = predict_episodes(
             eps, self.buckets, make_batch=lambda group, buckets: self.make_batch(group, feats, split, buckets), rollout=rollout,

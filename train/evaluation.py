@@ -67,9 +67,10 @@ def predict_episodes(episodes: Sequence, buckets: BT.BucketConfig, *,
     make_batch(episodes, buckets) -> (host batch padded to ``buckets.batch_size``, the global batch, meta); decode(host output, meta) ->
     one record per real episode (it checks the output). per_device_batch: default ``buckets.batch_size``.
     continuous: instead of one rollout per batch, continuous batching (imaginejax/agents/continuous.py):
-    ``continuous(params, batches, device_inputs, place)`` yields (meta, host output) per finished episode
-    for an iterable of same-shape batches; each text bucket is one such run, its batches padded to the
-    bucket's largest imagination count.
+    ``continuous(params, batches, device_inputs, place, context_width)`` yields (meta, host output) per
+    finished episode for the split's batches, text bucket after text bucket (each bucket's batches padded
+    to its largest imagination count), whose contexts the runner pads to ``context_width`` text +
+    imagination tokens (the widest bucket's) so that one pool and one step program serve the split.
     Returns the records in bucket order (whatever the schedule) and the pass's :class:`PredictStats`.
     """
     mesh = mesh if mesh is not None else parallel.data_mesh(1)
@@ -98,14 +99,16 @@ def predict_episodes(episodes: Sequence, buckets: BT.BucketConfig, *,
                     bar.update(len(group))
         else:
             order = {e.instr_id: i for i, e in enumerate(e for group in groups for e in group)}
-            for text_len, runs in _same_shape_runs(groups, global_buckets):
-                lengths.add(text_len)
-                batches = (make_batch(group, run_buckets) for group, run_buckets in runs)
-                for meta, out in continuous(params, batches, device_inputs,
-                                            lambda b: parallel.shard_batch(b, mesh)):
-                    records += decode(out, meta)
-                    if bar is not None:
-                        bar.update(meta.size)
+            runs = _same_shape_runs(groups, global_buckets)
+            lengths.update(text_len for text_len, _ in runs)
+            # one pool for the whole split: every context padded to the widest run's text + imaginations
+            width = max(text_len + run[0][1].imagination_counts[0] for text_len, run in runs) if runs else None
+            batches = (make_batch(group, run_buckets) for _, run in runs for group, run_buckets in run)
+            for meta, out in continuous(params, batches, device_inputs, lambda b: parallel.shard_batch(b, mesh),
+                                        width):
+                records += decode(out, meta)
+                if bar is not None:
+                    bar.update(meta.size)
             records.sort(key=lambda r: order[r["instr_id"]])
     if bar is not None:
         bar.close()

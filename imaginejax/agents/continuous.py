@@ -15,8 +15,14 @@ still computed once, in full batches: the next batch is begun as soon as the pre
 have all been given a slot.
 
 What an episode computes does not depend on the schedule: the same ``begin_episodes`` and
-``navigation_step`` on its own inputs, padded to the same text / imagination widths (every batch a
-runner gets has one shape; ``train/evaluation.py`` groups a split by text bucket). The bucketed
+``navigation_step`` on its own inputs. Batches may come from different text buckets (the language
+encoder, whose cost grows with the square of the text length, runs per bucket): with ``context_width``
+every begun context is padded to that many text + imagination tokens before it joins the pool, so one
+step program serves a whole split (one compile instead of one per text bucket). A padded token is a
+zero key / value under the additive mask's -10000, whose softmax weight is exactly 0, as for the padding
+a bucket already has; only the summation order of the cross-attentions may differ, in the last bits.
+Padding applies to the paper's model (imaginations concatenated to the text); with LAD fusion or
+imaginations in the visual streams every batch of a run must have one shape. The bucketed
 encoders (``AgentConfig.map_buckets`` / ``view_buckets``) choose their widths from the pool's current
 slots instead of a fixed batch, as they choose them from a batch in the batched rollout: results are the
 same (tests/test_predict.py compares every trajectory of a split with the batched rollout's).
@@ -35,14 +41,43 @@ import numpy as np
 from imaginejax.agents import duet_agent as A
 from imaginejax.agents.batching import AgentBatch, BatchMeta
 from imaginejax.errors import ConfigError
-from imaginejax.models import duet
+from imaginejax.models import duet, layers
 
 ARGMAX = A.MODES.index("argmax")
+# the AgentBatch fields whose widths (text L, imaginations K) only shape the context
+_CONTEXT_FIELDS = ("txt_ids", "txt_masks", "imagine_feats", "imagine_masks", "np_token_counts", "sub_instr_masks")
 
 
-def _begin(params, batch, *, env, model_config, agent_config):
+def pads_context(model_config: duet.DuetConfig) -> bool:
+    """Whether a pool can pad contexts to a common width (module doc): imaginations concatenated to the
+    text, no LAD fusion (its imagination tokens are sliced from the context by position)."""
+    return model_config.concat_imagine_with == "language" and not model_config.lad_fusion
+
+
+def pad_context(ctx: duet.EpisodeContext, width: int) -> duet.EpisodeContext:
+    """``ctx`` with its text + imagination tokens padded to ``width``: zero tokens and cached keys /
+    values, additive mask ``layers.BERT_MASK_VALUE`` (``extended_attention_mask`` of a padding token)."""
+    n = ctx.tokens.shape[1]
+    if n == width:
+        return ctx
+    if n > width:
+        raise ConfigError(f"pad_context: a context of {n} tokens does not fit the pool's {width}")
+
+    def pad(x, axis, value=0.0):
+        widths = [(0, 0)] * x.ndim
+        widths[axis] = (0, width - n)
+        return jnp.pad(x, widths, constant_values=value)
+
+    masked = layers.BERT_MASK_VALUE   # extended_attention_mask of a padding token: (1 - 0) * -10000
+    kv = None if ctx.kv is None else {enc: [(pad(k, 2), pad(v, 2)) for k, v in lkv] for enc, lkv in ctx.kv.items()}
+    return dataclasses.replace(ctx, tokens=pad(ctx.tokens, 1), additive_mask=pad(ctx.additive_mask, 3, masked), kv=kv)
+
+
+def _begin(params, batch, *, env, model_config, agent_config, context_width=None):
     ep, state, _ = A.begin_episodes(params, batch, None, env=env, model_config=model_config,
                                     agent_config=agent_config, train=False)
+    if context_width is not None:
+        ep = ep._replace(ctx=pad_context(ep.ctx, context_width))
     return ep, state
 
 
@@ -64,7 +99,7 @@ def _refill(pool, new, src, fresh):
 
 
 # env is an argument, not a closure: it is a pytree of device arrays (hashing it would be wrong)
-_begin_jit = jax.jit(_begin, static_argnames=("model_config", "agent_config"))
+_begin_jit = jax.jit(_begin, static_argnames=("model_config", "agent_config", "context_width"))
 _step_jit = jax.jit(_step, static_argnames=("model_config", "agent_config"))
 _refill_jit = jax.jit(_refill)
 
@@ -94,13 +129,29 @@ class ContinuousArgmax:
     def _kw(self):
         return dict(env=self.env, model_config=self.model_config, agent_config=self.agent_config)
 
-    def run(self, params, batches: Iterable[tuple[AgentBatch, BatchMeta]]) -> Iterator[tuple[BatchMeta, A.RolloutOutput]]:
+    def run(self, params, batches: Iterable[tuple[AgentBatch, BatchMeta]],
+            context_width: int | None = None) -> Iterator[tuple[BatchMeta, A.RolloutOutput]]:
         """Yield (meta, output) per finished episode: a one-episode BatchMeta and a host RolloutOutput of
         shape (T, 1, ...) holding what decoding needs (moves, jumps, stop node, predicted object, the
-        overflow / invalid flags); episodes come out in the order they finish."""
+        overflow / invalid flags); episodes come out in the order they finish.
+
+        context_width: pad every context to this many text + imagination tokens (at least the widest
+        batch's), so batches of different text buckets share the pool and its one step program; None:
+        every batch must have the first one's shapes (and must, whatever the width, with LAD fusion or
+        visual concatenation: ``pads_context``)."""
         T = self.agent_config.max_action_len
         batches = iter(batches)
         shape = None
+        if context_width is not None and not pads_context(self.model_config):
+            context_width = None
+
+        def shapes(batch):
+            # what must agree across the pool's batches: everything but the text / imagination widths
+            # when contexts are padded (txt_ids is (B, L); the imagination arrays (B, K, ...))
+            if context_width is None:
+                return tuple(np.shape(x) for x in batch)
+            return np.shape(batch.txt_ids)[:1] + tuple(np.shape(getattr(batch, f)) for f in batch._fields
+                                                       if f not in _CONTEXT_FIELDS)
 
         def begin_next():
             nonlocal shape
@@ -109,12 +160,12 @@ class ContinuousArgmax:
             except StopIteration:
                 return None
             A._check_reverie(self.env, batch, self.model_config)
-            this = tuple(np.shape(x) for x in batch)
+            this = shapes(batch)
             if shape is not None and this != shape:
                 raise ConfigError("ContinuousArgmax.run: every batch of one run must have the same shapes "
                                   f"(first {shape}, now {this}); group the episodes by bucket first")
             shape = this
-            ep, state = _begin_jit(params, self.place(batch), **self._kw())
+            ep, state = _begin_jit(params, self.place(batch), context_width=context_width, **self._kw())
             # [device inputs, device state, rows not yet given a slot, meta]
             return [ep, state, list(range(meta.size)), meta]
 
@@ -123,7 +174,7 @@ class ContinuousArgmax:
             return
         # the first begun batch is the pool; its padding rows are ended slots, refilled below
         pool_ep, pool_state, rows, meta0 = queue
-        B = shape[0][0]   # slots: the batch size (txt_ids is (B, L))
+        B = shape[0] if context_width is not None else shape[0][0]   # slots: the batch size (txt_ids is (B, L))
         slots = [_Episode(meta0, r) if r < meta0.size else None for r in range(B)]
         queue = begin_next()
         t = np.zeros((B,), np.int32)
