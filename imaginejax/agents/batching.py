@@ -55,6 +55,12 @@ class AgentBatch(NamedTuple):
     sub_instr_masks: np.ndarray | None = None
 
 
+def same_shapes(a: AgentBatch, b: AgentBatch) -> bool:
+    """Whether two batches have the same array shapes field by field (then one compiled program serves
+    both, e.g. the teacher and sampled halves of a DAgger / IL + A2C iteration vmapped together)."""
+    return all(np.shape(x) == np.shape(y) for x, y in zip(a, b))
+
+
 @dataclass(frozen=True)
 class BatchMeta:
     """What the host needs to decode a rollout of the batch (the real items only, in batch order)."""

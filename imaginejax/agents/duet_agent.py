@@ -74,7 +74,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imaginejax.agents.batching import AgentBatch, BatchMeta
+from imaginejax.agents.batching import AgentBatch, BatchMeta, same_shapes
 from imaginejax.env import environment as E
 from imaginejax.env import graph_map as gm
 from imaginejax.errors import ConfigError, DataError
@@ -978,10 +978,6 @@ def check_token_ids(batch: AgentBatch, model_config: duet.DuetConfig) -> None:
                             f"outside the model's vocabulary of {model_config.vocab_size} (tokenizer / checkpoint mismatch)")
 
 
-def _same_shapes(a: AgentBatch, b: AgentBatch) -> bool:
-    return all(np.shape(x) == np.shape(y) for x, y in zip(a, b))
-
-
 def dagger_rollouts(params, batch: AgentBatch, rng, *, env: AgentEnv, model_config: duet.DuetConfig,
                     agent_config: AgentConfig, sample_batch: AgentBatch | None = None):
     """The two rollouts of a DAgger iteration with dropout on: (teacher, sampled) RolloutOutputs.
@@ -1001,7 +997,7 @@ def dagger_rollouts(params, batch: AgentBatch, rng, *, env: AgentEnv, model_conf
     weights = jnp.array([agent_config.ml_weight, agent_config.sample_ml_weight], jnp.float32)
     kw = dict(env=env, model_config=model_config, agent_config=agent_config, train=True)
     plan = _teacher_plan(env, agent_config, "teacher")
-    if plan is None and _same_shapes(batch, sample_batch):
+    if plan is None and same_shapes(batch, sample_batch):
         both = jax.tree.map(lambda a, b: jnp.stack([jnp.asarray(a), jnp.asarray(b)]), batch, sample_batch)
         outs = jax.vmap(lambda bt, k, c, w: _rollout(params, bt, k, c, w, **kw))(both, keys, codes, weights)
         return jax.tree.map(lambda x: x[0], outs), jax.tree.map(lambda x: x[1], outs)

@@ -66,7 +66,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imaginejax.agents.batching import AgentBatch, BatchMeta
+from imaginejax.agents.batching import AgentBatch, BatchMeta, same_shapes
 from imaginejax.agents.duet_agent import IGNORE_ID, check_token_ids, checked_view_table, cross_entropy_sum, episode_geometry
 from imaginejax.env import environment as E
 from imaginejax.env import graphs as G
@@ -579,10 +579,6 @@ def jit_rollout(params, critic_params, batch: AgentBatch, rng, *, env: HamtEnv, 
 # ------------------------------------------------------------------------------------- training loss
 
 
-def _same_shapes(a: AgentBatch, b: AgentBatch) -> bool:
-    return all(np.shape(x) == np.shape(y) for x, y in zip(a, b))
-
-
 def hamt_rollouts(params, batch: AgentBatch, rng, *, env: HamtEnv, model_config: hamt.HAMTConfig,
                   agent_config: HamtAgentConfig, sample_batch: AgentBatch | None = None):
     """The rollouts of one training iteration with dropout on: (teacher or None, sampled or None).
@@ -605,7 +601,7 @@ def hamt_rollouts(params, batch: AgentBatch, rng, *, env: HamtEnv, model_config:
     if agent_config.ml_weight == 0:
         return None, rollout(vln_bert, critic, sample_batch, k_sample, mode="sample", train_ml=None, train_rl=True,
                              **kw)
-    if not _same_shapes(batch, sample_batch):
+    if not same_shapes(batch, sample_batch):
         teacher = rollout(vln_bert, critic, batch, k_teacher, mode="teacher", train_ml=agent_config.ml_weight,
                           train_rl=False, **kw)
         sampled = rollout(vln_bert, critic, sample_batch, k_sample, mode="sample", train_ml=None, train_rl=True, **kw)
