@@ -8,7 +8,10 @@ contrastive / total losses to 1e-4, the decision logits of every step (and their
 trajectories (segment lists, incl. the stop-time jump) exactly, the env actions per step. The sampled
 rollout is checked against a float64 host implementation of the `spl` expert and the graph, and the
 DAgger loss for finite, non-zero gradients. The REVERIE `teacher` run (objects in the panorama,
-object-grounding loss, pred_objid) is reproduced the same way, with the objects rebuilt too.
+object-grounding loss, pred_objid) is reproduced the same way, with the objects rebuilt too. The checks
+that compare two programs of one model (a speed option changes nothing), the DAgger loss and
+force_max_steps run a one-layer random-weight model (the `small` fixture) on the same world and batch:
+what they check does not depend on the trained weights, and their compile time grows with the layers.
 """
 import dataclasses
 import json
@@ -74,6 +77,35 @@ def _run(fx, mode, batch=None, rng=None, train=False, train_ml=1.0, agent=AGENT)
     out = A.jit_rollout(fx["params"], fx["batch"] if batch is None else batch, rng, env=fx["env"],
                         model_config=fx["cfg"], agent_config=agent, mode=mode, train=train, train_ml=train_ml)
     return jax.tree.map(np.asarray, out)
+
+
+# The small model's programs are compiled with XLA:CPU's LLVM backend optimization off: the same HLO
+# (what is computed), less optimized machine code, ~45% less compile time (measured once, 2 shared
+# cores, on the bucketed training gradient below: 54 -> 30 s CPU, its gradients within 6e-7 of the
+# default build's, max |g| 2.8). Those tests compare two programs built the same way, or check exact
+# properties (moves, flags, targets), so every tolerance keeps its meaning; the fixture replays
+# (parity with the original code) keep the default compilation. SMALL_JIT = {} restores it.
+SMALL_JIT = dict(compiler_options={"xla_backend_optimization_level": 0})
+
+
+def _small_rollout(fx, small, mode, agent, rng=None, train=False, train_ml=1.0):
+    """A rollout of the ``small`` model on the fixture's batch (compiled with SMALL_JIT), as numpy."""
+    f = jax.jit(A.rollout, static_argnames=("model_config", "agent_config", "mode", "train", "train_ml"), **SMALL_JIT)
+    out = f(small["params"], fx["batch"], rng, env=fx["env"], model_config=small["cfg"], agent_config=agent,
+            mode=mode, train=train, train_ml=train_ml)
+    return jax.tree.map(np.asarray, out)
+
+
+@pytest.fixture(scope="module")
+def small(fx):
+    """A one-layer (1 language / 1 panorama / 1 cross-modal layer) random-weight model with the
+    fixture's feature sizes and dropout rates, for the tests that compare two programs of the same
+    model (a speed option changes nothing) or check properties that do not depend on the trained
+    weights: compile time grows with the model's layers, and those checks do not need the recorded
+    outputs. The fixture-weight replays stay on the checkpoint."""
+    cfg = dataclasses.replace(fx["cfg"], num_l_layers=1, num_x_layers=1, num_pano_layers=1)
+    assert cfg.hidden_dropout_prob > 0 and cfg.attention_probs_dropout_prob > 0
+    return dict(cfg=cfg, params=duet.init_duet(jax.random.PRNGKey(11), cfg))
 
 
 @pytest.fixture(scope="module")
@@ -242,43 +274,52 @@ def _assert_same_gradients(grads, ref, tol=1e-5):
     assert sum(float(np.square(np.asarray(g)).sum()) for g in jax.tree.leaves(grads)) > 0
 
 
-def _train_teacher(fx, agent):
-    """A training teacher rollout (dropout on, PRNGKey(3)) and its gradient: ((loss, output), grads)."""
+def _train_teacher(fx, small, agent):
+    """A training teacher rollout (dropout on, PRNGKey(3)) of the ``small`` model and its gradient:
+    ((loss, output), grads)."""
     def loss(p):
-        out = A.rollout(p, fx["batch"], jax.random.PRNGKey(3), env=fx["env"], model_config=fx["cfg"],
+        out = A.rollout(p, fx["batch"], jax.random.PRNGKey(3), env=fx["env"], model_config=small["cfg"],
                         agent_config=agent, mode="teacher", train=True, train_ml=1.0)
         return out.loss, out
-    return jax.jit(jax.value_and_grad(loss, has_aux=True))(fx["params"])
+    return jax.jit(jax.value_and_grad(loss, has_aux=True), **SMALL_JIT)(small["params"])
 
 
 @pytest.fixture(scope="module")
-def plain_train_teacher(fx):
-    """The reference of the training speed options: the full-width, every-step program's teacher rollout."""
-    assert fx["cfg"].hidden_dropout_prob > 0 and PLAIN.feat_dropout > 0
-    return _train_teacher(fx, PLAIN)
+def plain_train_teacher(fx, small):
+    """The reference of the training speed options: the full-width, every-step program's teacher
+    rollout (the ``small`` model; teacher forcing walks the ground truth whatever the weights, so the
+    maps, steps and widths are those of the checkpoint's run)."""
+    assert small["cfg"].hidden_dropout_prob > 0 and PLAIN.feat_dropout > 0
+    return _train_teacher(fx, small, PLAIN)
 
 
 @pytest.mark.slow
-def test_map_buckets_gradients_match_the_full_width(fx, plain_train_teacher):
+def test_map_buckets_gradients_match_the_full_width(fx, small, plain_train_teacher):
     """Backward through lax.switch (remat'd branches, as in rolled training loops) / lax.cond: the
     gradients of a training rollout's teacher loss (train=True, dropout on: keyed_bits draws the same
-    masks at a cropped width) are the full-width every-step program's."""
+    masks at a cropped width) are the full-width every-step program's (the ``small`` model)."""
     fast = dataclasses.replace(AGENT, map_buckets=(16, 24, 40), early_exit=True)
     assert len(fast.gmap_widths(train=True)) == 4 and fast.skips_ended_steps(train=True)
     assert fast.remats_buckets(train=True) and not fast.remats_buckets(train=False)
-    (l_fast, _), g_fast = _train_teacher(fx, fast)
-    (l_plain, _), g_plain = plain_train_teacher
+    (l_fast, _), g_fast = _train_teacher(fx, small, fast)
+    (l_plain, out_plain), g_plain = plain_train_teacher
+    # the mechanisms are exercised: the maps fit the narrowest bucket (16 < the full 54), and steps
+    # after every episode ended are skipped by the cond
+    used = 1 + (np.asarray(out_plain.gmap_vp_ids) >= 0).sum(-1)
+    assert used.max() < fast.gmap_widths(train=True)[0] < N_MAX + 1
+    assert (~np.asarray(out_plain.active).any(1)).any()
     assert abs(float(l_fast) - float(l_plain)) <= 1e-5
     _assert_same_gradients(g_fast, g_plain)
 
 
 @pytest.mark.slow
-def test_teacher_plan_changes_nothing(fx, plain_train_teacher):
+def test_teacher_plan_changes_nothing(fx, small, plain_train_teacher):
     """AgentConfig.teacher_map_widths (the teacher plan) with the unrolled loop, as the paper experiments
     train: only the steps the longest ground-truth path needs, each coarse encoder on the planned
     width, give the full-width every-step program's loss, outputs (padded like skipped steps) and
     gradients; the plan is exactly the widest map of each step; a plan too narrow or too short is
-    flagged per episode and refused by check_output."""
+    flagged per episode and refused by check_output. On the ``small`` model: teacher forcing (and so
+    the plan, the maps and the flags) does not depend on the weights."""
     (l_r, out_r), g_r = plain_train_teacher
     plan = A.teacher_map_widths(fx["world"], fx["eps"], PLAIN.max_action_len)
     lengths = np.array([len(e.path) for e in fx["eps"]])
@@ -293,7 +334,7 @@ def test_teacher_plan_changes_nothing(fx, plain_train_teacher):
         A.teacher_map_widths(fx["world"], [fx["eps"][0], lost], PLAIN.max_action_len)
 
     planned = dataclasses.replace(PLAIN, teacher_map_widths=plan, unroll_steps=True)
-    (l_p, out_p), g_p = _train_teacher(fx, planned)
+    (l_p, out_p), g_p = _train_teacher(fx, small, planned)
     assert abs(float(l_p) - float(l_r)) <= 1e-5
     for k in ("active", "actions", "targets", "move_ids", "jump_ids", "final_node", "stop_node",
               "overflow", "invalid", "plan_exceeded"):
@@ -312,8 +353,7 @@ def test_teacher_plan_changes_nothing(fx, plain_train_teacher):
 
     # a slot and a step too few (the rolled loop, no dropout, runs every step at the widest planned width)
     short = dataclasses.replace(PLAIN, teacher_map_widths=tuple(w - 1 for w in plan[:-1]))
-    out = A.jit_rollout(fx["params"], fx["batch"], None, env=fx["env"], model_config=fx["cfg"],
-                        agent_config=short, mode="teacher", train=False)
+    out = _small_rollout(fx, small, "teacher", short)
     n, cap = fx["meta"].size, plan[-2] - 1
     want = (active & (used > cap))[:len(plan) - 1, :n].any(0) | (lengths == lengths.max())
     assert want.any() and not want.all()
@@ -323,7 +363,7 @@ def test_teacher_plan_changes_nothing(fx, plain_train_teacher):
 
 
 @pytest.mark.slow
-def test_unrolled_training_rollout_matches_the_rolled_scan(fx):
+def test_unrolled_training_rollout_matches_the_rolled_scan(fx, small):
     """AgentConfig.unroll_steps (the paper experiments' setting): the training rollout's step loop as
     straight-line code, each step's coarse encoder cropped to the GraphMap width it can reach
     (map_width_cap), gives the rolled full-width scan's loss and outputs, with dropout on (same keys;
@@ -331,8 +371,7 @@ def test_unrolled_training_rollout_matches_the_rolled_scan(fx):
     by test_teacher_plan_changes_nothing (the same per-step crops, at the plan's widths). Kept cheap:
     3 steps and a one-layer model (random weights) on the fixture's episodes, since the unrolled
     program compiles the step once per step."""
-    cfg = dataclasses.replace(fx["cfg"], num_l_layers=1, num_x_layers=1, num_pano_layers=1)
-    params = duet.init_duet(jax.random.PRNGKey(11), cfg)
+    cfg, params = small["cfg"], small["params"]
     rolled = dataclasses.replace(PLAIN, max_action_len=3)
     unrolled = dataclasses.replace(rolled, unroll_steps=True)
     assert unrolled.unrolls_steps(train=True) and not unrolled.unrolls_steps(train=False)
@@ -344,7 +383,8 @@ def test_unrolled_training_rollout_matches_the_rolled_scan(fx):
 
     def run(agent):
         return jax.jit(lambda p: A.rollout(p, fx["batch"], jax.random.PRNGKey(5), env=fx["env"], model_config=cfg,
-                                           agent_config=agent, mode="teacher", train=True, train_ml=1.0))(params)
+                                           agent_config=agent, mode="teacher", train=True, train_ml=1.0),
+                       **SMALL_JIT)(params)
 
     out_u, out_r = run(unrolled), run(rolled)
     assert abs(float(out_u.loss) - float(out_r.loss)) <= 1e-5 and float(out_r.il_loss) > 0
@@ -356,9 +396,10 @@ def test_unrolled_training_rollout_matches_the_rolled_scan(fx):
 
 
 @pytest.mark.slow
-def test_force_max_steps_makes_every_episode_decide_each_step(fx):
+def test_force_max_steps_makes_every_episode_decide_each_step(fx, small):
+    """(The ``small`` model: the policy is forced whatever the weights.)"""
     agent = A.AgentConfig(n_max=N_MAX, max_action_len=4, force_max_steps=True, start_heading=START)
-    out = _run(fx, "argmax", agent=agent)
+    out = _small_rollout(fx, small, "argmax", agent)
     # the real items act at every one of the 4 steps (these scans always leave an unvisited node)
     assert out.active[:, :3].all() and not out.active[:, 3].any()
     assert (out.actions[:3, :3] > 0).all()  # never STOP before the last step
@@ -476,11 +517,13 @@ def _check_sampled(world, meta, batch, out, stats):
 
 
 @pytest.mark.slow  # compiles the gradient of two rollouts
-def test_dagger_loss_gradients(fx):
+def test_dagger_loss_gradients(fx, small):
+    """The DAgger loss of the ``small`` model (what is checked, the losses' bookkeeping, the expert, the
+    graph, which parts get gradients, the planned pair equal to the vmapped one, holds for any weights)."""
     f = jax.jit(jax.value_and_grad(A.dagger_loss, has_aux=True),
-                static_argnames=("model_config", "agent_config", "return_rollouts"))
-    (loss, (metrics, (t_out, s_out))), grads = f(fx["params"], fx["batch"], jax.random.PRNGKey(0), env=fx["env"],
-                                                 model_config=fx["cfg"], agent_config=AGENT, return_rollouts=True)
+                static_argnames=("model_config", "agent_config", "return_rollouts"), **SMALL_JIT)
+    (loss, (metrics, (t_out, s_out))), grads = f(small["params"], fx["batch"], jax.random.PRNGKey(0), env=fx["env"],
+                                                 model_config=small["cfg"], agent_config=AGENT, return_rollouts=True)
     metrics, t_out, s_out = jax.tree.map(np.asarray, (metrics, t_out, s_out))
     assert np.isfinite(float(loss))
     assert float(loss) == pytest.approx(float(metrics["IL_loss"] + metrics["contrastive_loss"]), abs=1e-5)
@@ -518,8 +561,8 @@ def test_dagger_loss_gradients(fx):
     planned = dataclasses.replace(AGENT, teacher_map_widths=A.teacher_map_widths(fx["world"], fx["eps"],
                                                                                  AGENT.max_action_len))
     p_loss, (p_metrics, (p_t, p_s)) = jax.jit(A.dagger_loss, static_argnames=(
-        "model_config", "agent_config", "return_rollouts"))(
-        fx["params"], fx["batch"], jax.random.PRNGKey(0), env=fx["env"], model_config=fx["cfg"],
+        "model_config", "agent_config", "return_rollouts"), **SMALL_JIT)(
+        small["params"], fx["batch"], jax.random.PRNGKey(0), env=fx["env"], model_config=small["cfg"],
         agent_config=planned, return_rollouts=True)
     assert float(p_loss) == pytest.approx(float(loss), abs=1e-5) and float(p_metrics["plan_exceeded"]) == 0.0
     for name in ("IL_loss", "teacher_IL_loss", "sample_IL_loss", "contrastive_loss", "teacher_steps", "sample_steps"):
