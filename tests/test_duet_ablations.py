@@ -161,7 +161,8 @@ def test_transformer_imagination_encoder(task, batch, params, encoder_cfg, encod
     out = np.asarray(_context(encoder_params, noisy, model_config=encoder_cfg, agent_config=DEFAULT)[0].tokens)[:, L:]
     np.testing.assert_allclose(out[batch.imagine_masks], np.asarray(ctx.tokens)[:, L:][batch.imagine_masks], atol=1e-5)
     # the alignment loss trains the encoder
-    grads = jax.grad(lambda p: A.episode_context(p, batch, model_config=encoder_cfg, agent_config=DEFAULT)[1])(
+    # one compiled gradient (op by op it was ~200 small compiles)
+    grads = jax.jit(jax.grad(lambda p: A.episode_context(p, batch, model_config=encoder_cfg, agent_config=DEFAULT)[1]))(
         encoder_params)
     g = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(grads["imagination_encoder"])])
     assert np.isfinite(g).all() and np.abs(g).max() > 0
@@ -240,7 +241,7 @@ def test_visual_concatenation(task, batch, params):
     np.testing.assert_array_equal(np.asarray(ctx_v.imagine_masks), batch.imagine_masks)
     assert float(loss_v) == float(loss_l)
     nav = _nav_inputs(batch)
-    ctx_v = duet.cache_context_kv(params, ctx_v, cfg_v)
+    ctx_v = jax.jit(duet.cache_context_kv, static_argnums=2)(params, ctx_v, cfg_v)
     assert ctx_v.imagine_tokens is not None                  # the kv cache keeps them
     logits_l, out_v = _navigate_both(params, ctx_l, ctx_v, nav)
     fused = np.asarray(out_v["fused_logits"])
@@ -251,8 +252,8 @@ def test_visual_concatenation(task, batch, params):
     # without imaginations the visual streams are exactly the base DUET's
     no_imag = ctx_v.__class__(ctx_v.tokens, ctx_v.additive_mask, ctx_v.kv,
                               jnp.asarray(ctx_v.imagine_tokens), jnp.zeros_like(ctx_v.imagine_masks))
-    ref = duet.navigate(params, duet.episode_context(ctx_v.tokens, jnp.asarray(batch.txt_masks)),
-                        config=cfg_v, **nav)["fused_logits"]
+    ref = jax.jit(lambda p, ctx, nav: duet.navigate(p, ctx, config=cfg_v, **nav)["fused_logits"])(
+        params, duet.episode_context(ctx_v.tokens, jnp.asarray(batch.txt_masks)), nav)
     masked = _navigate_both(params, ctx_l, no_imag, nav)[1]["fused_logits"]
     np.testing.assert_allclose(np.asarray(masked)[ok], np.asarray(ref)[ok], atol=1e-4)
     with pytest.raises(ConfigError, match="lad_fusion"):

@@ -4,9 +4,12 @@ token), and the `duet_imagine_reverie_sample` config end to end through the CLI 
 step of the base and of the finetune each compile for minutes on the shared 2-core CPU).
 
 Measured on the project machine (2 shared cores): the fast tests 75 s (load 7-12); the slow ones: the CLI
-pair 7.2 min (load ~5) to 17.7 min (load 7-12), the real-data wiring 40 s. The CLI pair's figures (3 base + 2
-finetune iterations, val_seen, 56 instructions): untrained SR 0 / SPL 0 / RGS 0 / RGSPL 0 / NE 10.53 / TL 0.53,
-trained SR 30.36 / SPL 25.08 / RGS 14.29 / RGSPL 12.27 / NE 5.90 / TL 17.36.
+pair 7.2 min (load ~5) to 17.7 min (load 7-12) on 4 devices, 2.3-4.3 min (load 3.7-6.5) on one (`--devices 1`: two
+train steps and one set of argmax programs, which the untrained evaluation reuses), the real-data wiring 40 s.
+The CLI pair's figures (3 base + 2 finetune iterations, val_seen, 56 instructions; the same on 1 and 4
+devices): untrained SR 0 / SPL 0 / RGS 0 / RGSPL 0 / NE 10.53 / TL 0.53, trained SR 14.29 / SPL 9.29 /
+RGS 3.57 / RGSPL 3.57 / NE 6.70 / TL 15.06 (an earlier version of the code gave SR 30.36 / SPL 25.08 /
+RGS 14.29 / RGSPL 12.27 / NE 5.90 / TL 17.36).
 """
 from __future__ import annotations
 
@@ -227,17 +230,46 @@ def test_reverie_task_object_tables(reverie_task, world):
 # ---- the config through the CLI (slow) -------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def cli_run(tmp_path_factory):
-    """`imaginejax train --config duet_imagine_reverie_sample` with a few iterations (base + finetune)."""
+    """`imaginejax train --config duet_imagine_reverie_sample` with a few iterations (base + finetune).
+
+    On one device (``--devices 1``, which the base training follows too): the validation's argmax programs
+    are then the ones `test_short_training_improves_over_the_untrained_agent` evaluates the untrained agent
+    with (one device, batch 8), so they compile once; the 1 vs 4 device equality of the train loop is
+    tests/test_train_loop.py's, of the evaluation tests/test_predict.py's."""
     from imaginejax.cli import main
 
     root = tmp_path_factory.mktemp("reverie_cli")
     workdir, base = root / "run", root / "base"
-    rc = main(["train", "--config", "duet_imagine_reverie_sample", "--workdir", str(workdir), "--override",
+    rc = main(["train", "--config", "duet_imagine_reverie_sample", "--workdir", str(workdir), "--devices", "1",
+               "--override",
                "iters=2", "log_every=1", "eval_every=2", "checkpoint_every=2", "progress=False",
                "best_split=val_seen", "settings.base_iters=3", f"settings.base_workdir={base}",
                "settings.eval_split=val_seen"])
     assert rc == 0
     return workdir, base
+
+
+class _BaseReached(Exception):
+    pass
+
+
+def test_train_devices_reach_the_base_training(monkeypatch, tmp_path):
+    """`--devices 1` holds for the base REVERIE DUET the setup trains too, not only for the finetune (stopped
+    there: nothing compiles; the CLI pair below runs on one device)."""
+    from imaginejax import parallel
+    from imaginejax.cli import main
+    from imaginejax.models import duet
+    from train import reverie_base
+
+    def base(task, init, cfg, **kw):
+        raise _BaseReached(parallel.data_size(kw["mesh"]))
+
+    monkeypatch.setattr(reverie_base, "reverie_base_params", base)
+    monkeypatch.setattr(duet, "init_duet", lambda rng, cfg: {})
+    with pytest.raises(_BaseReached) as e:
+        main(["train", "--config", "duet_imagine_reverie_sample", "--workdir", str(tmp_path / "run"), "--devices", "1",
+              "--override", "settings.eval_split=val_seen", "best_split=val_seen", "progress=False"])
+    assert e.value.args == (1,) and jax.device_count() == 4
 
 
 def _val_records(workdir):

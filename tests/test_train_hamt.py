@@ -1,10 +1,13 @@
 """HAMT-Imagine finetuning through train.loop on the bundled sample world: parameter groups (every
 parameter once, the never-trained ones are exactly those autograd gives no gradient), checkpoint /
-resume of the {VLN-BERT, critic} train state, and a short finetune that raises SR on 1 and 4 CPU devices.
+resume of the {VLN-BERT, critic} train state, and a short finetune that raises SR, run once start to end
+and once killed at iteration 12 and resumed, which must end bit-identical to it (one device, one compile).
 
 Measured (2-core CPU, low load): the fast tests 5 s; the slow ones 28 s (one-step gradient), 103 s
-(1 device) and 113 s (4 devices, killed at 12 and resumed), each mostly compiling. Both finetunes give
-train-episode SR 2.00 -> 10.00, SPL 0.52 -> 7.21, nDTW 17.77 -> 23.82 (24 iterations, seed 0)."""
+(1 device) and 113 s (then on 4 devices, killed at 12 and resumed), each mostly compiling; at load ~4 the
+uninterrupted run 85 s (its compile 39 s) and the killed-and-resumed one 48 s (no compile). Both give
+train-episode SR 2.00 -> 10.00, SPL 0.52 -> 6.18, nDTW 17.77 -> 23.40 (24 iterations, seed 0; an earlier
+version of the agent gave SPL 7.21, nDTW 23.82, on 1 and 4 devices alike)."""
 import dataclasses
 
 import jax
@@ -116,8 +119,10 @@ def test_never_trained_parameters_are_exactly_those_without_a_gradient():
 # so that a run short enough for a test measurably changes navigation: stage 1 (the first 10%) trains
 # the imagination parts alone, then every group (critic included) trains at 1e-3 (the rate of the base
 # HAMT and DUET of the main job). It is scored on its own training episodes (the original's
-# val_train_seen): the machinery test is that the loss through train.loop, on 1 and 4 devices, teaches
-# the agent, not a claim about unseen scans (the main job's table is).
+# val_train_seen): the machinery test is that the loss through train.loop teaches the agent, and that a
+# run killed half-way and resumed is that run, not a claim about unseen scans (the main job's table is).
+# Both runs are on one device and share one compiled step (the sharded step equals the one-device one:
+# tests/test_train_loop.py checks 1 vs 4 devices, tests/test_train_duet.py trains DUET on 4).
 
 ITERS = 24
 KILL_AT = 12
@@ -131,18 +136,6 @@ def finetune_config(cfg, **kw):
                                     stage2_new_multiplier=1.0, stage2_base_multiplier=1.0, stage3_multiplier=1.0)
     return loop.TrainConfig(iters=ITERS, batch_size=8, optimizer=opt, log_every=ITERS // 4, progress=False,
                             tensorboard=False, async_checkpoints=False, **kw)
-
-
-@pytest.fixture(scope="module")
-def compile_cache(tmp_path_factory):
-    """One persistent compilation cache for the module: a resumed run (a new jit of the same step on the
-    same mesh) loads the compiled step instead of compiling it again."""
-    before = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax_cache")))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    yield
-    jax.config.update("jax_compilation_cache_dir", before[0])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
 
 
 @pytest.fixture(scope="module")
@@ -186,9 +179,15 @@ def _check_improved(sample, result, devices):
     return after
 
 
+@pytest.fixture(scope="module")
+def uninterrupted(sample, tmp_path_factory):
+    """The finetune on one device, start to end; the killed-and-resumed run below must end bit-identical to it."""
+    return _finetune(sample, tmp_path_factory.mktemp("hamt_finetune") / "run", 1)
+
+
 @pytest.mark.slow  # compiles the IL + A2C gradient of two rollouts (about 1 min on 2 idle cores, 3+ when shared)
-def test_finetune_improves_sr_on_one_device(sample, compile_cache, tmp_path):
-    result = _finetune(sample, tmp_path / "run", 1)
+def test_finetune_improves_sr_on_one_device(sample, uninterrupted):
+    result = uninterrupted
     _check_improved(sample, result, 1)
     state = result.state.opt_state
     assert int(state.count[CRITIC]) == ITERS and int(state.count[BASE]) == ITERS - 3  # stage 1: iterations 1-3
@@ -198,12 +197,12 @@ class Stop(Exception):
     pass
 
 
+# The same compiled step as the uninterrupted run: one device (the loop's 1 vs 4 device equality is
+# tests/test_train_loop.py::test_four_devices_match_one_device's).
 @pytest.mark.slow
-def test_finetune_on_four_devices_killed_and_resumed(sample, compile_cache, tmp_path):
+def test_finetune_killed_and_resumed(sample, uninterrupted, tmp_path):
     from train.checkpointing import TrainCheckpoints
 
-    if jax.device_count() < 4:
-        pytest.skip("needs 4 devices (tests/conftest.py forces 4 host CPU devices)")
     workdir = tmp_path / "run"
     seen = {}
 
@@ -213,7 +212,7 @@ def test_finetune_on_four_devices_killed_and_resumed(sample, compile_cache, tmp_
             raise Stop
 
     with pytest.raises(Stop):
-        _finetune(sample, workdir, 4, train=dict(checkpoint_every=KILL_AT), callback=stop)
+        _finetune(sample, workdir, 1, train=dict(checkpoint_every=KILL_AT), callback=stop)
     # the checkpoint holds the whole {VLN-BERT, critic} train state, optimizer counts and moments included
     ckpts = TrainCheckpoints(workdir / "checkpoints", async_save=False)
     try:
@@ -227,10 +226,15 @@ def test_finetune_on_four_devices_killed_and_resumed(sample, compile_cache, tmp_
         assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
     assert restored.params["critic"]["hidden"]["kernel"].shape == (FEAT, 512)
 
-    resumed = _finetune(sample, workdir, 4, train=dict(checkpoint_every=KILL_AT))
+    resumed = _finetune(sample, workdir, 1, train=dict(checkpoint_every=KILL_AT))
     assert sorted(resumed.losses) == list(range(KILL_AT + 1, ITERS + 1))
     assert int(np.asarray(resumed.state.opt_state.count[CRITIC])) == ITERS
-    _check_improved(sample, resumed, 4)
+    # the resumed run is the uninterrupted one: same losses, and a bit-identical end state (params, critic,
+    # optimizer counts and moments)
+    assert resumed.losses == {it: uninterrupted.losses[it] for it in resumed.losses}
+    for a, b in zip(jax.tree.leaves(resumed.state), jax.tree.leaves(uninterrupted.state)):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+    _check_improved(sample, resumed, 1)
 
 
 def test_paper_config_wiring_on_a_data_dir_with_the_official_layout(tmp_path):

@@ -78,8 +78,13 @@ def run(args: argparse.Namespace) -> int:
     # multi-host run by process 0, which writes the checkpoints and logs)
     lock = output_lock(workdir, "train --workdir") if jax.process_index() == 0 else contextlib.nullcontext()
     with lock:
-        setup = experiment.setup(experiment)
         mesh = parallel.data_mesh(args.devices)
+        # a setup that trains something itself (the REVERIE sample's base DUET) takes the run's mesh, so
+        # --devices N holds for the whole command
+        if "mesh" in inspect.signature(experiment.setup).parameters:
+            setup = experiment.setup(experiment, mesh=mesh)
+        else:
+            setup = experiment.setup(experiment)
         result = train(experiment.train, loss_fn=setup.loss_fn, data=setup.data, init_params=setup.init_params,
                        workdir=workdir, eval_fn=setup.eval_fn, mesh=mesh, device_inputs=setup.device_inputs,
                        sweep=experiment.sweep, resume=not args.no_resume,

@@ -3,7 +3,8 @@ for how long, and what it should give.
 
 A config function returns an `Experiment`: the `TrainConfig` of the loop, free-form `settings` (data
 folders, model size, initial checkpoint, ...), an optional `Sweep`, and `setup(experiment) -> Setup`,
-which builds the loss, the data, the initial parameters and the validation for the loop.
+which builds the loss, the data, the initial parameters and the validation for the loop (a setup that
+trains something itself takes a `mesh` keyword too, which `imaginejax train` fills with the run's mesh).
 `get_experiment(name, overrides)` applies command-line overrides:
 
   iters=2000  seed=1  compute_dtype=bfloat16     TrainConfig fields
@@ -582,11 +583,12 @@ def duet_imagine_reverie_sample() -> Experiment:
               detached, as the REVERIE script); validation on settings.eval_split with SR, OSR, SPL, RGS,
               RGSPL, NE, TL. settings.alignment_loss=cosine|infonce|none, eval_imaginations=
               normal|none|null|wrong.
-    Hardware: any CPU (batch 8; 1, 2, 4 or 8 devices).
+    Hardware: any CPU (batch 8; 1, 2, 4 or 8 devices; --devices N holds for the base training too).
     Runtime:  on the 2-core project machine shared with other jobs (load 7-12): each DAgger train step
               compiles in about 4 min (once for the base, once for the finetune), then 0.13-0.17 it/s;
               an evaluation pass compiles in about 1.5 min. 60 base + 30 finetune iterations with 5
-              val_unseen evaluations took 29 min; 3 + 2 iterations (the test) about 17 min.
+              val_unseen evaluations took 29 min; 3 + 2 iterations (the test) about 17 min on 4 devices
+              at load 7-12, 2.3-4.3 min with --devices 1 at load 3.7-6.5.
     Expected (measured, seed 0, val_unseen, 104 instructions, with this setup's task / base / loop driven
               by a script, lr 1e-4): untrained SR 0 / SPL 0 / RGS 0 / RGSPL 0
               (it stops at once); base REVERIE DUET after 60 iterations (no imaginations) SR 5.77 / SPL
@@ -594,8 +596,9 @@ def duet_imagine_reverie_sample() -> Experiment:
               RGS 0 / NE 10.20 / TL 42.15 (null imaginations SR 6.73 / SPL 1.93, wrong imaginations the same
               as normal). The object head predicts objects (pred_objid set) but has not learned grounding in
               such short runs: RGS needs far more iterations than this budget. The test's CLI run (3 base
-              + 2 finetune iterations, val_seen, 56 instructions): untrained SR 0 / RGS 0, trained SR 30.36 /
-              SPL 25.08 / RGS 14.29 / RGSPL 12.27 / NE 5.90 / TL 17.36 (seen scans; the longer base at lr 1e-3
+              + 2 finetune iterations, val_seen, 56 instructions, --devices 1; 4 devices give the same):
+              untrained SR 0 / RGS 0, trained SR 14.29 / SPL 9.29 / RGS 3.57 / RGSPL 3.57 / NE 6.70 / TL 15.06
+              (an earlier version: SR 30.36 / SPL 25.08 / RGS 14.29) (seen scans; the longer base at lr 1e-3
               wanders on the unseen ones, TL 42 m: base lr and length are not tuned).
     """
     optimizer = ThreeStageConfig(iters=150, lr=1e-4)
@@ -611,7 +614,9 @@ def duet_imagine_reverie_sample() -> Experiment:
     )
 
 
-def _duet_reverie_sample_setup(experiment: Experiment) -> Setup:
+def _duet_reverie_sample_setup(experiment: Experiment, mesh=None) -> Setup:
+    """mesh: where the base REVERIE DUET trains (the train command passes the run's, so --devices holds;
+    None: every device)."""
     import json
 
     import jax
@@ -636,7 +641,7 @@ def _duet_reverie_sample_setup(experiment: Experiment) -> Setup:
     params = reverie_base_params(task, init, cfg, base_checkpoint=s["base_checkpoint"], base_iters=int(s["base_iters"]),
                                  base_lr=float(s["base_lr"]), base_workdir=s["base_workdir"],
                                  seed=experiment.train.seed, batch_size=experiment.train.batch_size,
-                                 progress=experiment.train.progress)
+                                 progress=experiment.train.progress, mesh=mesh)
     return Setup(
         loss_fn=task.loss_fn,
         data=task.batches("train", str(s["train_imaginations"])),

@@ -41,9 +41,10 @@ def convert(path, init, cfg, new_prefixes=NEW_PARTS):
 
 def reverie_base_params(task, init, cfg, *, base_checkpoint=None, base_iters: int = 200, base_lr: float = 1e-3,
                         base_workdir="runs/duet_reverie_sample_base", seed: int = 0, batch_size: int = 8,
-                        progress: bool = True, log=print):
+                        progress: bool = True, log=print, mesh=None):
     """Params of the base REVERIE DUET: ``base_checkpoint`` (a REVERIE DUET, original PyTorch layout) converted,
-    or trained here from the bundled R2R sample base (module docstring)."""
+    or trained here from the bundled R2R sample base (module docstring), on ``mesh`` (default: every
+    device; the train command passes its run's, ``--devices``)."""
     if base_checkpoint:
         log(f"base REVERIE DUET: converting {base_checkpoint}")
         return convert(base_checkpoint, init, cfg)
@@ -64,7 +65,7 @@ def reverie_base_params(task, init, cfg, *, base_checkpoint=None, base_iters: in
     log(f"base REVERIE DUET: {base_iters} DAgger iterations without imaginations (lr {base_lr:g}) from the "
         f"bundled R2R sample base, in {workdir}")
     result = loop.train(config, loss_fn=task.loss_fn, data=task.batches("train", "none"), init_params=start,
-                        device_inputs=task.env, workdir=workdir,
+                        device_inputs=task.env, workdir=workdir, mesh=mesh,
                         model_meta={"model": "duet", "config": dataclasses.asdict(cfg), "stage": "reverie_base"})
     params = tree_to_numpy(result.params)
     plain = dataclasses.replace(cfg, use_imagination=False)
