@@ -73,11 +73,18 @@ def pad_context(ctx: duet.EpisodeContext, width: int) -> duet.EpisodeContext:
     return dataclasses.replace(ctx, tokens=pad(ctx.tokens, 1), additive_mask=pad(ctx.additive_mask, 3, masked), kv=kv)
 
 
-def _begin(params, batch, *, env, model_config, agent_config, context_width=None):
+def _begin(params, batch, *, env, model_config, agent_config, context_width=None, sharding=None):
     ep, state, _ = A.begin_episodes(params, batch, None, env=env, model_config=model_config,
                                     agent_config=agent_config, train=False)
     if context_width is not None:
         ep = ep._replace(ctx=pad_context(ep.ctx, context_width))
+    if sharding is not None:
+        # every per-slot leaf split over the batch's devices, as ``_step`` returns them: otherwise the
+        # leaves begun from constants (an empty GraphMap) come out replicated and the first step call
+        # compiles a second program for that input sharding
+        B = batch.txt_ids.shape[0]
+        ep, state = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, sharding)
+                                 if x.ndim >= 1 and x.shape[0] == B else x, (ep, state))
     return ep, state
 
 
@@ -99,7 +106,7 @@ def _refill(pool, new, src, fresh):
 
 
 # env is an argument, not a closure: it is a pytree of device arrays (hashing it would be wrong)
-_begin_jit = jax.jit(_begin, static_argnames=("model_config", "agent_config", "context_width"))
+_begin_jit = jax.jit(_begin, static_argnames=("model_config", "agent_config", "context_width", "sharding"))
 _step_jit = jax.jit(_step, static_argnames=("model_config", "agent_config"))
 _refill_jit = jax.jit(_refill)
 
@@ -165,7 +172,10 @@ class ContinuousArgmax:
                 raise ConfigError("ContinuousArgmax.run: every batch of one run must have the same shapes "
                                   f"(first {shape}, now {this}); group the episodes by bucket first")
             shape = this
-            ep, state = _begin_jit(params, self.place(batch), context_width=context_width, **self._kw())
+            placed = self.place(batch)
+            sharding = getattr(placed.txt_ids, "sharding", None)
+            sharding = sharding if isinstance(sharding, jax.sharding.NamedSharding) else None
+            ep, state = _begin_jit(params, placed, context_width=context_width, sharding=sharding, **self._kw())
             # [device inputs, device state, rows not yet given a slot, meta]
             return [ep, state, list(range(meta.size)), meta]
 
