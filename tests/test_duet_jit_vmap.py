@@ -173,6 +173,37 @@ def test_cached_context_keys_values_give_the_same_step(params, eager):
         np.testing.assert_allclose(np.asarray(cached[k]), eager[k], atol=1e-5, rtol=0, err_msg=k)
 
 
+@pytest.mark.slow   # eager encoders (~20 s alone); the fast tier is at its limit
+def test_padded_context_gives_the_same_step(params):
+    """continuous.pad_context (one prediction pool for a split's text buckets): extra zero keys / values
+    under the -10000 mask change no output beyond float rounding, and no -inf pattern (eager, both)."""
+    from imaginejax.agents.continuous import pad_context
+    from imaginejax.errors import ConfigError
+
+    x = inputs(1)
+    txt = duet.encode_language(params, x["txt_ids"], x["txt_masks"], CFG)
+    imag = imagination.embed_imaginations(params, x["imagine_feats"])
+    aligned, _ = imagination.align_imaginations(params, txt, imag, x["imagine_masks"], x["counts"])
+    ctx = duet.cache_context_kv(params, duet.episode_context(txt, x["txt_masks"], aligned, x["imagine_masks"]), CFG)
+    padded = pad_context(ctx, L + K + 6)
+    assert padded.tokens.shape[1] == L + K + 6 and padded.additive_mask.shape[-1] == L + K + 6
+    assert pad_context(ctx, L + K) is ctx
+    with pytest.raises(ConfigError, match="does not fit"):
+        pad_context(ctx, L + K - 1)
+    pano, _ = duet.encode_panorama(params, x["view_img_fts"], x["loc_fts"], x["nav_types"], x["view_lens"], CFG)
+    vp_img = jnp.concatenate([jnp.zeros_like(pano[:, :1]), pano], axis=1)
+    nav_inputs = {k: x[k] for k in ("gmap_img_embeds", "gmap_step_ids", "gmap_pos_fts", "gmap_masks", "gmap_pair_dists",
+                                    "gmap_visited_masks", "vp_pos_fts", "vp_masks", "vp_nav_masks", "vp_cand_gmap_idx",
+                                    "vp_obj_masks")}
+    want = duet.navigate(params, ctx, **nav_inputs, vp_img_embeds=vp_img, config=CFG)
+    got = duet.navigate(params, padded, **nav_inputs, vp_img_embeds=vp_img, config=CFG)
+    for k in ("gmap_embeds", "vp_embeds", "fused_logits", "obj_logits"):
+        a, b = np.asarray(got[k]), np.asarray(want[k])
+        np.testing.assert_array_equal(np.isneginf(a), np.isneginf(b), err_msg=k)
+        fin = np.isfinite(b)
+        np.testing.assert_allclose(a[fin], b[fin], atol=1e-5, rtol=0, err_msg=k)
+
+
 def test_lad_late_fusion_adds_masked_node_logits():
     cfg = duet.DuetConfig.tiny(num_l_layers=1, num_x_layers=1, lad_fusion=True)
     p = duet.init_duet(jax.random.PRNGKey(2), cfg)
