@@ -6,6 +6,7 @@ validated submission, and one-line errors for a wrong setting.
 The argmax programs are shared: the DUET runs here compile two programs (a batch of 8 on one device, and
 split over four), and later calls in the module reuse them.
 """
+import dataclasses
 import json
 import pathlib
 import shutil
@@ -242,3 +243,34 @@ def test_hamt_imagine_predict_matches_the_task_rollout(hamt_ckpt, world, tmp_pat
     want = task.predict(params, SPLIT)
     assert sorted(traj, key=lambda r: r["instr_id"]) == sorted(want, key=lambda r: r["instr_id"])
     _assert_same_metrics(_read(out / f"metrics_{SPLIT}.json"), task.score(want, SPLIT)[0])
+
+
+def test_continuous_pools_one_per_split_when_contexts_pad_else_one_per_shape(world, monkeypatch):
+    """ContinuousArgmax.run's pools (no compile: the pool itself is recorded): the paper's model pads every
+    text bucket's contexts into one pool; LAD fusion and visual concatenation, which cannot pad, get one
+    pool per run of same-shape batches, in order."""
+    from imaginejax.agents import continuous as C
+    from imaginejax.agents.batching import AgentBatch, BatchMeta
+
+    def batch(L, K, name):
+        z = np.zeros
+        b = AgentBatch(z((2, L), np.int32), z((2, L), bool), z((2, K, 4), np.float32), z((2, K), bool),
+                       z((2, K, L), np.int32), z(2, np.int32), z(2, np.int32), z(2, np.float32), z((2, 3), np.int32),
+                       z(2, np.int32), np.ones(2, bool))
+        return b, BatchMeta((name,), ("s",), ("v",), L, K)
+
+    batches = [batch(48, 4, "a"), batch(48, 4, "b"), batch(64, 4, "c"), batch(96, 8, "d")]
+    pools = []
+    monkeypatch.setattr(C.ContinuousArgmax, "_run_pool", lambda self, params, bs, width: pools.append(
+        (width, [m.instr_ids[0] for _, m in bs])) or iter(()))
+    cfg = tiny_model_config(world.feat_dim)
+    agent = C.A.AgentConfig(n_max=8)
+    for model, width, want in ((cfg, 104, [(104, ["a", "b", "c", "d"])]),
+                               (dataclasses.replace(cfg, lad_fusion=True), 104,
+                                [(None, ["a", "b"]), (None, ["c"]), (None, ["d"])]),
+                               (dataclasses.replace(cfg, concat_imagine_with="visual"), 104,
+                                [(None, ["a", "b"]), (None, ["c"]), (None, ["d"])]),
+                               (cfg, None, [(None, ["a", "b"]), (None, ["c"]), (None, ["d"])])):
+        pools.clear()
+        list(C.ContinuousArgmax(env=None, model_config=model, agent_config=agent).run(None, iter(batches), width))
+        assert pools == want, (model.lad_fusion, model.concat_imagine_with, width)

@@ -25,14 +25,13 @@ path end, the official ``eval_release.py`` nav_error). 'goal' equals 'normal' th
 from __future__ import annotations
 
 import dataclasses
-import itertools
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from imaginejax.agents import batching as BT
 from imaginejax.agents import duet_agent as A
-from imaginejax.agents.continuous import ContinuousArgmax, pads_context
+from imaginejax.agents.continuous import ContinuousArgmax
 from imaginejax.data.r2r import Episode
 from imaginejax.errors import ConfigError
 from imaginejax.models import duet
@@ -309,12 +308,7 @@ class DuetTask:
 
         def continuous(p, batches, env, place, context_width):
             runner = ContinuousArgmax(env=env, model_config=self.model_config, agent_config=agent, place=place)
-            if pads_context(self.model_config):
-                return runner.run(p, batches, context_width)
-            # LAD fusion / visual concatenation: no padding, so one pool per shape (the batches come
-            # text bucket after text bucket)
-            by_shape = itertools.groupby(batches, key=lambda bm: tuple(np.shape(x) for x in bm[0]))
-            return (r for _, group in by_shape for r in runner.run(p, group))
+            return runner.run(p, batches, context_width)
 
         records, stats = predict_episodes(
             eps, self.buckets, make_batch=lambda group, buckets: self.make_batch(group, feats, split, buckets), rollout=rollout,

@@ -22,7 +22,7 @@ step program serves a whole split (one compile instead of one per text bucket). 
 zero key / value under the additive mask's -10000, whose softmax weight is exactly 0, as for the padding
 a bucket already has; only the summation order of the cross-attentions may differ, in the last bits.
 Padding applies to the paper's model (imaginations concatenated to the text); with LAD fusion or
-imaginations in the visual streams every batch of a run must have one shape. The bucketed
+imaginations in the visual streams each run of same-shape batches gets its own pool. The bucketed
 encoders (``AgentConfig.map_buckets`` / ``view_buckets``) choose their widths from the pool's current
 slots instead of a fixed batch, as they choose them from a batch in the batched rollout: results are the
 same (tests/test_predict.py compares every trajectory of a split with the batched rollout's).
@@ -32,6 +32,7 @@ Argmax (evaluation) only: training rollouts have a gradient through the whole ep
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from typing import Callable, Iterable, Iterator
 
 import jax
@@ -143,22 +144,27 @@ class ContinuousArgmax:
         overflow / invalid flags); episodes come out in the order they finish.
 
         context_width: pad every context to this many text + imagination tokens (at least the widest
-        batch's), so batches of different text buckets share the pool and its one step program; None:
-        every batch must have the first one's shapes (and must, whatever the width, with LAD fusion or
-        visual concatenation: ``pads_context``)."""
+        batch's), so batches of different text buckets share one pool and its one step program. None, or
+        a model whose contexts cannot be padded (LAD fusion, visual concatenation: ``pads_context``):
+        one pool per run of consecutive batches of the same shapes."""
+        if context_width is not None and pads_context(self.model_config):
+            yield from self._run_pool(params, iter(batches), context_width)
+            return
+        for _, same in itertools.groupby(batches, key=lambda bm: tuple(np.shape(x) for x in bm[0])):
+            yield from self._run_pool(params, same, None)
+
+    def _run_pool(self, params, batches: Iterator[tuple[AgentBatch, BatchMeta]],
+                  context_width: int | None) -> Iterator[tuple[BatchMeta, A.RolloutOutput]]:
+        """:meth:`run` over one pool: batches of one shape, or with ``context_width`` of one shape apart
+        from their text / imagination widths."""
         T = self.agent_config.max_action_len
-        batches = iter(batches)
         shape = None
-        if context_width is not None and not pads_context(self.model_config):
-            context_width = None
 
         def shapes(batch):
-            # what must agree across the pool's batches: everything but the text / imagination widths
-            # when contexts are padded (txt_ids is (B, L); the imagination arrays (B, K, ...))
-            if context_width is None:
-                return tuple(np.shape(x) for x in batch)
-            return np.shape(batch.txt_ids)[:1] + tuple(np.shape(getattr(batch, f)) for f in batch._fields
-                                                       if f not in _CONTEXT_FIELDS)
+            # (slots,) + what must agree across the pool's batches: everything but the text / imagination
+            # widths when contexts are padded (txt_ids is (B, L); the imagination arrays (B, K, ...))
+            fields = [f for f in batch._fields if context_width is None or f not in _CONTEXT_FIELDS]
+            return (np.shape(batch.txt_ids)[0],) + tuple(np.shape(getattr(batch, f)) for f in fields)
 
         def begin_next():
             nonlocal shape
@@ -169,8 +175,8 @@ class ContinuousArgmax:
             A._check_reverie(self.env, batch, self.model_config)
             this = shapes(batch)
             if shape is not None and this != shape:
-                raise ConfigError("ContinuousArgmax.run: every batch of one run must have the same shapes "
-                                  f"(first {shape}, now {this}); group the episodes by bucket first")
+                raise ConfigError("ContinuousArgmax.run: every batch of one pool must have the same shapes "
+                                  f"apart from the padded text / imagination widths (first {shape}, now {this})")
             shape = this
             placed = self.place(batch)
             sharding = getattr(placed.txt_ids, "sharding", None)
@@ -184,7 +190,7 @@ class ContinuousArgmax:
             return
         # the first begun batch is the pool; its padding rows are ended slots, refilled below
         pool_ep, pool_state, rows, meta0 = queue
-        B = shape[0] if context_width is not None else shape[0][0]   # slots: the batch size (txt_ids is (B, L))
+        B = shape[0]   # slots: the batch size
         slots = [_Episode(meta0, r) if r < meta0.size else None for r in range(B)]
         queue = begin_next()
         t = np.zeros((B,), np.int32)

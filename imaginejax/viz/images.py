@@ -14,14 +14,13 @@ from pathlib import Path
 import numpy as np
 
 from imaginejax.errors import DataError
+from imaginejax.imagine.generate import read_image, read_manifests
 
 
 class ImageFolder:
     """Finished imaginations of one ``imagine generate`` output folder."""
 
     def __init__(self, folder: str | Path):
-        from imaginejax.imagine.generate import read_manifests
-
         self.folder = Path(folder)
         if not self.folder.is_dir():
             raise DataError(f"--images {self.folder}: not a folder (an `imaginejax imagine generate --out` folder)")
@@ -39,8 +38,6 @@ class ImageFolder:
 
     def read_bytes(self, instr_id: str, k: int) -> bytes | None:
         """The PNG bytes of sub-instruction ``k``'s image, checked against the manifest (None: no record)."""
-        from imaginejax.imagine.generate import read_image
-
         rec = self.records.get((str(instr_id), int(k)))
         return None if rec is None else read_image(self.folder, rec, instr_id, k)
 
