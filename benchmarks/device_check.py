@@ -27,11 +27,14 @@ On the lent machine (no network; the image's own JAX / flax / optax / orbax): ``
 then this script with ``--source DIR`` where DIR holds ``connectivity/``, ``R2R/``, ``FGR2R/`` and
 ``R2R-Imagine/`` of the public data (~34 MB: copy them into an ignored folder of the checkout and carry it;
 default: ``imaginejax data synthesize``'s own default, ``$IMAGINEJAX_DATA`` or ``../shared/data``).
-``--smoke``: tiny configs, 3 argmax / 2 teacher steps, every kind at batch 8 in float32 and the bf16 train
-step at batch 16, a 2-scan synthetic val_unseen built from the bundled sample
-world and a tiny random plain DUET (benchmarks/predict_full_scale.py ``checkpoint_config('smoke')``), so
-every code path above runs on a CPU (tests/test_device_check.py; 6 minutes on the 2 shared cores at load 7,
-almost all of it compiling: the two tiny train steps ~80 s each). This is a script, not a test.
+``--smoke``: tiny configs with one layer per stack (1 language / 1 panorama / 1 cross-modal layer), 3
+argmax / 2 teacher steps, every kind at batch 8 in float32 and the bf16 train step at batch 16, a 2-scan
+synthetic val_unseen built from the bundled sample world and a tiny random plain DUET
+(benchmarks/predict_full_scale.py ``checkpoint_config('smoke')``), every child compiled by XLA:CPU's cheap
+backend (``SMOKE_XLA_FLAGS``: the same programs, ~40% less compile, slower code), so every code path above
+runs on a CPU and no figure is judged (tests/test_device_check.py). Measured on the 2 shared cores
+(load ~2): 114 s before these three cuts, 83 s after (argmax compile 5.8 s, the bf16 train step 34 s of
+which ~5 s is AdamW's per-leaf update, predict 5.5 s). This is a script, not a test.
 """
 from __future__ import annotations
 
@@ -61,7 +64,10 @@ SMOKE_SYNTH = ["--scans", "2", "--paths-per-split", "6", "--noun-phrases", "sub-
 # smoke: short rollouts (the compile time of a tiny program grows with its steps) and fewer runs: every kind
 # at batch 8 in float32, the train step in bfloat16 at the large batch (each code path once)
 SMOKE_STEPS = ["--argmax-steps", "3", "--teacher-steps", "2", "--agent-set", "map_buckets=[]",
-               "--agent-set", "view_buckets=[]"]
+               "--agent-set", "view_buckets=[]", "--tiny-set", "num_l_layers=1", "--tiny-set", "num_x_layers=1"]
+# smoke: XLA:CPU's cheap backend (no LLVM optimisation): the same programs, compiled ~40% faster and run
+# slower; the smoke checks that every code path runs and records, its figures are never judged
+SMOKE_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 
 
 def child_env() -> dict:
@@ -105,7 +111,7 @@ def summarise_run(rec: dict) -> dict:
             "peak_device_bytes": dev.get("peak_bytes_in_use"),
             "peak_device_gb": None if dev.get("peak_bytes_in_use") is None else round(dev["peak_bytes_in_use"] / 2**30, 3),
             "peak_rss_mb": rec.get("peak_rss_mb"),
-            "gflop_per_call": None if not fl.get("per_call") else round(fl["per_call"] / 1e9, 3),
+            "gflop_per_call": None if not fl.get("per_call") else round(fl["per_call"] / 1e9, 6),
             "flops_source": fl.get("per_call_source"),
             "xla_over_analytic": fl.get("xla_over_analytic"),
             "achieved_gflops": fl.get("achieved_gflops"),
@@ -265,6 +271,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     started = _dt.datetime.now(_dt.timezone.utc)
     t_start = time.perf_counter()
+    if args.smoke:   # every child (benchmark runs, synthesize, predict) inherits it
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + SMOKE_XLA_FLAGS).strip()
     env = child_env()
     work = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="device_check."))
     work.mkdir(parents=True, exist_ok=True)

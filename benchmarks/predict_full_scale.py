@@ -53,15 +53,15 @@ CHECKPOINT_SIZES = ("full", "smoke")
 
 def checkpoint_config(size: str = "full"):
     """full: DuetConfig() (DUET-Imagine, 768); smoke: a plain DUET (no imaginations: the synthetic folder's
-    imaginations are 768-wide, DUET-Imagine's must equal its hidden size) of the tiny fixture's shape with
-    the real bert-base vocabulary, which predicts a small synthetic split on a CPU in seconds (4 heads:
+    imaginations are 768-wide, DUET-Imagine's must equal its hidden size) of the tiny fixture's shape
+    with one language and one cross-modal layer and the real bert-base vocabulary, which predicts a small synthetic split on a CPU in seconds (4 heads:
     predict needs ``--num-heads 4``)."""
     from imaginejax.models.duet import DuetConfig
 
     if size == "full":
         return DuetConfig()
     if size == "smoke":
-        return DuetConfig.tiny(vocab_size=DuetConfig().vocab_size, use_imagination=False)
+        return DuetConfig.tiny(vocab_size=DuetConfig().vocab_size, use_imagination=False, num_l_layers=1, num_x_layers=1)
     raise ValueError(f"checkpoint size must be one of {CHECKPOINT_SIZES}, got {size!r}")
 
 

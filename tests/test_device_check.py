@@ -28,7 +28,7 @@ def record(tmp_path_factory):
     return json.loads(out.read_text())
 
 
-pytestmark = pytest.mark.slow   # two tiny DUET programs and a predict compile (~1.5-3 min on 2 cores)
+pytestmark = pytest.mark.slow   # two one-layer DUET programs and a predict compile (~1.5 min on 2 cores)
 
 
 def test_record_has_every_run_with_its_figures(record):
