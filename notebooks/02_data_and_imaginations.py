@@ -123,7 +123,7 @@ images = pipe(prompt=[p for p, _ in prompts], negative_prompt=[n for _, n in pro
 from IPython.display import display
 
 from imaginejax.viz.grid import GridEntry, imagination_grid
-from imaginejax.viz.rollout import phrase_text
+from imaginejax.data.segmentation import phrase_text
 
 entry = GridEntry(episode.instr_id, episode.instruction, texts, [bool(f) for f in episode.imagine_flags],
                   noun_phrases=[[phrase_text(tokens, sp) for sp in (nps[k] if k < len(nps) else [])] for k in range(len(texts))],

@@ -27,6 +27,7 @@ from checkpoints_convert.duet import import_duet_checkpoint
 from checkpoints_convert.duet_fixture import fixture_start_heading
 from fixture_worlds import duet_tiny_episodes, rebuild_view_table
 from imaginejax.agents import batching as BT
+from imaginejax.data import segmentation as SEG
 from imaginejax.agents import duet_agent as A
 from imaginejax.data.r2r import Episode
 from imaginejax.env import environment as E
@@ -821,12 +822,12 @@ def test_load_noun_phrase_segments(tmp_path):
     good = tmp_path / "seg.json"
     good.write_text(json.dumps([{"instruction_id": "7_0", "instr_segmentation_indices": [[1, 4]],
                                  "noun_phrase_indices": [[[2, 3]]]}]))
-    assert BT.load_noun_phrase_segments(good) == {"7_0": [[[2, 3]]]}
+    assert SEG.load_noun_phrase_segments(good) == {"7_0": [[[2, 3]]]}
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps([{"instruction_id": "7_0", "noun_phrase_indices": [[[2]]]}]))
     with pytest.raises(DataError, match=r"bad.json: record 0 \(7_0\): sub-instruction 0: span \[2\]"):
-        BT.load_noun_phrase_segments(bad)
+        SEG.load_noun_phrase_segments(bad)
     dup = tmp_path / "dup.json"
     dup.write_text(json.dumps([{"instruction_id": "7_0", "noun_phrase_indices": []}] * 2))
     with pytest.raises(DataError, match="duplicate instruction_id '7_0'"):
-        BT.load_noun_phrase_segments(dup)
+        SEG.load_noun_phrase_segments(dup)

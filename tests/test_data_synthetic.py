@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from imaginejax.data import layout
-from imaginejax.data import synthetic as S
+from imaginejax.builders import synthetic as S
 from imaginejax.errors import ConfigError
 
 SAMPLE = Path(__file__).resolve().parents[1] / "imaginejax" / "data" / "assets" / "sample_world"

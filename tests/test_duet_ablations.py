@@ -22,6 +22,7 @@ import pytest
 from checkpoints_convert import duet as conv
 from checkpoints_convert import hamt as hamt_conv
 from imaginejax.agents import batching as BT
+from imaginejax.data import segmentation as SEG
 from imaginejax.agents import duet_agent as A
 from imaginejax.data.sample_world import load_sample_world
 from imaginejax.errors import CheckpointError, ConfigError, DataError
@@ -64,7 +65,7 @@ SUB_TEXT = A.AgentConfig(n_max=48, sub_instruction_text=True)
 
 
 def test_sub_instruction_masks_are_the_fgr2r_spans_with_exact_padding(task, batch, world):
-    spans = BT.load_sub_instruction_spans(world.noun_phrases_path("train"))
+    spans = SEG.load_sub_instruction_spans(world.noun_phrases_path("train"))
     eps = task.episodes["train"][:8]
     B, K, L = batch.sub_instr_masks.shape
     assert (B, L) == batch.txt_ids.shape and K == batch.imagine_masks.shape[1]
@@ -100,7 +101,7 @@ def test_bad_sub_instruction_spans_name_the_record(task, tmp_path):
     bad_file = tmp_path / "seg.json"
     bad_file.write_text(json.dumps([{"instruction_id": "7_0", "instr_segmentation_indices": [[3, 1]]}]))
     with pytest.raises(DataError, match=r"seg.json: record 0 \(7_0\): sub-instruction 0"):
-        BT.load_sub_instruction_spans(bad_file)
+        SEG.load_sub_instruction_spans(bad_file)
 
 
 # ----------------------------------------------------------------------------- 1. sub-instruction text

@@ -14,7 +14,7 @@ from imaginejax.cli import build_parser, main
 from imaginejax.imagine import fidelity
 from imaginejax.imagine.landmarks import LandmarkFilter
 from imaginejax.imagine.segment import segment_fgr2r_records
-from imaginejax.viz.rollout import phrase_text
+from imaginejax.data.segmentation import phrase_text
 
 DATA = Path(__file__).parent / "data" / "imagine"
 

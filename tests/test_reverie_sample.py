@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 from imaginejax.agents import batching as BT
+from imaginejax.builders import sample_world as swb
 from imaginejax.data import sample_world as sw
 from imaginejax.data.features import write_h5_atomic
 from imaginejax.data.reverie import ObjectFeatureStore, load_obj2vps
@@ -116,7 +117,7 @@ def test_two_goal_imagination_rows_are_refused(world, episodes, tmp_path):
 def test_object_features_formula_and_layout(world):
     boxes = json.loads(world.bbox_path.read_text())
     key = next(k for k, v in sorted(boxes.items()) if sum(bool(o["visible_pos"]) for o in v.values()) >= 3)
-    want = sw.object_features_for(key, boxes[key], world.config)
+    want = swb.object_features_for(key, boxes[key], world.config)
     with h5py.File(world.object_features_path, "r") as f:
         ds = f[key]
         assert set(ds.attrs) == {"obj_ids", "directions", "sizes"}  # DUET's ObjectFeatureDB attributes
@@ -127,12 +128,12 @@ def test_object_features_formula_and_layout(world):
         assert empty and not any(k in f for k in empty)
     # feature = unit name vector + small noise
     oid = str(int(want["obj_ids"][0]))
-    name_vec = sw.phrase_vector(sw.name_words(boxes[key][oid]["name"]), world.feat_dim, world.config.seed)
+    name_vec = swb.phrase_vector(swb.name_words(boxes[key][oid]["name"]), world.feat_dim, world.config.seed)
     assert float(np.linalg.norm(want["feats"][0] - name_vec)) < 4 * world.config.object_noise * np.sqrt(world.feat_dim)
     # direction: a box centred in view 12 (heading 0, horizon) points at (0, 0); view 25 is 30 deg right, up
-    h, e = sw.object_direction(12, [270, 190, 100, 100])
+    h, e = swb.object_direction(12, [270, 190, 100, 100])
     assert abs(h) < 1e-9 and abs(e) < 1e-9
-    h, e = sw.object_direction(25, [270, 190, 100, 100])
+    h, e = swb.object_direction(25, [270, 190, 100, 100])
     assert np.isclose(h, np.radians(30)) and np.isclose(e, np.radians(30))
     scan, vp = key.split("_")
     with ObjectFeatureStore(world.object_features_path, world.feat_dim) as store:
@@ -145,15 +146,15 @@ def test_object_features_formula_and_layout(world):
 def test_goal_imagination_formula(world, episodes):
     from imaginejax.imagine.landmarks import NOUN_PHRASE_EXCLUDED
 
-    lexicon = sw.load_lexicon(world.root)
+    lexicon = swb.load_lexicon(world.root)
     rows = {r["instruction_id"]: r for r in json.loads(world.reverie_noun_phrases_path("val_unseen").read_text())}
     with world.reverie_imagination_store("val_unseen") as store:
         for e in episodes["val_unseen"][:5]:
-            words = sw.noun_phrase_words(sw._tokens_of(e.instruction), rows[e.instr_id]["noun_phrase_indices"][0],
+            words = swb.noun_phrase_words(swb._tokens_of(e.instruction), rows[e.instr_id]["noun_phrase_indices"][0],
                                          NOUN_PHRASE_EXCLUDED)
             assert words
-            v = sw.imagination_vector(words, lexicon, world.config)
-            noise = sw._seeded_rng(world.config.seed, "reverie_imagination", e.instr_id).standard_normal(world.feat_dim)
+            v = swb.imagination_vector(words, lexicon, world.config)
+            noise = swb._seeded_rng(world.config.seed, "reverie_imagination", e.instr_id).standard_normal(world.feat_dim)
             want = world.config.imagination_scale * v + world.config.imagination_noise * noise
             np.testing.assert_allclose(store.get(e.instr_id, 1)[0], want, rtol=0, atol=1e-6)
     # the goal imagination carries its target: closer to the target's object feature than to other objects

@@ -1,4 +1,5 @@
-"""The bundled sample world (imaginejax/data/sample_world.py, imaginejax/data/assets/sample_world/).
+"""The bundled sample world (loader imaginejax/data/sample_world.py, builder imaginejax/builders/sample_world.py,
+imaginejax/data/assets/sample_world/).
 
 The artefact is loaded through the real loaders (r2r.py, features.py, env/graphs.py); the feature stage is
 rebuilt from the artefact's own files and compared array for array and byte for byte; the full build from
@@ -16,6 +17,7 @@ import h5py
 import numpy as np
 import pytest
 
+from imaginejax.builders import sample_world as swb
 from imaginejax.data import sample_world as sw
 from imaginejax.data.features import write_h5_atomic
 from imaginejax.data.r2r import load_r2r_split, required_viewpoints
@@ -36,37 +38,37 @@ def episodes(world):
 
 # ---- deterministic word vectors -------------------------------------------------------------------
 def test_word_vector_is_deterministic_unit_and_pinned():
-    v = sw.word_vector("chair", 64, 0)
+    v = swb.word_vector("chair", 64, 0)
     assert v.shape == (64,) and v.dtype == np.float64
     assert math.isclose(float(np.linalg.norm(v)), 1.0, rel_tol=0, abs_tol=1e-12)
-    np.testing.assert_array_equal(v, sw.word_vector("chair", 64, 0))
-    np.testing.assert_array_equal(v, sw.word_vector("Chairs", 64, 0))  # case and plural folded
+    np.testing.assert_array_equal(v, swb.word_vector("chair", 64, 0))
+    np.testing.assert_array_equal(v, swb.word_vector("Chairs", 64, 0))  # case and plural folded
     # Pinned values: a change here means every bundled feature changed (NumPy stream or hashing).
     np.testing.assert_allclose(v[:3], [-0.10071582556178932, -0.3091587517228206, -0.0495478523373838],
                                rtol=0, atol=1e-15)
-    np.testing.assert_allclose(sw.word_vector("stairs", 64, 0)[:2], [-0.012232999302176136, -0.17755278690382773],
+    np.testing.assert_allclose(swb.word_vector("stairs", 64, 0)[:2], [-0.012232999302176136, -0.17755278690382773],
                                rtol=0, atol=1e-15)
-    w1 = sw.word_vector("chair", 64, 1)
+    w1 = swb.word_vector("chair", 64, 1)
     assert abs(float(v @ w1)) < 0.5  # another seed, another vector
-    assert abs(float(v @ sw.word_vector("table", 64, 0))) < 0.5
-    assert sw.word_vector("chair", 16, 0).shape == (16,)
+    assert abs(float(v @ swb.word_vector("table", 64, 0))) < 0.5
+    assert swb.word_vector("chair", 16, 0).shape == (16,)
     with pytest.raises(ConfigError):
-        sw.word_vector("chair", 0, 0)
+        swb.word_vector("chair", 0, 0)
     with pytest.raises(DataError):
-        sw.word_vector("", 64, 0)
+        swb.word_vector("", 64, 0)
 
 
 @pytest.mark.parametrize("word,folded", [("stairs", "stair"), ("couches", "couch"), ("shelves", "shelf"),
                                          ("libraries", "library"), ("glass", "glass"), ("bus", "bus"),
                                          ("is", "is"), ("Boxes", "box"), ("stair", "stair")])
 def test_fold_word(word, folded):
-    assert sw.fold_word(word) == folded
+    assert swb.fold_word(word) == folded
 
 
 def test_name_words_split_matterport_names():
-    assert sw.name_words("dining#chair") == ["dining", "chair"]
-    assert sw.name_words("wall#\\other#room") == ["wall", "other", "room"]
-    assert sw.name_words("#42") == []
+    assert swb.name_words("dining#chair") == ["dining", "chair"]
+    assert swb.name_words("wall#\\other#room") == ["wall", "other", "room"]
+    assert swb.name_words("#42") == []
 
 
 # ---- the feature formulas on hand-made input --------------------------------------------------------
@@ -74,43 +76,43 @@ def test_view_features_formula():
     cfg = sw.BuildConfig(view_noise=0.0, area_power=1.0, dim=8)
     objs = {"1": {"name": "dining#chair", "visible_pos": [0, 13], "bbox2d": [[0, 0, 320, 240], [0, 0, 64, 48]]},
             "2": {"name": "table", "visible_pos": [13], "bbox2d": [[10, 10, 640, 480]]}}
-    f = sw.view_features_for("s_v", objs, cfg)
+    f = swb.view_features_for("s_v", objs, cfg)
     assert f.shape == (36, 8) and f.dtype == np.float32
-    chair = sw.word_vector("dining", 8) + sw.word_vector("chair", 8)
+    chair = swb.word_vector("dining", 8) + swb.word_vector("chair", 8)
     chair /= np.linalg.norm(chair)
     np.testing.assert_allclose(f[0], 0.25 * chair, atol=1e-7)
-    np.testing.assert_allclose(f[13], 0.01 * chair + 1.0 * sw.word_vector("table", 8), atol=1e-7)
+    np.testing.assert_allclose(f[13], 0.01 * chair + 1.0 * swb.word_vector("table", 8), atol=1e-7)
     assert not f[[i for i in range(36) if i not in (0, 13)]].any()
     # the noise is seeded by the key: the same key, the same features; another key, other noise
     cfg_n = sw.BuildConfig(view_noise=0.1, dim=8)
-    np.testing.assert_array_equal(sw.view_features_for("s_v", objs, cfg_n), sw.view_features_for("s_v", objs, cfg_n))
-    assert not np.array_equal(sw.view_features_for("s_v", {}, cfg_n), sw.view_features_for("s_w", {}, cfg_n))
+    np.testing.assert_array_equal(swb.view_features_for("s_v", objs, cfg_n), swb.view_features_for("s_v", objs, cfg_n))
+    assert not np.array_equal(swb.view_features_for("s_v", {}, cfg_n), swb.view_features_for("s_w", {}, cfg_n))
     with pytest.raises(DataError, match="view index"):
-        sw.view_features_for("s_v", {"1": {"name": "x", "visible_pos": [36], "bbox2d": [[0, 0, 1, 1]]}}, cfg)
+        swb.view_features_for("s_v", {"1": {"name": "x", "visible_pos": [36], "bbox2d": [[0, 0, 1, 1]]}}, cfg)
     with pytest.raises(DataError, match="equal length"):
-        sw.view_features_for("s_v", {"1": {"name": "x", "visible_pos": [1, 2], "bbox2d": [[0, 0, 1, 1]]}}, cfg)
+        swb.view_features_for("s_v", {"1": {"name": "x", "visible_pos": [1, 2], "bbox2d": [[0, 0, 1, 1]]}}, cfg)
     with pytest.raises(DataError, match="lacks"):
-        sw.view_features_for("s_v", {"1": {"name": "x"}}, cfg)
+        swb.view_features_for("s_v", {"1": {"name": "x"}}, cfg)
 
 
 def test_imagination_formula_and_rows():
     cfg = sw.BuildConfig(imagination_noise=0.0, lexicon_word_weight=0.5, dim=8)
     lex = {"bedroom": {"bed": 0.75, "pillow": 0.25}}
-    rows, noise_only = sw.imagination_features_for("1_0", [True, False, True, True],
+    rows, noise_only = swb.imagination_features_for("1_0", [True, False, True, True],
                                                    [["bedroom"], ["hall"], ["table"], []], lex, cfg)
     assert rows.shape == (3, 8) and rows.dtype == np.float32 and noise_only == 1
-    want = 0.5 * sw.word_vector("bedroom", 8) + 0.75 * sw.word_vector("bed", 8) + 0.25 * sw.word_vector("pillow", 8)
+    want = 0.5 * swb.word_vector("bedroom", 8) + 0.75 * swb.word_vector("bed", 8) + 0.25 * swb.word_vector("pillow", 8)
     np.testing.assert_allclose(rows[0], want / np.linalg.norm(want), atol=1e-7)
-    np.testing.assert_allclose(rows[1], sw.word_vector("table", 8), atol=1e-7)
+    np.testing.assert_allclose(rows[1], swb.word_vector("table", 8), atol=1e-7)
     assert not rows[2].any()  # no word and no noise: zeros
     with pytest.raises(DataError):
-        sw.imagination_features_for("1_0", [True], [["a"], ["b"]], lex, cfg)
+        swb.imagination_features_for("1_0", [True], [["a"], ["b"]], lex, cfg)
 
 
 def test_noun_phrase_words_merge_pieces_and_drop_stop_words():
     tokens = ["[CLS]", "walk", "past", "the", "dining", "table", "and", "the", "arm", "##chair", "[SEP]"]
-    assert sw.noun_phrase_words(tokens, [[3, 5], [7, 9]], {"left"}) == ["dining", "table", "armchair"]
-    assert sw.noun_phrase_words(tokens, [[0, 2]], {"walk", "past"}) == []
+    assert swb.noun_phrase_words(tokens, [[3, 5], [7, 9]], {"left"}) == ["dining", "table", "armchair"]
+    assert swb.noun_phrase_words(tokens, [[0, 2]], {"walk", "past"}) == []
 
 
 def test_build_lexicon_on_a_tiny_corpus():
@@ -124,15 +126,15 @@ def test_build_lexicon_on_a_tiny_corpus():
     boxes = {"S_a": {"1": {"name": "sofa", "visible_pos": [0], "bbox2d": [[0, 0, 1, 1]]}},
              "S_b": {"2": {"name": "bed", "visible_pos": [0], "bbox2d": [[0, 0, 1, 1]]},
                      "3": {"name": "picture", "visible_pos": [0], "bbox2d": [[0, 0, 1, 1]]}}}
-    lex = sw.build_lexicon(recs, flags, boxes, min_count=1, shrinkage=0.0)
+    lex = swb.build_lexicon(recs, flags, boxes, min_count=1, shrinkage=0.0)
     # bedroom: seen twice, both times with bed + picture (base rate 2/3 each) -> equal weights
     assert lex["bedroom"] == {"bed": 0.5, "picture": 0.5}
     assert lex["sofa"] == {"sofa": 1.0}
     assert "left" not in lex and "turn" not in lex  # excluded / motion words
     with pytest.raises(DataError, match="no objects entry"):
-        sw.build_lexicon(recs, flags, {"S_a": {}}, min_count=1)
+        swb.build_lexicon(recs, flags, {"S_a": {}}, min_count=1)
     with pytest.raises(DataError, match="no 'True'"):
-        sw.build_lexicon(recs, {k: ["False"] * len(v) for k, v in flags.items()}, boxes)
+        swb.build_lexicon(recs, {k: ["False"] * len(v) for k, v in flags.items()}, boxes)
 
 
 # ---- the artefact through the real loaders ------------------------------------------------------------
@@ -231,13 +233,13 @@ def test_bad_artefact_and_bad_options_raise(world, tmp_path):
 
 def test_cli_help():
     with pytest.raises(SystemExit) as exc:
-        sw.main(["--help"])
+        swb.main(["--help"])
     assert exc.value.code == 0
 
 
 def test_cli_check_validates_without_writing(world, episodes, capsys):
     before = {p: p.stat().st_mtime_ns for p in world.root.rglob("*") if p.is_file()}
-    assert sw.main(["--out", str(world.root), "--check"]) == 0
+    assert swb.main(["--out", str(world.root), "--check"]) == 0
     out = capsys.readouterr().out
     assert f"val_unseen: {len(episodes['val_unseen'])} instructions" in out
     assert f"signal train: imagination closer to its chunk_view views than to random views in " \
@@ -246,7 +248,7 @@ def test_cli_check_validates_without_writing(world, episodes, capsys):
 
 
 def test_cli_select_without_data_dir_is_a_clear_error(tmp_path, capsys):
-    assert sw.main(["--out", str(tmp_path / "x"), "--stage", "select"]) == 2
+    assert swb.main(["--out", str(tmp_path / "x"), "--stage", "select"]) == 2
     assert "--data-dir" in capsys.readouterr().err
 
 
@@ -254,7 +256,7 @@ def test_cli_select_without_data_dir_is_a_clear_error(tmp_path, capsys):
 def test_feature_stage_rebuilds_identical_stores(world, tmp_path):
     root = tmp_path / "w"
     shutil.copytree(world.root, root, ignore=shutil.ignore_patterns("*.hdf5"))
-    m = sw.build(None, root, world.config, stages=("features",), log=lambda *_: None)
+    m = swb.build(None, root, world.config, stages=("features",), log=lambda *_: None)
     assert m["signal"] == world.manifest["signal"] and m["counts"] == world.manifest["counts"]
     for name in ["view_features.hdf5"] + [f"imaginations_{sp}.hdf5" for sp in sw.SPLITS]:
         a, b = world.root / "features" / name, root / "features" / name
@@ -298,7 +300,7 @@ def test_noun_phrase_spans_match_the_landmark_filter(world):
 def test_full_build_reproduces_the_committed_artefact(world, tmp_path):
     _spacy_filter_or_skip()
     out = tmp_path / "sample_world"
-    sw.build(SHARED, out, world.config, log=lambda *_: None)
+    swb.build(SHARED, out, world.config, log=lambda *_: None)
     committed = sorted(p.relative_to(world.root) for p in world.root.rglob("*") if p.is_file())
     built = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file())
     assert built == committed
@@ -360,7 +362,7 @@ def test_signal_exceeds_chance_and_vanishes_with_wrong_imaginations(world, episo
         total_w = total_n = 0.0
         for sp, store in stores.items():
             rate, n = _win_rate(world, episodes, sp, lambda e, r: store.get(e.instr_id, e.num_imaginations)[r].astype(np.float64))
-            measured = sw.signal_measure(world, sp)
+            measured = swb.signal_measure(world, sp)
             assert measured["true_sub_instructions"] == n
             assert math.isclose(measured["win_rate"], rate, abs_tol=1e-12)
             total_w += rate * n
@@ -391,10 +393,10 @@ def test_signal_exceeds_chance_and_vanishes_with_wrong_imaginations(world, episo
 
 def test_view_features_carry_landmark_signal(world):
     """A perfect imagination (the names of the objects really at the chunk's viewpoints) finds its views."""
-    oracle = sw.signal_measure(world, "val_unseen", oracle=True)
+    oracle = swb.signal_measure(world, "val_unseen", oracle=True)
     assert oracle["oracle"] is True and oracle["true_sub_instructions"] > 300
     assert oracle["win_rate"] > 0.8
-    assert oracle["win_rate"] > sw.signal_measure(world, "val_unseen")["win_rate"]
+    assert oracle["win_rate"] > swb.signal_measure(world, "val_unseen")["win_rate"]
     assert round(oracle["win_rate"], 4) == world.manifest["signal_oracle"]["val_unseen"]["win_rate"]
 
 

@@ -245,7 +245,7 @@ def test_missing_files_are_one_error_line(world, tmp_path, capsys):
 def test_imagine_show_grid(world, images_dir, tmp_path, capsys):
     from imaginejax.imagine.segment import segment_fgr2r_file
     from imaginejax.viz.grid import grid_entries
-    from imaginejax.viz.images import ImageFolder
+    from imaginejax.imagine.images import ImageFolder
 
     out = tmp_path / "grid.png"
     argv = ["imagine", "show", "--images", str(images_dir), "--fgr2r", str(world.fgr2r_path(SPLIT)),
@@ -259,7 +259,7 @@ def test_imagine_show_grid(world, images_dir, tmp_path, capsys):
         assert (_count(px, rgb) > 2000) == (key[0] in ("2371_1", "957_1")), key
     assert _count(px, (235, 235, 235)) > 2000          # the grey cell of 957_1's sub-instruction 2 (no image)
     segs = [s for s in segment_fgr2r_file(world.fgr2r_path(SPLIT)) if s.instr_id in ("2371_1", "957_1")]
-    from imaginejax.agents.batching import load_noun_phrase_segments
+    from imaginejax.data.segmentation import load_noun_phrase_segments
 
     entries = grid_entries(segs, json.loads(world.flags_path(SPLIT).read_text()), images=ImageFolder(images_dir),
                            noun_phrases=load_noun_phrase_segments(world.noun_phrases_path(SPLIT)))

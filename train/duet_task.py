@@ -30,6 +30,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from imaginejax.agents import batching as BT
+from imaginejax.data import segmentation as SEG
 from imaginejax.agents import duet_agent as A
 from imaginejax.agents.continuous import ContinuousArgmax
 from imaginejax.data.r2r import Episode
@@ -134,11 +135,11 @@ class DuetTask:
                         store.check(eps)
                         imaginations[split] = {
                             e.instr_id: store.get(e.instr_id, sum(map(bool, e.imagine_flags or ()))) for e in eps}
-                    nps[split] = BT.load_noun_phrase_segments(noun_phrase_files[split])
+                    nps[split] = SEG.load_noun_phrase_segments(noun_phrase_files[split])
                 else:
                     nps[split] = {}
                 if agent_config is not None and agent_config.sub_instruction_text:
-                    subs[split] = BT.load_sub_instruction_spans(noun_phrase_files[split])
+                    subs[split] = SEG.load_sub_instruction_spans(noun_phrase_files[split])
                 if split != "train" and has_ground_truth(eps):
                     evaluators[split] = R2REvaluator.from_data_dir(data_dir, split, graphs=graphs)
             table = views.table(env_world.feature_keys)

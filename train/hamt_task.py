@@ -36,6 +36,7 @@ import jax
 import numpy as np
 
 from imaginejax.agents import batching as BT
+from imaginejax.data import segmentation as SEG
 from imaginejax.agents import hamt_agent as H
 from imaginejax.agents.duet_agent import check_token_ids
 from imaginejax.data.r2r import Episode
@@ -243,7 +244,7 @@ class HamtTask:
                         store.check(eps)
                         imaginations[split] = {
                             e.instr_id: store.get(e.instr_id, sum(map(bool, e.imagine_flags or ()))) for e in eps}
-                    nps[split] = BT.load_noun_phrase_segments(noun_phrase_files[split])
+                    nps[split] = SEG.load_noun_phrase_segments(noun_phrase_files[split])
                 # the train split too: the original's val_train_seen (the agent on its own training episodes);
                 # a split without ground-truth paths (test) is scored by the leaderboard only
                 if has_ground_truth(eps):

@@ -11,23 +11,20 @@ Padding is exact: padded text tokens and imagination slots are masked (-10000 ad
 scores underflows to a zero weight), padded batch items (``item_mask`` False) start ended and carry no
 loss. Bad input raises :class:`DataError` naming the record (file and instr_id).
 
-Noun-phrase spans come from the FG-R2R noun-phrase segmentation files
-(``fgr2r_nounphrase_segmentation_data_{split}.json``: ``instruction_id`` + ``noun_phrase_indices``,
-inclusive token indices into ``instr_encoding``, [CLS] = 0): :func:`load_noun_phrase_segments`; the
-sub-instruction spans of the same files (``instr_segmentation_indices``, one inclusive [start, end] per
-sub-instruction) give ``sub_instr_masks`` (the sub-instruction text ablation):
-:func:`load_sub_instruction_spans`.
+Noun-phrase spans and sub-instruction spans come from the FG-R2R noun-phrase segmentation files, read
+and checked by :mod:`imaginejax.data.segmentation`; the sub-instruction spans give ``sub_instr_masks``
+(the sub-instruction text ablation, ``segmentation.sub_instruction_masks``).
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 
 from imaginejax.data.features import ImaginationStore, imagination_arrays
-from imaginejax.data.r2r import Episode, read_json
+from imaginejax.data.r2r import Episode
+from imaginejax.data.segmentation import check_noun_phrase_spans, sub_instruction_masks
 from imaginejax.env import environment as E
 from imaginejax.errors import ConfigError, DataError
 from imaginejax.models.imagination import noun_phrase_token_counts
@@ -105,104 +102,11 @@ def pick_bucket(n: int, buckets: Sequence[int], what: str) -> int:
     raise ConfigError(f"{what} {n} exceeds the largest bucket {buckets[-1]} (add a larger bucket to BucketConfig)")
 
 
-def load_noun_phrase_segments(path) -> dict[str, list]:
-    """``{instruction_id: noun_phrase_indices}`` of an FG-R2R noun-phrase segmentation file (a JSON list
-    of ``{instruction_id, instr_segmentation_indices, noun_phrase_indices}``)."""
-    path = os.fspath(path)
-    data = read_json(path, "noun-phrase segmentation file")
-    if not isinstance(data, list):
-        raise DataError(f"{path}: expected a JSON list of segmentation records")
-    out: dict[str, list] = {}
-    for k, rec in enumerate(data):
-        if not isinstance(rec, dict) or "instruction_id" not in rec or "noun_phrase_indices" not in rec:
-            raise DataError(f"{path}: record {k} needs 'instruction_id' and 'noun_phrase_indices'")
-        iid = str(rec["instruction_id"])
-        nps = rec["noun_phrase_indices"]
-        _check_spans(nps, f"{path}: record {k} ({iid})")
-        if iid in out:
-            raise DataError(f"{path}: duplicate instruction_id {iid!r} (record {k})")
-        out[iid] = nps
-    return out
-
-
-def load_sub_instruction_spans(path) -> dict[str, list[list[int]]]:
-    """``{instruction_id: instr_segmentation_indices}`` (one inclusive [start, end] token span per
-    sub-instruction, [CLS] = 0) of an FG-R2R noun-phrase segmentation file."""
-    path = os.fspath(path)
-    data = read_json(path, "noun-phrase segmentation file")
-    if not isinstance(data, list):
-        raise DataError(f"{path}: expected a JSON list of segmentation records")
-    out: dict[str, list[list[int]]] = {}
-    for k, rec in enumerate(data):
-        if not isinstance(rec, dict) or "instruction_id" not in rec or "instr_segmentation_indices" not in rec:
-            raise DataError(f"{path}: record {k} needs 'instruction_id' and 'instr_segmentation_indices'")
-        iid = str(rec["instruction_id"])
-        spans = rec["instr_segmentation_indices"]
-        where = f"{path}: record {k} ({iid})"
-        if not isinstance(spans, list):
-            raise DataError(f"{where}: instr_segmentation_indices must be a list of [start, end] spans")
-        for j, span in enumerate(spans):
-            if not _is_span(span) or span[0] > span[1] or span[0] < 0:
-                raise DataError(f"{where}: sub-instruction {j}: span {span!r} is not an inclusive [start, end] "
-                                "pair with 0 <= start <= end")
-        if iid in out:
-            raise DataError(f"{path}: duplicate instruction_id {iid!r} (record {k})")
-        out[iid] = [[int(a), int(b)] for a, b in spans]
-    return out
-
-
 def imagination_bucket(episodes: Sequence[Episode], buckets: BucketConfig) -> int:
     """The imagination slots a batch of ``episodes`` needs: the smallest imagination bucket that holds the
     flags of every episode with at least one imagination (the first bucket when none has)."""
     need = max((len(e.imagine_flags) for e in episodes if e.imagine_flags and any(e.imagine_flags)), default=0)
     return pick_bucket(max(need, 1), buckets.imagination_counts, "number of sub-instructions")
-
-
-def _is_span(s) -> bool:
-    return isinstance(s, (list, tuple)) and len(s) == 2 and all(isinstance(x, int) and not isinstance(x, bool) for x in s)
-
-
-def sub_instruction_masks(episodes: Sequence[Episode], spans: Mapping[str, list], num_tokens: int,
-                          num_slots: int) -> np.ndarray:
-    """(len(episodes), K, L) bool: token l in sub-instruction k's inclusive span, k < K.
-
-    Every episode with imagination flags needs one span per flag, each inside its instruction's
-    tokens (DataError naming the record otherwise); sub-instructions past K are dropped (their slots
-    do not exist: K holds every sub-instruction of the items that have imaginations).
-    """
-    out = np.zeros((len(episodes), num_slots, num_tokens), bool)
-    for b, e in enumerate(episodes):
-        s = spans.get(e.instr_id)
-        flags = e.imagine_flags or ()
-        if s is None:
-            if any(flags):
-                raise DataError(f"{_where(e)}: no sub-instruction spans (instr_segmentation_indices)")
-            continue
-        if flags and len(s) != len(flags):
-            raise DataError(f"{_where(e)}: {len(s)} sub-instruction spans for {len(flags)} sub-instruction flags")
-        n_tok = len(e.instr_encoding)
-        for k, span in enumerate(s):
-            if not _is_span(span) or not (0 <= span[0] <= span[1] < n_tok):
-                raise DataError(f"{_where(e)}: sub-instruction {k}: span {span!r} is not inside its {n_tok} "
-                                "instruction tokens")
-            if k < num_slots:
-                out[b, k, span[0]: span[1] + 1] = True
-    return out
-
-
-def _check_spans(nps, where: str) -> None:
-    if not isinstance(nps, list):
-        raise DataError(f"{where}: noun_phrase_indices must be a list (one list of spans per sub-instruction)")
-    for j, spans in enumerate(nps):
-        if not isinstance(spans, list):
-            raise DataError(f"{where}: noun phrases of sub-instruction {j} must be a list of [start, end] spans")
-        for s in spans:
-            if not _is_span(s):
-                raise DataError(f"{where}: sub-instruction {j}: span {s!r} is not an inclusive [start, end] pair")
-
-
-def _where(e: Episode) -> str:
-    return f"{e.source or '<episodes>'}: record {e.instr_id}"
 
 
 def _imagination_features(e: Episode, imaginations, dim: int | None) -> np.ndarray:
@@ -213,14 +117,14 @@ def _imagination_features(e: Episode, imaginations, dim: int | None) -> np.ndarr
         x = imaginations.get(e.instr_id)
         if x is None:
             if n_true:
-                raise DataError(f"{_where(e)}: no imagination features for its {n_true} 'True' flag(s)")
+                raise DataError(f"{e.where}: no imagination features for its {n_true} 'True' flag(s)")
             x = np.zeros((0, dim or 0), np.float32)
         x = np.asarray(x, np.float32)
         if x.ndim != 2 or x.shape[0] != n_true:
-            raise DataError(f"{_where(e)}: imagination features of shape {x.shape}, expected ({n_true}, D) "
+            raise DataError(f"{e.where}: imagination features of shape {x.shape}, expected ({n_true}, D) "
                             f"for its {n_true} 'True' flag(s)")
     if dim is not None and x.shape[0] and x.shape[1] != dim:
-        raise DataError(f"{_where(e)}: imagination features have size {x.shape[1]}, the model expects {dim}")
+        raise DataError(f"{e.where}: imagination features have size {x.shape[1]}, the model expects {dim}")
     return x
 
 
@@ -245,10 +149,10 @@ def make_batch(
     imaginations: an :class:`ImaginationStore` or ``{instr_id: (n_true, D)}``; None = no imaginations
       (every slot masked, the alignment loss is 0).
     noun_phrase_segs: ``{instr_id: per-sub-instruction lists of inclusive [start, end] token spans}``
-      (:func:`load_noun_phrase_segments`); required for every episode with a 'True' flag.
+      (``segmentation.load_noun_phrase_segments``); required for every episode with a 'True' flag.
     imagination_dim: the imagination feature size (= the model's hidden size).
     sub_instr_spans: ``{instr_id: one inclusive [start, end] token span per sub-instruction}``
-      (:func:`load_sub_instruction_spans`); gives ``sub_instr_masks`` (None when not given). R2R only.
+      (``segmentation.load_sub_instruction_spans``); gives ``sub_instr_masks`` (None when not given). R2R only.
     """
     episodes = list(episodes)
     if task not in ("r2r", "reverie"):
@@ -260,15 +164,15 @@ def make_batch(
         raise ConfigError(f"make_batch: {len(episodes)} episodes for a batch of {B}")
     for e in episodes:
         if e.instr_encoding is None:
-            raise DataError(f"{_where(e)}: no instr_encoding (tokenize the instructions first)")
+            raise DataError(f"{e.where}: no instr_encoding (tokenize the instructions first)")
         if len(e.instr_encoding) < 2:
-            raise DataError(f"{_where(e)}: instr_encoding has {len(e.instr_encoding)} tokens ([CLS] ... [SEP] expected)")
+            raise DataError(f"{e.where}: instr_encoding has {len(e.instr_encoding)} tokens ([CLS] ... [SEP] expected)")
     n_tok = max(len(e.instr_encoding) for e in episodes)
     try:
         L = pick_bucket(n_tok, buckets.text_lengths, "instruction length")
     except ConfigError as err:
         longest = max(episodes, key=lambda e: len(e.instr_encoding))
-        raise ConfigError(f"{_where(longest)}: {err}") from None
+        raise ConfigError(f"{longest.where}: {err}") from None
 
     txt_ids = np.zeros((B, L), np.int32)
     txt_masks = np.zeros((B, L), bool)
@@ -280,7 +184,7 @@ def make_batch(
         flags = []
         for e in episodes:
             if e.imagine_flags is None:
-                raise DataError(f"{_where(e)}: no imagination flags (attach_imagine_flags)")
+                raise DataError(f"{e.where}: no imagination flags (attach_imagine_flags)")
             flags.append(tuple(bool(f) for f in e.imagine_flags))
         feats = [_imagination_features(e, imaginations, imagination_dim) for e in episodes]
         feats = [f if f.shape[0] else np.zeros((0, imagination_dim), np.float32) for f in feats]
@@ -289,7 +193,7 @@ def make_batch(
     if imaginations is not None and task == "reverie":
         for e, fl in zip(episodes, flags):
             if len(fl) != 1:
-                raise DataError(f"{_where(e)}: REVERIE has one goal imagination per instruction, got {len(fl)} flags")
+                raise DataError(f"{e.where}: REVERIE has one goal imagination per instruction, got {len(fl)} flags")
         # the anchor of the single imagination is the mean over every valid token
         counts = (txt_masks[: len(episodes), None, :] & imag_masks[:, :, None]).astype(np.int32)
     elif imaginations is not None:
@@ -298,11 +202,11 @@ def make_batch(
             s = None if noun_phrase_segs is None else noun_phrase_segs.get(e.instr_id)
             if s is None:
                 if any(fl):
-                    raise DataError(f"{_where(e)}: no noun-phrase segments for an instruction with imaginations")
+                    raise DataError(f"{e.where}: no noun-phrase segments for an instruction with imaginations")
                 s = []
-            _check_spans(s, _where(e))
+            check_noun_phrase_spans(s, e.where)
             if any(fl) and len(s) != len(fl):
-                raise DataError(f"{_where(e)}: {len(s)} noun-phrase lists for {len(fl)} sub-instruction flags")
+                raise DataError(f"{e.where}: {len(s)} noun-phrase lists for {len(fl)} sub-instruction flags")
             segs.append(s)
         try:
             counts = noun_phrase_token_counts(segs, flags, L, K)
@@ -328,16 +232,16 @@ def make_batch(
         end_vps = np.full((B, buckets.max_goal_viewpoints), -1, np.int32)
         for b, e in enumerate(episodes):
             if e.obj_id is None or not e.goal_viewpoints:
-                raise DataError(f"{_where(e)}: a REVERIE episode needs obj_id and goal_viewpoints")
+                raise DataError(f"{e.where}: a REVERIE episode needs obj_id and goal_viewpoints")
             if len(e.goal_viewpoints) > buckets.max_goal_viewpoints:
-                raise ConfigError(f"{_where(e)}: {len(e.goal_viewpoints)} goal viewpoints > "
+                raise ConfigError(f"{e.where}: {len(e.goal_viewpoints)} goal viewpoints > "
                                   f"max_goal_viewpoints={buckets.max_goal_viewpoints}")
             obj_id[b] = e.obj_id
             for j, vp in enumerate(e.goal_viewpoints):
                 try:
                     end_vps[b, j] = world.encode(e.scan, vp)[1]
                 except DataError as err:
-                    raise DataError(f"{_where(e)}: goal viewpoint: {err}") from None
+                    raise DataError(f"{e.where}: goal viewpoint: {err}") from None
 
     def pad(x, fill=0):
         out = np.full((B,) + x.shape[1:], fill, x.dtype)
@@ -370,8 +274,8 @@ def bucketed_batches(episodes: Sequence[Episode], buckets: BucketConfig) -> list
     keyed = []
     for i, e in enumerate(episodes):
         if e.instr_encoding is None:
-            raise DataError(f"{_where(e)}: no instr_encoding (tokenize the instructions first)")
-        keyed.append((pick_bucket(len(e.instr_encoding), buckets.text_lengths, f"{_where(e)}: instruction length"), i))
+            raise DataError(f"{e.where}: no instr_encoding (tokenize the instructions first)")
+        keyed.append((pick_bucket(len(e.instr_encoding), buckets.text_lengths, f"{e.where}: instruction length"), i))
     keyed.sort()
     out, cur, cur_bucket = [], [], None
     for bucket, i in keyed:

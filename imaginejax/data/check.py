@@ -324,7 +324,7 @@ class _Checker:
 
     # -- noun phrases --------------------------------------------------------------------------
     def noun_phrases(self, split, path, eps) -> None:
-        from imaginejax.agents.batching import _check_spans, sub_instruction_masks
+        from imaginejax.data.segmentation import check_noun_phrase_spans, sub_instruction_masks
 
         data = self.read(split, path, "noun-phrase segmentation file")
         if data is None:
@@ -339,7 +339,7 @@ class _Checker:
                 continue
             iid = str(rec["instruction_id"])
             try:
-                _check_spans(rec["noun_phrase_indices"], f"record {k} ({iid})")
+                check_noun_phrase_spans(rec["noun_phrase_indices"], f"record {k} ({iid})")
             except DataError as err:
                 self.problem(split, path, str(err))
                 continue

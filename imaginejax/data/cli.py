@@ -4,7 +4,8 @@
     imaginejax data synthesize --source DATA --out SYNTH [--seed 0]
 
 Each sub-command's options are defined next to its code (``imaginejax.data.check``,
-``imaginejax.data.synthetic``), which is imported only when the sub-command runs.
+``imaginejax.builders.synthetic``); the table below names the modules, imported when the parser is built
+(the builders sit above the loaders: nothing in ``imaginejax.data`` imports them).
 """
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import importlib
 _SUBCOMMANDS = {
     "check": ("imaginejax.data.check",
               "report what is present, missing or inconsistent in a data folder (exit 1 on any problem)"),
-    "synthesize": ("imaginejax.data.synthetic",
+    "synthesize": ("imaginejax.builders.synthetic",
                    "write a synthetic data folder in the public layout at the real data's scale"),
 }
 

@@ -47,6 +47,11 @@ class Episode:
         return self.path[0]
 
     @property
+    def where(self) -> str:
+        """The record as errors name it: its file and instr_id."""
+        return f"{self.source or '<episodes>'}: record {self.instr_id}"
+
+    @property
     def num_imaginations(self) -> int:
         return sum(self.imagine_flags) if self.imagine_flags else 0
 

@@ -36,8 +36,8 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from imaginejax.eval.evaluator import (
-        R2REvaluator, ReverieEvaluator, load_predictions, write_json_atomic)
+    from imaginejax.eval.evaluator import R2REvaluator, ReverieEvaluator, load_predictions
+    from imaginejax.jsonio import write_json_atomic
 
     # bad input is a project error: one `error:` line and exit 2 (imaginejax.cli)
     if args.official and args.allow_subset:

@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 from typing import Iterable, Mapping, Sequence
 
 
-from imaginejax.data.reverie import load_obj2vps  # noqa: F401  (re-exported)
+from imaginejax.data.reverie import load_obj2vps
 from imaginejax.errors import DataError
-from imaginejax.jsonio import read_json, write_json_atomic  # noqa: F401  (re-exported)
+from imaginejax.jsonio import read_json
 from imaginejax.eval import metrics as M
 
 R2R_SPLITS = ("train", "val_seen", "val_unseen", "test")

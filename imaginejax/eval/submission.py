@@ -19,7 +19,8 @@ from typing import Mapping, Sequence
 from imaginejax.errors import DataError
 from imaginejax.eval.evaluator import (
     DUET_FORMAT, R2R_INSTRUCTIONS_PER_PATH, Prediction, _heading, is_real_number, parse_predictions,
-    r2r_annotation_file, read_json, reverie_annotation_file, write_json_atomic)
+    r2r_annotation_file, reverie_annotation_file)
+from imaginejax.jsonio import read_json, write_json_atomic
 
 TASKS = ("r2r", "reverie")
 

@@ -27,7 +27,7 @@ match its manifest sha256 is an error (the folder is corrupt), as in ``imagine e
 segmentation file (``--noun-phrases``: the official ``fgr2r_nounphrase_segmentation_data_{split}.json`` or
 ``imagine filter --segments-out``), else from the landmark filter's spaCy noun chunks
 (``LandmarkFilter.noun_phrase_spans``, what ``--segments-out`` writes); a span's words are its BERT word
-pieces joined (``imaginejax.viz.rollout.phrase_text``). The text asked is the phrase itself
+pieces joined (``imaginejax.data.segmentation.phrase_text``). The text asked is the phrase itself
 (``--query-template '{phrase}'``; e.g. ``'a photo of {phrase}'`` for CLIP-style prompts).
 
 **Detector: OWLv2** (``transformers`` ``Owlv2ForObjectDetection`` + ``Owlv2Processor``, e.g. the weights
@@ -147,10 +147,10 @@ def noun_phrases_of(segs: dict, wanted: Sequence[str], *, files: Sequence[str] =
                     spacy_model: str | None = None) -> dict[str, list[list[str]]]:
     """{instr_id: per sub-instruction, its noun phrases (text, unique, in order)} for the ``wanted`` ids:
     from the spans of segmentation ``files``, else from the landmark filter's spaCy noun chunks."""
-    from imaginejax.viz.rollout import phrase_text
+    from imaginejax.data.segmentation import phrase_text
 
     if files:
-        from imaginejax.agents.batching import load_noun_phrase_segments
+        from imaginejax.data.segmentation import load_noun_phrase_segments
 
         spans: dict = {}
         for path in files:
@@ -596,7 +596,7 @@ def _remove_orphans(*paths: Path) -> None:
 def run(args, *, after_record: Callable[[dict], None] | None = None) -> int:
     from imaginejax.imagine.cli import load_flags
     from imaginejax.locking import output_lock
-    from imaginejax.viz.images import ImageFolder
+    from imaginejax.imagine.images import ImageFolder
 
     out = Path(args.out)
     if not out.name.endswith(".json") or out.name == ".json":

@@ -39,10 +39,10 @@ class GridEntry:
 def grid_entries(segmentations, flags: Mapping[str, Sequence], *, images=None,
                  noun_phrases: Mapping[str, list] | None = None, flags_source: str = "flags") -> list[GridEntry]:
     """GridEntries of ``segmentations`` (``imaginejax.imagine.segment.SubInstructions``) with their flags
-    ('True' / 'False' strings or bools), images from an :class:`imaginejax.viz.images.ImageFolder` and noun
+    ('True' / 'False' strings or bools), images from an :class:`imaginejax.imagine.images.ImageFolder` and noun
     phrases: ``noun_phrases`` {instr_id: per sub-instruction inclusive BERT-token spans} (the official
     segmentation file's ``noun_phrase_indices``), or None for none."""
-    from imaginejax.viz.rollout import phrase_text
+    from imaginejax.data.segmentation import phrase_text
 
     out = []
     for seg in segmentations:

@@ -19,6 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
+from imaginejax.data.segmentation import phrase_text
 from imaginejax.errors import ConfigError, DataError
 from imaginejax.viz.episode import EpisodeRecord, Step
 
@@ -47,15 +48,6 @@ def _tokens(encoding) -> list[str] | None:
     from imaginejax.data.tokenizer import load_bert_tokenizer
 
     return load_bert_tokenizer().convert_ids_to_tokens(list(encoding))
-
-
-def phrase_text(tokens: Sequence[str], span) -> str:
-    """The words of an inclusive BERT-token span (word pieces joined)."""
-    s, e = int(span[0]), int(span[1])
-    out = ""
-    for t in tokens[s:e + 1]:
-        out += t[2:] if t.startswith("##") else ((" " if out else "") + t)
-    return out
 
 
 def noun_phrase_texts(tokens, spans_per_sub, n_sub: int) -> list[list[str]] | None:
@@ -228,7 +220,7 @@ def records_from_checkpoint(args, instr_ids: Sequence[str] | None, limit: int | 
 def records_from_predictions(preds_path, data_dir, split: str, instr_ids: Sequence[str] | None, limit: int | None,
                              *, noun_phrases: str | None = None) -> ShowData:
     """The episodes of a trajectories file (``imaginejax predict`` output, DUET or leaderboard format)."""
-    from imaginejax.agents.batching import load_noun_phrase_segments
+    from imaginejax.data.segmentation import load_noun_phrase_segments
     from imaginejax.data import layout
     from imaginejax.data.r2r import check_episodes_on_graphs, load_r2r_split
     from imaginejax.env.graphs import load_graphs

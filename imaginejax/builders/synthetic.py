@@ -106,7 +106,7 @@ class SynthConfig:
 # Synthetic features (seeded per key)
 # ------------------------------------------------------------------------------------------------
 def _rng(seed: int, *parts: str) -> np.random.Generator:
-    from imaginejax.data.sample_world import _seeded_rng
+    from imaginejax.builders.sample_world import _seeded_rng
 
     return _seeded_rng(seed, *parts)
 
@@ -275,7 +275,7 @@ def derive_fgr2r_records(r2r_records: Sequence[dict], flags: Mapping[str, list] 
 def rule_flags(sub_instruction_words: Sequence[str]) -> bool:
     """The flag rule without spaCy: "True" iff a word is neither on the landmark filter's blacklist or
     excluded words nor a stop or motion word of the sample world."""
-    from imaginejax.data.sample_world import MOTION_WORDS, STOP_WORDS
+    from imaginejax.builders.sample_world import MOTION_WORDS, STOP_WORDS
     from imaginejax.imagine.landmarks import NOUN_PHRASE_EXCLUDED, VISUAL_BLACKLIST
 
     skip = VISUAL_BLACKLIST | NOUN_PHRASE_EXCLUDED | STOP_WORDS | MOTION_WORDS
@@ -530,7 +530,7 @@ def verify_folder(root, splits: Sequence[str], *, check_features: bool = True) -
     graphs, one flag per sub-instruction, noun-phrase rows for every instruction (one list per
     sub-instruction, spans inside its bert-base-uncased tokens), imagination rows == "True" flags, view
     features (36, >= 768) for every viewpoint the episodes can reach. Returns the counts per split."""
-    from imaginejax.agents.batching import load_noun_phrase_segments, load_sub_instruction_spans
+    from imaginejax.data.segmentation import load_noun_phrase_segments, load_sub_instruction_spans
     from imaginejax.data.features import ImaginationStore, ViewFeatureStore
     from imaginejax.data.r2r import check_episodes_on_graphs, load_r2r_split, required_viewpoints
     from imaginejax.env.graphs import load_graphs
@@ -661,7 +661,7 @@ def _md5(path: Path) -> str:
 README_TEMPLATE = """\
 # A SYNTHETIC data folder (public layout, real scale): no real image features
 
-Written by `imaginejax data synthesize` (imaginejax/data/synthetic.py), seed {seed}, splits {splits},
+Written by `imaginejax data synthesize` (imaginejax/builders/synthetic.py), seed {seed}, splits {splits},
 {scans} scans, {viewpoints} viewpoints{subset}. Options, every count and the time of each stage are in
 `manifest.json`. It is laid out like the public data (`imaginejax.data.layout`), so
 `imaginejax predict --task r2r --split val_unseen --data-dir THIS_FOLDER` and the real-data train configs run
@@ -773,7 +773,7 @@ def run(args) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m imaginejax.data.synthetic", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m imaginejax.builders.synthetic", description=__doc__)
     add_arguments(p)
     return run(p.parse_args(argv))
 
