@@ -42,6 +42,8 @@ import time
 from pathlib import Path
 
 from imaginejax.atomic import atomic_write_json
+from imaginejax.errors import ConfigError
+from imaginejax.overrides import apply_overrides, parse_overrides, split_assignment
 from imaginejax.runtime import CompileClock, allocator_in_use, reexec_with_jemalloc
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -187,41 +189,13 @@ def machine_info() -> dict:
 # ------------------------------------------------------------------------------------------ overrides
 
 
-def _parse_value(text: str, default):
-    if isinstance(default, bool):
-        if text.lower() in ("1", "true", "yes", "on"):
-            return True
-        if text.lower() in ("0", "false", "no", "off"):
-            return False
-        raise SystemExit(f"not a boolean: {text!r}")
-    if isinstance(default, int):
-        return int(text)
-    if isinstance(default, float):
-        return float(text)
-    if isinstance(default, str):
-        return text
-    if isinstance(default, tuple):
-        return tuple(json.loads(text))
+def set_fields(obj, pairs, what: str):
+    """obj (a config dataclass) with ``--*-set`` KEY=VALUE pairs applied, each value read by the field's
+    declared type (imaginejax/overrides.py, the parser of `imaginejax train --override`)."""
     try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
-def apply_overrides(obj, pairs, what: str):
-    """``dataclasses.replace`` with KEY=VALUE strings, typed by the field's current value."""
-    if not pairs:
-        return obj
-    fields = {f.name for f in dataclasses.fields(obj)}
-    changes = {}
-    for pair in pairs:
-        if "=" not in pair:
-            raise SystemExit(f"{what}: expected KEY=VALUE, got {pair!r}")
-        key, text = pair.split("=", 1)
-        if key not in fields:
-            raise SystemExit(f"{what}: {type(obj).__name__} has no field {key!r} (fields: {', '.join(sorted(fields))})")
-        changes[key] = _parse_value(text, getattr(obj, key))
-    return dataclasses.replace(obj, **changes)
+        return apply_overrides(obj, pairs)
+    except ConfigError as e:
+        raise SystemExit(f"{what}: {e}") from None
 
 
 # ------------------------------------------------------------------------------------------ the world
@@ -231,8 +205,8 @@ def model_config(size: str, args):
     from imaginejax.models.duet import DuetConfig
 
     if size == "full":
-        return apply_overrides(DuetConfig(), args.full_set, "--full-set")
-    return apply_overrides(DuetConfig.tiny(), args.tiny_set, "--tiny-set")
+        return set_fields(DuetConfig(), args.full_set, "--full-set")
+    return set_fields(DuetConfig.tiny(), args.tiny_set, "--tiny-set")
 
 
 def gmap_bound(world, scans, max_action_len: int) -> int:
@@ -278,8 +252,8 @@ class Setup:
             n_max = gmap_bound(self.world, scans, max_action_len)
         else:
             n_max = int(args.n_max)
-        self.agent = apply_overrides(A.AgentConfig(max_action_len=max_action_len, n_max=n_max),
-                                     args.agent_set, "--agent-set")
+        self.agent = set_fields(A.AgentConfig(max_action_len=max_action_len, n_max=n_max),
+                                args.agent_set, "--agent-set")
         self.buckets = BT.BucketConfig(batch_size=BATCH, text_lengths=(args.text_len,),
                                        imagination_counts=(NUM_SUB,))
         self.host_batches = [self.make_batch(self.episodes[i * BATCH:(i + 1) * BATCH])
@@ -466,11 +440,11 @@ def paper_training_agent(su, args):
     from train.configs import duet_imagine_r2r
 
     settings = duet_imagine_r2r().settings
-    given = {kv.split("=", 1)[0].strip() for kv in args.agent_set or ()}
+    given = {split_assignment(kv)[0] for kv in args.agent_set or ()}
     agent = su.agent
     if "unroll_steps" not in given:
-        agent = dataclasses.replace(agent, unroll_steps=bool(settings["unroll_steps"]))
-    if "teacher_map_widths" not in given and settings["teacher_plan"]:
+        agent = dataclasses.replace(agent, unroll_steps=settings.unroll_steps)
+    if "teacher_map_widths" not in given and settings.teacher_plan:
         agent = dataclasses.replace(agent, teacher_map_widths=A.teacher_map_widths(
             su.world, su.episodes, agent.max_action_len))
     return agent
@@ -861,6 +835,15 @@ def parse_args(argv=None):
     p.add_argument("--no-write", action="store_true", help="print only, write no JSON record")
     p.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    # a bad key or value is refused here, before any run starts (heavy imports: jax, once the options parse)
+    from imaginejax.agents.duet_agent import AgentConfig
+    from imaginejax.models.duet import DuetConfig
+    for flag, cls, pairs in (("--full-set", DuetConfig, args.full_set), ("--tiny-set", DuetConfig, args.tiny_set),
+                             ("--agent-set", AgentConfig, args.agent_set)):
+        try:
+            parse_overrides(cls, pairs or ())
+        except ConfigError as e:
+            p.error(f"{flag}: {e}")
     ids = []
     for tok in args.runs.split(","):
         tok = tok.strip()

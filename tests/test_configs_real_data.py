@@ -12,8 +12,6 @@ test_reverie_sample) and in `test_the_data_check_stops_the_setup_before_the_task
 import dataclasses
 import json
 import os
-import sys
-import types
 
 import jax
 import numpy as np
@@ -21,7 +19,7 @@ import pytest
 
 from imaginejax.data.sample_world import load_sample_world
 from imaginejax.errors import ConfigError, DataError
-from train import configs
+from train import configs, wiring
 from train import hamt_task as HT
 from train.duet_task import DuetTask
 
@@ -90,9 +88,8 @@ REFUSALS += [
 
 @pytest.mark.parametrize("name, overrides, message", REFUSALS, ids=[f"{n}:{' '.join(o)}" for n, o, _ in REFUSALS])
 def test_refused_settings_are_one_exact_line(name, overrides, message):
-    experiment = configs.get_experiment(name, overrides)
     with pytest.raises(ConfigError) as err:
-        experiment.setup(experiment)   # before any file is read: none of these paths exists
+        configs.get_experiment(name, overrides)   # the overridden experiment is refused: no setup, no file read
     assert str(err.value) == message and "\n" not in message
 
 
@@ -100,15 +97,14 @@ def test_the_defaults_are_the_paper_and_every_config_has_an_ablations_block():
     for name in (D, R, H):
         experiment = configs.get_experiment(name)
         s = experiment.settings
-        assert (s["eval_imaginations"], s["train_imaginations"]) == ("normal", "normal")
+        assert (s.eval_imaginations, s.train_imaginations) == ("normal", "normal")
         assert "    Ablations (settings; defaults = the paper;" in configs.CONFIGS[name].__doc__
         # the settings check passes: what is missing is the data
         with pytest.raises(ConfigError, match=rf"^config '{name}' needs settings data_dir, view_features, "):
-            experiment.setup(experiment)
+            wiring.setup(experiment)
     for name in (D, H):
         s = configs.get_experiment(name).settings
-        assert (s["sub_instruction_text"], s["bypass_imag_encoder"], s["concat_imagine_with"]) == (False, True,
-                                                                                                   "language")
+        assert (s.sub_instruction_text, s.bypass_imag_encoder, s.concat_imagine_with) == (False, True, "language")
 
 
 # ----------------------------------------------------------------------------- wiring (recorders)
@@ -161,7 +157,7 @@ def recorded(monkeypatch):
             return _Task(events)
         return staticmethod(build)
 
-    monkeypatch.setitem(sys.modules, "imaginejax.data.check", types.SimpleNamespace(check_data=check_data))
+    monkeypatch.setattr("imaginejax.data.check.check_data", check_data)
     monkeypatch.setattr(DuetTask, "from_data_dir", builder("task"))
     monkeypatch.setattr(DuetTask, "from_reverie_data_dir", builder("task"))
     monkeypatch.setattr(HT.HamtTask, "from_data_dir", builder("task"))
@@ -191,7 +187,7 @@ def _r2r_files(world):
 
 def _run(name, overrides):
     experiment = configs.get_experiment(name, overrides)
-    return experiment.setup(experiment)
+    return wiring.setup(experiment)
 
 
 DUET_CASES = [
@@ -329,26 +325,28 @@ def test_the_data_check_stops_the_setup_before_the_task(world, tmp_path, monkeyp
 
 def test_store_settings_default_to_the_official_names_under_data_dir():
     d = os.path.join("..", "shared", "data")
-    duet = configs._with_data_defaults(configs.get_experiment("duet_imagine_r2r", [f"settings.data_dir={d}"]), "duet")
-    assert {k: duet.settings[k] for k in ("view_features", "imagination_dir", "noun_phrase_dir")} == {
-        "view_features": os.path.join(d, "features", "pth_vit_base_patch16_224_imagenet.hdf5"),
-        "imagination_dir": os.path.join(d, "features", "vit-off-the-shelf-imagination-features-v2"),
-        "noun_phrase_dir": os.path.join(d, "FGR2R_nounphrase_segmentations")}
+
+    def defaulted(name, overrides=()):
+        return configs.get_experiment(name, list(overrides)).settings.with_data_defaults()
+
+    duet = defaulted("duet_imagine_r2r", [f"settings.data_dir={d}"])
+    assert (duet.view_features, duet.imagination_dir, duet.noun_phrase_dir) == (
+        os.path.join(d, "features", "pth_vit_base_patch16_224_imagenet.hdf5"),
+        os.path.join(d, "features", "vit-off-the-shelf-imagination-features-v2"),
+        os.path.join(d, "FGR2R_nounphrase_segmentations"))
     # with imagine_features_type the folder holding the official store folders; a setting given is kept
-    typed = configs._with_data_defaults(configs.get_experiment("duet_imagine_r2r", [
-        f"settings.data_dir={d}", "settings.imagine_features_type=hamt-vit", "settings.view_features=v.hdf5"]), "duet")
-    assert typed.settings["imagination_dir"] == os.path.join(d, "features")
-    assert typed.settings["view_features"] == "v.hdf5"
-    hamt = configs._with_data_defaults(configs.get_experiment("hamt_imagine_r2r", [f"settings.data_dir={d}"]), "hamt")
-    assert hamt.settings["view_features"] == os.path.join(d, "features",
-                                                          "pth_vit_base_patch16_224_imagenet_r2r.e2e.ft.22k.hdf5")
-    reverie = configs._with_data_defaults(configs.get_experiment("duet_imagine_reverie", [f"settings.data_dir={d}"]),
-                                          "duet")
-    assert reverie.settings["object_features"] == os.path.join(
-        d, "features", "obj.avg.top3.min80_vit_base_patch16_224_imagenet.hdf5")
-    assert reverie.settings["imagination_dir"] is None   # no public name: never defaulted
+    typed = defaulted("duet_imagine_r2r", [f"settings.data_dir={d}", "settings.imagine_features_type=hamt-vit",
+                                           "settings.view_features=v.hdf5"])
+    assert typed.imagination_dir == os.path.join(d, "features")
+    assert typed.view_features == "v.hdf5"
+    hamt = defaulted("hamt_imagine_r2r", [f"settings.data_dir={d}"])
+    assert hamt.view_features == os.path.join(d, "features", "pth_vit_base_patch16_224_imagenet_r2r.e2e.ft.22k.hdf5")
+    reverie = defaulted("duet_imagine_reverie", [f"settings.data_dir={d}"])
+    assert reverie.object_features == os.path.join(d, "features",
+                                                   "obj.avg.top3.min80_vit_base_patch16_224_imagenet.hdf5")
+    assert reverie.imagination_dir is None   # no public name: never defaulted
     # no data_dir: nothing is made up
-    assert configs._with_data_defaults(configs.get_experiment("duet_imagine_r2r"), "duet").settings["view_features"] is None
+    assert defaulted("duet_imagine_r2r").view_features is None
 
 
 def test_train_show_prints_the_docstring_and_the_resolved_values(capsys):

@@ -9,6 +9,7 @@ from imaginejax.agents import duet_agent as A
 from imaginejax.data.sample_world import load_sample_world
 from imaginejax.errors import ConfigError, DataError
 from imaginejax.models import duet
+from train import wiring
 from train.duet_task import DuetTask, goal_only, tiny_model_config, wrong_imaginations
 
 
@@ -92,7 +93,7 @@ def test_paper_config_wiring_on_a_data_dir_with_the_official_layout():
         f"settings.noun_phrase_dir={root / 'noun_phrases'}", "settings.noun_phrase_pattern=noun_phrases_{split}.json",
         f"settings.init_checkpoint={bundled_base_checkpoint()}", "settings.num_heads=4",
         "settings.splits=('train','val_unseen')", "iters=10"])
-    setup = exp.setup(exp)
+    setup = wiring.setup(exp)
     assert setup.init_params["imagination_mlp"]["fc1"]["kernel"].shape == (64, 512)  # the paper MLP
     batch = setup.data.batch(0, 1)
     assert batch.txt_ids.shape[0] == 8 and batch.imagine_masks.any()
@@ -105,4 +106,4 @@ def test_paper_config_wiring_on_a_data_dir_with_the_official_layout():
         dataclasses.replace(task, task="reverie").with_teacher_plan()
     missing = get_experiment("duet_imagine_r2r")
     with pytest.raises(ConfigError, match="data_dir"):
-        missing.setup(missing)
+        wiring.setup(missing)

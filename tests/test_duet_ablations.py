@@ -26,7 +26,7 @@ from imaginejax.agents import duet_agent as A
 from imaginejax.data.sample_world import load_sample_world
 from imaginejax.errors import CheckpointError, ConfigError, DataError
 from imaginejax.models import duet, hamt
-from train import configs
+from train import configs, wiring
 from train.duet_task import DuetTask, tiny_model_config
 
 _context = jax.jit(A.episode_context, static_argnames=("model_config", "agent_config"))
@@ -277,10 +277,10 @@ def _copy_stores(world, folder, scale):
 def test_imagination_store_is_a_setting(world, tmp_path):
     variant = _copy_stores(world, tmp_path / "finetuned", -2.0)
     exp = configs.get_experiment("duet_imagine_sample", [f"settings.imagination_dir={variant}"])
-    setup = exp.setup(exp)
+    setup = wiring.setup(exp)
     b = setup.data.batch(0, 1)
     default = configs.get_experiment("duet_imagine_sample")
-    b0 = default.setup(default).data.batch(0, 1)
+    b0 = wiring.setup(default).data.batch(0, 1)
     assert b.imagine_masks.any()
     np.testing.assert_array_equal(b.imagine_masks, b0.imagine_masks)
     np.testing.assert_allclose(b.imagine_feats, -2.0 * b0.imagine_feats, rtol=1e-6)
@@ -288,7 +288,7 @@ def test_imagination_store_is_a_setting(world, tmp_path):
     empty.mkdir()
     exp = configs.get_experiment("duet_imagine_sample", [f"settings.imagination_dir={empty}"])
     with pytest.raises(DataError) as e:   # the data check, before the task is built
-        exp.setup(exp)
+        wiring.setup(exp)
     assert str(e.value).splitlines() == [
         f"data check of {world.root} (task r2r, splits train, val_unseen): 2 problems",
         f"train: {empty}/imaginations_train.hdf5: not found (imagination features)",
@@ -309,7 +309,7 @@ def test_r2r_config_picks_the_official_store_folder(world, tmp_path):
               "settings.splits=('train','val_unseen')", "iters=10"]
     exp = configs.get_experiment("duet_imagine_r2r", common + ["settings.imagine_features_type=hamt-vit",
                                                                "settings.bypass_imag_encoder=False"])
-    setup = exp.setup(exp)
+    setup = wiring.setup(exp)
     assert setup.model_meta["config"]["bypass_imag_encoder"] is False
     assert "imagination_encoder" in setup.init_params            # new module from N(0, 0.02)
     with h5py.File(world.imagination_path("train"), "r") as f:
@@ -318,10 +318,9 @@ def test_r2r_config_picks_the_official_store_folder(world, tmp_path):
             np.abs(np.asarray(f[k])).max() for k in f)
     exp = configs.get_experiment("duet_imagine_r2r", common + ["settings.imagine_features_type=off-the-shelf-vit"])
     with pytest.raises(DataError, match="vit-off-the-shelf-imagination-features-v2/imaginations_train.hdf5"):
-        exp.setup(exp)
-    exp = configs.get_experiment("duet_imagine_r2r", common + ["settings.imagine_features_type=clip"])
-    with pytest.raises(ConfigError, match="imagine_features_type"):
-        exp.setup(exp)
+        wiring.setup(exp)
+    with pytest.raises(ConfigError, match="imagine_features_type"):   # refused by the override, before the setup
+        configs.get_experiment("duet_imagine_r2r", common + ["settings.imagine_features_type=clip"])
 
 
 # ----------------------------------------------------------------------------- every ablation's settings
@@ -348,7 +347,7 @@ def test_sample_config_settings_reach_the_task(override, model_field, agent_fiel
     monkeypatch.setattr(DuetTask, "from_sample_world", spy)
     exp = configs.get_experiment("duet_imagine_sample", [override])
     with pytest.raises(_Stop):
-        exp.setup(exp)
+        wiring.setup(exp)
     if model_field:
         assert getattr(seen["cfg"], model_field[0]) == model_field[1]
     if agent_field:
@@ -407,7 +406,7 @@ def test_sample_config_imagination_modes_reach_training_and_validation(monkeypat
                         or real_eval_fn(self, split, mode))
     exp = configs.get_experiment("duet_imagine_sample", ["settings.train_imaginations=goal",
                                                          "settings.eval_imaginations=null"])
-    setup = exp.setup(exp)
+    setup = wiring.setup(exp)
     assert calls == [("batches", "train", "goal"), ("eval_fn", "val_unseen", "null")]
     b = setup.data.batch(0, 1)
     assert (b.imagine_masks.sum(1) <= 1).all() and b.imagine_masks.any()     # goal imagination only

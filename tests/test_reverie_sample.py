@@ -29,6 +29,7 @@ from imaginejax.data.features import write_h5_atomic
 from imaginejax.data.reverie import ObjectFeatureStore, load_obj2vps
 from imaginejax.errors import DataError
 from imaginejax.models import imagination
+from train import wiring
 
 SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -334,8 +335,8 @@ def test_real_data_config_wires_on_the_sample_layout(world, tmp_path):
         "settings.imagination_pattern=reverie_imaginations_{split}.hdf5", f"settings.bbox_file={world.bbox_path}",
         f"settings.init_checkpoint={ckpt}", "settings.num_heads=4", "settings.splits=('train', 'val_seen')",
         "settings.versions={'train': 'v2'}", "settings.eval_split=val_seen", "best_split=val_seen"])
-    assert exp.settings["detach_text"] is False and exp.settings["max_objects"] == 20 and exp.train.iters == 100_000
-    setup = exp.setup(exp)
+    assert exp.settings.detach_text is False and exp.settings.max_objects == 20 and exp.train.iters == 100_000
+    setup = wiring.setup(exp)
     assert setup.model_meta["task"] == "reverie" and setup.device_inputs.objects.feats.shape[1] == 20
     batch = setup.data.batch(0, 1)  # iterations count from 1
     assert batch.obj_id is not None and batch.imagine_masks[:, 0].all() and batch.imagine_feats.shape[1] == 1

@@ -5,7 +5,7 @@ import pytest
 
 from imaginejax import cli
 from imaginejax.errors import ConfigError
-from train import configs
+from train import configs, wiring
 from train.metrics_log import read_records
 
 SHORT = ["iters=4", "log_every=2", "eval_every=2", "checkpoint_every=2", "progress=False", "tensorboard=False",
@@ -27,7 +27,7 @@ def test_overrides():
     e = configs.get_experiment("toy", ["iters=40", "optimizer.lr=3e-3", "seed=2", "dropout=0.0",
                                        "sweep.seeds=0,1", "best_metrics=sr", "compute_dtype=bfloat16"])
     assert e.train.iters == 40 and e.train.optimizer.iters == 40 and e.train.optimizer.lr == 3e-3
-    assert e.train.seed == 2 and e.settings["dropout"] == 0.0 and e.sweep.seeds == (0, 1)
+    assert e.train.seed == 2 and e.settings.dropout == 0.0 and e.sweep.seeds == (0, 1)
     assert e.train.best_metrics == ("sr",) and e.train.compute_dtype == "bfloat16"
     # the paper config: stages at the original's 2000-iteration chunks, lr 1e-5, batch 8
     paper = configs.get_experiment("duet_imagine_r2r")
@@ -46,7 +46,7 @@ def test_duet_config_names_what_is_missing():
     e = configs.get_experiment("duet_imagine_r2r")
     with pytest.raises(ConfigError, match="'duet_imagine_r2r' needs settings data_dir, view_features, "
                                           "imagination_dir, noun_phrase_dir, init_checkpoint"):
-        e.setup(e)
+        wiring.setup(e)
 
 
 def test_train_toy_from_the_command_line_and_resume(tmp_path, capsys):

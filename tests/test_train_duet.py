@@ -14,7 +14,7 @@ import jax
 import numpy as np
 import pytest
 
-from train import configs, loop
+from train import configs, loop, wiring
 
 ITERS = 2  # stage 1 (base frozen) at iteration 1, stage 3 at 2
 
@@ -25,7 +25,7 @@ def experiment(data_dir):
         f"iters={ITERS}", "log_every=1", "checkpoint_every=1", f"eval_every={ITERS}", "progress=False",
         "tensorboard=False", f"fixture_dir={str(data_dir / 'reference' / 'duet_tiny')!r}",
         f"connectivity_dir={str(data_dir / 'connectivity')!r}"])
-    return e, e.setup(e)
+    return e, wiring.setup(e)
 
 
 def run(experiment, workdir, **kw):

@@ -20,6 +20,7 @@ from imaginejax.models import hamt
 from imaginejax.optim import BASE, CRITIC, IMAGINATION_MLP, IMAGINATION_TYPE_EMBEDDING, group_labels, parameter_names
 from imaginejax.optim.three_stage import _assign
 from train import hamt_task as HT
+from train import wiring
 
 FEAT = 64
 
@@ -254,7 +255,7 @@ def test_paper_config_wiring_on_a_data_dir_with_the_official_layout(tmp_path):
         f"settings.noun_phrase_dir={root / 'noun_phrases'}", "settings.noun_phrase_pattern=noun_phrases_{split}.json",
         f"settings.init_checkpoint={tmp_path / 'best_val_unseen'}", "settings.num_heads=4",
         "settings.splits=('train','val_unseen')", "iters=10"])
-    setup = exp.setup(exp)
+    setup = wiring.setup(exp)
     params = setup.init_params
     assert params["imagination_mlp"]["fc1"]["kernel"].shape == (FEAT, 512)  # the paper MLP on H inputs
     for name in ("cross_modal_encoder", "critic", "history_embeddings"):  # the base and its critic, copied
@@ -266,13 +267,13 @@ def test_paper_config_wiring_on_a_data_dir_with_the_official_layout(tmp_path):
     assert setup.model_meta["model"] == "hamt" and setup.model_meta["config"]["imagine"]
     missing = get_experiment("hamt_imagine_r2r")
     with pytest.raises(ConfigError, match="init_checkpoint"):
-        missing.setup(missing)
+        wiring.setup(missing)
     bad = get_experiment("hamt_imagine_r2r", ["optimizer.never_trained_patterns=()"] + [
         o for o in [f"settings.data_dir={root}", f"settings.view_features={world.view_features_path}",
                     f"settings.imagination_dir={root / 'features'}", f"settings.noun_phrase_dir={root / 'noun_phrases'}",
                     f"settings.init_checkpoint={tmp_path / 'best_val_unseen'}", "settings.num_heads=4"]])
     with pytest.raises(ConfigError, match="never_trained_patterns"):
-        bad.setup(bad)
+        wiring.setup(bad)
 
 
 def test_imagination_modes_and_base_task():
@@ -299,7 +300,7 @@ def test_sample_config_starts_from_the_bundled_base_hamt():
     from train.configs import get_experiment
 
     exp = get_experiment("hamt_imagine_sample", ["iters=4"])
-    setup = exp.setup(exp)
+    setup = wiring.setup(exp)
     base, _ = HT.import_base_checkpoint(HT.bundled_base_checkpoint(), HT.tiny_hamt_config(FEAT, imagine=False))
     for name in ("observation_embeddings", "cross_modal_encoder", "action_head", "critic"):
         for a, b in zip(jax.tree.leaves(setup.init_params[name]), jax.tree.leaves(base[name])):

@@ -14,7 +14,7 @@ import pytest
 
 from imaginejax.errors import CheckpointError
 from imaginejax.optim.three_stage import ThreeStageConfig
-from train import loop, toy
+from train import loop, toy, wiring
 from train.metrics_log import read_records
 
 ITERS = 12
@@ -179,8 +179,8 @@ def test_sigterm_writes_a_checkpoint_and_the_resume_is_bit_identical(tmp_path):
     assert (workdir / "checkpoints" / str(stopped)).is_dir()
 
     experiment = configs.get_experiment("toy", overrides)
-    setup = experiment.setup(experiment)
-    meta = {"experiment": "toy", "settings": dict(experiment.settings), **dict(setup.model_meta or {})}
+    setup = wiring.setup(experiment)
+    meta = {"experiment": "toy", "settings": experiment.settings.to_dict(), **dict(setup.model_meta or {})}
 
     def train_toy(wd):
         return loop.train(experiment.train, loss_fn=setup.loss_fn, data=setup.data, init_params=setup.init_params,

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import inspect
 import json
 import pathlib
@@ -24,7 +23,8 @@ def register(subparsers) -> None:
     p.add_argument("--config", help="experiment name (see --list)")
     p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                    help="override a TrainConfig field, optimizer.<field>, sweep.seeds / sweep.learning_rates or "
-                        "settings.<key>; repeatable (values may also be given space-separated after one flag)",
+                        "settings.<key> (the value is read by the field's type; --show lists the settings); "
+                        "repeatable (values may also be given space-separated after one flag)",
                    nargs="+")
     p.add_argument("--workdir", help="run directory (default: runs/<config>)")
     p.add_argument("--no-resume", action="store_true", help="refuse to resume; the workdir must hold no checkpoints")
@@ -37,7 +37,8 @@ def register(subparsers) -> None:
                    help="initialise jax.distributed from the cluster environment (SLURM, TPU pod, ...)")
     p.add_argument("--list", action="store_true", help="list the configs with the first line of their docstring")
     p.add_argument("--show", action="store_true",
-                   help="print the config's whole docstring and its resolved values (overrides applied), then exit")
+                   help="print the config's whole docstring, its settings (type, doc) and its resolved values "
+                        "(overrides applied), then exit")
     p.set_defaults(func=run)
 
 
@@ -49,6 +50,7 @@ def _flatten(overrides):
 
 
 def run(args: argparse.Namespace) -> int:
+    # heavy (jax, the task modules): imported when the command runs, so `imaginejax --help` stays fast
     from imaginejax import parallel
 
     parallel.initialize_distributed(auto_detect=args.distributed)
@@ -56,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
     import jax
 
     from imaginejax.locking import output_lock
-    from train import configs
+    from train import configs, wiring
+    from train.experiment import show_settings
     from train.loop import train
 
     if args.list:
@@ -69,9 +72,10 @@ def run(args: argparse.Namespace) -> int:
     if args.show:
         print(inspect.cleandoc(configs.CONFIGS[experiment.name].__doc__ or ""))
         print()
-        print(json.dumps({"train": experiment.train.to_dict(), "settings": dict(experiment.settings),
-                          "sweep": None if experiment.sweep is None else dataclasses.asdict(experiment.sweep)},
-                         indent=1, sort_keys=True, default=str))
+        print(f"task: {experiment.task}")
+        print("\n".join(show_settings(experiment.settings, configs.CONFIGS[experiment.name]().settings)))
+        print()
+        print(json.dumps(experiment.to_dict(), indent=1, sort_keys=True, default=str))
         return 0
     workdir = pathlib.Path(args.workdir or pathlib.Path("runs") / experiment.name)
     # one writer per run: the lock is taken before the data are read or anything compiles (in a
@@ -81,15 +85,12 @@ def run(args: argparse.Namespace) -> int:
         mesh = parallel.data_mesh(args.devices)
         # a setup that trains something itself (the REVERIE sample's base DUET) takes the run's mesh, so
         # --devices N holds for the whole command
-        if "mesh" in inspect.signature(experiment.setup).parameters:
-            setup = experiment.setup(experiment, mesh=mesh)
-        else:
-            setup = experiment.setup(experiment)
+        setup = wiring.setup(experiment, mesh=mesh)
         result = train(experiment.train, loss_fn=setup.loss_fn, data=setup.data, init_params=setup.init_params,
                        workdir=workdir, eval_fn=setup.eval_fn, mesh=mesh, device_inputs=setup.device_inputs,
                        sweep=experiment.sweep, resume=not args.no_resume,
                        force_resume_with_changes=args.force_resume_with_changes,
-                       model_meta={"experiment": experiment.name, "settings": dict(experiment.settings),
+                       model_meta={"experiment": experiment.name, "settings": experiment.settings.to_dict(),
                                    **dict(setup.model_meta or {})})
     summary = {"config": experiment.name, "workdir": str(result.workdir), "iteration": result.iteration,
                "best_iteration": result.best_iteration}

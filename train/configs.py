@@ -1,204 +1,38 @@
 """Experiment configs: one Python function per experiment, its docstring says how to run it, on what,
 for how long, and what it should give.
 
-A config function returns an `Experiment`: the `TrainConfig` of the loop, free-form `settings` (data
-folders, model size, initial checkpoint, ...), an optional `Sweep`, and `setup(experiment) -> Setup`,
-which builds the loss, the data, the initial parameters and the validation for the loop (a setup that
-trains something itself takes a `mesh` keyword too, which `imaginejax train` fills with the run's mesh).
-`get_experiment(name, overrides)` applies command-line overrides:
+A config function returns an `Experiment` (train/experiment.py), pure typed data: the loop's
+`TrainConfig`, the task family's frozen settings dataclass (train/settings.py: every setting typed,
+with its default and a one-line doc), an optional `Sweep`, and the name of the task whose wiring
+(train/wiring.py) builds the loss, data, initial parameters and validation from it.
+`get_experiment(name, overrides)` applies command-line overrides, each value read by its field's type:
 
-  iters=2000  seed=1  compute_dtype=bfloat16     TrainConfig fields
+  iters=2000  seed=1  compute_dtype=bfloat16     TrainConfig fields (or train.iters=2000, ...)
   optimizer.lr=2e-5  optimizer.chunk=2000        ThreeStageConfig fields (optimizer.iters follows iters)
   sweep.seeds=0,1,2  sweep.learning_rates=1e-5,2e-5
   settings.num_examples=64 (or num_examples=64)  the experiment's settings
 
-Values are Python literals (`ast.literal_eval`), anything else is taken as a string.
+`imaginejax train --config NAME --show` prints a config's docstring, its settings with their types and
+docs, and the resolved values.
 """
 from __future__ import annotations
 
-import ast
-import dataclasses
-import os
-from typing import Any, Callable, Mapping
+from typing import Callable, Sequence
 
-from imaginejax.data import layout
 from imaginejax.errors import ConfigError
+from imaginejax.models.hamt import HAMTConfig
 from imaginejax.optim.three_stage import ThreeStageConfig
-from train.loop import Sweep, TrainConfig
+from train.experiment import Experiment, apply_overrides
+from train.hamt_task import hamt_imagine_optimizer, tiny_hamt_config
+from train.loop import TrainConfig
+from train.settings import (DuetR2RSettings, DuetReverieSampleSettings, DuetReverieSettings, DuetSampleSettings,
+                            DuetTinySettings, HamtR2RSettings, HamtSampleSettings, ToySettings)
 
-
-@dataclasses.dataclass
-class Setup:
-    """What `train.loop.train` needs besides the config."""
-
-    loss_fn: Callable
-    data: Any
-    init_params: Any
-    eval_fn: Callable | None = None
-    device_inputs: Any = None
-    model_meta: Mapping | None = None
-
-
-@dataclasses.dataclass(frozen=True)
-class Experiment:
-    name: str
-    train: TrainConfig
-    settings: Mapping[str, Any]
-    setup: Callable[["Experiment"], Setup]
-    sweep: Sweep | None = None
-
-
-# The real-data R2R layout both paper configs read (official file names; paths given by the user).
-_R2R_DATA_SETTINGS = {
-    "data_dir": None, "view_features": None, "imagination_dir": None, "noun_phrase_dir": None,
-    "imagination_pattern": layout.IMAGINATION_PATTERN, "noun_phrase_pattern": layout.NOUN_PHRASE_PATTERN,
-    "init_checkpoint": None, "num_heads": 12, "splits": ("train", "val_seen", "val_unseen"),
-}
-
-
-# The imagination modes of the paper's ablations (train/duet_task.py designs them; the original code has
-# none): every mode at test time (the validation); in training only those that change what is learnt
-# (null / wrong are test-time probes of a trained agent).
-EVAL_IMAGINATIONS = ("normal", "null", "wrong", "goal", "none")
-TRAIN_IMAGINATIONS = ("normal", "goal", "none")
-# REVERIE has one (goal) imagination per instruction: 'goal' would be 'normal' again.
-REVERIE_EVAL_IMAGINATIONS = ("normal", "null", "wrong", "none")
-REVERIE_TRAIN_IMAGINATIONS = ("normal", "none")
-CONCAT_IMAGINE_WITH = ("language", "visual")
-
-
-def _one_of(name: str, value, allowed, why: str = "") -> None:
-    if isinstance(value, bool) or value not in allowed:   # True == 1 must not pass for a name
-        raise ConfigError(f"settings.{name}: {value!r} is not one of {'|'.join(map(str, allowed))}{why}")
-
-
-def _flag(name: str, value) -> None:
-    # a typed literal only: bool('false') would be True
-    if not isinstance(value, bool):
-        raise ConfigError(f"settings.{name}: {value!r} is not True|False")
-
-
-def _check_eval_split(experiment: Experiment) -> None:
-    """The validation's split is loaded and is the one the best checkpoint is kept by; otherwise the
-    run would stop at its first validation, after the training step has compiled and run."""
-    s = experiment.settings
-    split, splits = s["eval_split"], tuple(s["splits"])
-    if split not in splits:
-        raise ConfigError(f"settings.eval_split: {split!r} is not one of settings.splits ({'|'.join(splits)})")
-    if split == "test":
-        raise ConfigError("settings.eval_split: 'test' has no ground-truth paths to validate on "
-                          "(`imaginejax predict` writes its submission)")
-    if experiment.train.best_split != split:
-        raise ConfigError(f"settings.eval_split: {split!r} is validated but best_split is "
-                          f"{experiment.train.best_split!r}; override best_split={split} too")
-
-
-def _check_imagination_modes(experiment: Experiment, *, reverie: bool = False) -> None:
-    s = experiment.settings
-    if reverie:
-        why = " (REVERIE's one imagination per instruction is the goal's: 'goal' is 'normal')"
-        _one_of("eval_imaginations", s["eval_imaginations"], REVERIE_EVAL_IMAGINATIONS,
-                why if s["eval_imaginations"] == "goal" else "")
-        _one_of("train_imaginations", s["train_imaginations"], REVERIE_TRAIN_IMAGINATIONS,
-                why if s["train_imaginations"] == "goal" else " (null / wrong are test-time ablations)")
-    else:
-        _one_of("eval_imaginations", s["eval_imaginations"], EVAL_IMAGINATIONS)
-        _one_of("train_imaginations", s["train_imaginations"], TRAIN_IMAGINATIONS,
-                " (null / wrong are test-time ablations)")
-
-
-def _check_duet_r2r_settings(experiment: Experiment) -> None:
-    """The duet_imagine_r2r ablation settings, before any file is read."""
-    s = experiment.settings
-    _check_imagination_modes(experiment)
-    for name in ("sub_instruction_text", "bypass_imag_encoder", "unroll_steps", "teacher_plan"):
-        _flag(name, s[name])
-    _one_of("concat_imagine_with", s["concat_imagine_with"], CONCAT_IMAGINE_WITH)
-    if s["imagine_features_type"] is not None:
-        _one_of("imagine_features_type", s["imagine_features_type"], tuple(IMAGINATION_FEATURE_DIRS) + (None,))
-    if s["sub_instruction_text"] and s["eval_imaginations"] == "wrong":
-        # the text substitute reads the flags and the instruction, never the imagination features
-        raise ConfigError("settings.eval_imaginations: 'wrong' with settings.sub_instruction_text=True would be "
-                          "'normal' (the sub-instruction text reads no imagination features); "
-                          "use normal|null|goal|none")
-    _check_eval_split(experiment)
-
-
-def _check_hamt_r2r_settings(experiment: Experiment) -> None:
-    """The hamt_imagine_r2r ablation settings, before any file is read."""
-    s = experiment.settings
-    _check_imagination_modes(experiment)
-    _flag("bypass_imag_encoder", s["bypass_imag_encoder"])
-    _one_of("concat_imagine_with", s["concat_imagine_with"], CONCAT_IMAGINE_WITH)
-    _flag("sub_instruction_text", s["sub_instruction_text"])
-    if s["sub_instruction_text"]:
-        raise ConfigError("settings.sub_instruction_text: HAMT-Imagine has no sub-instruction-text variant in the "
-                          "paper / original code (allowed: False; the variant is DUET-Imagine's, duet_imagine_r2r)")
-    _check_eval_split(experiment)
-
-
-def _check_real_data(experiment: Experiment, **kwargs) -> None:
-    """`imaginejax data check` of every file the run reads (all problems in one DataError), before the
-    task is built and anything compiled: the same check `imaginejax predict` runs."""
-    from imaginejax.data.check import check_data
-
-    check_data(experiment.settings["data_dir"], **kwargs).raise_if_problems()
-
-
-def _check_sample_data(world, *, task: str = "r2r", model: str = "duet", splits=("train", "val_unseen"),
-                       imaginations=None, noun_phrases: bool = True, feat_dim: int,
-                       imagination_dim: int | None = None) -> None:
-    """The sample-world configs' data check: the same `imaginejax data check` as the real-data configs
-    (:func:`_check_real_data`), of the bundled files the task reads, before it is built and anything
-    compiled. imaginations: ``{split: store}`` (default: the bundled stores), False for a model without."""
-    from imaginejax.data.check import check_data
-
-    splits = tuple(splits)
-    common = dict(model=model, view_features=world.view_features_path, feat_dim=feat_dim,
-                  imagination_dim=imagination_dim)
-    if task == "reverie":
-        # one check per REVERIE version (the sample's train split is v2, its validation v1)
-        for version in sorted({world.reverie_version(sp) for sp in splits}):
-            group = tuple(sp for sp in splits if world.reverie_version(sp) == version)
-            check_data(world.root, task="reverie", splits=group, **common,
-                       imaginations={sp: world.reverie_imagination_path(sp) for sp in group}, noun_phrases=False,
-                       object_features=world.object_features_path, reverie_version=version,
-                       bbox_file=world.bbox_path).raise_if_problems()
-        return
-    if imaginations is None:
-        imaginations = {sp: world.imagination_path(sp) for sp in splits}
-    check_data(world.root, task="r2r", splits=splits, **common, imaginations=imaginations,
-               noun_phrases={sp: world.noun_phrases_path(sp) for sp in splits} if noun_phrases else False,
-               ).raise_if_problems()
-
-
-def _with_data_defaults(experiment: Experiment, model: str) -> Experiment:
-    """The experiment with its unset store settings at the official names under settings.data_dir
-    (imaginejax/data/layout.py): view_features, noun_phrase_dir, object_features (REVERIE), and
-    imagination_dir (the off-the-shelf ViT store folder; with imagine_features_type, the features folder
-    holding the store folders). REVERIE's imagination stores have no public name: never defaulted."""
-    s = dict(experiment.settings)
-    d = s.get("data_dir")
-    if not d:
-        return experiment
-    defaults = {"view_features": layout.view_features(d, model),
-                "noun_phrase_dir": os.path.join(d, layout.NOUN_PHRASE_DIR),
-                "object_features": layout.object_features(d)}
-    if s.get("imagination_pattern") == layout.IMAGINATION_PATTERN:
-        defaults["imagination_dir"] = (os.path.join(d, layout.FEATURES_DIR) if s.get("imagine_features_type")
-                                       else os.path.join(d, layout.FEATURES_DIR, layout.IMAGINATION_DIR))
-    for k, v in defaults.items():
-        if k in s and not s[k]:
-            s[k] = v
-    return dataclasses.replace(experiment, settings=s)
-
-
-def _require_settings(experiment: Experiment, keys) -> None:
-    """One ConfigError naming every real-data setting the experiment still lacks."""
-    missing = [k for k in keys if not experiment.settings.get(k)]
-    if missing:
-        raise ConfigError(f"config {experiment.name!r} needs settings {', '.join(missing)} "
-                          "(see `imaginejax train --list` and the config's docstring)")
+# The original's AdamW groups are [contrastive_alignment_model, imagine_embeddings, rest]: the
+# transformer imagination encoder (part of imagine_embeddings) trains with the type embedding. For a
+# model without it these patterns give exactly the default groups.
+_IMAGINE_EMBEDDINGS = dict(imagination_type_embedding_pattern=r"^(imagination_type_embedding|imagination_encoder)/",
+                           base_pattern=r"^(?!imagination_mlp/|imagination_type_embedding/|imagination_encoder/)")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -220,49 +54,11 @@ def toy() -> Experiment:
     """
     optimizer = ThreeStageConfig(iters=300, lr=1e-2)
     return Experiment(
-        name="toy",
+        name="toy", task="toy",
         train=TrainConfig(iters=300, batch_size=8, optimizer=optimizer, log_every=20, eval_every=50,
                           checkpoint_every=50),
-        settings={"num_examples": 64, "num_val_examples": 24, "data_seed": 1234, "dropout": 0.1},
-        setup=_toy_setup,
+        settings=ToySettings(num_examples=64, num_val_examples=24, data_seed=1234, dropout=0.1),
     )
-
-
-def _toy_setup(experiment: Experiment) -> Setup:
-    import functools
-
-    from train import toy as T
-
-    s = experiment.settings
-    examples = T.toy_examples(int(s["num_examples"]) + int(s["num_val_examples"]), seed=int(s["data_seed"]))
-    train_examples, val_examples = examples[:int(s["num_examples"])], examples[int(s["num_examples"]):]
-    return Setup(
-        loss_fn=functools.partial(T.toy_loss, dropout=float(s["dropout"])),
-        data=T.toy_batches(train_examples, experiment.train.batch_size),
-        init_params=T.init_toy,
-        eval_fn=T.toy_eval_fn(val_examples),
-        model_meta={"model": "toy"},
-    )
-
-
-# The original's AdamW groups are [contrastive_alignment_model, imagine_embeddings, rest]: the
-# transformer imagination encoder (part of imagine_embeddings) trains with the type embedding. For a
-# model without it these patterns give exactly the default groups.
-_IMAGINE_EMBEDDINGS = dict(imagination_type_embedding_pattern=r"^(imagination_type_embedding|imagination_encoder)/",
-                           base_pattern=r"^(?!imagination_mlp/|imagination_type_embedding/|imagination_encoder/)")
-
-# settings.imagine_features_type (the original's --imagine_features_type) -> the official store folder
-IMAGINATION_FEATURE_DIRS = {"off-the-shelf-vit": "vit-off-the-shelf-imagination-features-v2",
-                            "hamt-vit": "vit-hamt-imagination-features-v2"}
-
-# The model ablations that are settings of the R2R configs, duet_imagine_sample, duet_imagine_r2r and
-# hamt_imagine_r2r (which refuses sub_instruction_text=True; see their docstrings).
-_MODEL_ABLATIONS = {"sub_instruction_text": False, "bypass_imag_encoder": True, "concat_imagine_with": "language"}
-
-
-def _ablation_model_fields(s) -> dict:
-    return {"bypass_imag_encoder": bool(s["bypass_imag_encoder"]),
-            "concat_imagine_with": str(s["concat_imagine_with"])}
 
 
 def duet_imagine_r2r() -> Experiment:
@@ -319,65 +115,14 @@ def duet_imagine_r2r() -> Experiment:
     """
     optimizer = ThreeStageConfig(iters=100_000, lr=1e-5, chunk=2000, **_IMAGINE_EMBEDDINGS)
     return Experiment(
-        name="duet_imagine_r2r",
+        name="duet_imagine_r2r", task="duet_r2r",
         train=TrainConfig(iters=100_000, batch_size=8, optimizer=optimizer, log_every=2000,
                           eval_every=2000, checkpoint_every=2000),
-        settings={**_R2R_DATA_SETTINGS,
-                  "ml_weight": 0.2, "cosine_weight": 0.5, "feat_dropout": 0.4, "eval_split": "val_unseen",
-                  "imagine_features_type": None, "unroll_steps": True, "teacher_plan": True,
-                  "train_imaginations": "normal", "eval_imaginations": "normal", **_MODEL_ABLATIONS},
-        setup=_duet_setup,
-    )
-
-
-def _duet_setup(experiment: Experiment) -> Setup:
-    import json
-    import os
-
-    import jax
-
-    from checkpoints_convert.duet import import_duet_checkpoint
-    from imaginejax.agents import duet_agent as A
-    from imaginejax.models import duet
-    from train.duet_task import DuetTask
-    from train.loop import initial_params
-
-    experiment = _with_data_defaults(experiment, "duet")
-    s = experiment.settings
-    _check_duet_r2r_settings(experiment)
-    _require_settings(experiment, ("data_dir", "view_features", "imagination_dir", "noun_phrase_dir",
-                                   "init_checkpoint"))
-    base, _, base_cfg = import_duet_checkpoint(s["init_checkpoint"], num_heads=int(s["num_heads"]))
-    cfg = duet.DuetConfig(**{**json.loads(base_cfg.to_json()), "use_imagination": True,
-                             "imagination_feat_size": base_cfg.hidden_size, **_ablation_model_fields(s)})
-    splits = tuple(s["splits"])
-    store_dir = s["imagination_dir"]
-    if s["imagine_features_type"] is not None:
-        store_dir = os.path.join(store_dir, IMAGINATION_FEATURE_DIRS[s["imagine_features_type"]])
-    imagination_files = {sp: os.path.join(store_dir, s["imagination_pattern"].format(split=sp)) for sp in splits}
-    noun_phrase_files = {sp: os.path.join(s["noun_phrase_dir"], s["noun_phrase_pattern"].format(split=sp))
-                         for sp in splits}
-    _check_real_data(experiment, task="r2r", splits=splits, model="duet", view_features=s["view_features"],
-                     imaginations=imagination_files, noun_phrases=noun_phrase_files,
-                     feat_dim=cfg.image_feat_size, imagination_dim=cfg.imagination_feat_size)
-    task = DuetTask.from_data_dir(
-        s["data_dir"], cfg,
-        A.AgentConfig(ml_weight=float(s["ml_weight"]), cosine_weight=float(s["cosine_weight"]),
-                      feat_dropout=float(s["feat_dropout"]), sub_instruction_text=s["sub_instruction_text"],
-                      unroll_steps=s["unroll_steps"]),
-        view_features=s["view_features"], imagination_files=imagination_files, noun_phrase_files=noun_phrase_files,
-        splits=splits, batch_size=experiment.train.batch_size, seed=experiment.train.seed)
-    if s["teacher_plan"]:
-        task = task.with_teacher_plan("train")
-    params, _ = initial_params(jax.random.PRNGKey(experiment.train.seed), lambda r: duet.init_duet(r, cfg), base,
-                               new_prefixes=("imagination_mlp", "imagination_type_embedding", "imagination_encoder"))
-    return Setup(
-        loss_fn=task.loss_fn,
-        data=task.batches("train", s["train_imaginations"]),
-        init_params=params,
-        eval_fn=task.eval_fn(str(s["eval_split"]), s["eval_imaginations"]),
-        device_inputs=task.env,
-        model_meta={"model": "duet", "config": json.loads(cfg.to_json())},
+        settings=DuetR2RSettings(ml_weight=0.2, cosine_weight=0.5, feat_dropout=0.4, eval_split="val_unseen",
+                                 imagine_features_type=None, unroll_steps=True, teacher_plan=True,
+                                 train_imaginations="normal", eval_imaginations="normal",
+                                 sub_instruction_text=False, bypass_imag_encoder=True,
+                                 concat_imagine_with="language"),
     )
 
 
@@ -389,8 +134,9 @@ def duet_tiny() -> Experiment:
     original's val_train_seen). View features and imaginations are seeded noise (the fixture ships
     none): this checks the training machinery, not navigation skill.
 
-    Command:  imaginejax train --config duet_tiny --workdir /tmp/duet_tiny   (from the repository root;
-              settings.fixture_dir / settings.connectivity_dir point elsewhere)
+    Command:  imaginejax train --config duet_tiny --workdir /tmp/duet_tiny   (from any folder: the fixture
+              is found under settings.data_root, default $IMAGINEJAX_FIXTURES, else the repository's
+              tests/data; settings.fixture_dir / settings.connectivity_dir point elsewhere)
     Hardware: any CPU; the batch of 4 is split over 1, 2 or 4 devices.
     Runtime:  measured 8 min on 2 CPU cores shared with a test run (1 device): 3 min compiling the
               DAgger gradient, about 1 min the argmax rollout, 0.4 it/s after that.
@@ -402,91 +148,10 @@ def duet_tiny() -> Experiment:
     """
     optimizer = ThreeStageConfig(iters=20, lr=1e-4)
     return Experiment(
-        name="duet_tiny",
+        name="duet_tiny", task="duet_tiny",
         train=TrainConfig(iters=20, batch_size=4, optimizer=optimizer, log_every=5, eval_every=10,
                           checkpoint_every=10, best_split="val_train_seen"),
-        settings={"fixture_dir": "tests/data/reference/duet_tiny", "connectivity_dir": "tests/data/connectivity",
-                  "feature_seed": 0, "text_lengths": (24, 32), "imagination_counts": (4,), "max_path_len": 8},
-        setup=_duet_tiny_setup,
-    )
-
-
-def _dagger_loss(params, batch, rng, env, *, model_config, agent_config):
-    from imaginejax.agents import duet_agent
-
-    return duet_agent.dagger_loss(params, batch, rng, env=env, model_config=model_config,
-                                  agent_config=agent_config)
-
-
-def _duet_tiny_setup(experiment: Experiment) -> Setup:
-    import functools
-    import json
-    import pathlib
-
-    import numpy as np
-
-    from checkpoints_convert.duet import import_duet_checkpoint
-    from imaginejax.agents import batching as BT
-    from imaginejax.agents import duet_agent as A
-    from imaginejax.data.r2r import Episode
-    from imaginejax.env import environment as E
-    from imaginejax.env.graphs import load_graphs
-    from imaginejax.eval.evaluator import GroundTruth, R2REvaluator
-    from train.loop import BucketedBatches, evaluator_eval_fn
-
-    s = experiment.settings
-    ref = pathlib.Path(s["fixture_dir"])
-    for name in ("episodes.json", "state_dict.pt"):
-        if not (ref / name).is_file():
-            raise ConfigError(f"config {experiment.name!r}: {ref / name} not found (settings.fixture_dir; run from the "
-                              "repository root)")
-    items = json.loads((ref / "episodes.json").read_text())["r2r"]["items"]
-    params, _, model_config = import_duet_checkpoint(ref / "state_dict.pt", num_heads=4)
-    graphs = load_graphs(s["connectivity_dir"], sorted({it["scan"] for it in items}))
-    world = E.build_world(graphs, candidate_order="viewpoint_id")  # the fixture's env sorted candidates
-    noise = np.random.default_rng(int(s["feature_seed"]))
-    table = noise.normal(size=(len(world.feature_keys), E.NUM_VIEWS, model_config.image_feat_size))
-    episodes, imaginations, noun_phrases = [], {}, {}
-    for it in items:
-        flags = tuple(f == "True" for f in it["flags"])
-        episodes.append(Episode(it["instr_id"], it["path_id"], it["scan"], tuple(it["path"]), float(it["heading"]),
-                                it["instruction"], int(it["instr_id"].rsplit("_", 1)[1]), source=str(ref),
-                                instr_encoding=tuple(it["instr_encoding"]), imagine_flags=flags))
-        imaginations[it["instr_id"]] = noise.normal(
-            size=(sum(flags), model_config.imagination_feat_size)).astype(np.float32)
-        noun_phrases[it["instr_id"]] = it["noun_phrase_segs"]
-    buckets = BT.BucketConfig(batch_size=experiment.train.batch_size, text_lengths=tuple(s["text_lengths"]),
-                              imagination_counts=tuple(s["imagination_counts"]), max_path_len=int(s["max_path_len"]))
-    agent = A.AgentConfig(n_max=A.safe_n_max(world, A.AgentConfig().max_action_len))
-    env = A.make_env(world, table, model_config)
-
-    def batch_of(group):
-        return BT.make_batch(group, world, buckets, imaginations=imaginations, noun_phrase_segs=noun_phrases,
-                             imagination_dim=model_config.imagination_feat_size)
-
-    data = BucketedBatches(len(episodes), buckets.batch_size, lambda idx: batch_of([episodes[i] for i in idx])[0],
-                           bucket_of=lambda i: BT.pick_bucket(len(episodes[i].instr_encoding), buckets.text_lengths,
-                                                              f"{episodes[i].instr_id}: instruction length"))
-    eval_batches = [batch_of(group) for group in BT.bucketed_batches(episodes, buckets)]
-
-    def predict(p, split):
-        records = []
-        for batch, meta in eval_batches:
-            out = A.jit_rollout(p, batch, None, env=env, model_config=model_config, agent_config=agent,
-                                mode="argmax")
-            records += A.predictions(out, world, meta)
-        return records
-
-    evaluator = R2REvaluator([GroundTruth(e.instr_id, e.scan, e.path, e.heading, source=str(ref)) for e in episodes],
-                             graphs)
-    return Setup(
-        loss_fn=functools.partial(_dagger_loss, model_config=model_config, agent_config=agent),
-        data=data,
-        init_params=params,
-        eval_fn=evaluator_eval_fn(predict, {"val_train_seen": evaluator}),
-        device_inputs=env,
-        model_meta={"model": "duet", "config": json.loads(model_config.to_json()),
-                    "agent": {k: v for k, v in vars(agent).items()}},
+        settings=DuetTinySettings(feature_seed=0, text_lengths=(24, 32), imagination_counts=(4,), max_path_len=8),
     )
 
 
@@ -513,56 +178,12 @@ def duet_imagine_sample() -> Experiment:
     """
     optimizer = ThreeStageConfig(iters=150, lr=1e-4, **_IMAGINE_EMBEDDINGS)
     return Experiment(
-        name="duet_imagine_sample",
+        name="duet_imagine_sample", task="duet_sample",
         train=TrainConfig(iters=150, batch_size=8, optimizer=optimizer, log_every=15, eval_every=75,
                           checkpoint_every=75),
-        settings={"base_checkpoint": None, "alignment_loss": "cosine", "align_imaginations": True,
-                  "project_all": False, "lad_fusion": False, "train_imaginations": "normal",
-                  "eval_imaginations": "normal", "train_map_nodes": 48, "imagination_dir": None,
-                  "imagination_pattern": "imaginations_{split}.hdf5", **_MODEL_ABLATIONS},
-        setup=_duet_sample_setup,
-    )
-
-
-def _duet_sample_setup(experiment: Experiment) -> Setup:
-    import json
-    import types
-
-    import jax
-
-    from imaginejax.agents import duet_agent as A
-    from imaginejax.data.sample_world import load_sample_world
-    from imaginejax.models import duet
-    from train import demo
-    from train.duet_task import DuetTask, tiny_model_config
-
-    s = experiment.settings
-    world = load_sample_world()
-    cfg = tiny_model_config(world.feat_dim, lad_fusion=bool(s["lad_fusion"]),
-                            project_all_imaginations=bool(s["project_all"]), **_ablation_model_fields(s))
-    agent = A.AgentConfig(n_max=int(s["train_map_nodes"]), alignment_loss=str(s["alignment_loss"]),
-                          align_imaginations=bool(s["align_imaginations"]),
-                          sub_instruction_text=bool(s["sub_instruction_text"]))
-    stores = None
-    if s["imagination_dir"]:
-        import os
-
-        stores = {sp: os.path.join(s["imagination_dir"], s["imagination_pattern"].format(split=sp))
-                  for sp in ("train", "val_unseen")}
-    _check_sample_data(world, imaginations=stores, feat_dim=cfg.image_feat_size,
-                       imagination_dim=cfg.imagination_feat_size)
-    task = DuetTask.from_sample_world(world, cfg, agent, batch_size=experiment.train.batch_size,
-                                      seed=experiment.train.seed, imagination_files=stores)
-    init = duet.init_duet(jax.random.PRNGKey(experiment.train.seed), cfg)
-    args = types.SimpleNamespace(base_checkpoint=s["base_checkpoint"])
-    params = demo.convert_base(args, init, cfg)
-    return Setup(
-        loss_fn=task.loss_fn,
-        data=task.batches("train", str(s["train_imaginations"])),
-        init_params=params,
-        eval_fn=task.eval_fn("val_unseen", str(s["eval_imaginations"])),
-        device_inputs=task.env,
-        model_meta={"model": "duet", "config": json.loads(cfg.to_json())},
+        settings=DuetSampleSettings(alignment_loss="cosine", align_imaginations=True, project_all=False,
+                                    lad_fusion=False, train_imaginations="normal", eval_imaginations="normal",
+                                    train_map_nodes=48, imagination_pattern="imaginations_{split}.hdf5"),
     )
 
 
@@ -603,52 +224,13 @@ def duet_imagine_reverie_sample() -> Experiment:
     """
     optimizer = ThreeStageConfig(iters=150, lr=1e-4)
     return Experiment(
-        name="duet_imagine_reverie_sample",
+        name="duet_imagine_reverie_sample", task="duet_reverie_sample",
         train=TrainConfig(iters=150, batch_size=8, optimizer=optimizer, log_every=15, eval_every=75,
                           checkpoint_every=75),
-        settings={"base_checkpoint": None, "base_iters": 200, "base_lr": 1e-3,
-                  "base_workdir": "runs/duet_imagine_reverie_sample_base", "alignment_loss": "cosine",
-                  "detach_text": False, "train_imaginations": "normal", "eval_imaginations": "normal",
-                  "eval_split": "val_unseen", "train_map_nodes": 48},
-        setup=_duet_reverie_sample_setup,
-    )
-
-
-def _duet_reverie_sample_setup(experiment: Experiment, mesh=None) -> Setup:
-    """mesh: where the base REVERIE DUET trains (the train command passes the run's, so --devices holds;
-    None: every device)."""
-    import json
-
-    import jax
-
-    from imaginejax.agents import duet_agent as A
-    from imaginejax.data.sample_world import load_sample_world
-    from imaginejax.models import duet
-    from train.duet_task import DuetTask, tiny_model_config
-    from train.reverie_base import reverie_base_params
-
-    s = experiment.settings
-    world = load_sample_world()
-    cfg = tiny_model_config(world.feat_dim, obj_feat_size=world.feat_dim)
-    agent = A.AgentConfig(n_max=int(s["train_map_nodes"]), alignment_loss=str(s["alignment_loss"]),
-                          detach_text=bool(s["detach_text"]))
-    split = str(s["eval_split"])
-    _check_sample_data(world, task="reverie", splits=("train", split), feat_dim=cfg.image_feat_size,
-                       imagination_dim=cfg.imagination_feat_size)
-    task = DuetTask.from_sample_world(world, cfg, agent, splits=("train", split), batch_size=experiment.train.batch_size,
-                                      seed=experiment.train.seed, task="reverie")
-    init = duet.init_duet(jax.random.PRNGKey(experiment.train.seed), cfg)
-    params = reverie_base_params(task, init, cfg, base_checkpoint=s["base_checkpoint"], base_iters=int(s["base_iters"]),
-                                 base_lr=float(s["base_lr"]), base_workdir=s["base_workdir"],
-                                 seed=experiment.train.seed, batch_size=experiment.train.batch_size,
-                                 progress=experiment.train.progress, mesh=mesh)
-    return Setup(
-        loss_fn=task.loss_fn,
-        data=task.batches("train", str(s["train_imaginations"])),
-        init_params=params,
-        eval_fn=task.eval_fn(split, str(s["eval_imaginations"])),
-        device_inputs=task.env,
-        model_meta={"model": "duet", "task": "reverie", "config": json.loads(cfg.to_json())},
+        settings=DuetReverieSampleSettings(base_iters=200, base_lr=1e-3,
+                                           base_workdir="runs/duet_imagine_reverie_sample_base",
+                                           alignment_loss="cosine", detach_text=False, train_imaginations="normal",
+                                           eval_imaginations="normal", eval_split="val_unseen", train_map_nodes=48),
     )
 
 
@@ -688,75 +270,13 @@ def duet_imagine_reverie() -> Experiment:
     """
     optimizer = ThreeStageConfig(iters=100_000, lr=1e-5, chunk=2000)
     return Experiment(
-        name="duet_imagine_reverie",
+        name="duet_imagine_reverie", task="duet_reverie",
         train=TrainConfig(iters=100_000, batch_size=8, optimizer=optimizer, log_every=2000,
                           eval_every=2000, checkpoint_every=2000),
-        settings={"data_dir": None, "view_features": None, "object_features": None, "imagination_dir": None,
-                  "imagination_pattern": None, "bbox_file": None, "init_checkpoint": None, "num_heads": 12,
-                  "splits": ("train", "val_seen", "val_unseen"), "versions": {}, "max_objects": 20,
-                  "ml_weight": 0.2, "cosine_weight": 0.5, "feat_dropout": 0.4, "detach_text": False,
-                  "eval_split": "val_unseen", "unroll_steps": True, "train_imaginations": "normal",
-                  "eval_imaginations": "normal"},
-        setup=_duet_reverie_setup,
-    )
-
-
-def _duet_reverie_setup(experiment: Experiment) -> Setup:
-    import json
-    import os
-
-    import jax
-
-    from checkpoints_convert.duet import import_duet_checkpoint
-    from imaginejax.agents import duet_agent as A
-    from imaginejax.models import duet
-    from train.duet_task import DuetTask
-    from train.loop import initial_params
-
-    experiment = _with_data_defaults(experiment, "duet")
-    s = experiment.settings
-    _check_imagination_modes(experiment, reverie=True)
-    for name in ("detach_text", "unroll_steps"):
-        _flag(name, s[name])
-    _check_eval_split(experiment)
-    _require_settings(experiment, ("data_dir", "view_features", "object_features", "imagination_dir",
-                                   "imagination_pattern", "init_checkpoint"))
-    splits = tuple(s["splits"])
-    versions = dict(s["versions"] or {})
-    if set(versions) - set(splits):
-        raise ConfigError(f"settings.versions: splits {sorted(set(versions) - set(splits))} are not in "
-                          f"settings.splits ({'|'.join(splits)})")
-    base, _, base_cfg = import_duet_checkpoint(s["init_checkpoint"], num_heads=int(s["num_heads"]))
-    if not base_cfg.obj_feat_size:
-        raise ConfigError(f"{s['init_checkpoint']}: not a REVERIE DUET checkpoint (no object-grounding head)")
-    cfg = duet.DuetConfig(**{**json.loads(base_cfg.to_json()), "use_imagination": True,
-                             "imagination_feat_size": base_cfg.hidden_size})
-    imagination_files = {sp: os.path.join(s["imagination_dir"], s["imagination_pattern"].format(split=sp))
-                         for sp in splits}
-    # one data check per REVERIE version (e.g. v2 train with v1 validation)
-    for version in sorted({versions.get(sp, "v1") for sp in splits}):
-        group = tuple(sp for sp in splits if versions.get(sp, "v1") == version)
-        _check_real_data(experiment, task="reverie", splits=group, model="duet", view_features=s["view_features"],
-                         imaginations={sp: imagination_files[sp] for sp in group}, noun_phrases=False,
-                         object_features=s["object_features"], feat_dim=cfg.image_feat_size,
-                         imagination_dim=cfg.imagination_feat_size, reverie_version=version,
-                         bbox_file=s["bbox_file"])
-    task = DuetTask.from_reverie_data_dir(
-        s["data_dir"], cfg,
-        A.AgentConfig(ml_weight=float(s["ml_weight"]), cosine_weight=float(s["cosine_weight"]),
-                      feat_dropout=float(s["feat_dropout"]), detach_text=s["detach_text"],
-                      unroll_steps=s["unroll_steps"]),
-        view_features=s["view_features"], object_features=s["object_features"],
-        imagination_files=imagination_files, splits=splits, versions=versions, bbox_file=s["bbox_file"],
-        batch_size=experiment.train.batch_size, seed=experiment.train.seed, max_objects=int(s["max_objects"]))
-    params, _ = initial_params(jax.random.PRNGKey(experiment.train.seed), lambda r: duet.init_duet(r, cfg), base)
-    return Setup(
-        loss_fn=task.loss_fn,
-        data=task.batches("train", s["train_imaginations"]),
-        init_params=params,
-        eval_fn=task.eval_fn(str(s["eval_split"]), s["eval_imaginations"]),
-        device_inputs=task.env,
-        model_meta={"model": "duet", "task": "reverie", "config": json.loads(cfg.to_json())},
+        settings=DuetReverieSettings(num_heads=12, splits=("train", "val_seen", "val_unseen"), versions={},
+                                     max_objects=20, ml_weight=0.2, cosine_weight=0.5, feat_dropout=0.4,
+                                     detach_text=False, eval_split="val_unseen", unroll_steps=True,
+                                     train_imaginations="normal", eval_imaginations="normal"),
     )
 
 
@@ -807,71 +327,16 @@ def hamt_imagine_r2r() -> Experiment:
                                           variant (it is DUET-Imagine's, duet_imagine_r2r)
     The wiring is exercised on the bundled sample world, which has the same layout (tests).
     """
-    from imaginejax.models.hamt import HAMTConfig
-    from train.hamt_task import hamt_imagine_optimizer
-
     optimizer = hamt_imagine_optimizer(100_000, 1e-5, HAMTConfig.imagine_r2r(), critic_lr=1e-5, chunk=2000)
     return Experiment(
-        name="hamt_imagine_r2r",
+        name="hamt_imagine_r2r", task="hamt_r2r",
         train=TrainConfig(iters=100_000, batch_size=8, optimizer=optimizer, log_every=2000,
                           eval_every=2000, checkpoint_every=2000),
-        settings={**_R2R_DATA_SETTINGS,
-                  "ml_weight": 0.2, "cosine_weight": 0.5, "feat_dropout": 0.4, "critic_dropout": 0.5,
-                  "eval_split": "val_unseen", "train_imaginations": "normal", "eval_imaginations": "normal",
-                  **_MODEL_ABLATIONS},
-        setup=_hamt_r2r_setup,
+        settings=HamtR2RSettings(ml_weight=0.2, cosine_weight=0.5, feat_dropout=0.4, critic_dropout=0.5,
+                                 eval_split="val_unseen", train_imaginations="normal", eval_imaginations="normal",
+                                 sub_instruction_text=False, bypass_imag_encoder=True,
+                                 concat_imagine_with="language"),
     )
-
-
-def _hamt_r2r_setup(experiment: Experiment) -> Setup:
-    import dataclasses as dc
-    import os
-
-    import jax
-
-    from imaginejax.agents import hamt_agent as H
-    from train import hamt_task as HT
-
-    experiment = _with_data_defaults(experiment, "hamt")
-    s = experiment.settings
-    _check_hamt_r2r_settings(experiment)
-    _require_settings(experiment, ("data_dir", "view_features", "imagination_dir", "noun_phrase_dir",
-                                   "init_checkpoint"))
-    base, base_cfg = HT.import_base_checkpoint(s["init_checkpoint"], num_heads=int(s["num_heads"]))
-    # bypass imagination tokens are feature + type embedding: the feature size is the hidden size (768)
-    cfg = dc.replace(base_cfg, imagine=True, imagine_feat_size=base_cfg.hidden_size,
-                     bypass_imag_encoder=s["bypass_imag_encoder"], concat_imagine_with=s["concat_imagine_with"])
-    _check_hamt_groups(experiment, cfg)
-    splits = tuple(s["splits"])
-    imagination_files = {sp: os.path.join(s["imagination_dir"], s["imagination_pattern"].format(split=sp))
-                         for sp in splits}
-    noun_phrase_files = {sp: os.path.join(s["noun_phrase_dir"], s["noun_phrase_pattern"].format(split=sp))
-                         for sp in splits}
-    _check_real_data(experiment, task="r2r", splits=splits, model="hamt", view_features=s["view_features"],
-                     imaginations=imagination_files, noun_phrases=noun_phrase_files,
-                     feat_dim=cfg.image_feat_size, imagination_dim=cfg.imagine_feat_size)
-    agent = H.HamtAgentConfig(ml_weight=float(s["ml_weight"]), cosine_weight=float(s["cosine_weight"]),
-                              feat_dropout=float(s["feat_dropout"]), critic_dropout=float(s["critic_dropout"]))
-    task = HT.HamtTask.from_data_dir(
-        s["data_dir"], cfg, agent, view_features=s["view_features"], imagination_files=imagination_files,
-        noun_phrase_files=noun_phrase_files, splits=splits, batch_size=experiment.train.batch_size,
-        seed=experiment.train.seed)
-    params, _ = HT.imagine_params_from_base(jax.random.PRNGKey(experiment.train.seed), cfg, base)
-    return Setup(loss_fn=task.loss_fn_for(s["train_imaginations"]), data=task.batches("train", s["train_imaginations"]),
-                 init_params=params,
-                 eval_fn=task.eval_fn(str(s["eval_split"]), s["eval_imaginations"]), device_inputs=task.env,
-                 model_meta={"model": "hamt", "config": dc.asdict(cfg), "agent": dc.asdict(agent)})
-
-
-def _check_hamt_groups(experiment: Experiment, cfg) -> None:
-    """The optimizer's never-trained parameters must be those of the model's fix_* flags."""
-    from train.hamt_task import never_trained_patterns
-
-    want = never_trained_patterns(cfg)
-    if tuple(experiment.train.optimizer_config().never_trained_patterns) != want:
-        raise ConfigError(f"config {experiment.name!r}: optimizer.never_trained_patterns "
-                          f"{experiment.train.optimizer_config().never_trained_patterns} do not match the model's "
-                          f"detached parameters {want}")
 
 
 def hamt_imagine_sample() -> Experiment:
@@ -894,41 +359,14 @@ def hamt_imagine_sample() -> Experiment:
               rest 1e-5, then 1e-5), the critic at lr (as the original's critic optimizer, which uses
               args.lr) in every stage; 'sample' feedback (0.2 x teacher IL + A2C) + 0.5 x cosine.
     """
-    from train.hamt_task import hamt_imagine_optimizer, tiny_hamt_config
-
     iters, lr = 100, 1e-4
     optimizer = hamt_imagine_optimizer(iters, lr, tiny_hamt_config(64), critic_lr=lr)
     return Experiment(
-        name="hamt_imagine_sample",
+        name="hamt_imagine_sample", task="hamt_sample",
         train=TrainConfig(iters=iters, batch_size=8, optimizer=optimizer, log_every=max(1, iters // 10),
                           eval_every=50, checkpoint_every=50),
-        settings={"base_checkpoint": None, "train_imaginations": "normal", "eval_imaginations": "normal"},
-        setup=_hamt_sample_setup,
+        settings=HamtSampleSettings(train_imaginations="normal", eval_imaginations="normal"),
     )
-
-
-def _hamt_sample_setup(experiment: Experiment) -> Setup:
-    import dataclasses as dc
-
-    import jax
-
-    from imaginejax.data.sample_world import load_sample_world
-    from train import hamt_task as HT
-
-    s = experiment.settings
-    world = load_sample_world()
-    cfg = HT.tiny_hamt_config(world.feat_dim)
-    _check_hamt_groups(experiment, cfg)
-    _check_sample_data(world, model="hamt", imaginations=None if cfg.imagine else False, noun_phrases=cfg.imagine,
-                       feat_dim=cfg.image_feat_size, imagination_dim=cfg.imagine_feat_size if cfg.imagine else None)
-    task = HT.HamtTask.from_sample_world(world, cfg, batch_size=experiment.train.batch_size,
-                                         seed=experiment.train.seed)
-    base, _ = HT.import_base_checkpoint(s["base_checkpoint"] or HT.bundled_base_checkpoint(), cfg)
-    params, _ = HT.imagine_params_from_base(jax.random.PRNGKey(experiment.train.seed), cfg, base)
-    return Setup(loss_fn=task.loss_fn_for(str(s["train_imaginations"])),
-                 data=task.batches("train", str(s["train_imaginations"])), init_params=params,
-                 eval_fn=task.eval_fn("val_unseen", str(s["eval_imaginations"])), device_inputs=task.env,
-                 model_meta={"model": "hamt", "config": dc.asdict(cfg), "agent": dc.asdict(task.agent_config)})
 
 
 CONFIGS: dict[str, Callable[[], Experiment]] = {
@@ -943,66 +381,8 @@ CONFIGS: dict[str, Callable[[], Experiment]] = {
 }
 
 
-# ----------------------------------------------------------------------------------------------------
-# Overrides
-
-
-def parse_value(text: str) -> Any:
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
-
-
-def _as_tuple(value):
-    return tuple(value) if isinstance(value, (tuple, list)) else (value,)
-
-
-def apply_overrides(experiment: Experiment, overrides: list[str] | tuple[str, ...]) -> Experiment:
-    train_fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"optimizer"}
-    opt_fields = {f.name for f in dataclasses.fields(ThreeStageConfig)}
-    train_kw, opt_kw, sweep_kw, settings = {}, {}, {}, dict(experiment.settings)
-    for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"override {item!r} is not key=value")
-        key, text = item.split("=", 1)
-        key, value = key.strip(), parse_value(text.strip())
-        if key.startswith("optimizer."):
-            name = key[len("optimizer."):]
-            if name not in opt_fields:
-                raise ConfigError(f"override {item!r}: ThreeStageConfig has no field {name!r} "
-                                  f"(fields: {sorted(opt_fields)})")
-            opt_kw[name] = _as_tuple(value) if name == "never_trained_patterns" else value
-        elif key.startswith("sweep."):
-            name = key[len("sweep."):]
-            if name not in ("seeds", "learning_rates"):
-                raise ConfigError(f"override {item!r}: a sweep has seeds and learning_rates")
-            sweep_kw[name] = _as_tuple(value)
-        elif key.startswith("settings.") or (key not in train_fields and key in settings):
-            name = key[len("settings."):] if key.startswith("settings.") else key
-            if name not in settings:
-                raise ConfigError(f"override {item!r}: experiment {experiment.name!r} has no setting {name!r} "
-                                  f"(settings: {sorted(settings)})")
-            settings[name] = value
-        elif key in train_fields:
-            train_kw[key] = _as_tuple(value) if key == "best_metrics" else value
-        else:
-            raise ConfigError(f"override {item!r}: unknown key {key!r}; TrainConfig fields: {sorted(train_fields)}, "
-                              f"'optimizer.<field>', 'sweep.seeds' / 'sweep.learning_rates', settings: "
-                              f"{sorted(settings)}")
-    config = experiment.train
-    iters = train_kw.get("iters", config.iters)
-    optimizer = config.optimizer_config()
-    opt_kw.setdefault("iters", iters)
-    optimizer = dataclasses.replace(optimizer, **opt_kw)
-    config = dataclasses.replace(config, optimizer=optimizer, **train_kw)
-    sweep = experiment.sweep
-    if sweep_kw:
-        sweep = dataclasses.replace(sweep or Sweep(), **sweep_kw)
-    return dataclasses.replace(experiment, train=config, settings=settings, sweep=sweep)
-
-
-def get_experiment(name: str, overrides: list[str] | tuple[str, ...] = ()) -> Experiment:
+def get_experiment(name: str, overrides: Sequence[str] = ()) -> Experiment:
+    """Config ``name`` with the ``key=value`` overrides applied (train/experiment.py's keys and types)."""
     if name not in CONFIGS:
         raise ConfigError(f"unknown config {name!r}; available: {sorted(CONFIGS)}")
     return apply_overrides(CONFIGS[name](), overrides)
