@@ -73,7 +73,7 @@ def _same(a, b) -> bool:
 
 
 def _article(name: str) -> str:
-    return f"an {name}" if name[:1] in "aeiou" else f"a {name}"
+    return f"an {name}" if name[:1].lower() in "aeiou" else f"a {name}"
 
 
 def type_name(tp) -> str:
@@ -212,13 +212,11 @@ def _read(text: str, tp):
         arms = typing.get_args(tp)
         if text == "None" and NoneType in arms:
             return None
-        for arm in arms:
-            if arm is NoneType:
-                continue
-            v = _read(text, arm)
+        reads = [(_read(text, arm), arm) for arm in arms if arm is not NoneType]
+        for v, arm in reads:
             if _fits(v, arm)[0]:
                 return v
-        return shown
+        return reads[0][0] if len(reads) == 1 else shown   # X | None: the value as X reads it
     if tp is str:
         return lit if isinstance(lit, str) else text
     if tp is float and lit is _UNREAD:
@@ -286,7 +284,8 @@ def resolve(cls: type, path: Sequence[str], item: str, prefix: str = "") -> tupl
     nested = _dataclass_of(tp)
     if nested is not None:
         where = ".".join(([prefix] if prefix else []) + list(path))
-        raise ConfigError(f"override {item!r}: {where} is a {nested.__name__}; set its fields ({where}.<field>)")
+        raise ConfigError(f"override {item!r}: {where} is {_article(nested.__name__)}; set its fields "
+                          f"({where}.<field>)")
     return tp, why
 
 

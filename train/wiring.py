@@ -163,8 +163,8 @@ def _duet_tiny(experiment: Experiment, mesh=None) -> Setup:
     ref = s.fixture_path()
     for name in ("episodes.json", "state_dict.pt"):
         if not (ref / name).is_file():
-            raise ConfigError(f"config {experiment.name!r}: {ref / name} not found (settings.fixture_dir / "
-                              "settings.data_root)")
+            raise ConfigError(f"config {experiment.name!r}: {ref / name} not found (settings.fixture_dir, "
+                              "settings.data_root or $IMAGINEJAX_FIXTURES)")
     items = json.loads((ref / "episodes.json").read_text())["r2r"]["items"]
     params, _, model_config = import_duet_checkpoint(ref / "state_dict.pt", num_heads=4)
     graphs = load_graphs(s.connectivity_path(), sorted({it["scan"] for it in items}))
