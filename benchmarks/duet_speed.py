@@ -44,6 +44,8 @@ from pathlib import Path
 from imaginejax.atomic import atomic_write_json
 from imaginejax.errors import ConfigError
 from imaginejax.overrides import apply_overrides, parse_overrides, split_assignment
+# heavy imports (jax, the models, the task modules) stay inside the functions that use them: the parent
+# process only parses the options and starts one child process per run
 from imaginejax.runtime import CompileClock, allocator_in_use, reexec_with_jemalloc
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -835,7 +837,7 @@ def parse_args(argv=None):
     p.add_argument("--no-write", action="store_true", help="print only, write no JSON record")
     p.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    # a bad key or value is refused here, before any run starts (heavy imports: jax, once the options parse)
+    # a bad --*-set key or value is refused here, before any run starts
     from imaginejax.agents.duet_agent import AgentConfig
     from imaginejax.models.duet import DuetConfig
     for flag, cls, pairs in (("--full-set", DuetConfig, args.full_set), ("--tiny-set", DuetConfig, args.tiny_set),

@@ -11,7 +11,7 @@ import pytest
 
 from imaginejax import cli
 from imaginejax.errors import ConfigError
-from train import configs, settings, wiring
+from train import configs, loop, settings, wiring
 from train.experiment import Settings
 
 TRAIN = pathlib.Path(__file__).resolve().parents[1] / "train"
@@ -139,3 +139,27 @@ def test_show_prints_the_typed_settings_with_their_docs(capsys):
     assert "  train_map_nodes: int = 48" in shown and "  imagination_dir: str | None = None" in shown
     resolved = json.loads("\n".join(lines[lines.index("{"):]))
     assert resolved["settings"]["alignment_loss"] == "infonce" and resolved["train"]["optimizer"]["iters"] == 20
+
+
+# what a checkpoint of duet_imagine_r2r recorded as its settings before they were typed (JSON, as stored)
+RECORDED_R2R_SETTINGS = json.loads("""{"data_dir": "DATA", "view_features": null, "imagination_dir": null,
+ "noun_phrase_dir": null, "imagination_pattern": "pth_vit_base_patch16_224_imagenet_imagine_{split}.hdf5",
+ "noun_phrase_pattern": "fgr2r_nounphrase_segmentation_data_{split}.json", "init_checkpoint": "C", "num_heads": 12,
+ "splits": ["train", "val_seen", "val_unseen"], "ml_weight": 0.2, "cosine_weight": 0.5, "feat_dropout": 0.4,
+ "eval_split": "val_unseen", "imagine_features_type": null, "unroll_steps": true, "teacher_plan": true,
+ "train_imaginations": "normal", "eval_imaginations": "normal", "sub_instruction_text": false,
+ "bypass_imag_encoder": true, "concat_imagine_with": "language"}""")
+
+
+def test_resume_compares_typed_settings_with_what_a_checkpoint_recorded():
+    e = configs.get_experiment("duet_imagine_r2r", ["settings.data_dir=DATA", "settings.init_checkpoint=C"])
+
+    def meta(settings):
+        return {"train_config": e.train.to_dict(), "sweep": None,
+                "model": {"experiment": e.name, "settings": settings}}
+
+    assert loop.resume_changes(meta(RECORDED_R2R_SETTINGS), meta(e.settings.to_dict())) == []
+    changed = configs.get_experiment("duet_imagine_r2r", ["settings.data_dir=DATA", "settings.init_checkpoint=C",
+                                                          "settings.splits=train,val_unseen"])
+    assert loop.resume_changes(meta(RECORDED_R2R_SETTINGS), meta(changed.settings.to_dict())) == [
+        "settings.splits: checkpoint ['train', 'val_seen', 'val_unseen'] vs now ('train', 'val_unseen')"]

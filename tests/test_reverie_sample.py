@@ -30,6 +30,7 @@ from imaginejax.data.reverie import ObjectFeatureStore, load_obj2vps
 from imaginejax.errors import DataError
 from imaginejax.models import imagination
 from train import wiring
+from train.configs import get_experiment
 
 SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -321,7 +322,6 @@ def test_real_data_config_wires_on_the_sample_layout(world, tmp_path):
     from checkpoints_convert.duet import export_duet_checkpoint
     from imaginejax.checkpoint import tree_to_numpy
     from imaginejax.models import duet
-    from train.configs import get_experiment
     from train.duet_task import tiny_model_config
 
     cfg = tiny_model_config(world.feat_dim, obj_feat_size=world.feat_dim)

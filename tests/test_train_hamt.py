@@ -21,6 +21,7 @@ from imaginejax.optim import BASE, CRITIC, IMAGINATION_MLP, IMAGINATION_TYPE_EMB
 from imaginejax.optim.three_stage import _assign
 from train import hamt_task as HT
 from train import wiring
+from train.configs import get_experiment
 
 FEAT = 64
 
@@ -242,7 +243,6 @@ def test_paper_config_wiring_on_a_data_dir_with_the_official_layout(tmp_path):
     """hamt_imagine_r2r's setup on the sample world (laid out like the public data), from a base HAMT
     checkpoint in the original layout (here the untrained tiny base, exported)."""
     from imaginejax.data.sample_world import load_sample_world
-    from train.configs import get_experiment
 
     world = load_sample_world()
     base_cfg = HT.tiny_hamt_config(world.feat_dim, imagine=False)
@@ -297,7 +297,6 @@ def test_imagination_modes_and_base_task():
 
 
 def test_sample_config_starts_from_the_bundled_base_hamt():
-    from train.configs import get_experiment
 
     exp = get_experiment("hamt_imagine_sample", ["iters=4"])
     setup = wiring.setup(exp)

@@ -14,7 +14,7 @@ import pytest
 
 from imaginejax.errors import CheckpointError
 from imaginejax.optim.three_stage import ThreeStageConfig
-from train import loop, toy, wiring
+from train import configs, loop, toy, wiring
 from train.metrics_log import read_records
 
 ITERS = 12
@@ -154,8 +154,6 @@ def test_resume_refuses_any_changed_setting_unless_forced(problem, tmp_path):
 def test_sigterm_writes_a_checkpoint_and_the_resume_is_bit_identical(tmp_path):
     """A real SIGTERM to the `imaginejax train` command: it finishes the step, writes the checkpoint, says
     where and exits 75; the same command resumes it to the state of an uninterrupted run, bit for bit."""
-    from train import configs
-
     overrides = ["iters=40", "log_every=1", "eval_every=0", "checkpoint_every=40", "progress=False",
                  "tensorboard=False"]
     workdir = tmp_path / "run"
