@@ -11,8 +11,8 @@ import pytest
 
 from imaginejax import cli
 from imaginejax.errors import ConfigError
-from train import configs, loop, settings, wiring
-from train.experiment import Settings
+from imaginejax.train import configs, loop, settings, wiring
+from imaginejax.train.experiment import Settings
 
 TRAIN = pathlib.Path(__file__).resolve().parents[1] / "train"
 

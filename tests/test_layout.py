@@ -82,3 +82,42 @@ def test_the_loaders_and_the_models_stay_at_the_bottom():
     for low in ("imaginejax.data", "imaginejax.models", "imaginejax.env", "imaginejax.optim"):
         bad = sorted(set(edges.get(low, {})) & above)
         assert not bad, f"{low} imports {bad}: {[sorted(edges[low][b]) for b in bad]}"
+
+
+def test_pyproject_installs_every_folder_inside_the_package():
+    import tomllib
+
+    tool = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    folders = {module_name(p.parent) for p in (REPO / "imaginejax").rglob("__init__.py")
+               if "assets" not in p.relative_to(REPO).parts}
+    want = folders | {f"imaginejax.{m}" for m in MAPPED}
+    assert sorted(tool["packages"]) == sorted(want)
+    assert tool["package-dir"] == {f"imaginejax.{m}": folder for m, folder in MAPPED.items()}
+
+
+def test_no_top_level_train_or_checkpoints_convert_when_installed(tmp_path):
+    """After `pip install -e .`, outside the checkout: `import train` fails, imaginejax.train imports."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    import pytest
+
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+
+    def run(code):
+        return subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
+
+    where = run("import imaginejax; print(imaginejax.__file__)")
+    if where.returncode != 0:
+        pytest.skip("imaginejax is not installed (pip install -e .)")
+    if pathlib.Path(where.stdout.strip()).resolve().parent.parent != REPO:
+        pytest.skip(f"the installed imaginejax is another checkout ({where.stdout.strip()})")
+    proc = run("import importlib.util as u, json, imaginejax.train.cli, imaginejax.checkpoints_convert.duet as d\n"
+               "print(json.dumps({'train': u.find_spec('train') is not None,\n"
+               "                  'checkpoints_convert': u.find_spec('checkpoints_convert') is not None, 'cc': d.__file__}))")
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads(proc.stdout)
+    assert got["train"] is False and got["checkpoints_convert"] is False
+    assert pathlib.Path(got["cc"]).resolve() == REPO / "checkpoints_convert" / "duet.py"

@@ -14,8 +14,8 @@ import pytest
 
 from imaginejax.errors import CheckpointError
 from imaginejax.optim.three_stage import ThreeStageConfig
-from train import configs, loop, toy, wiring
-from train.metrics_log import read_records
+from imaginejax.train import configs, loop, toy, wiring
+from imaginejax.train.metrics_log import read_records
 
 ITERS = 12
 
@@ -99,7 +99,7 @@ def test_resume_refuses_another_trajectory_config(problem, tmp_path):
 KILL_SCRIPT = textwrap.dedent("""
     import os, signal, sys
     from imaginejax.optim.three_stage import ThreeStageConfig
-    from train import loop, toy
+    from imaginejax.train import loop, toy
 
     def kill(iteration, state):
         if iteration == int(sys.argv[2]):

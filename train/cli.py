@@ -58,9 +58,9 @@ def run(args: argparse.Namespace) -> int:
     import jax
 
     from imaginejax.locking import output_lock
-    from train import configs, wiring
-    from train.experiment import show_settings
-    from train.loop import train
+    from imaginejax.train import configs, wiring
+    from imaginejax.train.experiment import show_settings
+    from imaginejax.train.loop import train
 
     if args.list:
         for name, fn in configs.CONFIGS.items():

@@ -22,10 +22,10 @@ from typing import Callable, Sequence
 from imaginejax.errors import ConfigError
 from imaginejax.models.hamt import HAMTConfig
 from imaginejax.optim.three_stage import ThreeStageConfig
-from train.experiment import Experiment, apply_overrides
-from train.hamt_task import hamt_imagine_optimizer, tiny_hamt_config
-from train.loop import TrainConfig
-from train.settings import (DuetR2RSettings, DuetReverieSampleSettings, DuetReverieSettings, DuetSampleSettings,
+from imaginejax.train.experiment import Experiment, apply_overrides
+from imaginejax.train.hamt_task import hamt_imagine_optimizer, tiny_hamt_config
+from imaginejax.train.loop import TrainConfig
+from imaginejax.train.settings import (DuetR2RSettings, DuetReverieSampleSettings, DuetReverieSettings, DuetSampleSettings,
                             DuetTinySettings, HamtR2RSettings, HamtSampleSettings, ToySettings)
 
 # The original's AdamW groups are [contrastive_alignment_model, imagine_embeddings, rest]: the

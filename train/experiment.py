@@ -21,7 +21,7 @@ from typing import Any, Mapping, Sequence
 
 from imaginejax import overrides as O
 from imaginejax.errors import ConfigError
-from train.loop import Sweep, TrainConfig
+from imaginejax.train.loop import Sweep, TrainConfig
 
 
 def setting(default: Any, doc: str, *, why: str | Mapping = "") -> Any:

@@ -13,8 +13,8 @@ from typing import ClassVar, Literal, Mapping
 
 from imaginejax.data import layout
 from imaginejax.errors import ConfigError
-from train.experiment import Settings, setting
-from train.loop import TrainConfig
+from imaginejax.train.experiment import Settings, setting
+from imaginejax.train.loop import TrainConfig
 
 # settings.imagine_features_type (the original's --imagine_features_type) -> the official store folder
 IMAGINATION_FEATURE_DIRS = {"off-the-shelf-vit": "vit-off-the-shelf-imagination-features-v2",

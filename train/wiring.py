@@ -18,7 +18,7 @@ from typing import Any, Callable, Mapping, NamedTuple
 import jax
 import numpy as np
 
-from checkpoints_convert.duet import import_duet_checkpoint
+from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
 from imaginejax.agents import batching as BT
 from imaginejax.agents import duet_agent as A
 from imaginejax.agents import hamt_agent as H
@@ -30,18 +30,18 @@ from imaginejax.env.graphs import load_graphs
 from imaginejax.errors import ConfigError
 from imaginejax.eval.evaluator import GroundTruth, R2REvaluator
 from imaginejax.models import duet
-from train import demo, loop, reverie_base
-from train import hamt_task as HT
-from train import toy as T
-from train.duet_task import DuetTask, tiny_model_config
-from train.experiment import Experiment, Settings
-from train.settings import (DuetR2RSettings, DuetReverieSampleSettings, DuetReverieSettings, DuetSampleSettings,
+from imaginejax.train import demo, loop, reverie_base
+from imaginejax.train import hamt_task as HT
+from imaginejax.train import toy as T
+from imaginejax.train.duet_task import DuetTask, tiny_model_config
+from imaginejax.train.experiment import Experiment, Settings
+from imaginejax.train.settings import (DuetR2RSettings, DuetReverieSampleSettings, DuetReverieSettings, DuetSampleSettings,
                             DuetTinySettings, HamtR2RSettings, HamtSampleSettings, ToySettings)
 
 
 @dataclasses.dataclass
 class Setup:
-    """What `train.loop.train` needs besides the config."""
+    """What `imaginejax.train.loop.train` needs besides the config."""
 
     loss_fn: Callable
     data: Any
