@@ -1,11 +1,17 @@
-"""The attention-pivot analysis (imaginejax.analysis.attention): hand-built models whose attention is known,
-a numpy re-derivation, and equality of the re-implemented x-layer loop with DUET's forward."""
+"""The attention-pivot analysis (imaginejax.analysis): hand-built models whose attention is known, a numpy
+re-derivation, the models' own attention outputs (``return_attention``: the same outputs, the PyTorch
+recording's encoders at 1e-4), the recorded duet_tiny runs' statistics and the command on a recording.
+
+The checkpoint path (a rollout with ``attention=True``) is in tests/test_analysis_rollout.py."""
+import json
+
 import numpy as np
 import pytest
 
 import jax
 import jax.numpy as jnp
 
+from imaginejax import cli
 from imaginejax.analysis import attention as A
 from imaginejax.analysis import recorded as R
 from imaginejax.models import duet, layers
@@ -58,6 +64,16 @@ def _known_layer(seed, config, scale=20.0):
     p = _np_layer(seed, config)
     p["cross_attention"] = _identity_attention(scale)
     return p
+
+
+VP_POS = 14   # 2 * angle_feat_size + 6
+
+
+def _viewpoint_params(layer_list, hidden=HIDDEN):
+    """A fine-scale encoder whose position term is exactly 0 (zero kernel and bias; LayerNorm(0) = its
+    bias = 0), so the viewpoint tokens enter the x-layers as given."""
+    return {"local_encoder": {"vp_pos_linear": {"kernel": jnp.zeros((VP_POS, hidden)), "bias": jnp.zeros((hidden,))},
+                              "vp_pos_norm": layers.init_layer_norm(hidden), "layers": list(layer_list)}}
 
 
 def _e(i):
@@ -120,8 +136,9 @@ def test_imagination_view_ranking_by_hand():
     visn = np.stack([np.zeros(HIDDEN, np.float32), _e(2) + _e(7), _e(1) + _e(6), 0.3 * (_e(1) + _e(6)),
                      2 * (_e(1) + _e(6))])[None]
     visn_masks = np.array([[True, True, True, True, False]])
-    att = A.cross_modal_attention([layer], jnp.asarray(visn), ctx,
-                                  layers.extended_attention_mask(jnp.asarray(visn_masks)), config)
+    _, att = duet.encode_viewpoint(_viewpoint_params([layer]), ctx, jnp.asarray(visn),
+                                   jnp.zeros((1, 5, VP_POS), jnp.float32), jnp.asarray(visn_masks), config,
+                                   return_attention=True)
     # numpy: per head, softmax over context of 20 <v, c> / 2
     tokens = np.asarray(ctx.tokens)[0]
     for h in range(HEADS):
@@ -129,8 +146,8 @@ def test_imagination_view_ranking_by_hand():
         s = 20.0 * visn[0][:, sl] @ tokens[:, sl].T / np.sqrt(D_HEAD)
         p = np.exp(s - s.max(-1, keepdims=True))
         p /= p.sum(-1, keepdims=True)
-        np.testing.assert_allclose(np.asarray(att.cross)[0, 0, h], p, rtol=1e-5, atol=1e-7)
-    rel = {k: np.asarray(v) for k, v in A.imagination_view_attention(att, n_txt, visn_masks).items()}
+        np.testing.assert_allclose(np.asarray(att["cross"])[0, 0, h], p, rtol=1e-5, atol=1e-7)
+    rel = {k: np.asarray(v) for k, v in A.imagination_view_attention(att["cross"], n_txt, visn_masks).items()}
     assert rel["received"].shape == (1, 1, HEADS, 2, 5)
     assert np.all(rel["received"][..., 4] == 0.0)                               # padded view
     np.testing.assert_allclose(rel["share"].sum(-1), 1.0, atol=1e-6)
@@ -192,65 +209,82 @@ def test_spans_referents_and_visibility():
     assert A.first_visible_step("z", [["a"]]) == -1
 
 
-# ----------------------------------------------------------------------------- equality with DUET's forward
+# ----------------------------------------------------------------------------- the models' own attention
 
 
 @pytest.fixture(scope="module")
 def duet_tiny(reference_dir):
     pytest.importorskip("torch")
-    from checkpoints_convert.duet import import_duet_checkpoint
+    from train.agent_checkpoint import load_agent
 
     d = reference_dir / "duet_tiny"
-    params, _, config = import_duet_checkpoint(d / "state_dict.pt", num_heads=4)
-    return params, config, R.load_recorded_run(d, "argmax")
+    agent = load_agent(d / "state_dict.pt")          # 4 heads: the config.json beside it
+    assert agent.config.num_attention_heads == 4
+    return agent.params, agent.config, R.load_recorded_run(d, "argmax")
 
 
-def test_layer_loop_reproduces_duet_encoders(duet_tiny):
+def _ctx(run):
+    return duet.episode_context(jnp.asarray(run.txt_embeds), jnp.asarray(run.txt_masks),
+                                jnp.asarray(run.imagine_embeds), jnp.asarray(run.imagine_masks))
+
+
+def test_return_attention_is_the_forward_plus_its_probabilities(duet_tiny):
+    """encode_viewpoint / encode_graph_map with return_attention: the same outputs bit for bit (eager, op by
+    op), the recorded PyTorch outputs at 1e-4, probabilities summing to 1, exact zeros on masked
+    imaginations; and the default trace is the flagged one minus the returned probabilities."""
     params, config, run = duet_tiny
-    ctx = duet.episode_context(jnp.asarray(run.txt_embeds), jnp.asarray(run.txt_masks),
-                               jnp.asarray(run.imagine_embeds), jnp.asarray(run.imagine_masks))
-    for step in run.steps[1:2]:   # a step after the first move (eager: exact equality, op by op)
-        i = {k: jnp.asarray(v) for k, v in step.inputs.items()}
-        vp = A.viewpoint_attention(params, ctx, i["vp_img_embeds"], i["vp_pos_fts"], i["vp_masks"], config)
-        ref = duet.encode_viewpoint(params, ctx, i["vp_img_embeds"], i["vp_pos_fts"], i["vp_masks"], config)
-        np.testing.assert_array_equal(np.asarray(vp.output), np.asarray(ref))
-        gm = A.graph_map_attention(params, ctx, i["gmap_img_embeds"], i["gmap_step_ids"], i["gmap_pos_fts"],
-                                   i["gmap_masks"], i["gmap_pair_dists"], config)
-        ref_g = duet.encode_graph_map(params, ctx, i["gmap_img_embeds"], i["gmap_step_ids"], i["gmap_pos_fts"],
-                                      i["gmap_masks"], i["gmap_pair_dists"], config)
-        np.testing.assert_array_equal(np.asarray(gm.output), np.asarray(ref_g))
-        # and the recorded PyTorch outputs (valid tokens) at the project tolerance
-        vm, gmk = step.inputs["vp_masks"], step.inputs["gmap_masks"]
-        np.testing.assert_allclose(np.asarray(vp.output)[vm], step.outputs["vp_embeds"][vm], atol=1e-4)
-        np.testing.assert_allclose(np.asarray(gm.output)[gmk], step.outputs["gmap_embeds"][gmk], atol=1e-4)
-        b, lq = vm.shape
-        lc = ctx.tokens.shape[1]
-        assert vp.cross.shape == (config.num_x_layers, b, config.num_attention_heads, lq, lc)
-        assert vp.self_attention.shape == (config.num_x_layers, b, config.num_attention_heads, lq, lq)
-        np.testing.assert_allclose(np.asarray(vp.cross).sum(-1), 1.0, atol=1e-5)
-        # masked (False-flag) imaginations receive no attention beyond the -10000 mask's exp(-10000) = 0
-        n_txt = run.txt_embeds.shape[1]
-        cross = np.asarray(vp.cross)
+    ctx = _ctx(run)
+    step = run.steps[1]     # a step after the first move
+    i = {k: jnp.asarray(v) for k, v in step.inputs.items()}
+    vp_args = (params, ctx, i["vp_img_embeds"], i["vp_pos_fts"], i["vp_masks"], config)
+    gm_args = (params, ctx, i["gmap_img_embeds"], i["gmap_step_ids"], i["gmap_pos_fts"], i["gmap_masks"],
+               i["gmap_pair_dists"], config)
+    vp, vp_att = duet.encode_viewpoint(*vp_args, return_attention=True)
+    gm, gm_att = duet.encode_graph_map(*gm_args, return_attention=True)
+    np.testing.assert_array_equal(np.asarray(vp), np.asarray(duet.encode_viewpoint(*vp_args)))
+    np.testing.assert_array_equal(np.asarray(gm), np.asarray(duet.encode_graph_map(*gm_args)))
+    vm, gmk = step.inputs["vp_masks"], step.inputs["gmap_masks"]
+    np.testing.assert_allclose(np.asarray(vp)[vm], step.outputs["vp_embeds"][vm], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(gm)[gmk], step.outputs["gmap_embeds"][gmk], atol=1e-4)
+    b, lq = vm.shape
+    lc, n = ctx.tokens.shape[1], gmk.shape[1]
+    heads, n_layers = config.num_attention_heads, config.num_x_layers
+    assert vp_att["cross"].shape == (n_layers, b, heads, lq, lc) and vp_att["self"].shape == (n_layers, b, heads, lq, lq)
+    assert gm_att["cross"].shape == (n_layers, b, heads, n, lc) and gm_att["self"].shape == (n_layers, b, heads, n, n)
+    for att in (vp_att, gm_att):
+        for key in ("cross", "self"):
+            np.testing.assert_allclose(np.asarray(att[key]).sum(-1), 1.0, atol=1e-5)
+        # masked (False-flag) imaginations receive exactly nothing: exp(-10000) underflows to 0
+        cross = np.asarray(att["cross"])
         for bi, ki in zip(*np.nonzero(~run.imagine_masks)):
-            assert np.all(cross[:, bi, :, :, n_txt + ki] == 0.0)
+            assert np.all(cross[:, bi, :, :, run.txt_embeds.shape[1] + ki] == 0.0)
+
+    # navigate: both encoders' attention, the recorded decision logits (and their -inf pattern)
+    nav = duet.navigate(params, ctx, **i, config=config, return_attention=True)
+    np.testing.assert_array_equal(np.asarray(nav["attention"]["viewpoint"]["cross"]), np.asarray(vp_att["cross"]))
+    np.testing.assert_array_equal(np.asarray(nav["attention"]["graph_map"]["cross"]), np.asarray(gm_att["cross"]))
+    fused = np.asarray(nav["fused_logits"])
+    np.testing.assert_array_equal(np.isinf(fused), np.isinf(step.outputs["fused_logits"]))
+    np.testing.assert_allclose(fused[np.isfinite(fused)], step.outputs["fused_logits"][np.isfinite(fused)], atol=1e-4)
+
+    def prims(flag):
+        jaxpr = jax.make_jaxpr(lambda *a: duet.encode_viewpoint(*a, config, return_attention=flag))(*vp_args[:-1])
+        return [e.primitive.name for e in jaxpr.jaxpr.eqns]
+    plain, flagged = prims(False), prims(True)
+    extra = list(flagged)
+    for name in plain:          # the plain trace is the flagged one minus the stacking of the probabilities
+        extra.remove(name)
+    assert extra and set(extra) <= {"stack", "broadcast_in_dim", "concatenate", "reshape", "expand_dims"}, extra
 
 
-def test_layer_loop_jits(duet_tiny):
-    params, config, run = duet_tiny
-    ctx = duet.episode_context(jnp.asarray(run.txt_embeds), jnp.asarray(run.txt_masks),
-                               jnp.asarray(run.imagine_embeds), jnp.asarray(run.imagine_masks))
-    i = {k: jnp.asarray(v) for k, v in run.steps[0].inputs.items()}
-    f = jax.jit(A.viewpoint_attention, static_argnames=("config",))
-    out = f(params, ctx, i["vp_img_embeds"], i["vp_pos_fts"], i["vp_masks"], config=config)
-    ref = duet.encode_viewpoint(params, ctx, i["vp_img_embeds"], i["vp_pos_fts"], i["vp_masks"], config)
-    np.testing.assert_allclose(np.asarray(out.output), np.asarray(ref), atol=1e-5)
+# ----------------------------------------------------------------------------- a recorded run's pivots
 
 
 @pytest.fixture(scope="module")
 def teacher_pivots(duet_tiny, reference_dir):
     params, config, _ = duet_tiny
     run = R.load_recorded_run(reference_dir / "duet_tiny", "teacher")
-    return run, A.analyze_pivots(params, config, run)
+    return run, A.analyze_pivots(R.attention_run(params, config, run), params, config)
 
 
 def test_analyze_pivots_referents_and_view_shares(duet_tiny, teacher_pivots):
@@ -258,55 +292,79 @@ def test_analyze_pivots_referents_and_view_shares(duet_tiny, teacher_pivots):
     run, pv = teacher_pivots
     im = run.imagine_masks
     assert np.all(pv.referent_step[~im] == -1)
-    ctx = duet.episode_context(jnp.asarray(run.txt_embeds), jnp.asarray(run.txt_masks),
-                               jnp.asarray(run.imagine_embeds), jnp.asarray(im))
-    vp_att = jax.jit(A.viewpoint_attention, static_argnums=5)
-    gm_att = jax.jit(A.graph_map_attention, static_argnums=7)
+    ctx = _ctx(run)
+    n_txt = run.txt_embeds.shape[1]
     found = 0
+    vis, nodes = pv.visual["viewpoint"], pv.visual["graph_map"]
     for b, k in zip(*np.nonzero(pv.referent_step >= 0)):
         t = pv.referent_step[b, k]
         path = run.items[b]["path"]
         ref = A.referent_viewpoints(path, A.even_chunk_view(len(path), len(run.flags[b])))[k]
         # the referent is the labelled candidate token at step t and no candidate before t
-        assert pv.view_labels[b][k][pv.referent_token[b, k]] == ref
-        assert run.steps[t].vp_cand_vpids[b][pv.referent_token[b, k]] == ref
+        assert vis.labels[b][k][vis.referent[b, k]] == ref
+        assert run.steps[t].vp_cand_vpids[b][vis.referent[b, k]] == ref
         assert all(ref not in s.vp_cand_vpids[b] for s in run.steps[:t])
         # the stored shares are the fine-scale cross-attention column of imagination k at step t
-        s = {n: jnp.asarray(v) for n, v in run.steps[t].inputs.items()}
-        att = vp_att(params, ctx, s["vp_img_embeds"], s["vp_pos_fts"], s["vp_masks"], config)
-        col = np.asarray(att.cross)[:, b, :, :, run.txt_embeds.shape[1] + k]            # (layers, heads, Lq)
+        # (the encoders' attention of the step, as the run computed it: tested against the forward above)
+        att, g = R.step_attention(params, ctx, {n: jnp.asarray(v) for n, v in run.steps[t].inputs.items()}, config)
+        col = np.asarray(att)[:, b, :, :, n_txt + k]            # (layers, heads, Lq)
         col = np.where(run.steps[t].inputs["vp_masks"][b], col, 0.0)
         w = col.shape[-1]
-        np.testing.assert_allclose(pv.view_share[:, b, :, k, :w], col / col.sum(-1, keepdims=True), rtol=1e-5)
+        np.testing.assert_allclose(vis.share[:, b, :, k, :w], col / col.sum(-1, keepdims=True), rtol=1e-5)
         # coarse scale: the referent is a GraphMap node at step t, and the node shares are its encoder's column
-        assert pv.node_labels[b][k][pv.referent_node[b, k]] == ref
-        g = gm_att(params, ctx, s["gmap_img_embeds"], s["gmap_step_ids"], s["gmap_pos_fts"],
-                   s["gmap_masks"], s["gmap_pair_dists"], config)
-        gcol = np.asarray(g.cross)[:, b, :, :, run.txt_embeds.shape[1] + k]
+        assert nodes.labels[b][k][nodes.referent[b, k]] == ref
+        gcol = np.asarray(g)[:, b, :, :, n_txt + k]
         gcol = np.where(run.steps[t].inputs["gmap_masks"][b], gcol, 0.0)
         n = gcol.shape[-1]
-        np.testing.assert_allclose(pv.node_share[:, b, :, k, :n], gcol / gcol.sum(-1, keepdims=True), rtol=1e-5)
-        assert not pv.node_share[:, b, :, k, n:].any()
+        np.testing.assert_allclose(nodes.share[:, b, :, k, :n], gcol / gcol.sum(-1, keepdims=True), rtol=1e-5)
+        assert not nodes.share[:, b, :, k, n:].any()
         found += 1
     assert found >= 3      # the teacher run sees the referents of several imaginations
     # sub-instruction mass == sum of the probe over the span
-    for scale in A.SCALES:
+    for scale in A.SCALES["duet"]:
         probs = pv.text_probs[scale]
         np.testing.assert_allclose(pv.mass[scale], np.einsum("nbhkl,bkl->nbhk", probs, pv.span_masks & run.txt_masks[:, None]),
                                    rtol=1e-5)
 
 
-def test_pivot_tables_and_cli(teacher_pivots, reference_dir, tmp_path):
-    import argparse
-    import json
+def _not_blank(png, size):
+    from PIL import Image
 
-    from imaginejax.analysis import cli
+    img = Image.open(png)
+    assert img.size == size, (png, img.size)
+    px = np.asarray(img.convert("RGB")).astype(int)
+    assert (px < 245).any(-1).mean() > 0.05 and len(np.unique(px.reshape(-1, 3), axis=0)) > 50, png
 
+
+def summary_from_rows(rows, k):
+    """The summary's per-head tables recomputed from the rows alone (an independent reference)."""
+    layers_ = 1 + max(r["layer"] for r in rows)
+    heads = 1 + max(r["head"] for r in rows)
+    out = {}
+    for key, ref_key, top_key in (("lift", None, None), ("viewpoint", "referent_token", "top_views"),
+                                  ("graph_map", "referent_node", "top_nodes"), ("observation", "referent_token",
+                                  "top_views"), ("imagination_query", "referent_token", "top_attended_views")):
+        t = np.zeros((layers_, heads))
+        c = np.zeros((layers_, heads))
+        for r in rows:
+            if key == "lift":
+                t[r["layer"], r["head"]] += r["lift"]
+                c[r["layer"], r["head"]] += 1
+            elif top_key in r and r[ref_key] >= 0:
+                t[r["layer"], r["head"]] += any(v["index"] == r[ref_key] for v in r[top_key][:k])
+                c[r["layer"], r["head"]] += 1
+        if c.any():
+            out[key] = t / np.maximum(c, 1)
+    return out
+
+
+def test_pivot_tables_summary_and_the_command_on_a_recording(teacher_pivots, reference_dir, tmp_path, capsys):
     run, pv = teacher_pivots
-    rows = A.pivot_tables(pv, k=2, txt_ids=run.txt_ids)
+    rows = A.pivot_tables(pv, k=2)
     n_valid = int(run.imagine_masks.sum())
     assert len(rows) == n_valid * pv.text_probs["viewpoint"].shape[0] * pv.text_probs["viewpoint"].shape[2]
     for r in rows:
+        assert r["instr_id"] == run.instr_ids[r["item"]]
         assert len(r["top_tokens"]) == 2
         probs = [t["prob"] for t in r["top_tokens"]]
         assert probs == sorted(probs, reverse=True)
@@ -315,18 +373,30 @@ def test_pivot_tables_and_cli(teacher_pivots, reference_dir, tmp_path):
         assert ("top_views" in r) == (r["referent_step"] >= 0) == ("top_nodes" in r)
         if "top_nodes" in r:
             assert len(r["top_nodes"]) == 2 and all(n["label"] for n in r["top_nodes"])
+        np.testing.assert_allclose(r["lift"], r["mass"] / r["chance"], rtol=1e-5)
+    summary = A.pivot_summary([pv], k=2)
+    ref = summary_from_rows(rows, 2)
+    np.testing.assert_allclose(summary["text"]["viewpoint"]["lift"], ref["lift"], atol=1e-6)
+    np.testing.assert_allclose(summary["visual"]["viewpoint"]["top_k_hits"], ref["viewpoint"], atol=1e-12)
+    np.testing.assert_allclose(summary["visual"]["graph_map"]["top_k_hits"], ref["graph_map"], atol=1e-12)
+    assert summary["imaginations"] == n_valid and summary["with_referent_seen"] == int((pv.referent_step >= 0).sum())
 
-    parser = argparse.ArgumentParser()
-    cli.register(parser.add_subparsers())
-    out = tmp_path / "pivots.json"
-    args = parser.parse_args(["analyze", "attention", "--recording", str(reference_dir / "duet_tiny"),
-                              "--run", "teacher", "--top-k", "2", "--out", str(out)])
-    assert args.func(args) == 0
-    got = json.loads(out.read_text())
+    out = tmp_path / "pivots"
+    argv = ["analyze", "attention", "--recording", str(reference_dir / "duet_tiny"), "--run", "teacher",
+            "--top-k", "2", "--out", str(out)]
+    assert cli.main(argv) == 0
+    got = json.loads((out / "pivots_teacher.json").read_text())
     assert got["run"] == "teacher" and got["rows"] == json.loads(json.dumps(rows))
-    bad = parser.parse_args(["analyze", "attention", "--recording", str(reference_dir / "duet_tiny"),
-                             "--run", "nope", "--out", str(tmp_path / "x.json")])
-    assert bad.func(bad) == 1 and not (tmp_path / "x.json").exists()
+    assert got["summary"] == json.loads(json.dumps(summary))
+    for name in ("relation1", "relation2"):
+        _not_blank(out / f"{name}_teacher.png", (int(5.2 * 2 * 80), int(3.8 * 80)))
+    # the files are there: a second run refuses, one error line; bad runs name themselves
+    for extra, says in (([], "--overwrite"), (["--run", "nope", "--overwrite"], "nope"),
+                        (["--split", "val_unseen"], "--split")):
+        capsys.readouterr()
+        assert cli.main(argv + extra) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and len(err.splitlines()) == 1 and says in err, err
 
 
 def test_probe_equals_real_attention_of_a_view_equal_to_the_imagination(duet_tiny):
@@ -338,11 +408,11 @@ def test_probe_equals_real_attention_of_a_view_equal_to_the_imagination(duet_tin
     imag, im = jnp.asarray(run.imagine_embeds), jnp.asarray(run.imagine_masks)
     ctx = duet.episode_context(txt, tm, imag, im)
     n_txt = txt.shape[1]
-    for enc in ("local_encoder", "global_encoder"):
-        lp = params[enc]["layers"]
+    for scale, lp in A.probe_layers(params, "duet").items():
         probe = np.asarray(A.imagination_text_attention(lp, txt, tm, imag, config))[0]       # (B, h, K, L)
         visn_masks = jnp.ones(imag.shape[:2], bool)
-        att = A.cross_modal_attention(lp[:1], imag, ctx, layers.extended_attention_mask(visn_masks), config)
-        real = np.asarray(att.cross)[0][..., :n_txt]                                           # (B, h, K, L)
+        _, att = duet.encode_viewpoint(_viewpoint_params(lp[:1], config.hidden_size), ctx, imag,
+                                       jnp.zeros(imag.shape[:2] + (VP_POS,)), visn_masks, config, return_attention=True)
+        real = np.asarray(att["cross"])[0][..., :n_txt]                                        # (B, h, K, L)
         real = real / real.sum(-1, keepdims=True)
         np.testing.assert_allclose(probe, real, rtol=1e-4, atol=1e-6)

@@ -317,10 +317,11 @@ class DuetTask:
             continuous=continuous if batching == "continuous" else None)
         return (records, stats) if with_stats else records
 
-    def argmax_pass(self, split: str, imaginations: str = "normal"):
+    def argmax_pass(self, split: str, imaginations: str = "normal", *, attention: bool = False):
         """What an argmax pass over ``split`` runs, as ``predict`` runs it: (episodes, imagination features,
         the evaluation AgentConfig, ``rollout(params, batch, env)`` one static batch, the name used in
-        errors)."""
+        errors). attention: the rollout's output also holds the per-step cross-attention
+        (``duet_agent.ATTENTION_FIELDS``; its own program, the same trajectories)."""
         eps, feats = self._episodes_and_features(split, imaginations)
         # evaluation always uses a GraphMap that cannot overflow (check_output would refuse otherwise)
         agent = dataclasses.replace(self.agent_config, null_imaginations=(imaginations == "null"),
@@ -328,7 +329,7 @@ class DuetTask:
 
         def rollout(p, batch, env):
             return A.jit_rollout(p, batch, None, env=env, model_config=self.model_config, agent_config=agent,
-                                 mode="argmax")
+                                 mode="argmax", attention=attention)
         return eps, feats, agent, rollout, f"{split} ({imaginations} imaginations)"
 
     def evaluate(self, params, split: str, imaginations: str = "normal", *, mesh=None,

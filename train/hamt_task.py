@@ -355,25 +355,38 @@ class HamtTask:
         if batching != "static":
             raise ConfigError(f"batching {batching!r}: HAMT predicts with static batching only (continuous "
                               "batching is implemented for DUET)")
-        eps, feats = self._episodes_and_features(split, imaginations)
-        agent_config = self.agent_for(imaginations)
-        vln_bert = H.split_agent_params(params)[0] if H.CRITIC_KEY in params else params
-        where = f"{split} ({imaginations} imaginations)"
-
-        def rollout(p, batch, env):
-            return H.jit_rollout(p, None, batch, None, env=env, model_config=self.model_config,
-                                 agent_config=agent_config, mode="argmax")
+        eps, make_batch, rollout, where = self.argmax_pass(split, imaginations)
 
         def decode(out, meta):
             H.check_output(out, meta, where=where)
             return H.predictions(out, self.world, meta)
 
         records, stats = predict_episodes(
-            eps, self.buckets, make_batch=lambda group, buckets: self.make_batch(
-                group, feats, split, null=imaginations == "null", buckets=buckets),
-            rollout=rollout, decode=decode, params=vln_bert, device_inputs=self.env, mesh=mesh,
-            per_device_batch=per_device_batch, progress=progress, desc=f"predict {split}")
+            eps, self.buckets, make_batch=make_batch, rollout=rollout, decode=decode,
+            params=self.vln_bert(params), device_inputs=self.env, mesh=mesh, per_device_batch=per_device_batch,
+            progress=progress, desc=f"predict {split}")
         return (records, stats) if with_stats else records
+
+    @staticmethod
+    def vln_bert(params):
+        """The VLN-BERT params of an agent tree (VLN-BERT + 'critic') or of the VLN-BERT params alone."""
+        return H.split_agent_params(params)[0] if H.CRITIC_KEY in params else params
+
+    def argmax_pass(self, split: str, imaginations: str = "normal", *, attention: bool = False):
+        """What an argmax pass over ``split`` runs, as ``predict`` runs it: (episodes,
+        ``make_batch(group, buckets)``, ``rollout(vln_bert_params, batch, env)`` one static batch, the name
+        used in errors). attention: the rollout's output also holds the per-step cross-attention
+        (``hamt_agent.ATTENTION_FIELDS``; its own program, the same trajectories)."""
+        eps, feats = self._episodes_and_features(split, imaginations)
+        agent_config = self.agent_for(imaginations)
+
+        def rollout(p, batch, env):
+            return H.jit_rollout(p, None, batch, None, env=env, model_config=self.model_config,
+                                 agent_config=agent_config, mode="argmax", attention=attention)
+
+        def make_batch(group, buckets):
+            return self.make_batch(group, feats, split, null=imaginations == "null", buckets=buckets)
+        return eps, make_batch, rollout, f"{split} ({imaginations} imaginations)"
 
     def evaluate(self, params, split: str, imaginations: str = "normal", *, mesh=None,
                  progress: bool = False) -> dict[str, float]:

@@ -226,6 +226,28 @@ def build_task(agent, data: PredictData, *, batch_size: int, seed: int, start_he
         seed=seed, candidate_order=candidate_order, scans=scans)
 
 
+def r2r_checkpoint_task(args, why: str):
+    """predict's pieces for a command that rolls a checkpoint out on one R2R split as predict does:
+    (agent, data, imagination mode, task). ``args`` carries predict's options (checkpoint, which,
+    num_heads, split, data_dir, view_features, imaginations, noun_phrases, imaginations_mode,
+    batch_size, seed, max_action_len); the data are checked before anything compiles. ``why``: the
+    reason a REVERIE checkpoint is refused, for the error."""
+    from train.agent_checkpoint import load_agent
+
+    agent = load_agent(args.checkpoint, which=args.which, num_heads=args.num_heads)
+    task_name = resolve_task(agent, None)
+    if task_name != "r2r":
+        raise ConfigError(f"--checkpoint {args.checkpoint}: a {task_name} model ({agent.family}); {why}")
+    mode = resolve_mode(agent, args.imaginations_mode)
+    for name in ("object_features", "bbox_file"):
+        setattr(args, name, None)
+    args.reverie_version = "v1"
+    data = resolve_data(args, agent, task_name, mode)
+    check_data(data, agent)
+    task = build_task(agent, data, batch_size=args.batch_size, seed=args.seed, max_action_len=args.max_action_len)
+    return agent, data, mode, task
+
+
 # ----------------------------------------------------------------------------------------------------
 # Outputs
 

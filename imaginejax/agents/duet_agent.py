@@ -389,6 +389,22 @@ class RolloutOutput(NamedTuple):
     align_loss: jax.Array    # () unweighted alignment loss
     contrastive_loss: jax.Array  # () cosine_weight * align_loss
     loss: jax.Array          # () il_loss + og_loss + contrastive_loss
+    # only from a rollout run with ``attention=True`` (None otherwise), see ``ATTENTION_FIELDS``
+    attention: Any = None
+
+
+# ``RolloutOutput.attention`` of a rollout with ``attention=True``: per step (leading T axis) the
+# cross-attention of both cross-modal encoders and what labels their query tokens; once per episode the
+# context they attend to. Lc = L + K context tokens (text, then imaginations), V + 1 viewpoint tokens.
+ATTENTION_FIELDS = {
+    "graph_map": "(T, layers, B, heads, N, Lc) GraphMap nodes (coarse scale) over the context",
+    "viewpoint": "(T, layers, B, heads, 1 + V, Lc) [stop] + panorama tokens (fine scale) over the context",
+    "gmap_masks": "(T, B, N) valid GraphMap entries ([stop] + used nodes)",
+    "vp_masks": "(T, B, 1 + V) valid viewpoint tokens",
+    "vp_cand_ids": "(T, B, 1 + V) node id of each viewpoint token's navigable candidate, -1 for the others",
+    "context_tokens": "(B, Lc, H) the episode context cat(text, aligned imaginations)",
+    "context_masks": "(B, Lc) its valid tokens",
+}
 
 
 def _check_reverie(env: AgentEnv, batch: AgentBatch, model_config: duet.DuetConfig) -> None:
@@ -532,7 +548,7 @@ def _defaults(agent_config: AgentConfig, mode: str, train, train_ml):
 
 # Outputs of a skipped step (every episode ended): "nothing happened".
 _SKIPPED_FILL = {"logits": -jnp.inf, "targets": IGNORE_ID, "obj_targets": IGNORE_ID, "move_ids": -1,
-                 "jump_ids": -1, "stop_ids": -1, "gmap_vp_ids": -1, "stop_og": -1}
+                 "jump_ids": -1, "stop_ids": -1, "gmap_vp_ids": -1, "stop_og": -1, "attn_vp_cand_ids": -1}
 
 
 @jax.custom_batching.custom_vmap
@@ -599,7 +615,7 @@ def map_width_cap(step: int, max_cands: int, full: int) -> int:
 
 def _navigate_bucketed(params, ctx, nav: dict, num_nodes, view_index, lad_imaginations, rng, *, reverie: bool,
                        model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool = False,
-                       width_cap: int | None = None):
+                       width_cap: int | None = None, attention: bool = False):
     """duet.navigate with the coarse encoder on the smallest compiled GraphMap width that holds every used
     node of the batch ([stop] + num_nodes entries: the navigation inputs put used nodes first, pads after)
     and the fine encoder on the panorama width chosen by ``view_index`` ([stop] + the views: pads after);
@@ -607,20 +623,32 @@ def _navigate_bucketed(params, ctx, nav: dict, num_nodes, view_index, lad_imagin
     -inf, so the result is the full-width one. Returns (decision logits, object logits or None).
 
     ``width_cap`` (the unrolled loop, which traces each step on its own: ``map_width_cap``): only the
-    widths up to it are compiled, the cap itself the widest."""
+    widths up to it are compiled, the cap itself the widest.
+
+    ``attention`` (static): also return {'graph_map', 'viewpoint'}, each encoder's cross-attention
+    (layers, B, heads, full width, Lc), zero on the rows of a crop's padding."""
     full = nav["gmap_masks"].shape[1]
     vp_full = nav["vp_masks"].shape[1]
     r_g, r_l = layers.split_rng(rng, 2)   # as duet.navigate: the same dropout streams at full width
 
+    def with_queries_second(out, width):
+        # the cross-attention with its query axis second, so a crop pads it back like the embeddings
+        # (the 'visual' ablation's imagination queries dropped)
+        if not attention:
+            return out
+        embeds, att = out
+        return embeds, jnp.moveaxis(att["cross"][:, :, :, :width], 3, 1)
+
     def coarse(width, nav, rng):
         g = {k: nav[k][:, :width] for k in _GMAP_KEYS}
-        return duet.encode_graph_map(params, ctx, g["gmap_img_embeds"], g["gmap_step_ids"], g["gmap_pos_fts"],
-                                     g["gmap_masks"], nav["gmap_pair_dists"][:, :width, :width], model_config,
-                                     rng=rng)
+        return with_queries_second(duet.encode_graph_map(
+            params, ctx, g["gmap_img_embeds"], g["gmap_step_ids"], g["gmap_pos_fts"], g["gmap_masks"],
+            nav["gmap_pair_dists"][:, :width, :width], model_config, rng=rng, return_attention=attention), width)
 
     def fine(width, nav, rng):
-        return duet.encode_viewpoint(params, ctx, nav["vp_img_embeds"][:, :width], nav["vp_pos_fts"][:, :width],
-                                     nav["vp_masks"][:, :width], model_config, rng=rng)
+        return with_queries_second(duet.encode_viewpoint(
+            params, ctx, nav["vp_img_embeds"][:, :width], nav["vp_pos_fts"][:, :width], nav["vp_masks"][:, :width],
+            model_config, rng=rng, return_attention=attention), width)
 
     widths = agent_config.gmap_widths(train, cap=width_cap)
     # concat_imagine_with='visual': the imagination tokens follow the nodes / views, so a crop would
@@ -634,12 +662,16 @@ def _navigate_bucketed(params, ctx, nav: dict, num_nodes, view_index, lad_imagin
     vp_widths = (vp_full,) if reverie or visual_dropout else tuple(
         w + 1 for w in agent_config.view_widths(vp_full - 1, train))
     vp_embeds = _cropped(fine, vp_widths, view_index, vp_full, (nav, r_l), remat=remat)
+    if attention:
+        (gmap_embeds, g_att), (vp_embeds, v_att) = gmap_embeds, vp_embeds
+        cross = {"graph_map": jnp.moveaxis(g_att, 1, 3), "viewpoint": jnp.moveaxis(v_att, 1, 3)}
     out = duet.navigation_heads(
         params, gmap_embeds, vp_embeds, gmap_masks=nav["gmap_masks"], gmap_visited_masks=nav["gmap_visited_masks"],
         vp_nav_masks=nav["vp_nav_masks"], vp_cand_gmap_idx=nav["vp_cand_gmap_idx"],
         vp_obj_masks=nav["vp_obj_masks"] if reverie else None, imagine_embeds=lad_imaginations, config=model_config,
     )
-    return duet.decision_logits(out, model_config), (out["obj_logits"] if reverie else None)
+    logits, obj_logits = duet.decision_logits(out, model_config), (out["obj_logits"] if reverie else None)
+    return (logits, obj_logits, cross) if attention else (logits, obj_logits)
 
 
 def _encode_panorama_bucketed(params, view_fts, o: E.DuetObservation, rng, *, model_config: duet.DuetConfig,
@@ -772,7 +804,7 @@ def begin_episodes(params, batch: AgentBatch, rng, *, env: AgentEnv, model_confi
 
 def navigation_step(params, ep: EpisodeInputs, state: StepState, t, key, mode_code, *, env: AgentEnv,
                     model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool,
-                    plan: tuple[int, ...] | None = None) -> tuple[StepState, dict]:
+                    plan: tuple[int, ...] | None = None, attention: bool = False) -> tuple[StepState, dict]:
     """One decision of DUET-Imagine for every episode of the batch (paper Sec. 3 with DUET's steps):
     observe the panorama -> encode it -> update the GraphMap -> the coarse (GraphMap) and fine
     (viewpoint) cross-modal encoders attend to text + imaginations -> fused decision logits -> targets
@@ -780,7 +812,9 @@ def navigation_step(params, ep: EpisodeInputs, state: StepState, t, key, mode_co
 
     t: the step index, a Python int (unrolled loop), a traced scalar (scan) or one per item (B,) (the
     continuous-batching runner, where every slot is at its own step). key: the step's PRNG key (None
-    without dropout and sampling). mode_code: index into MODES. Returns (next state, step outputs)."""
+    without dropout and sampling). mode_code: index into MODES. Returns (next state, step outputs).
+    attention (static): the step outputs also hold the per-step entries of ``ATTENTION_FIELDS``, each
+    under 'attn_<name>'."""
     W, view_feats, objects = env.world, env.view_feats, env.objects
     reverie = objects is not None
     T = agent_config.max_action_len
@@ -818,9 +852,10 @@ def navigation_step(params, ep: EpisodeInputs, state: StepState, t, key, mode_co
     width_cap = _step_width_cap(t, plan, W.cand_nodes.shape[-1], full_width)
     # a width below the batch's nodes would crop used nodes: flagged, never silent
     beyond_plan = active & (1 + m.num_nodes > (full_width if width_cap is None else width_cap))
-    logits, obj_logits = _navigate_bucketed(params, ctx, nav, m.num_nodes, view_index, ep.lad_imaginations, k_nav,
-                                            reverie=reverie, model_config=model_config,
-                                            agent_config=agent_config, train=train, width_cap=width_cap)
+    nav_out = _navigate_bucketed(params, ctx, nav, m.num_nodes, view_index, ep.lad_imaginations, k_nav,
+                                 reverie=reverie, model_config=model_config, agent_config=agent_config, train=train,
+                                 width_cap=width_cap, attention=attention)
+    logits, obj_logits = nav_out[:2]
     frozen = jax.lax.stop_gradient(logits)
     if reverie:
         # the predicted object at this node: argmax of the object logits over its objects
@@ -872,19 +907,27 @@ def navigation_step(params, ep: EpisodeInputs, state: StepState, t, key, mode_co
         "gmap_vp_ids": nav["gmap_vp_ids"], "obj_targets": obj_tgt, "og_ce": og_ce, "stop_og": res["stop_og"],
         "beyond_plan": beyond_plan,
     }
+    if attention:
+        cand = nav["vp_cand_gmap_idx"]
+        cand_ids = jnp.take_along_axis(nav["gmap_vp_ids"], jnp.maximum(cand, 0), 1)
+        ys.update(attn_graph_map=nav_out[2]["graph_map"], attn_viewpoint=nav_out[2]["viewpoint"],
+                  attn_gmap_masks=nav["gmap_masks"], attn_vp_masks=nav["vp_masks"],
+                  attn_vp_cand_ids=jnp.where(cand > 0, cand_ids, -1))
     return StepState(m, st, heading, elevation, moved), ys
 
 
 def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentEnv,
              model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool,
-             plan: tuple[int, ...] | None = None) -> RolloutOutput:
+             plan: tuple[int, ...] | None = None, attention: bool = False) -> RolloutOutput:
     """The rollout with the mode (index into MODES) and the IL weight as traced scalars: begin_episodes,
     then navigation_step over the steps (how the step loop is compiled: ``AgentConfig``'s speed options),
     then the losses.
 
     plan: the teacher plan (``AgentConfig.teacher_map_widths``), only for teacher mode (``_teacher_plan``):
     len(plan) steps are run (the outputs padded to max_action_len like skipped steps), step t's coarse
-    encoder on plan[t] GraphMap slots."""
+    encoder on plan[t] GraphMap slots.
+
+    attention (static): the output's ``attention`` holds ``ATTENTION_FIELDS`` (None without)."""
     T = agent_config.max_action_len
     K = T if plan is None else len(plan)   # steps run
     r_ctx, r_steps = jax.random.split(rng)
@@ -896,7 +939,7 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
     def step(carry, xs):
         t, key = xs
         return navigation_step(params, ep, carry, t, key, mode_code, env=env, model_config=model_config,
-                               agent_config=agent_config, train=train, plan=plan)
+                               agent_config=agent_config, train=train, plan=plan, attention=attention)
 
     xs = (jnp.arange(K, dtype=jnp.int32), step_keys[:K])
     if agent_config.skips_ended_steps(train):
@@ -933,6 +976,11 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
         ys = {k: jnp.concatenate([v, jnp.full((T - K,) + v.shape[1:], _SKIPPED_FILL.get(k, 0), v.dtype)])
               for k, v in ys.items()}
 
+    attn = None
+    if attention:
+        attn = {k[len("attn_"):]: ys.pop(k) for k in list(ys) if k.startswith("attn_")}
+        attn.update(context_tokens=ep.ctx.tokens, context_masks=ep.ctx.additive_mask[:, 0, 0, :] == 0)
+
     n_items = jnp.maximum(jnp.sum(item_mask), 1).astype(jnp.float32)
     il_loss = jnp.sum(ys["ce"]) * train_ml / n_items
     og_loss = jnp.sum(ys["og_ce"]) * train_ml / n_items
@@ -944,17 +992,20 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
         overflow=m.overflow, plan_exceeded=plan_exceeded, invalid=st.invalid,
         obj_targets=ys["obj_targets"], og_ce=ys["og_ce"], pred_objid=jnp.max(ys["stop_og"], 0),
         il_loss=il_loss, og_loss=og_loss, align_loss=align_loss, contrastive_loss=contrastive,
-        loss=il_loss + og_loss + contrastive,
+        loss=il_loss + og_loss + contrastive, attention=attn,
     )
 
 
-_rollout_jit = jax.jit(_rollout, static_argnames=("model_config", "agent_config", "train", "plan"))
+_rollout_jit = jax.jit(_rollout, static_argnames=("model_config", "agent_config", "train", "plan", "attention"))
 
 
 def jit_rollout(params, batch: AgentBatch, rng, *, env: AgentEnv, model_config: duet.DuetConfig,
                 agent_config: AgentConfig, mode: str, train: bool | None = None,
-                train_ml: float | None = None) -> RolloutOutput:
-    """:func:`rollout`, compiled once per (batch shapes, model_config, agent_config, train) for all modes."""
+                train_ml: float | None = None, attention: bool = False) -> RolloutOutput:
+    """:func:`rollout`, compiled once per (batch shapes, model_config, agent_config, train) for all modes.
+
+    attention (static): a separate program whose output also holds the per-step cross-attention
+    (``RolloutOutput.attention``, ``ATTENTION_FIELDS``); the default program is unchanged by it."""
     _check_static(model_config, agent_config, mode)
     _check_reverie(env, batch, model_config)
     train, train_ml = _defaults(agent_config, mode, train, train_ml)
@@ -962,9 +1013,10 @@ def jit_rollout(params, batch: AgentBatch, rng, *, env: AgentEnv, model_config: 
         if train or mode == "sample":
             raise ConfigError(f"rollout(mode={mode!r}, train={train}) needs a PRNG key")
         rng = jax.random.PRNGKey(0)
+    kw = {"attention": True} if attention else {}
     return _rollout_jit(params, batch, rng, np.int32(MODES.index(mode)), np.float32(train_ml), env=env,
                         model_config=model_config, agent_config=agent_config, train=train,
-                        plan=_teacher_plan(env, agent_config, mode))
+                        plan=_teacher_plan(env, agent_config, mode), **kw)
 
 
 def check_token_ids(batch: AgentBatch, model_config: duet.DuetConfig) -> None:

@@ -202,6 +202,25 @@ class HamtRolloutOutput(NamedTuple):
     align_loss: jax.Array    # () unweighted cosine alignment loss (0 without imaginations)
     contrastive_loss: jax.Array  # () cosine_weight * align_loss
     loss: jax.Array          # () il_loss + rl_loss + contrastive_loss
+    # only from a rollout run with ``attention=True`` (None otherwise), see ``ATTENTION_FIELDS``
+    attention: Any = None
+
+
+# ``HamtRolloutOutput.attention`` of a rollout with ``attention=True``: per step (leading T axis) the
+# x-layers' cross-attention in both directions and the step's observation tokens; once per episode the
+# language stream the cross-attention reads. Ll = L + K (text, then imaginations: 'language'
+# concatenation), Lv = T + 1 + O (history [CLS, h_0, ..., h_{T-1}], then the O observation slots).
+ATTENTION_FIELDS = {
+    "visn_to_lang": "(T, layers, B, heads, Lv, Ll) history + observation tokens over text + imaginations",
+    "lang_to_visn": "(T, layers, B, heads, Ll, Lv) text + imagination tokens over history + observations",
+    "ob_masks": "(T, B, O) valid observation slots (candidates, [stop], the other views)",
+    "cand_nodes": "(T, B, C) node of each navigable candidate (observation slot c < count), -1 padded",
+    "cand_count": "(T, B) navigable candidates; slot count is [stop]",
+    "txt_embeds": "(B, L, H) the language output",
+    "txt_masks": "(B, L)",
+    "imagine_embeds": "(B, K, H) the aligned imagination tokens",
+    "imagine_masks": "(B, K)",
+}
 
 
 # ------------------------------------------------------------------------------------- pieces
@@ -381,9 +400,10 @@ def _pad_replay(replay_actions, T: int, B: int):
 
 def _rollout(params, critic_params, batch: AgentBatch, rng, replay, mode_code, train_ml, use_ml, train_rl, *,
              env: HamtEnv, model_config: hamt.HAMTConfig, agent_config: HamtAgentConfig,
-             train: bool) -> HamtRolloutOutput:
+             train: bool, attention: bool = False) -> HamtRolloutOutput:
     """The rollout with the mode (index into MODES), the IL weight, IL on/off and RL on/off as traced
-    scalars. The RL machinery exists when critic_params is not None (static: the pytree structure)."""
+    scalars. The RL machinery exists when critic_params is not None (static: the pytree structure).
+    attention (static): the output's ``attention`` holds ``ATTENTION_FIELDS`` (None without)."""
     with_rl = critic_params is not None
     cfg = _run_model_config(model_config, agent_config)
     W, view_feats = env.world, env.view_feats
@@ -433,7 +453,8 @@ def _rollout(params, critic_params, batch: AgentBatch, rng, replay, mode_code, t
 
     def visual(history, hist_lens, o, key):
         return hamt.navigate(params, txt, txt_masks, history, hist_lens, o.ob_img_feats, o.ob_ang_feats,
-                             o.ob_nav_types, o.ob_masks, imag, imag_masks, config=cfg, rng=key)
+                             o.ob_nav_types, o.ob_masks, imag, imag_masks, config=cfg, rng=key,
+                             return_attention=attention)
 
     def step(carry, xs):
         st, history, hist_lens, last_dist, last_ndtw, dtw_row, missing, zero_move = carry
@@ -478,6 +499,11 @@ def _rollout(params, critic_params, batch: AgentBatch, rng, replay, mode_code, t
               "active": ~ended, "step_hist_lens": lens_before, "ce": ce,
               "states": out["states"], "nodes": new.node,
               "view_index": new.view_index, "moved": moved}
+        if attention:
+            ys.update(attn_visn_to_lang=out["attention"]["visn_to_lang"],
+                      attn_lang_to_visn=out["attention"]["lang_to_visn"], attn_ob_masks=o.ob_masks,
+                      attn_cand_nodes=jnp.where(o.candidates.mask, o.candidates.nodes, -1),
+                      attn_cand_count=o.candidates.count)
         if with_rl:
             dtw_row = jnp.where(moved[:, None], _dtw_row(dtw_row, _dtw_cost(W, scan, new.node, gt_path)), dtw_row)
             dist = W.distances[scan, new.node, goal]
@@ -502,6 +528,10 @@ def _rollout(params, critic_params, batch: AgentBatch, rng, replay, mode_code, t
     (st, history, hist_lens, _, _, _, missing, zero_move), ys = jax.lax.scan(step, carry, xs)
     last_h = ys["states"][T] if with_rl else None
     ys = jax.tree.map(lambda x: x[:T], ys)
+    attn = None
+    if attention:
+        attn = {k[len("attn_"):]: ys.pop(k) for k in list(ys) if k.startswith("attn_")}
+        attn.update(txt_embeds=txt, txt_masks=txt_masks, imagine_embeds=imag, imagine_masks=imag_masks)
 
     n_items = jnp.maximum(jnp.sum(item_mask), 1).astype(jnp.float32)
     il_loss = jnp.where(use_ml, jnp.sum(ys["ce"]) * train_ml / n_items, 0.0)
@@ -522,7 +552,7 @@ def _rollout(params, critic_params, batch: AgentBatch, rng, replay, mode_code, t
         start_node=start_node, start_view=start_view, start_turn=start_turn,
         final_node=st.node, ended=st.ended & item_mask, invalid=st.invalid, target_missing=missing,
         zero_move=zero_move, il_loss=il_loss, align_loss=align_loss, contrastive_loss=contrastive,
-        loss=il_loss + rl["rl_loss"] + contrastive, **rl,
+        loss=il_loss + rl["rl_loss"] + contrastive, attention=attn, **rl,
     )
 
 
@@ -561,19 +591,22 @@ def _a2c(critic_params, ys, st, last_h, item_mask, n_items, r_critic, r_last_cri
     return {k: jnp.where(train_rl, v, jnp.zeros_like(v)) for k, v in out.items()}
 
 
-_rollout_jit = jax.jit(_rollout, static_argnames=("model_config", "agent_config", "train"))
+_rollout_jit = jax.jit(_rollout, static_argnames=("model_config", "agent_config", "train", "attention"))
 
 
 def jit_rollout(params, critic_params, batch: AgentBatch, rng, *, env: HamtEnv, model_config: hamt.HAMTConfig,
                 agent_config: HamtAgentConfig, mode: str, train: bool | None = None, train_ml: float | None = None,
-                train_rl: bool | None = None, replay_actions=None) -> HamtRolloutOutput:
+                train_rl: bool | None = None, replay_actions=None, attention: bool = False) -> HamtRolloutOutput:
     """:func:`rollout`, compiled once per (batch shapes, configs, train, critic given or None): every
-    mode, IL weight and RL switch shares the compilation."""
+    mode, IL weight and RL switch shares the compilation. attention (static): a separate program whose
+    output also holds the per-step cross-attention (``HamtRolloutOutput.attention``, ``ATTENTION_FIELDS``);
+    the default program is unchanged by it."""
     rng, replay, flags, train = _prepare(params, critic_params, batch, rng, model_config=model_config,
                                          agent_config=agent_config, mode=mode, train=train, train_ml=train_ml,
                                          train_rl=train_rl, replay_actions=replay_actions)
+    kw = {"attention": True} if attention else {}
     return _rollout_jit(params, critic_params, batch, rng, replay, **flags, env=env, model_config=model_config,
-                        agent_config=agent_config, train=train)
+                        agent_config=agent_config, train=train, **kw)
 
 
 # ------------------------------------------------------------------------------------- training loss

@@ -1,50 +1,69 @@
-"""Imaginations as pivots between language and observations (paper §5, Figures 4-6), for DUET.
+"""Imaginations as pivots between language and observations (paper §5, Figures 4-6), for DUET and HAMT.
 
-DUET's cross-modal ("x-") layers update only the visual stream (``use_lang2visn_attn=False``): in each
-layer the visual tokens (the viewpoint's [stop] + panorama views for the fine scale, the GraphMap nodes
-for the coarse scale) attend to the episode context cat(text tokens, imagination tokens), then to each
-other. The text and imagination tokens are never queries. This module recomputes, for given params and
-navigation inputs, the attention probabilities of these layers and derives the two relations the paper
-inspects. Everything returns arrays; the notebook ``notebooks/04_attention_pivots.py`` and the
-``imaginejax analyze attention`` command are thin wrappers.
+The attention probabilities come out of the models themselves: ``duet.encode_viewpoint`` /
+``duet.encode_graph_map`` / ``duet.navigate`` and ``hamt.navigate`` with ``return_attention=True``, and
+through a whole argmax rollout ``duet_agent.jit_rollout`` / ``hamt_agent.jit_rollout`` with
+``attention=True`` (``imaginejax.analysis.rollout``; a recorded fixture run goes through
+``imaginejax.analysis.recorded``). This module holds the statistics only: what a run's attention says
+about the two relations the paper inspects. Everything returns arrays; the notebook
+``notebooks/04_attention_pivots.py`` and the ``imaginejax analyze attention`` command are thin wrappers.
 
-Recomputed attention (real, what the model computes)
-  ``CrossModalAttention.cross`` (layers, B, heads, Lq, L + K): softmax over the context of the
-  cross-attention of every visual query; columns [0, L) are the text tokens, [L, L + K) the imaginations.
-  ``CrossModalAttention.self_attention`` (layers, B, heads, Lq, Lq): the visual self-attention that follows.
-  The layer loop is re-implemented here from the shared primitives of ``imaginejax.models.layers``
-  (``dense``, ``split_heads``, ``attention_kv``, ``attention_probs``, ``merge_heads``, ``layer_norm``,
-  ``bert_ffn``) in evaluation mode; its output equals ``duet.encode_viewpoint`` /
-  ``duet.encode_graph_map`` exactly (tested).
+DUET. The cross-modal ("x-") layers update only the visual stream (``use_lang2visn_attn=False``): in
+each layer the visual tokens (the viewpoint's [stop] + panorama views for the fine scale, the GraphMap
+nodes for the coarse scale) attend to the episode context cat(text tokens, imagination tokens), then to
+each other. The text and imagination tokens are never queries.
+
+HAMT-Imagine. The imaginations are concatenated to the language stream (``concat_imagine_with=
+'language'``); each x-layer's ONE cross-attention module runs both ways on the layer inputs: the
+visual stream cat(history, observations) attends to cat(text, imaginations) (``visn_to_lang``) and the
+language stream, imaginations included, attends to the visual stream (``lang_to_visn``). HAMT has no
+GraphMap: its visual tokens are the history tokens and the step's observation slots (the navigable
+candidates, [stop], then the other views); the analysis reads the observation slots.
 
 Relation 1, sub-instruction <-> its imagination: ``imagination_text_attention``
-  Since the text stream is fixed, the text <-> imagination relation is measured through each x-layer's
-  cross-attention projections: imagination token k is used as a query with that layer's query projection
-  and attends over the TEXT keys (the layer's key projection of the text tokens), per head:
+  Measured through each x-layer's cross-attention projections: imagination token k is used as a query
+  with that layer's query projection and attends over the TEXT keys (the layer's key projection of the
+  text tokens), per head:
 
       P[l, b, h, k, t] = softmax_t( <W_q^{l,h} imag_k + b_q, W_k^{l,h} txt_t + b_k> / sqrt(d_head)
                                     + (1 - txt_mask_t) * -10000 )
 
-  i.e. the distribution a visual token equal to imagination k would put on the words in layer l, head h
-  (in layer 0 exactly its real cross-attention restricted to the text columns and renormalised; tested).
+  DUET: the text stream is fixed, so this is the distribution a visual token equal to imagination k would
+  put on the words in layer l, head h (in layer 0 exactly its real cross-attention restricted to the
+  text columns and renormalised; tested). One probe per encoder: scales 'viewpoint' (fine) and
+  'graph_map' (coarse).
+  HAMT: the same probe with each x-layer's shared cross-attention module (scale 'cross_modal') on the
+  episode's language output and aligned imaginations (the inputs of the first x-layer): the distribution
+  an observation token equal to imagination k would put on the words through layer l's projections (in
+  layer 0 exactly the real ``visn_to_lang`` attention of such a token, restricted to the text and
+  renormalised). It does not follow the language stream's per-step updates in the deeper layers.
   ``sub_instruction_attention`` sums P over the tokens of sub-instruction k (its inclusive FG-R2R span):
   "how strongly a sub-instruction's tokens are attended by its imagination" (``mass``), and divides by the
   share of valid text tokens the span holds (``lift``: 1 = no preference, > 1 = the imagination prefers
   its own sub-instruction).
 
-Relation 2, imagination <-> observation views: ``imagination_view_attention``
-  The real cross-attention column of imagination k: how much attention each visual token pays to
-  imagination k (``received``, (layers, B, heads, K, Lq), 0 on padded queries), and the same column
-  normalised over the valid visual tokens (``share``: which views attend to that imagination, summing to
-  1 over views). DUET's imaginations are never queries, so "the views an imagination attends to" is read
-  as the views that attend to it. Evaluated at the step the imagination's referent is first visible, its
-  top-k views answer "which observation views that imagination attends to". The referent of
-  sub-instruction k is the last viewpoint of its FG-R2R ``chunk_view`` span (``referent_viewpoints``);
-  it is first visible at the first step it is a navigable candidate of the panorama
-  (``first_visible_step``). The same column of the coarse-scale encoder gives the GraphMap nodes.
+Relation 2, imagination <-> observation views (``Pivots.visual``, one reading per way of looking):
+  DUET 'viewpoint' / 'graph_map' (``imagination_view_attention``): the real cross-attention column of
+  imagination k: how much attention each visual token pays to imagination k (``received``, 0 on padded
+  queries), normalised over the valid visual tokens (``share``: which views / map nodes attend to that
+  imagination, summing to 1). DUET's imaginations are never queries, so "the views an imagination
+  attends to" is read as the views that attend to it.
+  HAMT 'observation': the same reading of ``visn_to_lang``: the observation slots attending to
+  imagination k. HAMT 'imagination_query' (``imagination_query_attention``): in HAMT the imagination IS
+  a query, so this is the literal relation: imagination k's row of ``lang_to_visn`` over the
+  observation slots (the history columns dropped), renormalised over the valid slots.
+  Each is evaluated at the step the imagination's referent is first visible; its top-k tokens answer
+  "which observation views that imagination attends to". The referent of sub-instruction k is the last
+  viewpoint of its FG-R2R ``chunk_view`` span (``referent_viewpoints``); it is first visible at the
+  first step it is a navigable candidate (``first_visible_step``). Its token is, per reading, the
+  candidate's viewpoint token (DUET 1 + candidate slot), its GraphMap node, or its observation slot (HAMT
+  candidate slot).
 
-Whole runs: ``analyze_pivots`` evaluates both relations on a ``recorded.RecordedRun`` (both scales,
-every imagination, its referent step) and ``pivot_tables`` turns the result into JSON-ready top-k rows.
+Whole runs: an :class:`AttentionRun` (one batch: the episode context, the candidates of every step and,
+per reading, the imagination <-> token attention of every step) goes through ``analyze_pivots`` (both
+relations, every imagination, its referent step); ``pivot_tables`` turns the result into JSON-ready
+top-k rows and ``pivot_summary`` into the per-head statistics of a split (``imaginejax.analysis.figures``
+draws them).
 
 Ranking: ``top_k`` returns the k largest entries of the last axis among valid ones (values, indices,
 valid), so a table of top tokens / views per head is one call.
@@ -52,103 +71,59 @@ valid), so a table of top tokens / views per head is one call.
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imaginejax.models import duet, layers
+from imaginejax.errors import ConfigError, DataError
+from imaginejax.models import layers
 from imaginejax.models.layers import Params
 
 __all__ = [
-    "CrossModalAttention",
-    "cross_modal_attention",
-    "viewpoint_attention",
-    "graph_map_attention",
+    "SCALES",
+    "READINGS",
+    "probe_layers",
     "imagination_text_attention",
     "sub_instruction_token_masks",
     "sub_instruction_attention",
     "imagination_view_attention",
+    "imagination_query_attention",
+    "view_shares",
     "top_k",
     "referent_viewpoints",
     "even_chunk_view",
     "first_visible_step",
+    "Reading",
+    "AttentionRun",
+    "VisualPivots",
     "Pivots",
     "analyze_pivots",
     "pivot_tables",
+    "pivot_summary",
 ]
 
-
-@dataclasses.dataclass(frozen=True)
-class CrossModalAttention:
-    """The attention of one cross-modal encoder (fine or coarse scale) for one navigation step."""
-
-    output: jax.Array   # (B, Lq, H) the encoder output (= duet.encode_viewpoint / encode_graph_map)
-    cross: jax.Array    # (layers, B, heads, Lq, L + K) visual queries over cat(text, imaginations)
-    self_attention: jax.Array  # (layers, B, heads, Lq, Lq) visual self-attention (after the cross-attention)
-
-
-jax.tree_util.register_dataclass(CrossModalAttention, data_fields=["output", "cross", "self_attention"], meta_fields=[])
+# The text probes (relation 1) of each model: scale -> where its x-layers are in the params.
+SCALES = {"duet": {"viewpoint": ("local_encoder", "layers"), "graph_map": ("global_encoder", "layers")},
+          "hamt": {"cross_modal": ("cross_modal_encoder",)}}
+# The readings of relation 2 of each model, with the keys of their entries in ``pivot_tables`` rows.
+READINGS = {"duet": {"viewpoint": ("referent_token", "top_views"), "graph_map": ("referent_node", "top_nodes")},
+            "hamt": {"observation": ("referent_token", "top_views"),
+                     "imagination_query": ("referent_token", "top_attended_views")}}
 
 
-def _attention_with_probs(p: Params, x, context, additive_mask, num_heads: int, eps: float):
-    """``layers.bert_attention`` in evaluation mode, also returning the per-head probabilities."""
-    q = layers.split_heads(layers.dense(p["query"], x), num_heads)
-    k, v = layers.attention_kv(p, context, num_heads)
-    probs = layers.attention_probs(q, k, additive_mask)
-    ctx = layers.merge_heads(jnp.einsum("bnqk,bnkd->bnqd", probs, v))
-    out = layers.layer_norm(p["output_norm"], layers.dense(p["output"], ctx) + x, eps)
-    return out, probs
-
-
-def cross_modal_attention(
-    layer_params: Sequence[Params],
-    visn: jax.Array,
-    ctx: duet.EpisodeContext,
-    visn_additive_mask: jax.Array,
-    config: duet.DuetConfig,
-) -> CrossModalAttention:
-    """The x-layer loop of ``duet._cross_modal_encoder`` (evaluation mode) with every attention map.
-
-    visn (B, Lq, H) the embedded visual tokens; ctx the episode context; visn_additive_mask the
-    (B, 1 or heads, Lq or 1, Lq) additive mask of the visual self-attention (with graph sprels for the
-    coarse scale).
-    """
-    heads = config.num_attention_heads
-    eps = layers.BERT_LN_EPS
-    cross, self_ = [], []
-    for p in layer_params:
-        h, c = _attention_with_probs(p["cross_attention"], visn, ctx.tokens, ctx.additive_mask, heads, eps)
-        h, s = _attention_with_probs(p["self_attention"], h, h, visn_additive_mask, heads, eps)
-        visn = layers.bert_ffn(p["ffn"], h)
-        cross.append(c)
-        self_.append(jnp.broadcast_to(s, (visn.shape[0], heads, visn.shape[1], visn.shape[1])))
-    return CrossModalAttention(visn, jnp.stack(cross), jnp.stack(self_))
-
-
-def viewpoint_attention(params: Params, ctx: duet.EpisodeContext, vp_img_embeds, vp_pos_fts, vp_masks,
-                        config: duet.DuetConfig) -> CrossModalAttention:
-    """Fine scale: the inputs of ``duet.encode_viewpoint`` -> its output and attention maps."""
-    p = params["local_encoder"]
-    x = vp_img_embeds + layers.layer_norm(p["vp_pos_norm"], layers.dense(p["vp_pos_linear"], vp_pos_fts))
-    mask = layers.extended_attention_mask(vp_masks, x.dtype)
-    return cross_modal_attention(p["layers"], x, ctx, mask, config)
-
-
-def graph_map_attention(params: Params, ctx: duet.EpisodeContext, gmap_img_embeds, gmap_step_ids, gmap_pos_fts,
-                        gmap_masks, gmap_pair_dists, config: duet.DuetConfig) -> CrossModalAttention:
-    """Coarse scale: the inputs of ``duet.encode_graph_map`` -> its output and attention maps."""
-    p = params["global_encoder"]
-    x = (
-        gmap_img_embeds
-        + layers.embed(p["gmap_step"], gmap_step_ids)
-        + layers.layer_norm(p["gmap_pos_norm"], layers.dense(p["gmap_pos_linear"], gmap_pos_fts))
-    )
-    mask = layers.extended_attention_mask(gmap_masks, x.dtype)
-    if config.graph_sprels:
-        mask = mask + layers.dense(p["sprel"], gmap_pair_dists[..., None])[..., 0][:, None]
-    return cross_modal_attention(p["layers"], x, ctx, mask, config)
+def probe_layers(params: Params, model: str) -> dict[str, Sequence[Params]]:
+    """The x-layer lists whose cross-attention projections define the text probe, per scale."""
+    if model not in SCALES:
+        raise ConfigError(f"attention analysis: unknown model {model!r} (expected one of {sorted(SCALES)})")
+    out = {}
+    for scale, path in SCALES[model].items():
+        node = params
+        for key in path:
+            node = node[key]
+        out[scale] = node
+    return out
 
 
 # ----------------------------------------------------------------------------- relation 1: text
@@ -159,13 +134,14 @@ def imagination_text_attention(
     txt_embeds: jax.Array,
     txt_masks: jax.Array,
     imagine_embeds: jax.Array,
-    config: duet.DuetConfig,
+    config,
 ) -> jax.Array:
     """(layers, B, heads, K, L): imagination k as a query of layer l's cross-attention over the text keys.
 
-    ``layer_params`` is an encoder's x-layer list (``params['local_encoder']['layers']`` or
-    ``params['global_encoder']['layers']``); ``imagine_embeds`` the aligned imagination tokens of the
-    episode context. Padded text tokens get the model's -10000 additive mask.
+    ``layer_params`` is an x-layer list whose entries hold a ``cross_attention`` module (``probe_layers``:
+    DUET ``params['local_encoder']['layers']`` / ``params['global_encoder']['layers']``, HAMT
+    ``params['cross_modal_encoder']``); ``imagine_embeds`` the aligned imagination tokens; ``config``
+    the model config (its ``num_attention_heads``). Padded text tokens get the model's -10000 additive mask.
     """
     heads = config.num_attention_heads
     mask = layers.extended_attention_mask(txt_masks, txt_embeds.dtype)
@@ -193,7 +169,7 @@ def sub_instruction_token_masks(sub_instr_segs: Sequence[Sequence[Sequence[int]]
                 break
             start, end = int(seg[0]), int(seg[1])
             if not 0 <= start <= end < num_tokens:
-                raise ValueError(f"sub_instr_segs[{b}][{k}] = {list(seg)} is outside the {num_tokens} text tokens")
+                raise DataError(f"sub_instr_segs[{b}][{k}] = {list(seg)} is outside the {num_tokens} text tokens")
             masks[b, k, start:end + 1] = True
     return masks
 
@@ -219,26 +195,44 @@ def sub_instruction_attention(probs: jax.Array, span_masks, txt_masks) -> dict[s
 # ----------------------------------------------------------------------------- relation 2: views
 
 
-def imagination_view_attention(attn: CrossModalAttention, num_text_tokens: int, visn_masks) -> dict[str, jax.Array]:
+def view_shares(received, visn_masks) -> dict[str, np.ndarray]:
+    """received (layers, B, heads, K, Lq): attention between imagination k and visual token q (either
+    way); visn_masks (B, Lq). Returns ``received`` (0 on invalid tokens) and ``share``: normalised over
+    the valid tokens (sums to 1 where anything is received)."""
+    received = np.where(np.asarray(visn_masks, bool)[None, :, None, None, :], np.asarray(received), 0.0)
+    total = np.sum(received, axis=-1, keepdims=True)
+    return {"received": received, "share": received / np.where(total > 0, total, 1.0)}
+
+
+def imagination_view_attention(cross, num_text_tokens: int, visn_masks) -> dict[str, np.ndarray]:
     """Which visual tokens attend to each imagination, per layer and head.
 
-    attn from ``viewpoint_attention`` / ``graph_map_attention``; num_text_tokens L (the imaginations are
-    context columns L..L+K-1); visn_masks (B, Lq) valid visual tokens. Returns
+    cross (layers, B, heads, Lq, L + K): the visual queries' cross-attention over cat(text, imaginations)
+    (DUET's ``encode_viewpoint`` / ``encode_graph_map`` ``attention['cross']``, HAMT's ``visn_to_lang``
+    restricted to the queries of interest); num_text_tokens L (the imaginations are context columns
+    L..L+K-1); visn_masks (B, Lq) valid visual tokens. Returns (``view_shares``)
       received (layers, B, heads, K, Lq): cross-attention probability of query q on imagination k;
       share (layers, B, heads, K, Lq): ``received`` normalised over the valid queries.
     """
-    received = jnp.swapaxes(attn.cross[..., num_text_tokens:], -1, -2)                 # (n, B, h, K, Lq)
-    valid = jnp.asarray(visn_masks)[None, :, None, None, :]
-    received = jnp.where(valid, received, 0.0)
-    total = jnp.sum(received, axis=-1, keepdims=True)
-    share = received / jnp.where(total > 0, total, 1.0)
-    return {"received": received, "share": share}
+    return view_shares(np.swapaxes(np.asarray(cross)[..., num_text_tokens:], -1, -2), visn_masks)
+
+
+def imagination_query_attention(lang_to_visn, num_text_tokens: int, num_imaginations: int, visual: slice,
+                                visn_masks) -> dict[str, np.ndarray]:
+    """HAMT: which visual tokens each imagination attends to, per layer and head.
+
+    lang_to_visn (layers, B, heads, L + K, Lv) (``hamt.navigate`` ``attention['lang_to_visn']``): rows
+    L..L+K-1 are the imagination queries; ``visual`` the columns kept (the observation slots);
+    visn_masks (B, len of those columns). Returns ``view_shares`` of those rows and columns (renormalised
+    over the valid kept columns)."""
+    rows = np.asarray(lang_to_visn)[..., num_text_tokens:num_text_tokens + num_imaginations, visual]
+    return view_shares(rows, visn_masks)
 
 
 # ----------------------------------------------------------------------------- ranking and referents
 
 
-def top_k(scores: jax.Array, k: int, valid=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def top_k(scores, k: int, valid=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The k largest entries of the last axis among the valid ones, best first.
 
     Returns (values, indices, ok) of shape scores.shape[:-1] + (k,); ``ok`` is False for ranks beyond the
@@ -264,7 +258,7 @@ def referent_viewpoints(path: Sequence[str], chunk_view: Sequence[Sequence[int]]
     for k, span in enumerate(chunk_view):
         end = int(span[1])
         if not 1 <= end <= len(path):
-            raise ValueError(f"chunk_view[{k}] = {list(span)} is outside the {len(path)}-viewpoint path")
+            raise DataError(f"chunk_view[{k}] = {list(span)} is outside the {len(path)}-viewpoint path")
         out.append(path[end - 1])
     return out
 
@@ -283,161 +277,187 @@ def even_chunk_view(path_len: int, num_sub_instructions: int) -> list[list[int]]
 
 
 def first_visible_step(referent: str, visible_per_step: Sequence[Sequence[str]]) -> int:
-    """The first step whose visible viewpoints (e.g. the navigable candidates of the step's panorama,
-    ``recorded.visible_viewpoints``) contain ``referent``; -1 when it is never visible."""
+    """The first step whose visible viewpoints (the navigable candidates of the step) contain
+    ``referent``; -1 when it is never visible."""
     for t, visible in enumerate(visible_per_step):
         if referent in visible:
             return t
     return -1
 
 
-# ----------------------------------------------------------------------------- whole analysis of a run
+# ----------------------------------------------------------------------------- a run's attention
 
-SCALES = {"viewpoint": "local_encoder", "graph_map": "global_encoder"}
+
+@dataclasses.dataclass
+class Reading:
+    """One reading of relation 2 over every step of a run (one batch of B items).
+
+    received[t]  (layers, B, heads, K, Lq_t) attention between imagination k and visual token q at step t
+    masks[t]     (B, Lq_t) valid visual tokens
+    token_vps[t][b]   the viewpoint of each token (a candidate's, a map node's; None for [stop] and
+                      views that are no candidate): the referent's token is looked up here
+    labels[t][b]      a label per token ('[stop]', the viewpoint id, 'view j' for the other views)
+    """
+
+    received: list
+    masks: list
+    token_vps: list
+    labels: list
+
+
+@dataclasses.dataclass
+class AttentionRun:
+    """What the analysis needs of one batch's run, from a recording or a rollout (items in batch order).
+
+    model 'duet' | 'hamt'; txt_ids / txt_embeds / txt_masks (B, L); imagine_embeds (B, K, H) aligned
+    imagination tokens, imagine_masks (B, K); sub_instr_segs: per item the inclusive [start, end] token
+    span of each sub-instruction; paths: per item the ground-truth viewpoints; chunk_views: per item the
+    FG-R2R ``chunk_view`` (None: ``even_chunk_view``); num_sub: per item the number of sub-instructions
+    (flags); visible[b][t]: the navigable candidates of item b at step t (its steps before it ended);
+    readings: name -> :class:`Reading`.
+    """
+
+    model: str
+    instr_ids: list
+    txt_ids: np.ndarray
+    txt_embeds: np.ndarray
+    txt_masks: np.ndarray
+    imagine_embeds: np.ndarray
+    imagine_masks: np.ndarray
+    sub_instr_segs: list
+    paths: list
+    chunk_views: list
+    num_sub: list
+    visible: list
+    readings: dict
+
+
+@dataclasses.dataclass
+class VisualPivots:
+    """One reading of relation 2 at each imagination's referent step.
+
+    share    (layers, B, heads, K, Lq)  ``share`` of imagination k at its referent step (0 where it has none)
+    valid    (B, K, Lq) valid tokens at that step
+    labels   per (b, k): the labels of the tokens at that step
+    referent (B, K) the referent's token at that step (-1: none, or not a token of this reading)
+    """
+
+    share: np.ndarray
+    valid: np.ndarray
+    labels: list
+    referent: np.ndarray
 
 
 @dataclasses.dataclass
 class Pivots:
-    """The paper's pivot analysis of one recorded (or rolled-out) run, as numpy arrays.
+    """The paper's pivot analysis of one run (one batch), as numpy arrays.
 
+    model, instr_ids  the run's model and items
     text_probs[scale]  (layers, B, heads, K, L)  imagination k over the text (``imagination_text_attention``)
     mass[scale], lift[scale]  (layers, B, heads, K)   on sub-instruction k's own tokens
     chance             (B, K)     uniform-attention mass of sub-instruction k's span
-    txt_masks, imagine_masks, span_masks   (B, L), (B, K), (B, K, L) the inputs' masks
-    referent_step      (B, K)     first step the referent of sub-instruction k is a candidate view; -1: never
+    txt_ids, txt_masks, imagine_masks, span_masks   (B, L), (B, L), (B, K), (B, K, L)
+    referent_step      (B, K)     first step the referent of sub-instruction k is a candidate; -1: never
                                   (or imagination k masked)
-    referent_token     (B, K)     the referent's viewpoint-token index (1 + candidate slot) at that step; -1
-    view_share         (layers, B, heads, K, Lq)  fine-scale ``share`` of imagination k at its referent step
-                                  (0 where referent_step is -1)
-    view_valid         (B, K, Lq) valid viewpoint tokens at that step
-    view_labels        per (b, k): the labels of the viewpoint tokens at that step ('[stop]', candidate vpids,
-                       'view j' for the other views)
-    node_share         (layers, B, heads, K, N)  the same for the coarse scale: GraphMap nodes attending to
-                       imagination k at its referent step
-    node_valid         (B, K, N) valid map entries at that step
-    referent_node      (B, K)    the referent's GraphMap entry at that step (-1 if it is not a map node)
-    node_labels        per (b, k): '[stop]' and the node viewpoint ids of the map at that step
+    visual[reading]    :class:`VisualPivots` (``READINGS[model]``)
     """
 
+    model: str
+    instr_ids: list
     text_probs: dict
     mass: dict
     lift: dict
     chance: np.ndarray
+    txt_ids: np.ndarray
     txt_masks: np.ndarray
     imagine_masks: np.ndarray
     span_masks: np.ndarray
     referent_step: np.ndarray
-    referent_token: np.ndarray
-    view_share: np.ndarray
-    view_valid: np.ndarray
-    view_labels: list
-    node_share: np.ndarray
-    node_valid: np.ndarray
-    referent_node: np.ndarray
-    node_labels: list
-
-
-def _view_labels(cands: Sequence, width: int) -> list[str]:
-    labels = ["[stop]"] + [str(c) for c in cands[1:]]
-    n = len(labels)
-    return labels + [f"view {j - n}" for j in range(n, width)]
+    visual: dict
 
 
 # Compiled once per shape: op-by-op dispatch of the same functions compiles every primitive separately.
 _text_attention_jit = jax.jit(imagination_text_attention, static_argnums=4)
 _sub_instruction_jit = jax.jit(sub_instruction_attention)
-_viewpoint_attention_jit = jax.jit(viewpoint_attention, static_argnums=5)
-_view_attention_jit = jax.jit(imagination_view_attention, static_argnums=1)
-_graph_map_attention_jit = jax.jit(graph_map_attention, static_argnums=7)
 
 
-def analyze_pivots(params: Params, config: duet.DuetConfig, run, chunk_views=None) -> Pivots:
-    """Relations 1 and 2 on a ``recorded.RecordedRun`` (fixture or rollout recording).
-
-    chunk_views: per item FG-R2R ``chunk_view`` (1-based inclusive path spans per sub-instruction); None:
-    ``even_chunk_view`` of the item's ground-truth path (for data without FG-R2R alignment).
-    """
-    if run.imagine_embeds is None:
-        raise ValueError(f"run {run.run!r} has no imaginations: nothing to analyse")
-    txt, tm = jnp.asarray(run.txt_embeds), jnp.asarray(run.txt_masks)
+def analyze_pivots(run: AttentionRun, params: Params, config) -> Pivots:
+    """Relations 1 and 2 on an :class:`AttentionRun`; ``params`` / ``config`` the model's (the text probes)."""
+    if run.imagine_embeds is None or run.imagine_masks is None:
+        raise ConfigError(f"{run.model} run of {len(run.instr_ids)} episodes has no imaginations: nothing to analyse")
+    txt, tm = jnp.asarray(run.txt_embeds), jnp.asarray(run.txt_masks, bool)
     imag, im = jnp.asarray(run.imagine_embeds), np.asarray(run.imagine_masks, bool)
     b, k = im.shape
     n_txt = txt.shape[1]
     spans = sub_instruction_token_masks(run.sub_instr_segs, n_txt, k)
     text_probs, mass, lift = {}, {}, {}
     chance = None
-    for scale, enc in SCALES.items():
-        probs = _text_attention_jit(params[enc]["layers"], txt, tm, imag, config)
+    for scale, lp in probe_layers(params, run.model).items():
+        probs = _text_attention_jit(lp, txt, tm, imag, config)
         rel = _sub_instruction_jit(probs, jnp.asarray(spans), tm)
         text_probs[scale] = np.asarray(probs)
         mass[scale], lift[scale] = np.asarray(rel["mass"]), np.asarray(rel["lift"])
         chance = np.asarray(rel["chance"])
 
-    ctx = duet.episode_context(txt, tm, imag, jnp.asarray(im))
-    visible = [[[c for c in s.vp_cand_vpids[i][1:] if c is not None] for s in run.steps] for i in range(b)]
     ref_step = np.full((b, k), -1, np.int64)
-    ref_tok = np.full((b, k), -1, np.int64)
+    refs: dict[tuple[int, int], str] = {}
     for i in range(b):
-        path = run.items[i].get("path", []) if i < len(run.items) else []
-        n_sub = len(run.flags[i]) if run.flags is not None else 0
+        path, n_sub = list(run.paths[i] or ()), int(run.num_sub[i] or 0)
         if not path or n_sub == 0:
             continue
-        cv = chunk_views[i] if chunk_views is not None else even_chunk_view(len(path), n_sub)
-        refs = referent_viewpoints(path, cv)
-        for kk, ref in enumerate(refs[:k]):
+        cv = run.chunk_views[i] if run.chunk_views[i] is not None else even_chunk_view(len(path), n_sub)
+        for kk, ref in enumerate(referent_viewpoints(path, cv)[:k]):
             if not im[i, kk]:
                 continue
-            t = first_visible_step(ref, visible[i])
+            t = first_visible_step(ref, run.visible[i])
             if t >= 0:
                 ref_step[i, kk] = t
-                ref_tok[i, kk] = 1 + visible[i][t].index(ref)
-    lq = max(s.inputs["vp_masks"].shape[1] for s in run.steps)
-    n_layers = config.num_x_layers
-    share = np.zeros((n_layers, b, config.num_attention_heads, k, lq), np.float32)
-    valid = np.zeros((b, k, lq), bool)
-    labels: list = [[[] for _ in range(k)] for _ in range(b)]
-    n_nodes = max(s.inputs["gmap_masks"].shape[1] for s in run.steps)
-    node_share = np.zeros((n_layers, b, config.num_attention_heads, k, n_nodes), np.float32)
-    node_valid = np.zeros((b, k, n_nodes), bool)
-    ref_node = np.full((b, k), -1, np.int64)
-    node_labels: list = [[[] for _ in range(k)] for _ in range(b)]
-    for t in sorted({int(x) for x in ref_step.ravel() if x >= 0}):
-        s = run.steps[t]
-        i_ = {n: jnp.asarray(v) for n, v in s.inputs.items()}
-        att = _viewpoint_attention_jit(params, ctx, i_["vp_img_embeds"], i_["vp_pos_fts"], i_["vp_masks"], config)
-        rel = np.asarray(_view_attention_jit(att, n_txt, i_["vp_masks"])["share"])
-        g_att = _graph_map_attention_jit(params, ctx, i_["gmap_img_embeds"], i_["gmap_step_ids"], i_["gmap_pos_fts"],
-                                         i_["gmap_masks"], i_["gmap_pair_dists"], config)
-        g_rel = np.asarray(_view_attention_jit(g_att, n_txt, i_["gmap_masks"])["share"])
-        w, n = rel.shape[-1], g_rel.shape[-1]
-        for i, kk in zip(*np.nonzero(ref_step == t)):
-            share[:, i, :, kk, :w] = rel[:, i, :, kk]
-            valid[i, kk, :w] = s.inputs["vp_masks"][i]
-            labels[i][kk] = _view_labels(s.vp_cand_vpids[i], w)
-            node_share[:, i, :, kk, :n] = g_rel[:, i, :, kk]
-            node_valid[i, kk, :n] = s.inputs["gmap_masks"][i]
-            vpids = list(s.gmap_vpids[i]) if i < len(s.gmap_vpids) else []
-            node_labels[i][kk] = ["[stop]" if v is None else str(v) for v in vpids]
-            ref = run.steps[t].vp_cand_vpids[i][ref_tok[i, kk]]
-            if ref in vpids:
-                ref_node[i, kk] = vpids.index(ref)
-    return Pivots(text_probs, mass, lift, chance, np.asarray(run.txt_masks, bool), im, spans, ref_step, ref_tok,
-                  share, valid, labels, node_share, node_valid, ref_node, node_labels)
+                refs[i, kk] = ref
+    n_layers, heads = text_probs[next(iter(text_probs))].shape[0], text_probs[next(iter(text_probs))].shape[2]
+    visual = {}
+    for name, rd in run.readings.items():
+        lq = max(np.shape(m)[1] for m in rd.masks)
+        share = np.zeros((n_layers, b, heads, k, lq), np.float32)
+        valid = np.zeros((b, k, lq), bool)
+        labels: list = [[[] for _ in range(k)] for _ in range(b)]
+        referent = np.full((b, k), -1, np.int64)
+        for t in sorted({int(x) for x in ref_step.ravel() if x >= 0}):
+            rel = view_shares(rd.received[t], rd.masks[t])["share"]
+            w = rel.shape[-1]
+            for i, kk in zip(*np.nonzero(ref_step == t)):
+                share[:, i, :, kk, :w] = rel[:, i, :, kk]
+                valid[i, kk, :w] = np.asarray(rd.masks[t][i], bool)
+                labels[i][kk] = list(rd.labels[t][i])
+                vps = list(rd.token_vps[t][i])
+                ref = refs[int(i), int(kk)]
+                referent[i, kk] = vps.index(ref) if ref in vps else -1
+        visual[name] = VisualPivots(share, valid, labels, referent)
+    return Pivots(run.model, list(run.instr_ids), text_probs, mass, lift, chance, np.asarray(run.txt_ids),
+                  np.asarray(run.txt_masks, bool), im, spans, ref_step, visual)
 
 
-def pivot_tables(pivots: Pivots, *, k: int = 3, scale: str = "viewpoint", txt_ids=None) -> list[dict]:
+def _top(vis: VisualPivots, kv: int):
+    return top_k(vis.share, kv, valid=vis.valid[None, :, None])
+
+
+def pivot_tables(pivots: Pivots, *, k: int = 3, scale: str | None = None) -> list[dict]:
     """JSON-ready rows, one per (item, imagination, layer, head) of a valid imagination: the mass / lift on
-    its sub-instruction, its top-k text tokens (index, probability, id) and, at its referent step, its
-    top-k viewpoint tokens and GraphMap nodes (index, share, label)."""
+    its sub-instruction (through ``scale``'s probe; default the model's first), its top-k text tokens
+    (index, probability, id) and, at its referent step, per reading of relation 2 the referent's token
+    and its top-k tokens (index, share, label), under the reading's ``READINGS`` keys."""
+    scales = list(SCALES[pivots.model])
+    scale = scales[0] if scale is None else scale
+    if scale not in pivots.text_probs:
+        raise ConfigError(f"--scale {scale}: a {pivots.model} run has the text probes {scales}")
     probs = pivots.text_probs[scale]
     n_layers, b, heads, kk, n_txt = probs.shape
     rows = []
     kt = min(k, n_txt)
     tv, ti, tok = top_k(probs, kt, valid=pivots.txt_masks[None, :, None, None, :])
-    kv = min(k, pivots.view_share.shape[-1])
-    vv, vi, vok = top_k(pivots.view_share, kv, valid=pivots.view_valid[None, :, None])
-    kn = min(k, pivots.node_share.shape[-1])
-    nv, ni, nok = top_k(pivots.node_share, kn, valid=pivots.node_valid[None, :, None])
+    tops = {}
+    for name, vis in pivots.visual.items():
+        kv = min(k, vis.share.shape[-1])
+        tops[name] = (kv, *_top(vis, kv))
     for i in range(b):
         for j in range(kk):
             if not pivots.imagine_masks[i, j]:
@@ -445,32 +465,91 @@ def pivot_tables(pivots: Pivots, *, k: int = 3, scale: str = "viewpoint", txt_id
             for n in range(n_layers):
                 for h in range(heads):
                     row = {
-                        "item": i, "imagination": j, "layer": n, "head": h,
+                        "instr_id": pivots.instr_ids[i], "item": i, "imagination": j, "layer": n, "head": h,
                         "sub_instruction_tokens": np.nonzero(pivots.span_masks[i, j])[0].tolist(),
                         "mass": float(pivots.mass[scale][n, i, h, j]),
                         "chance": float(pivots.chance[i, j]),
                         "lift": float(pivots.lift[scale][n, i, h, j]),
                         "top_tokens": [
                             {"index": int(ti[n, i, h, j, r]), "prob": float(tv[n, i, h, j, r]),
-                             **({"id": int(txt_ids[i][int(ti[n, i, h, j, r])])} if txt_ids is not None else {})}
+                             "id": int(pivots.txt_ids[i][int(ti[n, i, h, j, r])])}
                             for r in range(kt) if tok[n, i, h, j, r]
                         ],
                         "referent_step": int(pivots.referent_step[i, j]),
                     }
                     if pivots.referent_step[i, j] >= 0:
-                        labels = pivots.view_labels[i][j]
-                        row["referent_token"] = int(pivots.referent_token[i, j])
-                        row["top_views"] = [
-                            {"index": int(vi[n, i, h, j, r]), "share": float(vv[n, i, h, j, r]),
-                             "label": labels[int(vi[n, i, h, j, r])]}
-                            for r in range(kv) if vok[n, i, h, j, r]
-                        ]
-                        nlabels = pivots.node_labels[i][j]
-                        row["referent_node"] = int(pivots.referent_node[i, j])
-                        row["top_nodes"] = [
-                            {"index": int(ni[n, i, h, j, r]), "share": float(nv[n, i, h, j, r]),
-                             "label": nlabels[int(ni[n, i, h, j, r])] if int(ni[n, i, h, j, r]) < len(nlabels) else ""}
-                            for r in range(kn) if nok[n, i, h, j, r]
-                        ]
+                        for name, vis in pivots.visual.items():
+                            ref_key, top_key = READINGS[pivots.model][name]
+                            kv, vv, vi, vok = tops[name]
+                            labels = vis.labels[i][j]
+                            row[ref_key] = int(vis.referent[i, j])
+                            row[top_key] = [
+                                {"index": int(vi[n, i, h, j, r]), "share": float(vv[n, i, h, j, r]),
+                                 "label": labels[int(vi[n, i, h, j, r])] if int(vi[n, i, h, j, r]) < len(labels)
+                                 else ""}
+                                for r in range(kv) if vok[n, i, h, j, r]
+                            ]
                     rows.append(row)
     return rows
+
+
+def pivot_summary(runs: Sequence[Pivots], *, k: int = 3) -> dict:
+    """The per-head statistics of a split's runs (JSON-ready; every table (layers, heads), one mean over
+    the imaginations that count):
+
+    text[scale]: ``mass`` and ``lift`` of every valid imagination on its sub-instruction's tokens, and
+    the mean ``chance`` mass (a uniform distribution's); visual[reading]: over the imaginations whose
+    referent was seen and is a token of the reading, ``referent_share`` (the referent token's share),
+    ``top_k_hits`` (the fraction with the referent among the top-k tokens) and ``top_k_chance`` (that
+    fraction for a uniformly random ranking: the mean of min(k, valid tokens) / valid tokens)."""
+    if not runs:
+        raise ConfigError("pivot_summary: no runs")
+    model = runs[0].model
+    text: dict = {s: {"mass": [], "lift": []} for s in runs[0].text_probs}
+    chance = []
+    visual: dict = {r: {"share": [], "hits": [], "chance": []} for r in runs[0].visual}
+    n_imag = n_seen = 0
+    for pv in runs:
+        sel = np.nonzero(pv.imagine_masks)
+        n_imag += len(sel[0])
+        chance += pv.chance[sel].tolist()
+        for s in text:
+            text[s]["mass"].append(_pick(pv.mass[s], sel))
+            text[s]["lift"].append(_pick(pv.lift[s], sel))
+        seen = np.nonzero(pv.referent_step >= 0)
+        n_seen += len(seen[0])
+        for r, vis in pv.visual.items():
+            ok = vis.referent[seen] >= 0
+            at = (seen[0][ok], seen[1][ok])
+            if not len(at[0]):
+                continue
+            ref = vis.referent[at]                                               # (n,)
+            share = vis.share[:, at[0], :, at[1]]                                # (n, layers, heads, Lq)
+            ref_share = np.take_along_axis(share, ref[:, None, None, None], -1)[..., 0]
+            kv = min(k, vis.share.shape[-1])
+            _, idx, okk = top_k(share, kv, valid=vis.valid[at][:, None, None, :])
+            hits = np.any((idx == ref[:, None, None, None]) & okk, -1)
+            n_valid = vis.valid[at].sum(-1)
+            visual[r]["share"].append(ref_share)
+            visual[r]["hits"].append(hits.astype(np.float64))
+            visual[r]["chance"] += (np.minimum(kv, n_valid) / np.maximum(n_valid, 1)).tolist()
+
+    def mean(parts):
+        parts = [p for p in parts if len(p)]
+        return np.concatenate(parts).astype(np.float64).mean(0).round(6).tolist() if parts else None
+
+    return {
+        "model": model, "k": k, "imaginations": n_imag, "with_referent_seen": n_seen,
+        "text": {s: {"mass": mean(v["mass"]), "lift": mean(v["lift"]),
+                     "chance": float(np.mean(chance)) if chance else None} for s, v in text.items()},
+        "visual": {r: {"imaginations": int(sum(len(x) for x in v["share"])),
+                       "referent_share": mean(v["share"]), "top_k_hits": mean(v["hits"]),
+                       "top_k_chance": float(np.mean(v["chance"])) if v["chance"] else None}
+                   for r, v in visual.items()},
+    }
+
+
+def _pick(x: np.ndarray, sel) -> np.ndarray:
+    """(layers, B, heads, K) at the (b, k) pairs of ``sel`` -> (n, layers, heads) (numpy puts the two
+    advanced indices' axis first)."""
+    return x[:, sel[0], :, sel[1]]

@@ -5,19 +5,25 @@ A recording directory holds ``inputs_outputs.npz`` with every model call of a ru
 format of ``tests/data/reference/duet_tiny``, see its README and ``checkpoints_convert.duet_fixture``).
 ``load_recorded_run`` gathers, for one run, the episode context (text embeddings, aligned imaginations,
 their masks, sub-instruction spans, flags) and the inputs of every navigation step, with the step's
-candidate viewpoints, so that ``imaginejax.analysis.attention`` can be
-evaluated on them without re-running the panorama or language encoders.
+candidate viewpoints; ``attention_run`` evaluates DUET's two cross-modal encoders on each recorded step
+with ``return_attention=True`` (the model's own attention, without re-running the panorama or language
+encoders) and gives the :class:`imaginejax.analysis.attention.AttentionRun` the statistics read. It is the
+oracle of the rollout path (``imaginejax.analysis.rollout``), which must give the same statistics.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import pathlib
 import re
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from imaginejax.analysis.attention import AttentionRun, Reading
 from imaginejax.errors import DataError
 
 _KEY = re.compile(r"^(?P<run>.+)\.(?P<cc>\d+)\.(?P<mode>[a-z_]+)\.(?P<kind>in|out|derived)\.(?P<name>.+)$")
@@ -133,3 +139,67 @@ def visible_viewpoints(run: RecordedRun) -> list[list[list[str]]]:
             cands = s.vp_cand_vpids[b] if b < len(s.vp_cand_vpids) else []
             out[b].append([c for c in cands if c is not None])
     return out
+
+
+def view_labels(cands, width: int) -> list[str]:
+    """Labels of DUET's viewpoint tokens: '[stop]', the candidates' viewpoints, 'view j' for the rest."""
+    labels = ["[stop]"] + [str(c) for c in cands[1:]]
+    n = len(labels)
+    return labels + [f"view {j - n}" for j in range(n, width)]
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def step_attention(params, ctx, inputs, config):
+    """The cross-attention (layers, B, heads, Lq, L + K) of DUET's fine- and coarse-scale encoders on one
+    recorded step's inputs (``duet.encode_viewpoint`` / ``encode_graph_map`` with ``return_attention``)."""
+    from imaginejax.models import duet
+
+    _, v = duet.encode_viewpoint(params, ctx, inputs["vp_img_embeds"], inputs["vp_pos_fts"], inputs["vp_masks"],
+                                 config, return_attention=True)
+    _, g = duet.encode_graph_map(params, ctx, inputs["gmap_img_embeds"], inputs["gmap_step_ids"],
+                                 inputs["gmap_pos_fts"], inputs["gmap_masks"], inputs["gmap_pair_dists"], config,
+                                 return_attention=True)
+    return v["cross"], g["cross"]
+
+
+def attention_run(params, config, run: RecordedRun, chunk_views=None) -> AttentionRun:
+    """The :class:`AttentionRun` of a recorded DUET run: its episode context, and at every recorded step
+    the fine- and coarse-scale encoders' cross-attention (``duet.encode_viewpoint`` /
+    ``duet.encode_graph_map`` with ``return_attention=True``) read as imagination <-> token attention.
+
+    chunk_views: per item FG-R2R ``chunk_view`` (1-based inclusive path spans per sub-instruction); None:
+    ``even_chunk_view`` of the item's ground-truth path (for data without FG-R2R alignment)."""
+    from imaginejax.analysis.attention import imagination_view_attention
+    from imaginejax.models import duet
+
+    if run.imagine_embeds is None:
+        raise DataError(f"run {run.run!r} has no imaginations: nothing to analyse")
+    b = len(run.txt_ids)
+    if chunk_views is not None and len(chunk_views) != b:
+        raise DataError(f"chunk views: {len(chunk_views)} lists for the {b} items of run {run.run!r}")
+    n_txt = run.txt_embeds.shape[1]
+    ctx = duet.episode_context(jnp.asarray(run.txt_embeds), jnp.asarray(run.txt_masks),
+                               jnp.asarray(run.imagine_embeds), jnp.asarray(run.imagine_masks, bool))
+    readings = {name: Reading([], [], [], []) for name in ("viewpoint", "graph_map")}
+    for s in run.steps:
+        v, g = step_attention(params, ctx, {k: jnp.asarray(x) for k, x in s.inputs.items()}, config)
+        for name, cross, masks in (("viewpoint", v, s.inputs["vp_masks"]), ("graph_map", g, s.inputs["gmap_masks"])):
+            rd = readings[name]
+            rd.received.append(imagination_view_attention(np.asarray(cross), n_txt, masks)["received"])
+            rd.masks.append(np.asarray(masks, bool))
+        w = s.inputs["vp_masks"].shape[1]
+        cands = [s.vp_cand_vpids[i] if i < len(s.vp_cand_vpids) else [None] for i in range(b)]
+        readings["viewpoint"].token_vps.append([list(c) + [None] * (w - len(c)) for c in cands])
+        readings["viewpoint"].labels.append([view_labels(c, w) for c in cands])
+        nodes = [list(s.gmap_vpids[i]) if i < len(s.gmap_vpids) else [] for i in range(b)]
+        readings["graph_map"].token_vps.append(nodes)
+        readings["graph_map"].labels.append([["[stop]" if v is None else str(v) for v in n] for n in nodes])
+    paths = [it.get("path", []) if i < len(run.items) else [] for i, it in enumerate(run.items)]
+    paths += [[] for _ in range(b - len(paths))]
+    return AttentionRun(
+        model="duet", instr_ids=list(run.instr_ids), txt_ids=np.asarray(run.txt_ids), txt_embeds=run.txt_embeds,
+        txt_masks=np.asarray(run.txt_masks, bool), imagine_embeds=run.imagine_embeds,
+        imagine_masks=np.asarray(run.imagine_masks, bool), sub_instr_segs=list(run.sub_instr_segs), paths=paths,
+        chunk_views=list(chunk_views) if chunk_views is not None else [None] * b,
+        num_sub=[len(f) if f is not None else 0 for f in (run.flags or [[]] * b)],
+        visible=visible_viewpoints(run), readings=readings)

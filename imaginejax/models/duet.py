@@ -312,28 +312,57 @@ def cache_context_kv(params: Params, ctx: EpisodeContext, config: DuetConfig) ->
     return dataclasses.replace(ctx, kv=kv)
 
 
-def _cross_modal_layer(p, visn, ctx: EpisodeContext, visn_mask, config: DuetConfig, rng, kv=None):
-    """GraphLXRTXLayer with use_lang2visn_attn=False: only the visual stream is updated."""
+def _cross_modal_layer(p, visn, ctx: EpisodeContext, visn_mask, config: DuetConfig, rng, kv=None,
+                       return_attention: bool = False):
+    """GraphLXRTXLayer with use_lang2visn_attn=False: only the visual stream is updated.
+    With ``return_attention`` (static): (output, cross-attention probs, self-attention probs)."""
     r1, r2, r3 = layers.split_rng(rng, 3)
     h = layers.bert_attention(p["cross_attention"], visn, ctx.tokens, ctx.additive_mask,
-                              config.num_attention_heads, rng=r1, kv=kv, **_drop(config))
+                              config.num_attention_heads, rng=r1, kv=kv, return_probs=return_attention,
+                              **_drop(config))
+    if return_attention:
+        h, cross = h
     h = layers.bert_attention(p["self_attention"], h, h, visn_mask,
-                              config.num_attention_heads, rng=r2, **_drop(config))
-    return layers.bert_ffn(p["ffn"], h, hidden_dropout=config.hidden_dropout_prob, rng=r3)
+                              config.num_attention_heads, rng=r2, return_probs=return_attention, **_drop(config))
+    if return_attention:
+        h, self_ = h
+    out = layers.bert_ffn(p["ffn"], h, hidden_dropout=config.hidden_dropout_prob, rng=r3)
+    return (out, cross, self_) if return_attention else out
 
 
-def _cross_modal_encoder(layer_params, visn, ctx, visn_mask, config, rng, kv=None):
+def _cross_modal_encoder(layer_params, visn, ctx, visn_mask, config, rng, kv=None, return_attention=False):
     kv = kv if kv is not None else [None] * len(layer_params)
+    cross, self_ = [], []
     for p, r, lkv in zip(layer_params, layers.split_rng(rng, len(layer_params)), kv):
-        visn = _cross_modal_layer(p, visn, ctx, visn_mask, config, r, lkv)
-    return visn
+        visn = _cross_modal_layer(p, visn, ctx, visn_mask, config, r, lkv, return_attention)
+        if return_attention:
+            visn, c, s = visn
+            cross.append(c)
+            self_.append(s)
+    if not return_attention:
+        return visn
+    return visn, {"cross": jnp.stack(cross), "self": jnp.stack(self_)}
+
+
+def _encoder_output(out, width: int, return_attention: bool):
+    """The visual tokens of an encoder's output (the 'visual' ablation's imaginations split off); its
+    attention maps, when asked for, cover every query token (imaginations included)."""
+    if return_attention:
+        out, attention = out
+        return out[:, :width], attention
+    return out[:, :width]
 
 
 def encode_graph_map(
     params: Params, ctx: EpisodeContext, gmap_img_embeds, gmap_step_ids, gmap_pos_fts, gmap_masks,
-    gmap_pair_dists, config: DuetConfig, *, rng=None,
+    gmap_pair_dists, config: DuetConfig, *, rng=None, return_attention: bool = False,
 ):
-    """Coarse scale: every GraphMap node, with graph spatial relations added to self-attention."""
+    """Coarse scale: every GraphMap node, with graph spatial relations added to self-attention.
+
+    ``return_attention`` (static): (output, attention) where attention holds, per x-layer, the map nodes'
+    attention probabilities (before attention dropout): ``cross`` (layers, B, heads, N, L + K) over the
+    episode context cat(text, imaginations) and ``self`` (layers, B, heads, N, N), the node self-attention
+    that follows. Off, the traced program is the one without it."""
     p = params["global_encoder"]
     x = (
         gmap_img_embeds
@@ -351,20 +380,24 @@ def encode_graph_map(
             sprels = jnp.pad(sprels, ((0, 0), (0, k), (0, k)))
         mask = mask + sprels[:, None]
     kv = None if ctx.kv is None else ctx.kv["global_encoder"]
-    out = _cross_modal_encoder(p["layers"], x, ctx, mask, config, rng, kv)
-    return out[:, : gmap_img_embeds.shape[1]]
+    out = _cross_modal_encoder(p["layers"], x, ctx, mask, config, rng, kv, return_attention)
+    return _encoder_output(out, gmap_img_embeds.shape[1], return_attention)
 
 
 def encode_viewpoint(params: Params, ctx: EpisodeContext, vp_img_embeds, vp_pos_fts, vp_masks,
-                     config: DuetConfig, *, rng=None):
-    """Fine scale: [stop] + the panorama tokens of the current viewpoint."""
+                     config: DuetConfig, *, rng=None, return_attention: bool = False):
+    """Fine scale: [stop] + the panorama tokens of the current viewpoint.
+
+    ``return_attention`` (static): (output, attention) as :func:`encode_graph_map`'s, the queries being the
+    viewpoint tokens ([stop], then the panorama's): ``cross`` (layers, B, heads, 1 + V, L + K), ``self``
+    (layers, B, heads, 1 + V, 1 + V)."""
     p = params["local_encoder"]
     x = vp_img_embeds + layers.layer_norm(p["vp_pos_norm"], layers.dense(p["vp_pos_linear"], vp_pos_fts))
     x, masks = _with_visual_imaginations(x, vp_masks, ctx)
     mask = layers.extended_attention_mask(masks, x.dtype)
     kv = None if ctx.kv is None else ctx.kv["local_encoder"]
-    out = _cross_modal_encoder(p["layers"], x, ctx, mask, config, rng, kv)
-    return out[:, : vp_img_embeds.shape[1]]
+    out = _cross_modal_encoder(p["layers"], x, ctx, mask, config, rng, kv, return_attention)
+    return _encoder_output(out, vp_img_embeds.shape[1], return_attention)
 
 
 def _with_visual_imaginations(x: jax.Array, masks: jax.Array, ctx: EpisodeContext):
@@ -423,19 +456,28 @@ def navigate(
     imagine_embeds=None,
     config: DuetConfig,
     rng=None,
-) -> dict[str, jax.Array]:
+    return_attention: bool = False,
+) -> dict[str, Any]:
     """'navigation' mode: one decision step over the GraphMap (coarse) and the viewpoint (fine).
 
     `imagine_embeds` (the aligned imagination tokens) is only read by the LAD late-fusion ablation.
+    `return_attention` (static): the output also holds ``attention`` = {'graph_map': ..., 'viewpoint': ...},
+    each encoder's attention maps (:func:`encode_graph_map`, :func:`encode_viewpoint`).
     """
     r_g, r_l = layers.split_rng(rng, 2)
     gmap_embeds = encode_graph_map(params, ctx, gmap_img_embeds, gmap_step_ids, gmap_pos_fts, gmap_masks,
-                                   gmap_pair_dists, config, rng=r_g)
-    vp_embeds = encode_viewpoint(params, ctx, vp_img_embeds, vp_pos_fts, vp_masks, config, rng=r_l)
-    return navigation_heads(params, gmap_embeds, vp_embeds, gmap_masks=gmap_masks,
-                            gmap_visited_masks=gmap_visited_masks, vp_nav_masks=vp_nav_masks,
-                            vp_cand_gmap_idx=vp_cand_gmap_idx, vp_obj_masks=vp_obj_masks,
-                            imagine_embeds=imagine_embeds, config=config)
+                                   gmap_pair_dists, config, rng=r_g, return_attention=return_attention)
+    vp_embeds = encode_viewpoint(params, ctx, vp_img_embeds, vp_pos_fts, vp_masks, config, rng=r_l,
+                                 return_attention=return_attention)
+    if return_attention:
+        (gmap_embeds, g_att), (vp_embeds, v_att) = gmap_embeds, vp_embeds
+    out = navigation_heads(params, gmap_embeds, vp_embeds, gmap_masks=gmap_masks,
+                           gmap_visited_masks=gmap_visited_masks, vp_nav_masks=vp_nav_masks,
+                           vp_cand_gmap_idx=vp_cand_gmap_idx, vp_obj_masks=vp_obj_masks,
+                           imagine_embeds=imagine_embeds, config=config)
+    if return_attention:
+        out["attention"] = {"graph_map": g_att, "viewpoint": v_att}
+    return out
 
 
 def navigation_heads(

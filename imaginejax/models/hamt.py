@@ -421,16 +421,27 @@ def cross_modal_layer(
     *,
     config: HAMTConfig,
     rng: jax.Array | None = None,
-) -> tuple[jax.Array, jax.Array]:
+    return_attention: bool = False,
+):
     """LXRTXLayer: one cross-attention module used in BOTH directions, both reading the layer
-    inputs; then self-attention + FFN per stream (= a BERT layer per stream)."""
+    inputs; then self-attention + FFN per stream (= a BERT layer per stream).
+
+    ``return_attention`` (static): (lang_out, visn_out, attention) with the layer's cross-attention
+    probabilities (before attention dropout): ``lang_to_visn`` (B, heads, Ll, Lv), the language stream's
+    tokens as queries over the visual stream, and ``visn_to_lang`` (B, heads, Lv, Ll), the other way."""
     r_lx, r_vx, r_l, r_v = layers.split_rng(rng, 4)
     kw = dict(hidden_dropout=config.hidden_dropout_prob, attn_dropout=config.attention_probs_dropout_prob)
     heads = config.num_attention_heads
-    lang_x = layers.bert_attention(p["cross_attention"], lang, visn, visn_additive, heads, rng=r_lx, **kw)
-    visn_x = layers.bert_attention(p["cross_attention"], visn, lang, lang_additive, heads, rng=r_vx, **kw)
+    lang_x = layers.bert_attention(p["cross_attention"], lang, visn, visn_additive, heads, rng=r_lx,
+                                   return_probs=return_attention, **kw)
+    visn_x = layers.bert_attention(p["cross_attention"], visn, lang, lang_additive, heads, rng=r_vx,
+                                   return_probs=return_attention, **kw)
+    if return_attention:
+        (lang_x, l2v), (visn_x, v2l) = lang_x, visn_x
     lang_out = layers.bert_layer(p["language_layer"], lang_x, lang_additive, heads, rng=r_l, **kw)
     visn_out = layers.bert_layer(p["visual_layer"], visn_x, visn_additive, heads, rng=r_v, **kw)
+    if return_attention:
+        return lang_out, visn_out, {"lang_to_visn": l2v, "visn_to_lang": v2l}
     return lang_out, visn_out
 
 
@@ -461,6 +472,7 @@ def navigate(
     config: HAMTConfig,
     rng: jax.Array | None = None,
     return_hooks: bool = False,
+    return_attention: bool = False,
 ) -> dict[str, Any]:
     """mode='visual': one navigation step.
 
@@ -474,7 +486,11 @@ def navigate(
     Returns a dict: act_logits (B, O) with -inf where nav type is 0; states (B, H) = txt[:, 0] *
       hist[:, 0] (critic input); txt_embeds, hist_embeds, ob_embeds, imagine_embeds (None without)
       after the cross-modal layers. With `return_hooks`: ob_input_embeds and the per-layer streams
-      x_layer_lang / x_layer_visn (lists).
+      x_layer_lang / x_layer_visn (lists). With `return_attention` (static): ``attention`` =
+      {'visn_to_lang': (layers, B, heads, Lv, Ll), 'lang_to_visn': (layers, B, heads, Ll, Lv)}, every
+      x-layer's cross-attention probabilities (``cross_modal_layer``); the language stream is
+      cat(text, imaginations) with 'language' concatenation, the visual one cat(history, observations)
+      (+ imaginations with 'visual').
     """
     r_ob, r_x, r_head = layers.split_rng(rng, 3)
     num_hist = hist_embeds.shape[1]
@@ -500,9 +516,13 @@ def navigate(
 
     lang_additive = layers.extended_attention_mask(lang_mask, lang.dtype)
     visn_additive = layers.extended_attention_mask(visn_mask, visn.dtype)
-    x_lang, x_visn = [], []
+    x_lang, x_visn, x_att = [], [], []
     for p, r in zip(params["cross_modal_encoder"], layers.split_rng(r_x, len(params["cross_modal_encoder"]))):
-        lang, visn = cross_modal_layer(p, lang, lang_additive, visn, visn_additive, config=config, rng=r)
+        res = cross_modal_layer(p, lang, lang_additive, visn, visn_additive, config=config, rng=r,
+                                return_attention=return_attention)
+        lang, visn = res[:2]
+        if return_attention:
+            x_att.append(res[2])
         x_lang.append(lang)
         x_visn.append(visn)
 
@@ -539,6 +559,8 @@ def navigate(
     }
     if return_hooks:
         out.update(ob_input_embeds=ob_input_embeds, x_layer_lang=x_lang, x_layer_visn=x_visn)
+    if return_attention:
+        out["attention"] = {k: jnp.stack([a[k] for a in x_att]) for k in ("visn_to_lang", "lang_to_visn")}
     return out
 
 

@@ -203,18 +203,22 @@ def multi_head_context(
     attn_dropout: float = 0.0,
     rng: jax.Array | None = None,
     kv: tuple[jax.Array, jax.Array] | None = None,
-) -> jax.Array:
+    return_probs: bool = False,
+):
     """BERT self/cross attention core: returns the merged context layer (B, Lq, H).
 
     `kv` lets a caller pass keys/values already split into heads (they depend only on the
-    context, which DUET keeps fixed through an episode).
+    context, which DUET keeps fixed through an episode). `return_probs` (static): also return the
+    attention probabilities (B, heads, Lq, Lk), the softmax before attention dropout; without it the
+    traced computation is exactly the one returning the context alone.
     """
     q = split_heads(dense(p["query"], x), num_heads)
     if kv is None:
         kv = attention_kv(p, context, num_heads)
     k, v = kv
-    probs = dropout(attention_probs(q, k, additive_mask), attn_dropout, rng)
-    return merge_heads(jnp.einsum("bnqk,bnkd->bnqd", probs, v))
+    probs = attention_probs(q, k, additive_mask)
+    out = merge_heads(jnp.einsum("bnqk,bnkd->bnqd", dropout(probs, attn_dropout, rng), v))
+    return (out, probs) if return_probs else out
 
 
 def attention_kv(p: Params, context: jax.Array, num_heads: int) -> tuple[jax.Array, jax.Array]:
@@ -235,13 +239,20 @@ def bert_attention(
     rng: jax.Array | None = None,
     eps: float = BERT_LN_EPS,
     kv: tuple[jax.Array, jax.Array] | None = None,
-) -> jax.Array:
-    """BertAttention / BertXAttention: LN(dense(attn(x, context)) + x), post-LN."""
+    return_probs: bool = False,
+):
+    """BertAttention / BertXAttention: LN(dense(attn(x, context)) + x), post-LN.
+
+    `return_probs` (static): (output, attention probabilities (B, heads, Lq, Lk)) instead of the output."""
     r_attn, r_out = split_rng(rng, 2)
     ctx = multi_head_context(
-        p, x, context, additive_mask, num_heads, attn_dropout=attn_dropout, rng=r_attn, kv=kv
+        p, x, context, additive_mask, num_heads, attn_dropout=attn_dropout, rng=r_attn, kv=kv,
+        return_probs=return_probs,
     )
-    return layer_norm(p["output_norm"], dropout(dense(p["output"], ctx), hidden_dropout, r_out) + x, eps)
+    if return_probs:
+        ctx, probs = ctx
+    out = layer_norm(p["output_norm"], dropout(dense(p["output"], ctx), hidden_dropout, r_out) + x, eps)
+    return (out, probs) if return_probs else out
 
 
 def bert_ffn(

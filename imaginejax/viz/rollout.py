@@ -5,7 +5,9 @@
   chosen episodes; for DUET the rollout's per-step outputs are decoded too: the stop probability
   (softmax of the decision logits at [stop]), the chosen GraphMap node, and the GraphMap's visited and
   frontier nodes (``RolloutOutput.gmap_vp_ids``: [stop] + visited + unvisited; visited nodes are the
-  ones whose logit is -inf). HAMT rollouts give the path only (their per-step outputs are not decoded here).
+  ones whose logit is -inf); for HAMT the stop probability (softmax of the action logits at the [stop]
+  slot, which follows the navigable candidates) and the chosen candidate with its probability (HAMT has
+  no GraphMap: no visited / frontier nodes).
 * :func:`records_from_predictions`: a trajectories file (DUET segments, HAMT / leaderboard rows) drawn
   without a model: paths and metrics, no decision scores.
 
@@ -148,6 +150,57 @@ def duet_steps(out, b: int, graph, start_vp: str) -> list[Step]:
     return steps
 
 
+def hamt_steps(out, b: int, world, scan: str) -> list[Step]:
+    """Decode item ``b`` of a host-side HamtRolloutOutput into Steps (see the module docstring): the
+    action logits are finite on the candidates and [stop] only, [stop] being the last finite slot."""
+    logits, actions, env_actions = np.asarray(out.logits), np.asarray(out.actions), np.asarray(out.env_actions)
+    active, nodes = np.asarray(out.active), np.asarray(out.nodes)
+    s = world.scan_index[scan]
+    node = world.viewpoint(s, int(np.asarray(out.start_node)[b]))
+    n_active = int(active[:, b].sum())
+    steps = []
+    for t in range(n_active):
+        lg = logits[t, b]
+        finite = np.flatnonzero(np.isfinite(lg))
+        if len(finite) == 0 or finite[-1] != len(finite) - 1:
+            raise ConfigError(f"rollout output: step {t} of item {b} has action logits finite at slots "
+                              f"{finite.tolist()}, not the candidates and [stop] (slots 0..count)")
+        stop_slot = len(finite) - 1
+        probs = _softmax(lg)
+        a = int(actions[t, b])
+        moves = int(env_actions[t, b]) >= 0
+        target = world.viewpoint(s, int(nodes[t, b])) if moves else None
+        decision = "stop" if not moves else ("move, then forced stop" if t == n_active - 1 else "move")
+        steps.append(Step(t=t, node=node, decision=decision, segment=(target,) if moves else (),
+                          stop_prob=float(probs[stop_slot]), target=target,
+                          target_prob=float(probs[a]) if moves else None))
+        if moves:
+            node = target
+    return steps
+
+
+def hamt_rollout(task, params, split: str, mode: str, instr_ids: Sequence[str], *, mesh=None,
+                 per_device_batch: int | None = None) -> dict[str, tuple[dict, list[Step]]]:
+    """{instr_id: (HAMT prediction record, steps)} of the argmax rollouts of ``instr_ids``, as
+    ``HamtTask.predict`` runs them (``HamtTask.argmax_pass``)."""
+    from imaginejax.agents import hamt_agent as H
+    from train.evaluation import predict_episodes
+
+    eps, make_batch, rollout, where = task.argmax_pass(split, mode)
+    wanted = set(instr_ids)
+    eps = [e for e in eps if e.instr_id in wanted]
+
+    def decode(out, meta):
+        H.check_output(out, meta, where=where)
+        recs = H.predictions(out, task.world, meta)
+        return [{"record": rec, "steps": hamt_steps(out, b, task.world, meta.scans[b])} for b, rec in enumerate(recs)]
+
+    rows, _ = predict_episodes(
+        eps, task.buckets, make_batch=make_batch, rollout=rollout, decode=decode, params=task.vln_bert(params),
+        device_inputs=task.env, mesh=mesh, per_device_batch=per_device_batch, progress=False, desc=f"show {split}")
+    return {r["record"]["instr_id"]: (r["record"], r["steps"]) for r in rows}
+
+
 def duet_rollout(task, params, split: str, mode: str, instr_ids: Sequence[str], *, mesh=None,
                  per_device_batch: int | None = None) -> dict[str, tuple[dict, list[Step]]]:
     """{instr_id: (DUET prediction record, steps)} of the argmax rollouts of ``instr_ids``, as
@@ -188,32 +241,16 @@ def records_from_checkpoint(args, instr_ids: Sequence[str] | None, limit: int | 
     which, num_heads, split, data_dir, stores, imaginations_mode, batch_size, devices, seed, max_action_len)."""
     from imaginejax import parallel
     from train import predict as P
-    from train.agent_checkpoint import load_agent
 
-    agent = load_agent(args.checkpoint, which=args.which, num_heads=args.num_heads)
-    task_name = P.resolve_task(agent, None)
-    if task_name != "r2r":
-        raise ConfigError(f"--checkpoint {args.checkpoint}: a {task_name} model ({agent.family}); "
-                          "`imaginejax show episode` draws R2R episodes")
-    mode = P.resolve_mode(agent, args.imaginations_mode)
-    for name in ("object_features", "bbox_file"):
-        setattr(args, name, None)
-    args.reverie_version = "v1"
-    data = P.resolve_data(args, agent, task_name, mode)
-    P.check_data(data, agent)
-    task = P.build_task(agent, data, batch_size=args.batch_size, seed=args.seed, max_action_len=args.max_action_len)
+    agent, data, mode, task = P.r2r_checkpoint_task(args, "`imaginejax show episode` draws R2R episodes")
     # the chosen ids are checked against the episodes the task runs, before anything compiles
     ids = select_ids(task.episodes[data.split], instr_ids, limit, where=f"split {data.split} of {data.data_dir}")
     mesh = parallel.data_mesh(args.devices)
     source = f"{os.path.basename(os.path.normpath(str(args.checkpoint)))}: {agent.family}, imaginations: {mode}"
     episodes = {e.instr_id: e for e in task.episodes[data.split]}
     nps = task.noun_phrases.get(data.split) or {}
-    if agent.model == "duet":
-        got = duet_rollout(task, agent.params, data.split, mode, ids, mesh=mesh, per_device_batch=args.batch_size)
-    else:
-        wanted = set(ids)
-        recs = task.predict(agent.params, data.split, mode, mesh=mesh, per_device_batch=args.batch_size)
-        got = {r["instr_id"]: (r, steps_from_trajectory(r["trajectory"])) for r in recs if r["instr_id"] in wanted}
+    roll = duet_rollout if agent.model == "duet" else hamt_rollout
+    got = roll(task, agent.params, data.split, mode, ids, mesh=mesh, per_device_batch=args.batch_size)
     metrics = metrics_of(task.evaluators.get(data.split), [got[i][0] for i in ids])
     records = []
     for iid in ids:
