@@ -98,3 +98,26 @@ def hamt_tiny_episodes(arrays):
             imags[iid] = np.asarray(arrays[f"world/imagine_feats/{iid}"], np.float32)
         nps[iid] = imag["noun_phrase_segs"][iid]
     return eps, imags, nps
+
+
+def duet_tiny_task(data_dir, agent, split: str, text_sizes=(48, 64, 96, 128, 192, 256)):
+    """(task, world pieces) of duet_tiny as ``train.predict.build_task`` builds a DuetTask for a data folder
+    (its evaluation agent config, text buckets of those sizes, a GraphMap that cannot overflow), from the
+    fixture's world: a data folder cannot hold the mock simulator's candidate order or tiny vocabulary."""
+    from checkpoints_convert.duet_fixture import fixture_start_heading
+    from imaginejax.agents import batching as BT
+    from imaginejax.agents import duet_agent as A
+    from train.duet_task import DuetTask, _buckets
+
+    ref = data_dir / "reference" / "duet_tiny"
+    w = duet_tiny_world(data_dir, agent.config.image_feat_size)
+    world, eps = w["world"], w["episodes"]
+    agent_config = A.AgentConfig(start_heading=fixture_start_heading(ref), sub_instruction_text=False)
+    longest = max(len(e.instr_encoding) for e in eps)
+    most = max(len(e.imagine_flags or ()) for e in eps)
+    buckets = BT.BucketConfig(batch_size=8, text_lengths=_buckets(longest, text_sizes),
+                              imagination_counts=(max(8, most),), max_path_len=20)
+    task = DuetTask(world, A.make_env(world, w["table"], agent.config), agent.config, agent_config, buckets,
+                    {split: eps}, {split: w["imaginations"]}, {split: w["noun_phrases"]}, {},
+                    eval_n_max=A.safe_n_max(world, agent_config.max_action_len))
+    return task, w

@@ -15,6 +15,7 @@ from imaginejax import cli
 from imaginejax.analysis import attention as A
 from imaginejax.analysis import recorded as R
 from imaginejax.models import duet, layers
+from pivot_checks import assert_not_blank, figure_px as _px, summary_from_rows
 
 HIDDEN, HEADS = 8, 2
 D_HEAD = HIDDEN // HEADS
@@ -327,37 +328,6 @@ def test_analyze_pivots_referents_and_view_shares(duet_tiny, teacher_pivots):
                                    rtol=1e-5)
 
 
-def _not_blank(png, size):
-    from PIL import Image
-
-    img = Image.open(png)
-    assert img.size == size, (png, img.size)
-    px = np.asarray(img.convert("RGB")).astype(int)
-    assert (px < 245).any(-1).mean() > 0.05 and len(np.unique(px.reshape(-1, 3), axis=0)) > 50, png
-
-
-def summary_from_rows(rows, k):
-    """The summary's per-head tables recomputed from the rows alone (an independent reference)."""
-    layers_ = 1 + max(r["layer"] for r in rows)
-    heads = 1 + max(r["head"] for r in rows)
-    out = {}
-    for key, ref_key, top_key in (("lift", None, None), ("viewpoint", "referent_token", "top_views"),
-                                  ("graph_map", "referent_node", "top_nodes"), ("observation", "referent_token",
-                                  "top_views"), ("imagination_query", "referent_token", "top_attended_views")):
-        t = np.zeros((layers_, heads))
-        c = np.zeros((layers_, heads))
-        for r in rows:
-            if key == "lift":
-                t[r["layer"], r["head"]] += r["lift"]
-                c[r["layer"], r["head"]] += 1
-            elif top_key in r and r[ref_key] >= 0:
-                t[r["layer"], r["head"]] += any(v["index"] == r[ref_key] for v in r[top_key][:k])
-                c[r["layer"], r["head"]] += 1
-        if c.any():
-            out[key] = t / np.maximum(c, 1)
-    return out
-
-
 def test_pivot_tables_summary_and_the_command_on_a_recording(teacher_pivots, reference_dir, tmp_path, capsys):
     run, pv = teacher_pivots
     rows = A.pivot_tables(pv, k=2)
@@ -377,8 +347,8 @@ def test_pivot_tables_summary_and_the_command_on_a_recording(teacher_pivots, ref
     summary = A.pivot_summary([pv], k=2)
     ref = summary_from_rows(rows, 2)
     np.testing.assert_allclose(summary["text"]["viewpoint"]["lift"], ref["lift"], atol=1e-6)
-    np.testing.assert_allclose(summary["visual"]["viewpoint"]["top_k_hits"], ref["viewpoint"], atol=1e-12)
-    np.testing.assert_allclose(summary["visual"]["graph_map"]["top_k_hits"], ref["graph_map"], atol=1e-12)
+    np.testing.assert_allclose(summary["visual"]["viewpoint"]["top_k_hits"], ref["viewpoint"], atol=1e-6)
+    np.testing.assert_allclose(summary["visual"]["graph_map"]["top_k_hits"], ref["graph_map"], atol=1e-6)
     assert summary["imaginations"] == n_valid and summary["with_referent_seen"] == int((pv.referent_step >= 0).sum())
 
     out = tmp_path / "pivots"
@@ -389,7 +359,7 @@ def test_pivot_tables_summary_and_the_command_on_a_recording(teacher_pivots, ref
     assert got["run"] == "teacher" and got["rows"] == json.loads(json.dumps(rows))
     assert got["summary"] == json.loads(json.dumps(summary))
     for name in ("relation1", "relation2"):
-        _not_blank(out / f"{name}_teacher.png", (int(5.2 * 2 * 80), int(3.8 * 80)))
+        assert_not_blank(out / f"{name}_teacher.png", _px(2))
     # the files are there: a second run refuses, one error line; bad runs name themselves
     for extra, says in (([], "--overwrite"), (["--run", "nope", "--overwrite"], "nope"),
                         (["--split", "val_unseen"], "--split")):

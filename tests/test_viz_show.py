@@ -3,9 +3,10 @@ opened and checked (size, not blank, the path's nodes drawn in the path colour w
 poses put them, the imagination images drawn), the HTML page is loaded in a real headless browser
 (chromium: every image loads, the screenshot is not blank), and bad input gives one `error:` line.
 
-The predictions-file tests need no model (a shortest-path predictions file); one slow test rolls the
-bundled base DUET of the main job out on two episodes (one compiled program) and checks the drawn paths and
-the decoded GraphMap steps against the rollout's trajectories.
+The predictions-file tests need no model (a shortest-path predictions file); two slow tests roll the
+bundled base DUET and base HAMT of the main job out on two episodes (one compiled program each) and check
+the drawn paths and the decoded steps (DUET: GraphMap, stop probabilities, decisions; HAMT: stop
+probabilities, decisions) against the rollout's trajectories.
 """
 import hashlib
 import json
@@ -321,3 +322,45 @@ def test_show_episode_from_the_main_jobs_checkpoint(world, images_dir, tmp_path)
     assert Image.open(page / srcs[0]).tobytes() == Image.open(out).tobytes()
     _assert_map_draws_path(page / srcs[1], world, shown["957_1"].scan, shown["957_1"].path,
                            list(shown["957_1"].gt_path))
+
+
+@pytest.mark.slow
+def test_show_episode_from_the_bundled_base_hamt(world, tmp_path):
+    """The bundled base HAMT rolled out on two episodes (one compiled program, reused in process): its
+    per-step outputs are decoded like DUET's (the stop probability at the [stop] slot, the chosen
+    candidate and its probability; no GraphMap), consistent with the trajectory the rollout decodes to
+    (``hamt_agent.predictions``) and with argmax decisions; the figure draws that path."""
+    import argparse
+
+    from train.hamt_task import bundled_base_checkpoint
+    from imaginejax.viz.cli import add_arguments
+    from imaginejax.viz.episode import flatten_trajectory
+    from imaginejax.viz.rollout import records_from_checkpoint
+
+    shown_ids = ["2371_0", "957_1"]
+    out = tmp_path / "hamt.png"
+    common = ["--checkpoint", str(bundled_base_checkpoint()), "--num-heads", "4", "--data-dir", str(world.root),
+              "--split", SPLIT, "--view-features", str(world.view_features_path), "--devices", "1"]
+    assert cli.main(["show", "episode", *common, "--instr-id", shown_ids[0], "--out", str(out)]) == 0
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    shown = {r.instr_id: r for r in records_from_checkpoint(parser.parse_args(common), shown_ids, None).records}
+    assert list(shown) == shown_ids
+    walked = 0
+    for r in shown.values():
+        steps = r.steps
+        assert r.source.endswith("hamt, imaginations: none")
+        # HAMT rows: the start, then one [viewpoint, heading, elevation] per move
+        assert flatten_trajectory(r.trajectory) == [r.gt_path[0]] + [s.target for s in steps if s.target]
+        assert steps[0].node == r.gt_path[0] and all(s.visited is None and s.frontier is None for s in steps)
+        assert all(s.stop_prob is not None and 0.0 < s.stop_prob < 1.0 for s in steps)
+        for s, nxt in zip(steps, steps[1:]):
+            assert s.decision == "move" and s.segment == (s.target,) and s.target == nxt.node
+            assert s.target_prob >= s.stop_prob and s.target_prob > 0.0    # argmax: a candidate over [stop]
+        last = steps[-1]
+        assert last.decision in ("stop", "move, then forced stop")
+        if last.decision == "stop":
+            assert last.target is None and last.target_prob is None and last.segment == ()
+        walked += len(steps) > 1
+    assert walked       # the trained agent walks
+    _assert_map_draws_path(out, world, shown["2371_0"].scan, shown["2371_0"].path, list(shown["2371_0"].gt_path))

@@ -226,12 +226,13 @@ def build_task(agent, data: PredictData, *, batch_size: int, seed: int, start_he
         seed=seed, candidate_order=candidate_order, scans=scans)
 
 
-def r2r_checkpoint_task(args, why: str):
+def r2r_checkpoint_task(args, why: str, check=None):
     """predict's pieces for a command that rolls a checkpoint out on one R2R split as predict does:
     (agent, data, imagination mode, task). ``args`` carries predict's options (checkpoint, which,
     num_heads, split, data_dir, view_features, imaginations, noun_phrases, imaginations_mode,
     batch_size, seed, max_action_len); the data are checked before anything compiles. ``why``: the
-    reason a REVERIE checkpoint is refused, for the error."""
+    reason a REVERIE checkpoint is refused, for the error; ``check(agent, mode)``: the command's own
+    refusals, before any data file is read."""
     from train.agent_checkpoint import load_agent
 
     agent = load_agent(args.checkpoint, which=args.which, num_heads=args.num_heads)
@@ -239,6 +240,8 @@ def r2r_checkpoint_task(args, why: str):
     if task_name != "r2r":
         raise ConfigError(f"--checkpoint {args.checkpoint}: a {task_name} model ({agent.family}); {why}")
     mode = resolve_mode(agent, args.imaginations_mode)
+    if check is not None:
+        check(agent, mode)
     for name in ("object_features", "bbox_file"):
         setattr(args, name, None)
     args.reverie_version = "v1"

@@ -359,6 +359,7 @@ class Pivots:
     txt_ids, txt_masks, imagine_masks, span_masks   (B, L), (B, L), (B, K), (B, K, L)
     referent_step      (B, K)     first step the referent of sub-instruction k is a candidate; -1: never
                                   (or imagination k masked)
+    referents          per (b, k): the referent viewpoint of sub-instruction k (None: no path / masked)
     visual[reading]    :class:`VisualPivots` (``READINGS[model]``)
     """
 
@@ -373,6 +374,7 @@ class Pivots:
     imagine_masks: np.ndarray
     span_masks: np.ndarray
     referent_step: np.ndarray
+    referents: list
     visual: dict
 
 
@@ -400,7 +402,7 @@ def analyze_pivots(run: AttentionRun, params: Params, config) -> Pivots:
         chance = np.asarray(rel["chance"])
 
     ref_step = np.full((b, k), -1, np.int64)
-    refs: dict[tuple[int, int], str] = {}
+    referents: list = [[None] * k for _ in range(b)]
     for i in range(b):
         path, n_sub = list(run.paths[i] or ()), int(run.num_sub[i] or 0)
         if not path or n_sub == 0:
@@ -409,10 +411,8 @@ def analyze_pivots(run: AttentionRun, params: Params, config) -> Pivots:
         for kk, ref in enumerate(referent_viewpoints(path, cv)[:k]):
             if not im[i, kk]:
                 continue
-            t = first_visible_step(ref, run.visible[i])
-            if t >= 0:
-                ref_step[i, kk] = t
-                refs[i, kk] = ref
+            referents[i][kk] = ref
+            ref_step[i, kk] = first_visible_step(ref, run.visible[i])
     n_layers, heads = text_probs[next(iter(text_probs))].shape[0], text_probs[next(iter(text_probs))].shape[2]
     visual = {}
     for name, rd in run.readings.items():
@@ -429,11 +429,11 @@ def analyze_pivots(run: AttentionRun, params: Params, config) -> Pivots:
                 valid[i, kk, :w] = np.asarray(rd.masks[t][i], bool)
                 labels[i][kk] = list(rd.labels[t][i])
                 vps = list(rd.token_vps[t][i])
-                ref = refs[int(i), int(kk)]
+                ref = referents[i][kk]
                 referent[i, kk] = vps.index(ref) if ref in vps else -1
         visual[name] = VisualPivots(share, valid, labels, referent)
     return Pivots(run.model, list(run.instr_ids), text_probs, mass, lift, chance, np.asarray(run.txt_ids),
-                  np.asarray(run.txt_masks, bool), im, spans, ref_step, visual)
+                  np.asarray(run.txt_masks, bool), im, spans, ref_step, referents, visual)
 
 
 def _top(vis: VisualPivots, kv: int):
@@ -443,8 +443,9 @@ def _top(vis: VisualPivots, kv: int):
 def pivot_tables(pivots: Pivots, *, k: int = 3, scale: str | None = None) -> list[dict]:
     """JSON-ready rows, one per (item, imagination, layer, head) of a valid imagination: the mass / lift on
     its sub-instruction (through ``scale``'s probe; default the model's first), its top-k text tokens
-    (index, probability, id) and, at its referent step, per reading of relation 2 the referent's token
-    and its top-k tokens (index, share, label), under the reading's ``READINGS`` keys."""
+    (index, probability, id), its referent viewpoint and the step it is first visible (-1: never) and,
+    at that step, per reading of relation 2 the referent's token and its top-k tokens (index, share,
+    label), under the reading's ``READINGS`` keys."""
     scales = list(SCALES[pivots.model])
     scale = scales[0] if scale is None else scale
     if scale not in pivots.text_probs:
@@ -475,6 +476,7 @@ def pivot_tables(pivots: Pivots, *, k: int = 3, scale: str | None = None) -> lis
                              "id": int(pivots.txt_ids[i][int(ti[n, i, h, j, r])])}
                             for r in range(kt) if tok[n, i, h, j, r]
                         ],
+                        "referent": pivots.referents[i][j],
                         "referent_step": int(pivots.referent_step[i, j]),
                     }
                     if pivots.referent_step[i, j] >= 0:

@@ -138,11 +138,13 @@ def _pivots_of_checkpoint(args):
     from imaginejax.viz.cli import parse_ids
     from train import predict as P
 
-    agent, data, mode, task = P.r2r_checkpoint_task(args, "the attention analysis runs R2R episodes")
-    if mode == "none":
-        raise ConfigError(f"--checkpoint {args.checkpoint}: a {agent.family} model has no imaginations, so there "
-                          "is nothing to analyse (a DUET-Imagine or HAMT-Imagine checkpoint)")
-    _check_scale(args, agent.model)
+    def check(agent, mode):
+        if mode == "none":
+            raise ConfigError(f"--checkpoint {args.checkpoint}: a {agent.family} model has no imaginations, so "
+                              "there is nothing to analyse (a DUET-Imagine or HAMT-Imagine checkpoint)")
+        _check_scale(args, agent.model)
+
+    agent, data, mode, task = P.r2r_checkpoint_task(args, "the attention analysis runs R2R episodes", check)
     spans = load_sub_instruction_spans(data.noun_phrases)
     ids = parse_ids(args.instr_id)
     if ids:

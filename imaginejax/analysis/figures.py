@@ -12,6 +12,7 @@ step it is first visible, per layer and head, next to its chance value. matplotl
 from __future__ import annotations
 
 import pathlib
+import textwrap
 
 import numpy as np
 
@@ -50,14 +51,26 @@ def _heatmap(fig, ax, table, *, title: str, vmin: float, vmax: float, cmap: str,
     fig.colorbar(im, ax=ax, label=label, shrink=0.85)
 
 
+PANEL_WIDTH, MIN_WIDTH, HEIGHT = 5.2, 8.0, 3.8   # inches
+
+
+def figure_size(n_panels: int) -> tuple[float, float]:
+    return max(PANEL_WIDTH * n_panels, MIN_WIDTH), HEIGHT
+
+
 def _figure(n_panels: int):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(5.2 * n_panels, 3.8), dpi=DPI)
+    fig = Figure(figsize=figure_size(n_panels), dpi=DPI)
     FigureCanvasAgg(fig)
     axes = [fig.add_subplot(1, n_panels, i + 1) for i in range(n_panels)]
     return fig, axes
+
+
+def _suptitle(fig, text: str):
+    width = fig.get_size_inches()[0]
+    fig.suptitle(textwrap.fill(text, int(width * 13)), fontsize=10)
 
 
 def relation1_figure(summary: dict, name: str):
@@ -69,8 +82,8 @@ def relation1_figure(summary: dict, name: str):
         chance = "" if t["chance"] is None else f", chance mass {t['chance']:.2f}"
         _heatmap(fig, ax, lift, title=f"{TITLES.get(scale, scale)}{chance}", vmin=0.0, vmax=top, cmap="RdBu_r",
                  label="mean lift (mass / chance)")
-    fig.suptitle(f"{name}: how strongly each imagination attends to its own sub-instruction's tokens "
-                 f"({summary['imaginations']} imaginations, {summary['model']})", fontsize=10)
+    _suptitle(fig, f"{name}: how strongly each imagination attends to its own sub-instruction's tokens "
+                   f"({summary['imaginations']} imaginations, {summary['model']})")
     fig.subplots_adjust(top=0.82, bottom=0.1, left=0.06, right=0.97, wspace=0.3)
     return fig
 
@@ -83,9 +96,8 @@ def relation2_figure(summary: dict, name: str):
         chance = "" if v["top_k_chance"] is None else f", chance {v['top_k_chance']:.2f}"
         _heatmap(fig, ax, v["top_k_hits"], title=f"{TITLES.get(reading, reading)}\n{v['imaginations']} "
                  f"imaginations{chance}", vmin=0.0, vmax=1.0, cmap="viridis", label=f"referent in top-{k}")
-    fig.suptitle(f"{name}: is the referent's view among the top-{k} at the step it is first visible "
-                 f"({summary['with_referent_seen']} of {summary['imaginations']} referents seen, {summary['model']})",
-                 fontsize=10)
+    _suptitle(fig, f"{name}: is the referent's view among the top-{k} at the step it is first visible "
+                   f"({summary['with_referent_seen']} of {summary['imaginations']} referents seen, {summary['model']})")
     fig.subplots_adjust(top=0.78, bottom=0.1, left=0.06, right=0.97, wspace=0.3)
     return fig
 

@@ -6,7 +6,9 @@
 files, data check, episodes); its ``argmax_pass(split, mode, attention=True)`` is predict's argmax
 rollout compiled with the cross-attention as an extra output (``duet_agent.ATTENTION_FIELDS`` /
 ``hamt_agent.ATTENTION_FIELDS``; the same trajectories, a program of its own: predict's is unchanged), run
-with static batching through ``train.evaluation.predict_episodes``. Each batch's output is decoded
+with static batching through ``train.evaluation.predict_episodes``, every batch of the split padded to
+one shape (its longest text bucket, its largest imagination count: one compiled program; padding changes
+no value). Each batch's output is decoded
 (``duet_attention_run`` / ``hamt_attention_run``) into an :class:`imaginejax.analysis.attention.AttentionRun`
 and analysed (``attention.analyze_pivots``): one :class:`~imaginejax.analysis.attention.Pivots` per batch.
 An item's steps after it ended are not read (its candidates there are stale).
@@ -17,10 +19,12 @@ episodes' FG-R2R ``chunk_view`` (an episode without one: the path split evenly).
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Mapping, Sequence
 
 import numpy as np
 
+from imaginejax.agents import batching as BT
 from imaginejax.analysis import attention as A
 from imaginejax.errors import ConfigError, DataError
 
@@ -173,8 +177,20 @@ def analyze_split(task, model: str, params, split: str, mode: str = "normal", *,
     if instr_ids is not None:
         wanted = set(instr_ids)
         eps = [e for e in eps if e.instr_id in wanted]
+    if not eps:
+        raise ConfigError(f"attention analysis: no episode of split {split} to analyse")
     episodes = {e.instr_id: e for e in eps}
     config = task.model_config
+    # one program for the split: every batch padded to its longest text bucket and its largest
+    # imagination count (padding is exact: masked tokens get zero attention)
+    one_shape = dataclasses.replace(
+        task.buckets, text_lengths=(BT.pick_bucket(max(len(e.instr_encoding) for e in eps),
+                                                   task.buckets.text_lengths, "instruction length"),),
+        imagination_counts=(BT.imagination_bucket(eps, task.buckets),))
+    per_batch = make_batch
+
+    def make_batch(group, buckets):
+        return per_batch(group, dataclasses.replace(one_shape, batch_size=buckets.batch_size))
 
     def decode(out, meta):
         check(out, meta, where=where)
