@@ -17,7 +17,9 @@
 # The paper's qualitative analysis (Figures 4-6) asks, for each cross-modal attention head, (1) how strongly a
 # sub-instruction's tokens are attended by its imagination, and (2) which observation views that imagination
 # is tied to at the step its referent is first visible. DUET's cross-modal layers update only the visual
-# stream (views / map nodes attend to cat(text, imaginations); text and imaginations are never queries), so
+# stream (views / map nodes attend to cat(text, imaginations); text and imaginations are never queries). The
+# attention probabilities come out of the model itself (`duet.encode_viewpoint` / `encode_graph_map` with
+# `return_attention=True`; through a whole rollout `duet_agent.jit_rollout(..., attention=True)`), and
 # `imaginejax.analysis.attention` defines the two relations precisely:
 #
 # 1. **sub-instruction <- imagination** (`imagination_text_attention`, `sub_instruction_attention`): imagination
@@ -31,9 +33,12 @@
 # Here the analysis runs on the duet_tiny fixture (random seeded weights: no head has learnt anything, so
 # expect lifts near 1 and shares near uniform; on a trained checkpoint the same calls give the paper's
 # pivots): the recorded teacher-forced run, whose agent follows the ground truth so the referents come into
-# view. The fixture has no FG-R2R `chunk_view`, so each ground-truth path is split evenly among its
-# sub-instructions (`even_chunk_view`). The same analysis runs from the command line:
-# `imaginejax analyze attention --recording tests/data/reference/duet_tiny --run teacher --out pivots.json`.
+# view, its recorded navigation inputs through the model's encoders (`recorded.attention_run`). The fixture
+# has no FG-R2R `chunk_view`, so each ground-truth path is split evenly among its sub-instructions
+# (`even_chunk_view`). The same analysis runs from the command line, on a recording or on any DUET-Imagine /
+# HAMT-Imagine checkpoint's own argmax rollout of a split (`imaginejax.analysis.rollout`):
+# `imaginejax analyze attention --recording tests/data/reference/duet_tiny --run teacher --out pivots/`,
+# `imaginejax analyze attention --checkpoint CKPT --data-dir DATA --split val_unseen --out pivots/`.
 
 # %%
 import json
@@ -57,13 +62,14 @@ def repo_root() -> pathlib.Path:
 ROOT = repo_root()
 FIXTURE = ROOT / "tests" / "data" / "reference" / "duet_tiny"
 
-from checkpoints_convert.duet import import_duet_checkpoint
-from imaginejax.analysis import attention, recorded
+from imaginejax.analysis import attention, figures, recorded
+from train.agent_checkpoint import load_agent
 
-heads = json.loads((FIXTURE / "config.json").read_text())["num_attention_heads"]
-params, _, config = import_duet_checkpoint(FIXTURE / "state_dict.pt", num_heads=heads)
+agent = load_agent(FIXTURE / "state_dict.pt")          # the heads from the config.json beside it
+params, config = agent.params, agent.config
 run = recorded.load_recorded_run(FIXTURE, "teacher")
-pivots = attention.analyze_pivots(params, config, run)
+pivots = attention.analyze_pivots(recorded.attention_run(params, config, run), params, config)
+fine, coarse = pivots.visual["viewpoint"], pivots.visual["graph_map"]   # the two readings
 n_layers, n_heads = config.num_x_layers, config.num_attention_heads
 head_names = [f"L{n}H{h}" for n in range(n_layers) for h in range(n_heads)]
 pairs = [(int(b), int(k)) for b, k in zip(*np.nonzero(run.imagine_masks))]
@@ -72,14 +78,14 @@ for b, k in pairs:
     s, e = run.sub_instr_segs[b][k]
     t = pivots.referent_step[b, k]
     print(f"  item {b} ({run.instr_ids[b]}), sub-instruction {k} = tokens {s}..{e}: referent first a candidate "
-          f"at step {t}" + (f", viewpoint token {pivots.referent_token[b, k]}" if t >= 0 else " (never)"))
+          f"at step {t}" + (f", viewpoint token {fine.referent[b, k]}" if t >= 0 else " (never)"))
 
 # %% [markdown]
 # ## (1) How strongly each sub-instruction's tokens are attended by its imagination, per head
 
 # %%
 fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=True)
-for ax, scale in zip(axes, attention.SCALES):
+for ax, scale in zip(axes, attention.SCALES["duet"]):
     lift = np.stack([pivots.lift[scale][:, b, :, k].reshape(-1) for b, k in pairs], axis=1)   # (layers*heads, pairs)
     im = ax.imshow(lift, cmap="RdBu_r", vmin=0, vmax=2, aspect="auto")
     for (i, j), v in np.ndenumerate(lift):
@@ -116,7 +122,7 @@ plt.show()
 # ### Top-k tokens per head
 
 # %%
-rows = attention.pivot_tables(pivots, k=3, scale="viewpoint", txt_ids=run.txt_ids)
+rows = attention.pivot_tables(pivots, k=3, scale="viewpoint")
 print(f"{'item':>4} {'imag':>4} {'head':>5} {'mass':>6} {'lift':>5}  top-3 tokens (index: prob, * = in the sub-instruction)")
 for r in rows:
     span = set(r["sub_instruction_tokens"])
@@ -131,12 +137,12 @@ for r in rows:
 seen = [(b, k) for b, k in pairs if pivots.referent_step[b, k] >= 0]
 fig, axes = plt.subplots(len(seen), 1, figsize=(11, 2.3 * len(seen)), squeeze=False)
 for ax, (b, k) in zip(axes[:, 0], seen):
-    share = pivots.view_share[:, b, :, k].reshape(n_layers * n_heads, -1)
-    width = int(pivots.view_valid[b, k].sum())
+    share = fine.share[:, b, :, k].reshape(n_layers * n_heads, -1)
+    width = int(fine.valid[b, k].sum())
     im = ax.imshow(share[:, :width], cmap="viridis", aspect="auto")
-    ref = pivots.referent_token[b, k]
+    ref = fine.referent[b, k]
     ax.add_patch(plt.Rectangle((ref - 0.5, -0.5), 1, len(head_names), fill=False, ec="red", lw=2))
-    labels = pivots.view_labels[b][k][:width]
+    labels = fine.labels[b][k][:width]
     ax.set_xticks(range(width))
     ax.set_xticklabels([lab[:5] if not lab.startswith("view") else lab[5:] for lab in labels], fontsize=6,
                        rotation=90)
@@ -164,7 +170,7 @@ for r in rows:
 
 fig, ax = plt.subplots(figsize=(7, 2.8))
 ax.bar(head_names, hits / max(len(seen), 1), color="tab:purple")
-chance = np.mean([3 / pivots.view_valid[b, k].sum() for b, k in seen])
+chance = np.mean([3 / fine.valid[b, k].sum() for b, k in seen])
 ax.axhline(chance, color="k", ls="--", label=f"chance ({chance:.2f})")
 ax.set_ylim(0, 1)
 ax.set_ylabel("referent view in top-3")
@@ -180,19 +186,31 @@ plt.show()
 
 # %%
 fig, axes = plt.subplots(1, len(seen), figsize=(3.2 * len(seen), 3.4), squeeze=False)
-vmax = max(float(pivots.node_share[:, b, :, k].max()) for b, k in seen)   # one colour scale for every panel
+vmax = max(float(coarse.share[:, b, :, k].max()) for b, k in seen)   # one colour scale for every panel
 for ax, (b, k) in zip(axes[0], seen):
-    n = int(pivots.node_valid[b, k].sum())
-    share = pivots.node_share[:, b, :, k, :n].reshape(n_layers * n_heads, n)
+    n = int(coarse.valid[b, k].sum())
+    share = coarse.share[:, b, :, k, :n].reshape(n_layers * n_heads, n)
     im = ax.imshow(share, cmap="viridis", vmin=0, vmax=vmax, aspect="auto")
-    ref = pivots.referent_node[b, k]
+    ref = coarse.referent[b, k]
     if ref >= 0:
         ax.add_patch(plt.Rectangle((ref - 0.5, -0.5), 1, len(head_names), fill=False, ec="red", lw=2))
     ax.set_xticks(range(n))
-    ax.set_xticklabels([lab[:5] for lab in pivots.node_labels[b][k][:n]], rotation=90, fontsize=7)
+    ax.set_xticklabels([lab[:5] for lab in coarse.labels[b][k][:n]], rotation=90, fontsize=7)
     ax.set_yticks(range(len(head_names)))
     ax.set_yticklabels(head_names if ax is axes[0, 0] else [], fontsize=7)
     ax.set_title(f"item {b}, imag. {k}, step {pivots.referent_step[b, k]}", fontsize=9)
 fig.colorbar(im, ax=axes, label="share over map nodes")
 fig.suptitle("GraphMap nodes attending to the imagination (red: the referent node)", fontsize=10)
 plt.show()
+
+# %% [markdown]
+# ## The per-head summary the command writes (`pivot_summary`) and its two figures (`imaginejax.analysis.figures`)
+# `imaginejax analyze attention` writes these for a whole split: the mean lift per head, and how often the
+# referent is among the top-k tokens at the step it is first visible (next to that fraction's chance value).
+
+# %%
+summary = attention.pivot_summary([pivots], k=3)
+print(json.dumps({s: {"lift (layer x head)": v["lift"]} for s, v in summary["text"].items()}, indent=1))
+for make in (figures.relation1_figure, figures.relation2_figure):
+    fig = make(summary, "duet_tiny teacher")
+    display(fig)
