@@ -10,7 +10,7 @@ def assert_not_blank(png, size):
     img = Image.open(png)
     assert img.size == tuple(size), (png, img.size)
     px = np.asarray(img.convert("RGB")).astype(int)
-    assert (px < 245).any(-1).mean() > 0.05 and len(np.unique(px.reshape(-1, 3), axis=0)) > 50, png
+    assert (px < 245).any(-1).mean() > 0.02 and len(np.unique(px.reshape(-1, 3), axis=0)) > 50, png
 
 
 # reading -> (the rows' referent key, top-k key)

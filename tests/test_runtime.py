@@ -97,15 +97,17 @@ def test_use_compile_cache_sets_the_environment_and_makes_the_folder(tmp_path):
 
 
 def _attention_command(tmp_path, reference_dir, name, *flags, cache=None):
-    """`imaginejax [flags] analyze attention` on the duet_tiny recording (a small command that compiles ~45
-    programs) in a fresh process, every compile cached (min compile time 0), compiles and cache hits logged."""
+    """`imaginejax [flags] analyze attention` on the duet_tiny recording (a small command that compiles a few
+    dozen programs) in a fresh process, every compile cached (min compile time 0), compiles and cache hits
+    logged. Returns the process and the pivots file it writes."""
     env = {k: v for k, v in os.environ.items() if k not in (R.JAX_CACHE_DIR_ENV, R.JAX_CACHE_ENABLE_ENV)}
     env.update({R.CACHE_DIR_ENV: str(cache or tmp_path / "cache"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
                 "JAX_LOG_COMPILES": "1"})
-    out = tmp_path / f"{name}.json"
+    out = tmp_path / name
     cmd = [sys.executable, "-m", "imaginejax.cli", *flags, "analyze", "attention", "--recording",
            str(reference_dir / "duet_tiny"), "--run", "teacher", "--out", str(out)]
-    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), out
+    return (subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True),
+            out / "pivots_teacher.json")
 
 
 def _finish(proc):
