@@ -182,3 +182,40 @@ def test_imagination_encoder_ablation():
     assert np.abs(out2[~masks] - out[~masks]).max() > 1e-2
     with pytest.raises(DataError, match="< 4"):
         hamt.embed_imagination(params, np.zeros((1, 4, 16), np.float32), np.ones((1, 4), bool), config=config)
+
+
+@pytest.mark.slow   # eager, op by op (~8 s on 2 busy cores)
+def test_cross_modal_layer_attention_and_the_text_probe(model, arrays):
+    """cross_modal_layer with return_attention (eager, op by op): the same streams bit for bit, both
+    directions' probabilities (summing to 1, exactly 0 on masked tokens); and the analysis' text probe
+    (imaginejax.analysis.attention) is what it says for HAMT: an observation token equal to imagination k
+    puts on the words, in layer 0, the probe's distribution (visn_to_lang restricted to the text and
+    renormalised)."""
+    from imaginejax.analysis.attention import imagination_text_attention, probe_layers
+    from imaginejax.models import layers
+
+    params, _, config = model
+    x = dict(zip(VISUAL_INPUTS, (jnp.asarray(a) for a in _visual(arrays, "tf/06_visual"))))
+    txt, tm, imag, im = x["txt_embeds"], x["txt_masks"].astype(bool), x["imagine_embeds"], x["imagine_masks"].astype(bool)
+    L = txt.shape[1]
+    lang = jnp.concatenate([txt, imag], 1)
+    lang_mask = jnp.concatenate([tm, im], 1)
+    visn = imag                                           # observation tokens equal to the imaginations
+    visn_mask = jnp.ones(imag.shape[:2], bool).at[:, -1].set(False)
+    args = (params["cross_modal_encoder"][0], lang, layers.extended_attention_mask(lang_mask),
+            visn, layers.extended_attention_mask(visn_mask))
+    plain = hamt.cross_modal_layer(*args, config=config)
+    lang_out, visn_out, att = hamt.cross_modal_layer(*args, config=config, return_attention=True)
+    np.testing.assert_array_equal(np.asarray(lang_out), np.asarray(plain[0]))
+    np.testing.assert_array_equal(np.asarray(visn_out), np.asarray(plain[1]))
+    v2l, l2v = np.asarray(att["visn_to_lang"]), np.asarray(att["lang_to_visn"])
+    b, heads, lv, ll = v2l.shape
+    assert (lv, ll) == (imag.shape[1], lang.shape[1]) and l2v.shape == (b, heads, ll, lv)
+    np.testing.assert_allclose(v2l.sum(-1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(l2v.sum(-1), 1.0, atol=1e-5)
+    assert np.all(v2l[..., ~np.asarray(lang_mask)[:, None, None, :].repeat(heads, 1).repeat(lv, 2)] == 0.0)
+    assert np.all(l2v[..., -1] == 0.0)                    # the masked visual token
+    probe = np.asarray(imagination_text_attention(probe_layers(params, "hamt")["cross_modal"], txt, tm, imag,
+                                                  config))[0]              # (B, heads, K, L)
+    real = v2l[..., :L] / v2l[..., :L].sum(-1, keepdims=True)
+    np.testing.assert_allclose(probe, real, rtol=1e-4, atol=1e-6)
