@@ -1,2 +1,3 @@
-"""Analyses of trained agents: the paper's attention pivots (imaginejax.analysis.attention) on recorded or
-rolled-out navigation inputs (imaginejax.analysis.recorded)."""
+"""Analyses of trained agents: the paper's attention pivots. ``attention`` holds the statistics; the
+attention comes out of the models themselves, over a checkpoint's own argmax rollout (``rollout``) or a
+recorded fixture run's navigation inputs (``recorded``); ``figures`` draws a split's summary."""
