@@ -63,7 +63,7 @@ ROOT = repo_root()
 FIXTURE = ROOT / "tests" / "data" / "reference" / "duet_tiny"
 
 from imaginejax.analysis import attention, figures, recorded
-from train.agent_checkpoint import load_agent
+from imaginejax.train.agent_checkpoint import load_agent
 
 agent = load_agent(FIXTURE / "state_dict.pt")          # the heads from the config.json beside it
 params, config = agent.params, agent.config

@@ -3,7 +3,7 @@
 duet_tiny: its two Matterport scans (tests/data/connectivity) with the mock simulator's candidate order
 (by viewpoint id), the view-feature table rebuilt from the recorded panoramas, and its three episodes
 with their imaginations and noun phrases (the fixture's own instr_encoding, not re-tokenized).
-hamt_tiny: its synthetic world with the explicit candidate tables (checkpoints_convert.hamt_fixture)
+hamt_tiny: its synthetic world with the explicit candidate tables (imaginejax.checkpoints_convert.hamt_fixture)
 and its three episodes as :class:`Episode` records, so any batching path can run them.
 """
 from __future__ import annotations
@@ -101,13 +101,13 @@ def hamt_tiny_episodes(arrays):
 
 
 def duet_tiny_task(data_dir, agent, split: str, text_sizes=(48, 64, 96, 128, 192, 256)):
-    """(task, world pieces) of duet_tiny as ``train.predict.build_task`` builds a DuetTask for a data folder
+    """(task, world pieces) of duet_tiny as ``imaginejax.train.predict.build_task`` builds a DuetTask for a data folder
     (its evaluation agent config, text buckets of those sizes, a GraphMap that cannot overflow), from the
     fixture's world: a data folder cannot hold the mock simulator's candidate order or tiny vocabulary."""
-    from checkpoints_convert.duet_fixture import fixture_start_heading
+    from imaginejax.checkpoints_convert.duet_fixture import fixture_start_heading
     from imaginejax.agents import batching as BT
     from imaginejax.agents import duet_agent as A
-    from train.duet_task import DuetTask, _buckets
+    from imaginejax.train.duet_task import DuetTask, _buckets
 
     ref = data_dir / "reference" / "duet_tiny"
     w = duet_tiny_world(data_dir, agent.config.image_feat_size)

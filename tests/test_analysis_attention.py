@@ -216,7 +216,7 @@ def test_spans_referents_and_visibility():
 @pytest.fixture(scope="module")
 def duet_tiny(reference_dir):
     pytest.importorskip("torch")
-    from train.agent_checkpoint import load_agent
+    from imaginejax.train.agent_checkpoint import load_agent
 
     d = reference_dir / "duet_tiny"
     agent = load_agent(d / "state_dict.pt")          # 4 heads: the config.json beside it

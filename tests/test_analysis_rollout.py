@@ -39,7 +39,7 @@ TOL = 1e-4
 @pytest.fixture(scope="module")
 def tiny(data_dir):
     pytest.importorskip("torch")
-    from train.agent_checkpoint import load_agent
+    from imaginejax.train.agent_checkpoint import load_agent
 
     agent = load_agent(data_dir / "reference" / "duet_tiny" / "state_dict.pt")
     task, w = duet_tiny_task(data_dir, agent, FIXTURE_SPLIT)
@@ -138,8 +138,8 @@ def _stores(world):
 @pytest.fixture(scope="module")
 def duet_imagine_ckpt(tmp_path_factory):
     """The bundled base DUET with the VLN-Imagine parts at the finetuning's start (N(0, 0.02), numpy)."""
-    from checkpoints_convert.duet import export_duet_checkpoint, import_duet_checkpoint
-    from train.demo import bundled_base_checkpoint
+    from imaginejax.checkpoints_convert.duet import export_duet_checkpoint, import_duet_checkpoint
+    from imaginejax.train.demo import bundled_base_checkpoint
 
     base, _, base_cfg = import_duet_checkpoint(bundled_base_checkpoint(), num_heads=4)
     cfg = dataclasses.replace(base_cfg, use_imagination=True, imagination_feat_size=base_cfg.hidden_size)
@@ -157,9 +157,9 @@ def duet_imagine_ckpt(tmp_path_factory):
 @pytest.fixture(scope="module")
 def hamt_imagine_ckpt(tmp_path_factory, world):
     """A one-layer random HAMT-Imagine in the original layout (as tests/test_predict.py makes them)."""
-    from checkpoints_convert.hamt import export_hamt_checkpoint
+    from imaginejax.checkpoints_convert.hamt import export_hamt_checkpoint
     from imaginejax.agents import hamt_agent as H
-    from train import hamt_task as HT
+    from imaginejax.train import hamt_task as HT
 
     cfg = HT.tiny_hamt_config(world.feat_dim, num_l_layers=1, num_x_layers=1)
     rng = np.random.default_rng(5)
@@ -258,7 +258,7 @@ def test_the_command_on_a_hamt_imagine_checkpoint(hamt_imagine_ckpt, world, tmp_
 
 
 def test_a_checkpoint_without_imaginations_is_one_error_line(world, tmp_path, capsys):
-    from train.demo import bundled_base_checkpoint
+    from imaginejax.train.demo import bundled_base_checkpoint
 
     out = tmp_path / "x"
     cases = [

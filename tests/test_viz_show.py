@@ -286,7 +286,7 @@ def test_show_episode_from_the_main_jobs_checkpoint(world, images_dir, tmp_path)
     what `imaginejax predict` writes), and the decoded steps (GraphMap, decisions) are consistent with them."""
     import argparse
 
-    from train.demo import bundled_base_checkpoint
+    from imaginejax.train.demo import bundled_base_checkpoint
     from imaginejax.viz.cli import add_arguments
     from imaginejax.viz.rollout import records_from_checkpoint
 
@@ -332,7 +332,7 @@ def test_show_episode_from_the_bundled_base_hamt(world, tmp_path):
     (``hamt_agent.predictions``) and with argmax decisions; the figure draws that path."""
     import argparse
 
-    from train.hamt_task import bundled_base_checkpoint
+    from imaginejax.train.hamt_task import bundled_base_checkpoint
     from imaginejax.viz.cli import add_arguments
     from imaginejax.viz.episode import flatten_trajectory
     from imaginejax.viz.rollout import records_from_checkpoint

@@ -113,7 +113,7 @@ def _check_scale(args, model: str) -> None:
 
 def _pivots_of_recording(args):
     from imaginejax.analysis import attention, recorded
-    from train.agent_checkpoint import load_agent
+    from imaginejax.train.agent_checkpoint import load_agent
 
     rec = pathlib.Path(args.recording)
     agent = load_agent(args.checkpoint or rec / "state_dict.pt", num_heads=args.num_heads)
@@ -136,7 +136,7 @@ def _pivots_of_checkpoint(args):
     from imaginejax.agents.batching import load_sub_instruction_spans
     from imaginejax.analysis.rollout import analyze_split
     from imaginejax.viz.cli import parse_ids
-    from train import predict as P
+    from imaginejax.train import predict as P
 
     def check(agent, mode):
         if mode == "none":

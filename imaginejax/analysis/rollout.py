@@ -2,11 +2,11 @@
 
     pivots = analyze_split(task, "duet", params, "val_unseen", "normal", sub_instr_spans=spans)
 
-``task`` is what ``imaginejax predict`` builds (``train.predict.r2r_checkpoint_task``: checkpoint, data
+``task`` is what ``imaginejax predict`` builds (``imaginejax.train.predict.r2r_checkpoint_task``: checkpoint, data
 files, data check, episodes); its ``argmax_pass(split, mode, attention=True)`` is predict's argmax
 rollout compiled with the cross-attention as an extra output (``duet_agent.ATTENTION_FIELDS`` /
 ``hamt_agent.ATTENTION_FIELDS``; the same trajectories, a program of its own: predict's is unchanged), run
-with static batching through ``train.evaluation.predict_episodes``, every batch of the split padded to
+with static batching through ``imaginejax.train.evaluation.predict_episodes``, every batch of the split padded to
 one shape (its longest text bucket, its largest imagination count: one compiled program; padding changes
 no value). Each batch's output is decoded
 (``duet_attention_run`` / ``hamt_attention_run``) into an :class:`imaginejax.analysis.attention.AttentionRun`
@@ -152,7 +152,7 @@ def analyze_split(task, model: str, params, split: str, mode: str = "normal", *,
     ``HamtTask``); ``params`` the checkpoint's (HAMT: with or without the critic, never applied)."""
     from imaginejax.agents import duet_agent as DA
     from imaginejax.agents import hamt_agent as HA
-    from train.evaluation import predict_episodes
+    from imaginejax.train.evaluation import predict_episodes
 
     if mode in ("none", "null"):
         raise ConfigError(f"--imaginations-mode {mode}: no imagination takes part, so there is nothing to analyse")

@@ -1,7 +1,7 @@
 """The records the episode figures draw: from a checkpoint's rollout, or from a predictions file.
 
-* :func:`records_from_checkpoint`: ``imaginejax predict``'s own pieces (``train.predict``: checkpoint,
-  imagination mode, data files, data check, task) and ``train.evaluation.predict_episodes`` run the
+* :func:`records_from_checkpoint`: ``imaginejax predict``'s own pieces (``imaginejax.train.predict``: checkpoint,
+  imagination mode, data files, data check, task) and ``imaginejax.train.evaluation.predict_episodes`` run the
   chosen episodes; for DUET the rollout's per-step outputs are decoded too: the stop probability
   (softmax of the decision logits at [stop]), the chosen GraphMap node, and the GraphMap's visited and
   frontier nodes (``RolloutOutput.gmap_vp_ids``: [stop] + visited + unvisited; visited nodes are the
@@ -184,7 +184,7 @@ def hamt_rollout(task, params, split: str, mode: str, instr_ids: Sequence[str], 
     """{instr_id: (HAMT prediction record, steps)} of the argmax rollouts of ``instr_ids``, as
     ``HamtTask.predict`` runs them (``HamtTask.argmax_pass``)."""
     from imaginejax.agents import hamt_agent as H
-    from train.evaluation import predict_episodes
+    from imaginejax.train.evaluation import predict_episodes
 
     eps, make_batch, rollout, where = task.argmax_pass(split, mode)
     wanted = set(instr_ids)
@@ -206,7 +206,7 @@ def duet_rollout(task, params, split: str, mode: str, instr_ids: Sequence[str], 
     """{instr_id: (DUET prediction record, steps)} of the argmax rollouts of ``instr_ids``, as
     ``DuetTask.predict`` runs them (same imagination modes, same overflow-free GraphMap)."""
     from imaginejax.agents import duet_agent as A
-    from train.evaluation import predict_episodes
+    from imaginejax.train.evaluation import predict_episodes
 
     eps, feats, _, rollout, where = task.argmax_pass(split, mode)
     wanted = set(instr_ids)
@@ -240,7 +240,7 @@ def records_from_checkpoint(args, instr_ids: Sequence[str] | None, limit: int | 
     """Roll the checkpoint out on the chosen episodes. ``args`` carries predict's options (checkpoint,
     which, num_heads, split, data_dir, stores, imaginations_mode, batch_size, devices, seed, max_action_len)."""
     from imaginejax import parallel
-    from train import predict as P
+    from imaginejax.train import predict as P
 
     agent, data, mode, task = P.r2r_checkpoint_task(args, "`imaginejax show episode` draws R2R episodes")
     # the chosen ids are checked against the episodes the task runs, before anything compiles
