@@ -78,16 +78,33 @@ def cmd_export(args) -> int:
 
 
 def cmd_check_fixture(args) -> int:
-    from imaginejax.checkpoints_convert.duet_fixture import is_duet_fixture, replay_duet_fixture
-    from imaginejax.checkpoints_convert.hamt_fixture import is_hamt_fixture, replay_hamt_fixture, replay_hamt_rollouts
+    # the replay harnesses (imaginejax.testing) take converted parameters: convert here, then replay
+    from imaginejax.testing.duet_fixture import (fixture_num_heads, is_duet_fixture, replay_duet_fixture,
+                                                 uses_object_inputs)
+    from imaginejax.testing.hamt_fixture import is_hamt_fixture, replay_hamt_fixture, replay_hamt_rollouts
 
     d = pathlib.Path(args.fixture_dir)
     t0 = time.time()
     if is_hamt_fixture(d):
+        from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint
+        from imaginejax.testing.hamt_fixture import load_recording
+
+        recording = load_recording(d)
+        converted = import_hamt_checkpoint(d / "state_dict.pt", config_json=recording[0])
         # every recorded call, then every run as one compiled agent rollout (imaginejax.agents.hamt_agent)
-        results = replay_hamt_fixture(d) + replay_hamt_rollouts(d)
+        results = (replay_hamt_fixture(d, *converted, recording=recording)
+                   + replay_hamt_rollouts(d, *converted, recording=recording))
     elif is_duet_fixture(d):
-        results = replay_duet_fixture(d, num_heads=args.num_heads)
+        from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
+
+        heads = fixture_num_heads(d, args.num_heads)
+        params, _, config = import_duet_checkpoint(d / "state_dict.pt", num_heads=heads)
+        og = d / "reverie_og_head.pt"
+        reverie = None
+        if og.is_file() and uses_object_inputs(d):
+            p, _, c = import_duet_checkpoint(d / "state_dict.pt", num_heads=heads, og_head_path=og)
+            reverie = (p, c)
+        results = replay_duet_fixture(d, params, config, reverie=reverie)
     else:
         raise ImagineJaxError(f"{d}: not a fixture of the duet_tiny format (inputs_outputs.npz with panorama / "
                               "navigation calls) nor of the hamt_tiny format (config.json with navcmt_config)")

@@ -19,7 +19,8 @@
 # rollouts run by the ORIGINAL code (`inputs_outputs.npz`). Here we
 #
 # 1. convert the checkpoint into imaginejax params (`imaginejax.checkpoints_convert.duet.import_duet_checkpoint`),
-# 2. replay every recorded call through the JAX functions (`imaginejax.checkpoints_convert.duet_fixture.replay_duet_fixture`),
+# 2. replay every recorded call through the JAX functions (`imaginejax.testing.duet_fixture.replay_duet_fixture`,
+#    given the converted params),
 # 3. tabulate the differences and plot the largest |diff| per call type.
 #
 # The project's tolerance is 1e-4 in float32, with masks and -inf patterns exact.
@@ -71,10 +72,13 @@ for group in sorted(params):
 # ## Replay every recorded call
 
 # %%
-from imaginejax.checkpoints_convert.compare import ATOL
-from imaginejax.checkpoints_convert.duet_fixture import replay_duet_fixture
+from imaginejax.testing.compare import ATOL
+from imaginejax.testing.duet_fixture import replay_duet_fixture
 
-results = replay_duet_fixture(FIXTURE, num_heads=heads)
+# the REVERIE run's object-grounding head comes from a second file, converted with the same checkpoint
+reverie_params, _, reverie_config = import_duet_checkpoint(FIXTURE / "state_dict.pt", num_heads=heads,
+                                                           og_head_path=FIXTURE / "reverie_og_head.pt")
+results = replay_duet_fixture(FIXTURE, params, config, reverie=(reverie_params, reverie_config))
 print(f"{len(results)} compared arrays, {sum(r.ok for r in results)} within {ATOL:g}")
 failed = [r for r in results if not r.ok]
 for r in failed:

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
-from imaginejax.checkpoints_convert.duet_fixture import fixture_start_heading
+from imaginejax.testing.duet_fixture import fixture_start_heading
 from fixture_worlds import duet_tiny_episodes, rebuild_view_table
 from imaginejax.agents import batching as BT
 from imaginejax.data import segmentation as SEG

@@ -12,12 +12,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from imaginejax.checkpoints_convert import hamt_fixture as F
-from imaginejax.checkpoints_convert.compare import ATOL
 from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint, load_config_json
 from imaginejax.agents import hamt_agent as HA
 from imaginejax.errors import ConfigError, DataError
 from imaginejax.eval.metrics import dtw_scores
+from imaginejax.testing import hamt_fixture as F
+from imaginejax.testing.compare import ATOL
 
 
 @pytest.fixture(scope="module")
@@ -46,8 +46,8 @@ def outs(fx):
 
 @pytest.fixture(scope="module")
 def replay(fx, outs):
-    loaded = (fx["params"], fx["critic"], fx["config"], fx["cfg_json"], fx["arrays"])
-    return F.replay_hamt_rollouts(fx["dir"], loaded=loaded)
+    return F.replay_hamt_rollouts(fx["dir"], fx["params"], fx["critic"], fx["config"],
+                                  recording=(fx["cfg_json"], fx["arrays"]))
 
 
 RUNS = ["tf", "tf_base", "tf_visconcat", "argmax", "rl"]

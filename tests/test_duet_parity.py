@@ -1,11 +1,15 @@
 """DUET-Imagine parity with the original PyTorch code on the duet_tiny fixture (every call of every run)."""
+import pathlib
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 
-from imaginejax.checkpoints_convert.duet_fixture import KEY, replay_duet_fixture
+from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
+from imaginejax.testing.duet_fixture import KEY, fixture_num_heads, replay_duet_fixture
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
@@ -15,7 +19,11 @@ def duet_tiny(reference_dir):
 
 @pytest.fixture(scope="module")
 def results(duet_tiny):
-    return replay_duet_fixture(duet_tiny)
+    heads = fixture_num_heads(duet_tiny)
+    params, _, config = import_duet_checkpoint(duet_tiny / "state_dict.pt", num_heads=heads)
+    reverie, _, reverie_config = import_duet_checkpoint(duet_tiny / "state_dict.pt", num_heads=heads,
+                                                        og_head_path=duet_tiny / "reverie_og_head.pt")
+    return replay_duet_fixture(duet_tiny, params, config, reverie=(reverie, reverie_config))
 
 
 def test_every_recorded_output_is_compared(results, duet_tiny):
@@ -50,8 +58,8 @@ def test_noun_phrase_counts_rebuilt_from_python_inputs(results):
 
 @pytest.mark.slow   # three CLI subprocesses, each importing and compiling (~27 s)
 def test_check_fixture_cli_exit_codes(duet_tiny, tmp_path):
-    ok = subprocess.run([sys.executable, "-m", "checkpoints_convert", "check-fixture", str(duet_tiny)],
-                        capture_output=True, text=True)
+    ok = subprocess.run([sys.executable, "-m", "imaginejax.checkpoints_convert", "check-fixture", str(duet_tiny)],
+                        capture_output=True, text=True, cwd=REPO)
     assert ok.returncode == 0, ok.stdout + ok.stderr
     assert "0 failed" in ok.stdout
     # A corrupted recording must make the check fail (non-zero exit, the array named).
@@ -67,7 +75,7 @@ def test_check_fixture_cli_exit_codes(duet_tiny, tmp_path):
     finite = np.isfinite(arrays[key])
     arrays[key][finite] += 1e-3
     np.savez(bad / "inputs_outputs.npz", **arrays)
-    res = subprocess.run([sys.executable, "-m", "checkpoints_convert", "check-fixture", str(bad)],
-                         capture_output=True, text=True)
+    res = subprocess.run([sys.executable, "-m", "imaginejax.checkpoints_convert", "check-fixture", str(bad)],
+                         capture_output=True, text=True, cwd=REPO)
     assert res.returncode == 1
     assert key in res.stdout

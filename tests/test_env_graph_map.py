@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from imaginejax.checkpoints_convert.duet_fixture import fixture_start_heading
+from imaginejax.testing.duet_fixture import fixture_start_heading
 from imaginejax.env import graph_map as gm
 from imaginejax.env.graphs import load_graphs, neighbour_candidate, view_elevation, view_heading
 from imaginejax.errors import ConfigError, DataError

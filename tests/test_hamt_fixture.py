@@ -6,9 +6,9 @@ import shutil
 import numpy as np
 import pytest
 
-from imaginejax.checkpoints_convert.compare import ATOL
 from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint
-from imaginejax.checkpoints_convert.hamt_fixture import is_hamt_fixture, replay_hamt_fixture
+from imaginejax.testing.compare import ATOL
+from imaginejax.testing.hamt_fixture import is_hamt_fixture, replay_hamt_fixture
 from imaginejax.errors import DataError
 from imaginejax.models import hamt
 
@@ -25,13 +25,13 @@ def arrays(fixture_dir):
 
 
 @pytest.fixture(scope="module")
-def results(fixture_dir):
-    return replay_hamt_fixture(fixture_dir)
+def converted(fixture_dir):
+    return import_hamt_checkpoint(fixture_dir / "state_dict.pt")
 
 
 @pytest.fixture(scope="module")
-def converted(fixture_dir):
-    return import_hamt_checkpoint(fixture_dir / "state_dict.pt")
+def results(fixture_dir, converted):
+    return replay_hamt_fixture(fixture_dir, *converted)
 
 
 def _kind(name):
@@ -113,4 +113,4 @@ def test_unknown_recorded_output_is_an_error(fixture_dir, arrays, tmp_path):
     subset["tf_base/01_history/hook/mystery"] = np.zeros(3, np.float32)
     np.savez(d / "inputs_outputs.npz", **subset)
     with pytest.raises(DataError, match="mystery"):
-        replay_hamt_fixture(d)
+        replay_hamt_fixture(d, *import_hamt_checkpoint(d / "state_dict.pt"))

@@ -7,9 +7,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from imaginejax.checkpoints_convert.hamt import convert_state_dicts, critic_rules, export_hamt_checkpoint, hamt_rules
-from imaginejax.checkpoints_convert.hamt_fixture import replay_hamt_fixture
+from imaginejax.checkpoints_convert.hamt import (convert_state_dicts, critic_rules, export_hamt_checkpoint, hamt_rules,
+                                                import_hamt_checkpoint)
 from imaginejax.models import hamt
+from imaginejax.testing.hamt_fixture import replay_hamt_fixture
+
+def _replay(d):
+    """The fixture folder's checkpoint converted, then replayed."""
+    return replay_hamt_fixture(d, *import_hamt_checkpoint(d / "state_dict.pt"))
+
 
 JSON_INPUTS = ("sub_instr_segs", "sub_instr_imag_flag", "noun_phrase_segs", "obs_instr_ids")
 
@@ -56,7 +62,7 @@ def sub_batch_dir(tiny, tmp_path_factory):
 
 
 def test_other_batch_shape_real_numerics(sub_batch_dir):
-    results = replay_hamt_fixture(sub_batch_dir)
+    results = _replay(sub_batch_dir)
     assert len(results) > 40 and any(r.name.startswith("rl/") and "critic" in r.name for r in results)
     bad = [r.line() for r in results if not r.ok]
     assert not bad, "\n".join(bad)
@@ -75,7 +81,7 @@ def test_corrupted_output_is_reported(sub_batch_dir, tmp_path):
     states[0, 0] = -np.inf
     arrays["rl/08_visual/out/states"] = states
     np.savez(d / "inputs_outputs.npz", **arrays)
-    failing = {r.name: r for r in replay_hamt_fixture(d) if not r.ok}
+    failing = {r.name: r for r in _replay(d) if not r.ok}
     assert set(failing) == {"tf_visconcat/06_visual/out/act_logits", "rl/08_visual/out/states"}
     assert failing["tf_visconcat/06_visual/out/act_logits"].pattern_ok
     assert not failing["rl/08_visual/out/states"].pattern_ok
@@ -200,7 +206,7 @@ def other_size_dir(tmp_path_factory):
 
 @pytest.mark.slow
 def test_other_model_size(other_size_dir):
-    results = replay_hamt_fixture(other_size_dir)
+    results = _replay(other_size_dir)
     names = {r.name for r in results}
     assert "tf/04_visual/hook/x_layer_visn_2" in names and "tf/05_history/hook/pano_encoder" in names
     bad = [r.line() for r in results if not r.ok]

@@ -78,7 +78,7 @@ def test_no_import_cycle_between_folders():
 def test_the_loaders_and_the_models_stay_at_the_bottom():
     edges = import_edges()
     above = {"imaginejax.agents", "imaginejax.eval", "imaginejax.imagine", "imaginejax.builders", "imaginejax.viz",
-             "imaginejax.analysis", "train", "checkpoints_convert"}
+             "imaginejax.analysis", "imaginejax.testing", "train", "checkpoints_convert"}
     for low in ("imaginejax.data", "imaginejax.models", "imaginejax.env", "imaginejax.optim"):
         bad = sorted(set(edges.get(low, {})) & above)
         assert not bad, f"{low} imports {bad}: {[sorted(edges[low][b]) for b in bad]}"

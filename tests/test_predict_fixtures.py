@@ -15,9 +15,9 @@ import math
 import numpy as np
 import pytest
 
-from imaginejax.checkpoints_convert.duet_fixture import fixture_start_heading, start_heading_flag
+from imaginejax.testing.duet_fixture import fixture_start_heading, start_heading_flag
 from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint, load_config_json
-from imaginejax.checkpoints_convert import hamt_fixture as F
+from imaginejax.testing import hamt_fixture as F
 from fixture_worlds import duet_tiny_world, hamt_tiny_episodes
 from imaginejax import parallel
 from imaginejax.agents import batching as BT

@@ -228,6 +228,12 @@ def categorical_log_probs(logits):
     return p, jnp.log(jnp.clip(p, _PROB_EPS, 1.0 - _PROB_EPS))
 
 
+def categorical_entropy(probs, log_probs):
+    """``Categorical(probs).entropy()`` from ``categorical_log_probs``: 0 for the -inf (non-navigable) logits
+    (p = 0 there)."""
+    return -jnp.sum(log_probs * probs, -1)
+
+
 def _dtw_row(prev, cost):
     """One new row of the DTW matrix (``cal_dtw``) for one more predicted viewpoint:
     cur[0] = inf, cur[j] = cost[j - 1] + min(prev[j], cur[j - 1], prev[j - 1])."""
@@ -487,7 +493,7 @@ def _rollout(params, critic_params, batch: AgentBatch, rng, replay, mode_code, t
             zero_move = zero_move | (zero & train_rl)
             probs, logp_all = categorical_log_probs(logits)
             logp = jnp.take_along_axis(logp_all, jnp.clip(actions, 0)[:, None], 1)[:, 0]
-            ent = -jnp.sum(logp_all * probs, -1)
+            ent = categorical_entropy(probs, logp_all)
             # masks are 0 unless RL is on: the A2C terms are then exactly 0, with zero gradient
             ys.update(rewards=reward * train_rl, masks=(~ended & train_rl).astype(jnp.float32), log_probs=logp,
                       entropy=ent)

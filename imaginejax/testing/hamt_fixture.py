@@ -1,6 +1,7 @@
 """Replay a HAMT reference fixture (the `hamt_tiny` format) through the JAX model.
 
-A fixture folder holds `state_dict.pt` (a real `Seq2SeqCMTAgent.save` checkpoint), `config.json`
+The caller converts the fixture's `state_dict.pt` (``imaginejax.checkpoints_convert.hamt``) and passes
+(params, critic, config). A fixture folder holds `state_dict.pt` (a real `Seq2SeqCMTAgent.save` checkpoint), `config.json`
 (`navcmt_config`, `agent_args`, `runs`: the ordered model calls of each run) and
 `inputs_outputs.npz` (`<run>/<NN>_<mode>/{in,out,navcmt_out,hook}/<name>`). Every call of every run
 is replayed from its recorded inputs and EVERY recorded output / hook is compared (max |diff|,
@@ -20,19 +21,21 @@ import re
 from typing import Any, Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from imaginejax.checkpoints_convert.compare import Comparison, compare
-from imaginejax.checkpoints_convert.duet_fixture import start_heading_flag
-from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint, load_config_json
+from imaginejax.agents.duet_agent import cross_entropy_sum
+from imaginejax.agents.hamt_agent import categorical_entropy, categorical_log_probs
 from imaginejax.errors import DataError
+from imaginejax.jsonio import read_json
 from imaginejax.models import hamt
 from imaginejax.models.imagination import COSINE_WEIGHT
+from imaginejax.testing.compare import Comparison, compare
+from imaginejax.testing.duet_fixture import start_heading_flag
 
 FILES = ("config.json", "state_dict.pt", "inputs_outputs.npz")
 _CALL = re.compile(r"^(\d+)_([a-z_]+)$")
 _RECORDED = ("out", "navcmt_out", "hook")
-IGNORE_INDEX = -100
 
 
 def is_hamt_fixture(fixture_dir: str | pathlib.Path) -> bool:
@@ -202,25 +205,11 @@ def _replay_critic(call: _Call, critic_params, config) -> None:
 
 
 def _imitation_loss(logits_per_step: list[np.ndarray], targets: np.ndarray, train_ml: float) -> float:
-    """sum_t CrossEntropy(logits_t, target_t, ignore_index=-100, reduction='sum') * train_ml / B."""
-    total = 0.0
-    for logits, target in zip(logits_per_step, targets):
-        logits = logits.astype(np.float64)
-        m = np.max(logits, axis=1, keepdims=True)
-        logp = logits - (m + np.log(np.sum(np.exp(logits - m), axis=1, keepdims=True)))
-        for b, t in enumerate(target):
-            if t != IGNORE_INDEX:
-                total -= logp[b, t]
+    """The run's IL_loss: sum_t CE(logits_t, target_t) * train_ml / B, each step's CE the agent's own
+    ``cross_entropy_sum`` (torch CrossEntropyLoss, ignore_index -100, reduction 'sum')."""
+    total = sum(float(cross_entropy_sum(jnp.asarray(logits), jnp.asarray(target)))
+                for logits, target in zip(logits_per_step, targets))
     return total * train_ml / targets.shape[1]
-
-
-def _entropy_sum(logits: np.ndarray) -> float:
-    logits = logits.astype(np.float64)
-    m = np.max(logits, axis=1, keepdims=True)
-    logp = logits - (m + np.log(np.sum(np.exp(logits - m), axis=1, keepdims=True)))
-    p = np.exp(logp)
-    # 0 * log 0 = 0 for the -inf (non-navigable) logits, as torch's Categorical
-    return float(-np.sum(p * np.where(p > 0, logp, 0.0)))
 
 
 def _run_calls(arrays: dict[str, np.ndarray], run: str, listed: list[str] | None) -> list[str]:
@@ -235,21 +224,32 @@ def _run_calls(arrays: dict[str, np.ndarray], run: str, listed: list[str] | None
     return [f"{run}/{c}" for c in names]
 
 
-def replay_hamt_fixture(fixture_dir: str | pathlib.Path, *, pad_to: int | None = 8) -> list[Comparison]:
-    """Convert `DIR/state_dict.pt` and replay every recorded call of every run; one Comparison per
-    recorded output / hook, plus the run-level imitation / cosine / total losses where recorded.
+def load_recording(fixture_dir: str | pathlib.Path) -> tuple[dict, dict[str, np.ndarray]]:
+    """(config.json, every array of inputs_outputs.npz) of a HAMT fixture folder."""
+    d = pathlib.Path(fixture_dir)
+    for f in ("config.json", "inputs_outputs.npz"):
+        if not (d / f).is_file():
+            raise DataError(f"{d}: not a HAMT fixture folder (no {f})")
+    cfg_json = read_json(d / "config.json", "HAMT fixture config.json")
+    if not isinstance(cfg_json, dict):
+        raise DataError(f"{d / 'config.json'}: expected a JSON object")
+    with np.load(d / "inputs_outputs.npz", allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    return cfg_json, arrays
+
+
+def replay_hamt_fixture(fixture_dir: str | pathlib.Path, params, critic_params, config: hamt.HAMTConfig, *,
+                        pad_to: int | None = 8, recording: tuple[dict, dict] | None = None) -> list[Comparison]:
+    """Replay every recorded call of every run with the fixture's converted checkpoint (params, critic
+    params or None, config); one Comparison per recorded output / hook, plus the run-level imitation /
+    cosine / total losses and the sampled run's entropies where recorded (the agent's own loss terms).
 
     `pad_to`: visual steps run on history / observation lengths padded to a multiple of it (masked),
     which bounds the number of compilations; None replays the exact recorded shapes.
+    `recording`: ``load_recording(fixture_dir)``, when the caller has it already.
     """
     d = pathlib.Path(fixture_dir)
-    for f in FILES:
-        if not (d / f).is_file():
-            raise DataError(f"{d}: not a HAMT fixture folder (no {f})")
-    cfg_json = load_config_json(d / "config.json")
-    params, critic_params, config = import_hamt_checkpoint(d / "state_dict.pt", config_json=cfg_json)
-    with np.load(d / "inputs_outputs.npz", allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files}
+    cfg_json, arrays = load_recording(d) if recording is None else recording
 
     runs = cfg_json.get("runs")
     if not isinstance(runs, dict):
@@ -312,11 +312,13 @@ def _run_losses(arrays, run, run_cfg, step_logits, cos_loss, compared) -> list[C
             out.append(compare(f"{run}/logs/IL_loss", np.asarray([il]), arrays[f"{run}/logs/IL_loss"]))
     key = f"{run}/logs/entropy"
     if run_cfg.get("feedback") == "sample" and key in arrays:
-        # per sampled step: sum over the batch of Categorical(softmax(logits)).entropy()
+        # per sampled step: sum over the batch of Categorical(softmax(logits)).entropy(), the agent's own
         steps = arrays[key].shape[0]
         if len(step_logits) < steps:
             raise DataError(f"fixture run {run!r}: {steps} entropy entries but {len(step_logits)} visual steps")
-        out.append(compare(key, np.asarray([_entropy_sum(x) for x in step_logits[:steps]]), arrays[key]))
+        ours = [float(jnp.sum(categorical_entropy(*categorical_log_probs(jnp.asarray(x)))))
+                for x in step_logits[:steps]]
+        out.append(compare(key, np.asarray(ours), arrays[key]))
     # total = IL + cosine (teacher runs) or cosine alone (evaluation); RL runs need rewards: not replayed.
     if not run_cfg.get("train_rl", False) and f"{run}/total_loss" in arrays and (il is not None or contrastive is not None):
         total = (il or 0.0) + (contrastive or 0.0)
@@ -451,26 +453,21 @@ def _exact(name: str, equal: bool) -> Comparison:
     return Comparison(name, 0.0 if equal else float("inf"), bool(equal))
 
 
-def replay_hamt_rollouts(fixture_dir: str | pathlib.Path, *, runs: list[str] | None = None,
-                         loaded=None) -> list[Comparison]:
+def replay_hamt_rollouts(fixture_dir: str | pathlib.Path, params, critic, config: hamt.HAMTConfig, *,
+                         runs: list[str] | None = None, recording: tuple[dict, dict] | None = None) -> list[Comparison]:
     """Run every recorded run (or `runs`) as ONE compiled rollout of the agent on the fixture world and
     compare: per visual step the act_logits (-inf pattern exact, the padded slots beyond the recorded
     width -inf) and critic states, the final history tokens, the teacher actions and the trajectory
     (exact), IL / contrastive / total losses and, for RL runs (replaying `<run>/sampled_actions`), the
     per-step entropy / policy / critic terms, total, RL_loss and the critic values.
 
-    Names are `rollout:<recorded key>`. `loaded` = (params, critic, config, cfg_json, arrays) to reuse.
+    (params, critic, config): the fixture's converted checkpoint. Names are `rollout:<recorded key>`.
+    `recording`: ``load_recording(fixture_dir)``, when the caller has it already.
     """
     from imaginejax.agents import hamt_agent as HA
 
     d = pathlib.Path(fixture_dir)
-    if loaded is None:
-        cfg_json = load_config_json(d / "config.json")
-        params, critic, config = import_hamt_checkpoint(d / "state_dict.pt", config_json=cfg_json)
-        with np.load(d / "inputs_outputs.npz", allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    else:
-        params, critic, config, cfg_json, arrays = loaded
+    cfg_json, arrays = load_recording(d) if recording is None else recording
     world, table = fixture_world(arrays)
     env = HA.make_hamt_env(world, table, config)
     batch, meta = fixture_batch(arrays, world, hidden_size=config.hidden_size)

@@ -1,6 +1,7 @@
 """Replay a DUET-Imagine reference fixture (the duet_tiny format) through the JAX functions.
 
-A fixture directory holds `state_dict.pt` (original agent layout), `inputs_outputs.npz` with every
+The caller converts the fixture's `state_dict.pt` (``imaginejax.checkpoints_convert.duet``) and passes the
+parameters. A fixture directory holds `state_dict.pt` (original agent layout), `inputs_outputs.npz` with every
 recorded model call named `<run>.<cc>.<mode>.<in|out|derived>.<name>`, optionally
 `reverie_og_head.pt` (object-grounding head tensors for the REVERIE runs), `config.json` (for the
 number of attention heads, and ``start_heading``: 'unsnapped' when the recording's mock simulator kept the
@@ -21,10 +22,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imaginejax.checkpoints_convert.compare import Comparison, compare
-from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
+from imaginejax.agents.duet_agent import cross_entropy_sum
 from imaginejax.errors import CheckpointError, DataError
 from imaginejax.models import duet, imagination
+from imaginejax.testing.compare import Comparison, compare
 
 # Compiled once per (config, shapes); faster than op-by-op dispatch even with a few shapes per run.
 _language = jax.jit(duet.encode_language, static_argnums=3)
@@ -78,13 +79,25 @@ def _calls(npz) -> "OrderedDict[str, list[tuple[int, str, dict]]]":
                        for run, calls in runs.items())
 
 
-def _num_heads(d: pathlib.Path, override: int | None) -> int | None:
+def fixture_num_heads(fixture_dir, override: int | None = None) -> int | None:
+    """The attention heads to convert the fixture's checkpoint with: `override`, else config.json's
+    ``num_attention_heads`` (None when neither says: the converter then infers them)."""
     if override is not None:
         return override
-    cfg = d / "config.json"
+    cfg = pathlib.Path(fixture_dir) / "config.json"
     if cfg.is_file():
         return json.loads(cfg.read_text()).get("num_attention_heads")
     return None
+
+
+def uses_object_inputs(fixture_dir) -> bool:
+    """Whether a run of the fixture has object inputs (REVERIE): its replay then needs the parameters
+    converted with `reverie_og_head.pt` (``replay_duet_fixture(..., reverie=)``). Reads only the array names."""
+    with np.load(pathlib.Path(fixture_dir) / "inputs_outputs.npz") as z:
+        return any(_OBJECTS.match(k) for k in z.files)
+
+
+_OBJECTS = re.compile(r"^.+\.\d+\.panorama\.in\.obj_img_fts$")
 
 
 def start_heading_flag(cfg_json, where: str) -> str:
@@ -112,27 +125,16 @@ def fixture_start_heading(fixture_dir) -> str:
     return start_heading_flag(obj, str(cfg))
 
 
-def _ce_sum(logits: np.ndarray, targets: np.ndarray, ignore: int = -100) -> float:
-    """torch CrossEntropyLoss(ignore_index=-100, reduction='sum') on (B, C) logits with -inf entries."""
-    total = 0.0
-    for row, t in zip(logits.astype(np.float64), targets):
-        if t == ignore:
-            continue
-        finite = row[np.isfinite(row)]
-        m = finite.max()
-        total += float(m + np.log(np.sum(np.exp(finite - m))) - row[t])
-    return total
-
-
-def replay_duet_fixture(fixture_dir, *, num_heads: int | None = None) -> list[Comparison]:
+def replay_duet_fixture(fixture_dir, params, config: duet.DuetConfig, *,
+                        reverie: tuple | None = None) -> list[Comparison]:
+    """Replay every recorded call of every run with `params` / `config` (the fixture's converted
+    `state_dict.pt`); runs with object inputs use `reverie` = (params, config) converted with
+    `reverie_og_head.pt` (needed only when ``uses_object_inputs``). One Comparison per recorded output,
+    plus the derived CE sums (the project's ``cross_entropy_sum``) and noun-phrase counts."""
     d = pathlib.Path(fixture_dir)
     npz_path = d / "inputs_outputs.npz"
     if not npz_path.is_file():
         raise CheckpointError(f"{d}: no inputs_outputs.npz")
-    heads = _num_heads(d, num_heads)
-    r2r_params, _, r2r_cfg = import_duet_checkpoint(d / "state_dict.pt", num_heads=heads)
-    og = d / "reverie_og_head.pt"
-    reverie = None
     results: list[Comparison] = []
     with np.load(npz_path) as npz:
         runs = _calls(npz)
@@ -142,14 +144,14 @@ def replay_duet_fixture(fixture_dir, *, num_heads: int | None = None) -> list[Co
         uses_objects = any(mode == "panorama" and "obj_img_fts" in a["in"] for _, mode, a in calls)
         if uses_objects:
             if reverie is None:
-                if not og.is_file():
+                if not (d / "reverie_og_head.pt").is_file():
                     raise CheckpointError(f"{d}: run {run!r} has object inputs but there is no reverie_og_head.pt")
-                p, _, c = import_duet_checkpoint(d / "state_dict.pt", num_heads=heads, og_head_path=og)
-                reverie = (p, c)
-            params, cfg = reverie
+                raise CheckpointError(f"{d}: run {run!r} has object inputs: pass reverie= (the parameters "
+                                      "converted with reverie_og_head.pt)")
+            run_params, run_config = reverie
         else:
-            params, cfg = r2r_params, r2r_cfg
-        results += _replay_run(run, calls, params, cfg, episodes)
+            run_params, run_config = params, config
+        results += _replay_run(run, calls, run_params, run_config, episodes)
     return results
 
 
@@ -237,13 +239,14 @@ def _replay_run(run, calls, params, cfg: duet.DuetConfig, episodes) -> list[Comp
                         out.append(Comparison(f"{prefix}.out.{name}", float("inf"), False, shape_ok=False))
                     else:
                         check(prefix + ".out", name, res[name], o)
-            logits = np.asarray(duet.decision_logits(res, cfg))
+            # the recorded CE sums against the agent's own loss (torch CrossEntropyLoss, ignore -100, sum)
+            logits = duet.decision_logits(res, cfg)
             if "nav_targets" in dv and "nav_ce_sum" in dv:
-                out.append(compare(f"{prefix}.derived.nav_ce_sum", np.float32(_ce_sum(logits, dv["nav_targets"])),
-                                   dv["nav_ce_sum"]))
+                out.append(compare(f"{prefix}.derived.nav_ce_sum",
+                                   cross_entropy_sum(logits, jnp.asarray(dv["nav_targets"])), dv["nav_ce_sum"]))
             if "obj_targets" in dv and "obj_ce_sum" in dv and "obj_logits" in res:
                 out.append(compare(f"{prefix}.derived.obj_ce_sum",
-                                   np.float32(_ce_sum(np.asarray(res["obj_logits"]), dv["obj_targets"])),
+                                   cross_entropy_sum(jnp.asarray(res["obj_logits"]), jnp.asarray(dv["obj_targets"])),
                                    dv["obj_ce_sum"]))
         else:
             raise CheckpointError(f"{prefix}: unknown mode {mode!r}")
