@@ -23,13 +23,16 @@ SLOW = {"01_conversion_and_parity.py", "02_data_and_imaginations.py", "03_naviga
 
 @pytest.fixture(scope="module")
 def kernel_name(tmp_path_factory):
-    """A kernelspec pointing at sys.executable, found first through JUPYTER_PATH."""
+    """A kernelspec pointing at sys.executable, found first through JUPYTER_PATH, with this checkout first on
+    its PYTHONPATH (the notebooks run from notebooks/, where an installed imaginejax, maybe another
+    checkout's, would otherwise be imported)."""
     root = tmp_path_factory.mktemp("jupyter")
     spec = root / "kernels" / KERNEL
     spec.mkdir(parents=True)
+    path = os.pathsep.join([str(ROOT)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else []))
     (spec / "kernel.json").write_text(json.dumps({
         "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
-        "display_name": "imaginejax tests", "language": "python",
+        "display_name": "imaginejax tests", "language": "python", "env": {"PYTHONPATH": path},
     }))
     old = os.environ.get("JUPYTER_PATH")
     os.environ["JUPYTER_PATH"] = str(root) + (os.pathsep + old if old else "")
