@@ -104,9 +104,9 @@ def duet_tiny_task(data_dir, agent, split: str, text_sizes=(48, 64, 96, 128, 192
     """(task, world pieces) of duet_tiny as ``imaginejax.train.predict.build_task`` builds a DuetTask for a data folder
     (its evaluation agent config, text buckets of those sizes, a GraphMap that cannot overflow), from the
     fixture's world: a data folder cannot hold the mock simulator's candidate order or tiny vocabulary."""
-    from imaginejax.checkpoints_convert.duet_fixture import fixture_start_heading
     from imaginejax.agents import batching as BT
     from imaginejax.agents import duet_agent as A
+    from imaginejax.testing.duet_fixture import fixture_start_heading
     from imaginejax.train.duet_task import DuetTask, _buckets
 
     ref = data_dir / "reference" / "duet_tiny"
