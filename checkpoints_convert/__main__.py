@@ -102,10 +102,17 @@ def cmd_check_fixture(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m checkpoints_convert", description=__doc__.splitlines()[0])
+    from imaginejax.cli import HelpFormatter
+
+    p = argparse.ArgumentParser(prog="python -m checkpoints_convert", description=__doc__,
+                                formatter_class=HelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
 
-    q = sub.add_parser("import", help="PyTorch checkpoint -> imaginejax model directory")
+    q = sub.add_parser("import", help="PyTorch checkpoint -> imaginejax model directory", formatter_class=HelpFormatter,
+                       description="An original PyTorch DUET / HAMT checkpoint (any released family; the config\n"
+                                   "read off the tensor shapes) -> an imaginejax model folder (config.json + Orbax\n"
+                                   "params/, the critic when the file has one), which `imaginejax predict --checkpoint`\n"
+                                   "and `imaginejax export` read.")
     q.add_argument("checkpoint", help="original checkpoint file (e.g. best_val_unseen)")
     q.add_argument("--out", required=True, help="output model directory")
     q.add_argument("--model", choices=("duet", "hamt"), help="default: detected from the tensor names")
@@ -116,13 +123,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="replace an existing output directory as a whole (nothing of the old one is kept)")
     q.set_defaults(func=cmd_import)
 
-    e = sub.add_parser("export", help="imaginejax model directory -> original PyTorch layout")
+    e = sub.add_parser("export", help="imaginejax model directory -> original PyTorch layout",
+                       formatter_class=HelpFormatter,
+                       description="An imaginejax model folder (`import --out`) -> one file in the original PyTorch\n"
+                                   "layout ({'vln_bert': {'state_dict', ...}, 'critic': ...}); `import` gives the same\n"
+                                   "tensors back bit for bit. A training run's workdir is exported by\n"
+                                   "`imaginejax export RUN --which best|latest|ITER`.")
     e.add_argument("model_dir", help="imaginejax model directory (config.json + params/)")
     e.add_argument("--out", required=True, help="output checkpoint file")
     e.set_defaults(func=cmd_export)
 
-    c = sub.add_parser("check-fixture", help="replay a reference fixture and compare every output")
-    c.add_argument("fixture_dir")
+    c = sub.add_parser("check-fixture", help="replay a reference fixture and compare every output",
+                       formatter_class=HelpFormatter,
+                       description="Replay a reference recording of the original code (duet_tiny / hamt_tiny format,\n"
+                                   "e.g. tests/data/reference/duet_tiny) through the converted model and compare every\n"
+                                   "recorded output (tolerance 1e-4, masks and -inf patterns exact); exit status 1\n"
+                                   "when any differs.")
+    c.add_argument("fixture_dir", help="the recording's folder")
     c.add_argument("--num-heads", type=int, help="attention heads (default: the fixture's config.json)")
     c.add_argument("-v", "--verbose", action="store_true", help="print every comparison, not only failures")
     c.set_defaults(func=cmd_check_fixture)

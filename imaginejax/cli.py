@@ -34,7 +34,8 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
     def _get_help_string(self, action):
         text = action.help or ""
-        if (not action.option_strings or action.default in (None, False, argparse.SUPPRESS)
+        # identity, not equality: a default of 0 (== False) or 0.0 is shown like any other value
+        if (not action.option_strings or any(action.default is d for d in (None, False, argparse.SUPPRESS))
                 or "default" in text.lower()):
             return text
         return f"{text} (default: %(default)s)"

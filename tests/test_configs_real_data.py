@@ -80,6 +80,12 @@ for name in (D, R, H):
          "settings.eval_split: 'test' has no ground-truth paths to validate on (`imaginejax predict` writes its "
          "submission)"),
     ]
+for name in (D, H):
+    REFUSALS += [
+        (name, [f"settings.eval_episodes={bad}"],
+         f"settings.eval_episodes: {shown} is not a positive integer (None: the whole split)")
+        for bad, shown in (("0", "0"), ("True", "True"), ("five", "'five'"), ("2.5", "2.5"))
+    ]
 REFUSALS += [
     (D, ["settings.teacher_plan=None"], "settings.teacher_plan: None is not True|False"),
     (D, ["settings.unroll_steps=fast"], "settings.unroll_steps: 'fast' is not True|False"),
@@ -140,8 +146,8 @@ class _Task:
         self.events.append(("batches", split, mode))
         return "batches"
 
-    def eval_fn(self, split, mode):
-        self.events.append(("eval_fn", split, mode))
+    def eval_fn(self, split, mode, *, limit=None):
+        self.events.append(("eval_fn", split, mode) if limit is None else ("eval_fn", split, mode, limit))
         return "eval_fn"
 
 
@@ -362,3 +368,14 @@ def test_train_show_prints_the_docstring_and_the_resolved_values(capsys):
     resolved = json.loads(out[out.index("\n{") + 1:])
     assert resolved["train"]["iters"] == 10 and resolved["train"]["optimizer"]["iters"] == 10
     assert resolved["settings"]["data_dir"] == "DATA" and resolved["sweep"] is None
+
+
+@pytest.mark.parametrize("name", [D, H])
+def test_eval_episodes_reaches_the_validation(world, recorded, name):
+    """settings.eval_episodes=N: the validation runs on the eval split's first N episodes (a quick try)."""
+    from train.demo import bundled_base_checkpoint
+
+    checkpoint = bundled_base_checkpoint() if name == D else HT.bundled_base_checkpoint()
+    assert configs.get_experiment(name).settings["eval_episodes"] is None
+    _run(name, _r2r_overrides(world, checkpoint) + ["settings.eval_episodes=5"])
+    assert recorded[-1] == ("eval_fn", "val_unseen", "normal", 5)

@@ -77,6 +77,30 @@ def test_evaluation_in_every_mode(task):
     recs = task.predict(params, "val_unseen", "null")
     assert sorted(r["instr_id"] for r in recs) == sorted(e.instr_id for e in eps)
     assert all(r["trajectory"] and all(isinstance(step, list) and step for step in r["trajectory"]) for r in recs)
+    # a validation on the first 5 episodes (settings.eval_episodes) = the full pass's records of those 5
+    first = {e.instr_id for e in eps[:5]}
+    assert task.evaluate(params, "val_unseen", "null", limit=5) == task.score(
+        [r for r in recs if r["instr_id"] in first], "val_unseen", "null", require_all=False)[0]
+
+
+def test_first_episodes_and_a_partial_score(task):
+    """first_episodes cuts one split (file order), the others kept; a partial score needs require_all=False."""
+    from train.evaluation import first_episodes
+
+    eps = task.episodes["val_unseen"]
+    cut = first_episodes(task, "val_unseen", 3)
+    assert cut.episodes["val_unseen"] == eps[:3] and cut.episodes["train"] is task.episodes["train"]
+    assert task.episodes["val_unseen"] is eps and first_episodes(task, "val_unseen", None) is task
+    assert first_episodes(task, "val_unseen", 10**6).episodes["val_unseen"] == eps
+    for bad in (0, -1, True, 2.5):
+        with pytest.raises(ConfigError, match="eval_episodes"):
+            first_episodes(task, "val_unseen", bad)
+    with pytest.raises(ConfigError, match="not loaded"):
+        first_episodes(task, "test", 3)
+    gt = [{"instr_id": e.instr_id, "trajectory": [[vp] for vp in e.path]} for e in eps[:3]]
+    assert task.score(gt, "val_unseen", require_all=False)[0]["sr"] == 100.0
+    with pytest.raises(DataError, match="trajectories not provided"):
+        task.score(gt, "val_unseen")
 
 
 def test_paper_config_wiring_on_a_data_dir_with_the_official_layout():

@@ -53,6 +53,7 @@ _R2R_DATA_SETTINGS = {
     "data_dir": None, "view_features": None, "imagination_dir": None, "noun_phrase_dir": None,
     "imagination_pattern": layout.IMAGINATION_PATTERN, "noun_phrase_pattern": layout.NOUN_PHRASE_PATTERN,
     "init_checkpoint": None, "num_heads": 12, "splits": ("train", "val_seen", "val_unseen"),
+    "eval_episodes": None,
 }
 
 
@@ -91,6 +92,9 @@ def _check_eval_split(experiment: Experiment) -> None:
     if experiment.train.best_split != split:
         raise ConfigError(f"settings.eval_split: {split!r} is validated but best_split is "
                           f"{experiment.train.best_split!r}; override best_split={split} too")
+    limit = s.get("eval_episodes")
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
+        raise ConfigError(f"settings.eval_episodes: {limit!r} is not a positive integer (None: the whole split)")
 
 
 def _check_imagination_modes(experiment: Experiment, *, reverie: bool = False) -> None:
@@ -268,7 +272,7 @@ def _ablation_model_fields(s) -> dict:
 def duet_imagine_r2r() -> Experiment:
     """DUET-Imagine finetuning on R2R with the three-stage schedule (the paper's R2R result).
 
-    Command:  imaginejax train --config duet_imagine_r2r --workdir runs/duet_imagine_r2r --override \
+    Command:  imaginejax train --config duet_imagine_r2r --workdir runs/duet_imagine_r2r --override \\
                 settings.data_dir=DATA settings.init_checkpoint=ckpts/duet_r2r/best_val_unseen
               The stores default to the official names under DATA (imaginejax/data/layout.py; set
               settings.view_features / imagination_dir / noun_phrase_dir to use others):
@@ -303,6 +307,8 @@ def duet_imagine_r2r() -> Experiment:
                                           A missing store file is a DataError naming it.
     Hardware: one GPU (batch 8), or a mesh of 2, 4 or 8 devices with the batch split over them.
     Runtime:  100k iterations; not measured (no real features or GPU on the project machines).
+              A quick try: iters=N with settings.eval_episodes=M (validate on the eval split's first M
+              episodes, file order: not the split's score; default None, the whole split).
     Expected: the original's run reports val_unseen SR 71.90 / SPL 60.41 (the released checkpoint,
               iteration 44000 of stage 2: SR 72.12 / SPL 60.48); the best checkpoint is kept by
               val_unseen SR + SPL.
@@ -375,7 +381,7 @@ def _duet_setup(experiment: Experiment) -> Setup:
         loss_fn=task.loss_fn,
         data=task.batches("train", s["train_imaginations"]),
         init_params=params,
-        eval_fn=task.eval_fn(str(s["eval_split"]), s["eval_imaginations"]),
+        eval_fn=task.eval_fn(str(s["eval_split"]), s["eval_imaginations"], limit=s["eval_episodes"]),
         device_inputs=task.env,
         model_meta={"model": "duet", "config": json.loads(cfg.to_json())},
     )
@@ -783,6 +789,8 @@ def hamt_imagine_r2r() -> Experiment:
               embedding it lacks start from N(0, 0.02); the iteration count restarts at 0, as the original.
     Hardware: one GPU (batch 8), or a mesh of 2, 4 or 8 devices with the batch split over them.
     Runtime:  100k iterations; not measured (no real features or GPU on the project machines).
+              A quick try: iters=N with settings.eval_episodes=M (validate on the eval split's first M
+              episodes, file order: not the split's score; default None, the whole split).
     Expected: the released checkpoint (iteration 32000, stage 2) logs val_unseen SR 67.26 / SPL 62.01
               (val_seen 77.06 / 73.59); the best checkpoint is kept by val_unseen SR + SPL.
     Schedule: scripts/run_r2r.sh of VLN-Imagine's HAMT: lr 1e-5 in 2000-iteration chunks (stage 1 =
@@ -859,7 +867,8 @@ def _hamt_r2r_setup(experiment: Experiment) -> Setup:
     params, _ = HT.imagine_params_from_base(jax.random.PRNGKey(experiment.train.seed), cfg, base)
     return Setup(loss_fn=task.loss_fn_for(s["train_imaginations"]), data=task.batches("train", s["train_imaginations"]),
                  init_params=params,
-                 eval_fn=task.eval_fn(str(s["eval_split"]), s["eval_imaginations"]), device_inputs=task.env,
+                 eval_fn=task.eval_fn(str(s["eval_split"]), s["eval_imaginations"], limit=s["eval_episodes"]),
+                 device_inputs=task.env,
                  model_meta={"model": "hamt", "config": dc.asdict(cfg), "agent": dc.asdict(agent)})
 
 

@@ -136,15 +136,16 @@ def _same_shape_runs(groups: list[list], buckets: BT.BucketConfig):
 
 
 def score_records(evaluators, records: list[dict], split: str, imaginations: str = "normal", *,
-                  reverie: bool = False):
+                  reverie: bool = False, require_all: bool = True):
     """(summary, EvalResult) of prediction records on ``split`` with the task's evaluator (the original's
-    metrics, x100); REVERIE's summary gains NE (the official eval_release.py nav_error, which DUET omits)."""
+    metrics, x100); REVERIE's summary gains NE (the official eval_release.py nav_error, which DUET omits).
+    require_all=False scores the records given (a validation on the split's first episodes only)."""
     from imaginejax.eval.evaluator import parse_predictions
 
     if split not in evaluators:
         raise ConfigError(f"split {split!r} has no ground truth to score (scored splits: {sorted(evaluators)})")
     preds = parse_predictions(records, source=f"{split} predictions ({imaginations} imaginations)")
-    result = evaluators[split].evaluate(preds)
+    result = evaluators[split].evaluate(preds, require_all=require_all)
     summary = dict(result.summary)
     if reverie:
         summary["nav_error"] = float(np.mean(result.per_episode["nav_error"]))
@@ -162,3 +163,16 @@ def reads_flags(data_dir, split: str, imagination_files) -> bool:
     (a base model) only when the flags file exists, so a split the flags were never made for (test)
     still runs while every other split keeps the FG-R2R episode order it trains and evaluates in."""
     return imagination_files is not None or os.path.exists(layout.imagine_flags(data_dir, split))
+
+
+def first_episodes(task, split: str, limit: int | None):
+    """``task`` (a DuetTask or HamtTask) with ``split`` cut to its first ``limit`` episodes in file order, for
+    a quick validation (`settings.eval_episodes`); ``limit`` None: the task itself. Its score is not the
+    whole split's."""
+    if limit is None:
+        return task
+    if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+        raise ConfigError(f"eval_episodes: {limit!r} is not a positive integer (None: every episode)")
+    if split not in task.episodes:
+        raise ConfigError(f"split {split!r} is not loaded (loaded: {sorted(task.episodes)})")
+    return dataclasses.replace(task, episodes={**task.episodes, split: list(task.episodes[split][:limit])})

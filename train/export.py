@@ -40,9 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="for a run workdir: best (highest validation score) | latest | an iteration number")
     p.add_argument("--out", required=True, metavar="FILE", help="the checkpoint file to write (e.g. best_val_unseen)")
     p.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
-    p.add_argument("--member", type=int, default=None, help="for a sweep run: the member to export (0-based)")
+    p.add_argument("--member", type=int, default=None, help="for a sweep run: the member to export (0-based; required for a sweep run, refused otherwise)")
     p.add_argument("--num-heads", type=int, default=None,
-                   help="for an original checkpoint file: attention heads (None: a config.json beside it, "
+                   help="for an original checkpoint file: attention heads (default: a config.json beside it, "
                         "else hidden / 64)")
     p.add_argument("--no-critic", action="store_true",
                    help="write no critic when the source has none (the original load() then refuses the file)")

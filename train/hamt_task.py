@@ -43,7 +43,7 @@ from imaginejax.errors import ConfigError
 from imaginejax.models import hamt
 from imaginejax.optim.three_stage import ThreeStageConfig
 from train.duet_task import IMAGINATION_MODES, goal_only, wrong_imaginations
-from train.evaluation import has_ground_truth, predict_episodes, reads_flags, score_records
+from train.evaluation import first_episodes, has_ground_truth, predict_episodes, reads_flags, score_records
 from train.loop import BucketedBatches
 
 # The parts VLN-Imagine adds to HAMT: the only leaves a base HAMT checkpoint may lack.
@@ -376,18 +376,22 @@ class HamtTask:
         return (records, stats) if with_stats else records
 
     def evaluate(self, params, split: str, imaginations: str = "normal", *, mesh=None,
-                 progress: bool = False) -> dict[str, float]:
-        records = self.predict(params, split, imaginations, mesh=mesh, progress=progress)
-        return self.score(records, split, imaginations)[0]
+                 progress: bool = False, limit: int | None = None) -> dict[str, float]:
+        """The split's metrics; ``limit``: on its first ``limit`` episodes only (file order)."""
+        records = first_episodes(self, split, limit).predict(params, split, imaginations, mesh=mesh, progress=progress)
+        return self.score(records, split, imaginations, require_all=limit is None)[0]
 
-    def score(self, records, split: str, imaginations: str = "normal"):
+    def score(self, records, split: str, imaginations: str = "normal", *, require_all: bool = True):
         """(summary, EvalResult) of HAMT-format records on ``split`` (the original's metrics, x100)."""
-        return score_records(self.evaluators, records, split, imaginations)
+        return score_records(self.evaluators, records, split, imaginations, require_all=require_all)
 
-    def eval_fn(self, split: str = "val_unseen", imaginations: str = "normal"):
-        """For train.loop.train: validation on `split` every eval_every iterations, over the run's mesh."""
+    def eval_fn(self, split: str = "val_unseen", imaginations: str = "normal", *, limit: int | None = None):
+        """For train.loop.train: validation on `split` every eval_every iterations, over the run's mesh;
+        ``limit``: on the split's first ``limit`` episodes only (a quick check; not the split's score)."""
+        first_episodes(self, split, limit)  # a bad limit is refused now, not at the first validation
+
         def fn(params, iteration, *, mesh=None, progress=False):
-            return {split: self.evaluate(params, split, imaginations, mesh=mesh, progress=progress)}
+            return {split: self.evaluate(params, split, imaginations, mesh=mesh, progress=progress, limit=limit)}
         return fn
 
 
