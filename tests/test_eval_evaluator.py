@@ -184,6 +184,22 @@ def test_unknown_scan_in_ground_truth(tmp_path, eval_dir):
         R2REvaluator.from_data_dir(tmp_path, "val_seen")
 
 
+def test_a_split_of_your_own_is_scored_like_a_public_one(tmp_path, eval_dir, r2r):
+    """New instructions in DATA/R2R/R2R_<name>.json (README "Real data" (c)) are a split like val_unseen;
+    a name that is no file-name part, or a file that is not there, is one DataError naming it."""
+    (tmp_path / "R2R").mkdir()
+    (tmp_path / "R2R" / "R2R_my-new.split_1.json").write_text((eval_dir / "R2R" / "R2R_val_unseen.json").read_text())
+    os.symlink(eval_dir / "connectivity", tmp_path / "connectivity")
+    mine = R2REvaluator.from_data_dir(tmp_path, "my-new.split_1")
+    preds = shortest_path_predictions(r2r)
+    assert mine.evaluate(preds).summary == r2r.evaluate(preds).summary
+    for bad in ("../val_unseen", "a/b", "", ".hidden"):
+        with pytest.raises(DataError, match="a split name is a file-name part"):
+            load_r2r_ground_truth(tmp_path, bad)
+    with pytest.raises(DataError, match=r"R2R annotation file not found: .*R2R_val_new\.json"):
+        load_r2r_ground_truth(tmp_path, "val_new")
+
+
 # ---------------------------------------------------------------------------------------------
 # CLI
 

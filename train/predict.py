@@ -68,7 +68,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--og-head", default=None, help="REVERIE: a separate og_head state dict merged into the checkpoint")
     p.add_argument("--task", choices=("r2r", "reverie"), default=None,
                    help="default: the checkpoint's (reverie when the model has object tokens)")
-    p.add_argument("--split", required=True, help="train, val_seen, val_unseen or test")
+    p.add_argument("--split", required=True,
+                   help="train, val_seen, val_unseen, test, or a split of your own in the same layout (R2R: "
+                        "DATA/R2R/R2R_SPLIT.json and its FG-R2R, flags, noun-phrase and imagination files)")
     p.add_argument("--data-dir", required=True, help="folder laid out like the public data")
     p.add_argument("--view-features", default=None, help="view-feature HDF5 (default: the official name under DATA/features/)")
     p.add_argument("--imaginations", default=None, help="imagination HDF5 of the split (default: the official name)")

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numbers
 import os
+import re
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping, Sequence
 
@@ -27,6 +28,7 @@ from imaginejax.jsonio import read_json, write_json_atomic  # noqa: F401  (re-ex
 from imaginejax.eval import metrics as M
 
 R2R_SPLITS = ("train", "val_seen", "val_unseen", "test")
+_SPLIT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 REVERIE_SPLITS = ("train", "val_seen", "val_unseen", "test")
 R2R_INSTRUCTIONS_PER_PATH = 3  # the official Evaluation builds '%d_%d' % (path_id, i) for i in range(3)
 
@@ -74,8 +76,11 @@ def _heading(source, k, item) -> float:
 
 
 def r2r_annotation_file(data_dir, split: str) -> str:
-    if split not in R2R_SPLITS:
-        raise DataError(f"unknown R2R split {split!r}; expected one of {R2R_SPLITS}")
+    """DATA/R2R/R2R_{split}.json: a public split (R2R_SPLITS) or one of your own in the same layout (new
+    instructions); a missing file is a DataError naming it when it is read."""
+    if not isinstance(split, str) or not _SPLIT_NAME.fullmatch(split):
+        raise DataError(f"R2R split {split!r}: a split name is a file-name part (letters, digits, '_', '.', '-'), "
+                        f"e.g. one of {R2R_SPLITS}")
     return os.path.join(os.fspath(data_dir), "R2R", f"R2R_{split}.json")
 
 
