@@ -48,6 +48,25 @@ def test_expected_ids(r2r_setup, reverie_setup):
     assert len(rev) == 95 and all(i.count("_") == 2 for i in rev)  # <path_id>_<objId>_<j>
 
 
+def test_a_split_of_your_own_expects_the_instructions_it_has(tmp_path, eval_dir):
+    """New instructions without ground truth (README "Real data" (c)): a path with 2 instructions expects
+    2 ids (the public test split has 3 everywhere, so its 4,173 ids are unchanged); none is refused."""
+    import os
+
+    recs = json.loads((eval_dir / "R2R" / "R2R_val_unseen.json").read_text())[:2]
+    for r in recs:
+        r["path"], r["instructions"] = r["path"][:1], r["instructions"][:2]
+    (tmp_path / "R2R").mkdir()
+    (tmp_path / "R2R" / "R2R_mine.json").write_text(json.dumps(recs))
+    os.symlink(eval_dir / "connectivity", tmp_path / "connectivity")
+    episodes = load_submission_episodes(tmp_path, "r2r", "mine")
+    assert sorted(episodes) == sorted(f"{r['path_id']}_{j}" for r in recs for j in (0, 1))
+    recs[0]["instructions"] = []
+    (tmp_path / "R2R" / "R2R_mine.json").write_text(json.dumps(recs))
+    with pytest.raises(DataError, match="record 0: needs a non-empty 'instructions' list"):
+        load_submission_episodes(tmp_path, "r2r", "mine")
+
+
 def test_r2r_roundtrip(tmp_path, eval_dir, r2r_setup):
     ev, episodes, duet = r2r_setup
     src = tmp_path / "duet.json"

@@ -54,7 +54,12 @@ def load_submission_episodes(data_dir, task: str, split: str, *, version: str = 
         if task == "r2r":
             if not isinstance(item.get("path_id"), int):
                 raise DataError(f"{source}: record {k}: 'path_id' must be an int")
-            ids = [f"{item['path_id']}_{j}" for j in range(R2R_INSTRUCTIONS_PER_PATH)]
+            instructions = item.get("instructions")
+            if not isinstance(instructions, list) or not instructions:
+                raise DataError(f"{source}: record {k}: needs a non-empty 'instructions' list")
+            # the leaderboard's '%d_%d' % (path_id, j), j < 3: every public test path has 3 instructions; a
+            # split of your own may have fewer (the episodes predict runs: the first 3 of each path)
+            ids = [f"{item['path_id']}_{j}" for j in range(min(len(instructions), R2R_INSTRUCTIONS_PER_PATH))]
         else:
             item_id = item.get("id")
             instructions = item.get("instructions")

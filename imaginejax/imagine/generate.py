@@ -237,10 +237,18 @@ def read_manifests(out_dir: str | Path, *, ignore_torn_tail: bool = True) -> dic
     return records
 
 
-def load_pipeline(model_dir: str | Path, *, device: str = "auto", dtype: str = "auto"):
-    """Any diffusers text-to-image pipeline from a local directory (never downloads)."""
+def load_pipeline(model_dir: str | Path, *, device: str = "auto", dtype: str = "auto", progress: bool = True):
+    """Any diffusers text-to-image pipeline from a local directory (never downloads). progress=False also
+    silences diffusers' / transformers' loading bars (process-wide switches)."""
     import torch
     from diffusers import DiffusionPipeline
+
+    if not progress:
+        import diffusers.utils.logging
+        import transformers.utils.logging
+
+        diffusers.utils.logging.disable_progress_bar()
+        transformers.utils.logging.disable_progress_bar()
 
     model_dir = Path(model_dir)
     if not model_dir.is_dir():
@@ -290,7 +298,7 @@ def generate_imaginations(items: list[ImaginationItem], out_dir: str | Path, *, 
     out_dir = Path(out_dir)
     model_dir = Path(model_dir)
     if pipeline is None:
-        pipeline = load_pipeline(model_dir, device=config.device, dtype=config.dtype)
+        pipeline = load_pipeline(model_dir, device=config.device, dtype=config.dtype, progress=progress)
     model_id, model_hash = model_fingerprint(model_dir)
     # the compute dtype changes the pixels, so it is part of the recorded settings
     dtype = str(getattr(pipeline, "dtype", "unknown")).replace("torch.", "")
