@@ -463,7 +463,7 @@ def paper_training_agent(su, args):
     unrolled step loop (training rollouts only) and the teacher plan over the run's episodes, as
     DuetTask.with_teacher_plan plans over the train split; a field set by --agent-set is kept."""
     from imaginejax.agents import duet_agent as A
-    from train.configs import duet_imagine_r2r
+    from imaginejax.train.configs import duet_imagine_r2r
 
     settings = duet_imagine_r2r().settings
     given = {kv.split("=", 1)[0].strip() for kv in args.agent_set or ()}
@@ -516,7 +516,7 @@ def run_train(spec: RunSpec, args, clock) -> dict:
         if dtype != "float32":
             # as train/loop.make_train_step: params and the batch's floating leaves cast, float32 master
             # weights, gradients and optimizer (the cast's transpose returns float32 gradients)
-            from train.loop import COMPUTE_DTYPES, cast_floating
+            from imaginejax.train.loop import COMPUTE_DTYPES, cast_floating
 
             params, batch = cast_floating(params, COMPUTE_DTYPES[dtype]), cast_floating(batch, COMPUTE_DTYPES[dtype])
         out = A.rollout(params, batch, rng, env=env, model_config=cfg, agent_config=agent, mode="teacher",

@@ -4,7 +4,7 @@ A script, not a test (about 10 to 20 minutes per batch size on 2 cores). It
 
 1. writes a full-size DUET-Imagine (`DuetConfig()`: 768 hidden, 9 language / 2 panorama / 4 cross layers,
    imagination MLP) with random weights (`imaginejax.models.duet.init_duet`, seeded) in the original
-   PyTorch layout (`checkpoints_convert.duet.export_duet_checkpoint`);
+   PyTorch layout (`imaginejax.checkpoints_convert.duet.export_duet_checkpoint`);
 2. runs `imaginejax predict --checkpoint CKPT --task r2r --split val_unseen --data-dir DATA --batch-size B
    --out OUT_B` as a subprocess for every batch size B, one after the other, and measures the child's wall
    time and peak RSS (`os.wait4`'s rusage of that child: ru_maxrss, exact, the jemalloc re-exec included);
@@ -70,7 +70,7 @@ def write_checkpoint(path: Path, seed: int, size: str = "full") -> dict:
     `Seq2SeqAgent.save` layout."""
     import jax
 
-    from checkpoints_convert.duet import export_duet_checkpoint
+    from imaginejax.checkpoints_convert.duet import export_duet_checkpoint
     from imaginejax.models.duet import init_duet
 
     cfg = checkpoint_config(size)

@@ -1,4 +1,4 @@
-"""`python -m checkpoints_convert` (also the `imaginejax-convert` console script).
+"""`python -m imaginejax.checkpoints_convert` (also the `imaginejax-convert` console script).
 
   import        original PyTorch DUET / HAMT checkpoint -> imaginejax model dir (Orbax + config.json)
   export        imaginejax model dir -> original PyTorch layout (loadable by the original code)
@@ -19,14 +19,14 @@ from imaginejax.errors import ImagineJaxError
 def _detect_model(path: pathlib.Path, forced: str | None, loaded) -> str:
     if forced:
         return forced
-    from checkpoints_convert import torch_io
+    from imaginejax.checkpoints_convert import torch_io
 
     sd = torch_io.split_agent_checkpoint(loaded, path=path)["vln_bert"]
     return torch_io.detect_model(sd, where=str(path))
 
 
 def cmd_import(args) -> int:
-    from checkpoints_convert import torch_io
+    from imaginejax.checkpoints_convert import torch_io
     from imaginejax.checkpoint import save_model, tree_to_numpy
 
     src = pathlib.Path(args.checkpoint)
@@ -34,12 +34,12 @@ def cmd_import(args) -> int:
     loaded = torch_io.load_torch_file(src)
     model = _detect_model(src, args.model, loaded)
     if model == "duet":
-        from checkpoints_convert.duet import import_duet_checkpoint
+        from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
 
         params, critic, config = import_duet_checkpoint(src, num_heads=args.num_heads, og_head_path=args.og_head,
                                                         loaded=loaded)
     else:
-        from checkpoints_convert.hamt import import_hamt_checkpoint
+        from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint
 
         params, critic, config = import_hamt_checkpoint(src, num_heads=args.num_heads, loaded=loaded)
     from imaginejax.locking import output_lock
@@ -63,12 +63,12 @@ def cmd_export(args) -> int:
 
     params, critic, meta = load_model(args.model_dir)
     if meta["model"] == "duet":
-        from checkpoints_convert.duet import export_duet_checkpoint
+        from imaginejax.checkpoints_convert.duet import export_duet_checkpoint
         from imaginejax.models.duet import DuetConfig
 
         export_duet_checkpoint(args.out, params, DuetConfig.from_dict(meta["config"]), critic)
     elif meta["model"] == "hamt":
-        from checkpoints_convert import hamt
+        from imaginejax.checkpoints_convert import hamt
 
         hamt.export_hamt_checkpoint(params, critic, hamt.config_from_dict(meta["config"]), args.out)
     else:
@@ -78,8 +78,8 @@ def cmd_export(args) -> int:
 
 
 def cmd_check_fixture(args) -> int:
-    from checkpoints_convert.duet_fixture import is_duet_fixture, replay_duet_fixture
-    from checkpoints_convert.hamt_fixture import is_hamt_fixture, replay_hamt_fixture, replay_hamt_rollouts
+    from imaginejax.checkpoints_convert.duet_fixture import is_duet_fixture, replay_duet_fixture
+    from imaginejax.checkpoints_convert.hamt_fixture import is_hamt_fixture, replay_hamt_fixture, replay_hamt_rollouts
 
     d = pathlib.Path(args.fixture_dir)
     t0 = time.time()
@@ -104,7 +104,7 @@ def cmd_check_fixture(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from imaginejax.cli import HelpFormatter
 
-    p = argparse.ArgumentParser(prog="python -m checkpoints_convert", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m imaginejax.checkpoints_convert", description=__doc__,
                                 formatter_class=HelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
 

@@ -14,8 +14,8 @@ from typing import Mapping
 
 import numpy as np
 
-from checkpoints_convert import table as T
-from checkpoints_convert import torch_io
+from imaginejax.checkpoints_convert import table as T
+from imaginejax.checkpoints_convert import torch_io
 from imaginejax.errors import CheckpointError
 from imaginejax.models.duet import DuetConfig
 

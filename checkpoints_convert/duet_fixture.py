@@ -21,8 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from checkpoints_convert.compare import Comparison, compare
-from checkpoints_convert.duet import import_duet_checkpoint
+from imaginejax.checkpoints_convert.compare import Comparison, compare
+from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
 from imaginejax.errors import CheckpointError, DataError
 from imaginejax.models import duet, imagination
 

@@ -22,8 +22,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from checkpoints_convert import table as T
-from checkpoints_convert import torch_io
+from imaginejax.checkpoints_convert import table as T
+from imaginejax.checkpoints_convert import torch_io
 from imaginejax.errors import CheckpointError, ConfigError
 from imaginejax.models.hamt import HAMTConfig
 

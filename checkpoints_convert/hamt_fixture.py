@@ -22,9 +22,9 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from checkpoints_convert.compare import Comparison, compare
-from checkpoints_convert.duet_fixture import start_heading_flag
-from checkpoints_convert.hamt import import_hamt_checkpoint, load_config_json
+from imaginejax.checkpoints_convert.compare import Comparison, compare
+from imaginejax.checkpoints_convert.duet_fixture import start_heading_flag
+from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint, load_config_json
 from imaginejax.errors import DataError
 from imaginejax.models import hamt
 from imaginejax.models.imagination import COSINE_WEIGHT

@@ -19,11 +19,11 @@ SUBCOMMANDS = {
     "submission": "imaginejax.eval.cli_submission",
     "imagine": "imaginejax.imagine.cli",
     "analyze": "imaginejax.analysis.cli",
-    "train": "train.cli",
-    "predict": "train.predict",
-    "export": "train.export",
+    "train": "imaginejax.train.cli",
+    "predict": "imaginejax.train.predict",
+    "export": "imaginejax.train.export",
     "data": "imaginejax.data.cli",
-    "demo": "train.demo",
+    "demo": "imaginejax.train.demo",
     "show": "imaginejax.viz.cli",
 }
 

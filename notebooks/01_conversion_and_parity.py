@@ -18,8 +18,8 @@
 # PyTorch layout (`state_dict.pt`, random seeded weights, hidden 64, 4 heads) and every model call of four
 # rollouts run by the ORIGINAL code (`inputs_outputs.npz`). Here we
 #
-# 1. convert the checkpoint into imaginejax params (`checkpoints_convert.duet.import_duet_checkpoint`),
-# 2. replay every recorded call through the JAX functions (`checkpoints_convert.duet_fixture.replay_duet_fixture`),
+# 1. convert the checkpoint into imaginejax params (`imaginejax.checkpoints_convert.duet.import_duet_checkpoint`),
+# 2. replay every recorded call through the JAX functions (`imaginejax.checkpoints_convert.duet_fixture.replay_duet_fixture`),
 # 3. tabulate the differences and plot the largest |diff| per call type.
 #
 # The project's tolerance is 1e-4 in float32, with masks and -inf patterns exact.
@@ -56,7 +56,7 @@ import json
 
 import jax
 
-from checkpoints_convert.duet import import_duet_checkpoint
+from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
 
 heads = json.loads((FIXTURE / "config.json").read_text())["num_attention_heads"]
 params, critic, config = import_duet_checkpoint(FIXTURE / "state_dict.pt", num_heads=heads)
@@ -71,8 +71,8 @@ for group in sorted(params):
 # ## Replay every recorded call
 
 # %%
-from checkpoints_convert.compare import ATOL
-from checkpoints_convert.duet_fixture import replay_duet_fixture
+from imaginejax.checkpoints_convert.compare import ATOL
+from imaginejax.checkpoints_convert.duet_fixture import replay_duet_fixture
 
 results = replay_duet_fixture(FIXTURE, num_heads=heads)
 print(f"{len(results)} compared arrays, {sum(r.ok for r in results)} within {ATOL:g}")

@@ -97,7 +97,7 @@ plt.show()
 import jax
 import jax.numpy as jnp
 
-from checkpoints_convert.duet import import_duet_checkpoint
+from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
 from imaginejax.agents import batching, duet_agent
 from imaginejax.data.r2r import Episode
 from imaginejax.env import environment

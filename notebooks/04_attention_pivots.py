@@ -57,7 +57,7 @@ def repo_root() -> pathlib.Path:
 ROOT = repo_root()
 FIXTURE = ROOT / "tests" / "data" / "reference" / "duet_tiny"
 
-from checkpoints_convert.duet import import_duet_checkpoint
+from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
 from imaginejax.analysis import attention, recorded
 
 heads = json.loads((FIXTURE / "config.json").read_text())["num_attention_heads"]

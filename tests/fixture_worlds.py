@@ -3,7 +3,7 @@
 duet_tiny: its two Matterport scans (tests/data/connectivity) with the mock simulator's candidate order
 (by viewpoint id), the view-feature table rebuilt from the recorded panoramas, and its three episodes
 with their imaginations and noun phrases (the fixture's own instr_encoding, not re-tokenized).
-hamt_tiny: its synthetic world with the explicit candidate tables (checkpoints_convert.hamt_fixture)
+hamt_tiny: its synthetic world with the explicit candidate tables (imaginejax.checkpoints_convert.hamt_fixture)
 and its three episodes as :class:`Episode` records, so any batching path can run them.
 """
 from __future__ import annotations

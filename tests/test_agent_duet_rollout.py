@@ -23,8 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from checkpoints_convert.duet import import_duet_checkpoint
-from checkpoints_convert.duet_fixture import fixture_start_heading
+from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
+from imaginejax.checkpoints_convert.duet_fixture import fixture_start_heading
 from fixture_worlds import duet_tiny_episodes, rebuild_view_table
 from imaginejax.agents import batching as BT
 from imaginejax.agents import duet_agent as A

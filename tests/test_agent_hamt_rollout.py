@@ -12,9 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from checkpoints_convert import hamt_fixture as F
-from checkpoints_convert.compare import ATOL
-from checkpoints_convert.hamt import import_hamt_checkpoint, load_config_json
+from imaginejax.checkpoints_convert import hamt_fixture as F
+from imaginejax.checkpoints_convert.compare import ATOL
+from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint, load_config_json
 from imaginejax.agents import hamt_agent as HA
 from imaginejax.errors import ConfigError, DataError
 from imaginejax.eval.metrics import dtw_scores

@@ -198,7 +198,7 @@ def test_spans_referents_and_visibility():
 @pytest.fixture(scope="module")
 def duet_tiny(reference_dir):
     pytest.importorskip("torch")
-    from checkpoints_convert.duet import import_duet_checkpoint
+    from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
 
     d = reference_dir / "duet_tiny"
     params, _, config = import_duet_checkpoint(d / "state_dict.pt", num_heads=4)

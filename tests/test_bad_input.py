@@ -42,7 +42,7 @@ import numpy as np
 import pytest
 import torch
 
-from checkpoints_convert.__main__ import main as convert_main
+from imaginejax.checkpoints_convert.__main__ import main as convert_main
 from imaginejax import atomic, cli
 from imaginejax.data import sample_world
 from imaginejax.data.sample_world import load_sample_world

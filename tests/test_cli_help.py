@@ -1,10 +1,10 @@
-"""Every `imaginejax` and `python -m checkpoints_convert` sub-command's --help has a description, a help
+"""Every `imaginejax` and `python -m imaginejax.checkpoints_convert` sub-command's --help has a description, a help
 text for every option, and shows the defaults (imaginejax.cli.HelpFormatter)."""
 import argparse
 
 import pytest
 
-from checkpoints_convert.__main__ import build_parser as convert_parser
+from imaginejax.checkpoints_convert.__main__ import build_parser as convert_parser
 from imaginejax.cli import build_parser
 
 

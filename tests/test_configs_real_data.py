@@ -21,9 +21,9 @@ import pytest
 
 from imaginejax.data.sample_world import load_sample_world
 from imaginejax.errors import ConfigError, DataError
-from train import configs
-from train import hamt_task as HT
-from train.duet_task import DuetTask
+from imaginejax.train import configs
+from imaginejax.train import hamt_task as HT
+from imaginejax.train.duet_task import DuetTask
 
 
 # ----------------------------------------------------------------------------- refusals (no data read)
@@ -171,7 +171,7 @@ def recorded(monkeypatch):
     monkeypatch.setattr(DuetTask, "from_data_dir", builder("task"))
     monkeypatch.setattr(DuetTask, "from_reverie_data_dir", builder("task"))
     monkeypatch.setattr(HT.HamtTask, "from_data_dir", builder("task"))
-    monkeypatch.setattr("train.loop.initial_params", lambda *a, **k: ({}, []))
+    monkeypatch.setattr("imaginejax.train.loop.initial_params", lambda *a, **k: ({}, []))
     monkeypatch.setattr(HT, "imagine_params_from_base", lambda *a, **k: ({}, []))
     return events
 
@@ -219,7 +219,7 @@ DUET_CASES = [
 @pytest.mark.parametrize("overrides, model_fields, agent_fields, train_mode, eval_mode", DUET_CASES)
 def test_duet_r2r_ablations_reach_the_task_after_the_data_check(world, recorded, overrides, model_fields,
                                                                  agent_fields, train_mode, eval_mode):
-    from train.demo import bundled_base_checkpoint
+    from imaginejax.train.demo import bundled_base_checkpoint
 
     setup = _run(D, _r2r_overrides(world, bundled_base_checkpoint()) + overrides)
     imaginations, noun_phrases = _r2r_files(world)
@@ -274,9 +274,9 @@ def test_hamt_r2r_ablations_reach_the_task_after_the_data_check(world, recorded,
 def reverie_checkpoint(world, tmp_path_factory):
     """A REVERIE DUET (object head, no imagination parts) in the original layout; only its shapes
     matter here, so constant weights of init_duet's shapes (tracing only: eager init takes 30 s)."""
-    from checkpoints_convert.duet import export_duet_checkpoint
+    from imaginejax.checkpoints_convert.duet import export_duet_checkpoint
     from imaginejax.models import duet
-    from train.duet_task import tiny_model_config
+    from imaginejax.train.duet_task import tiny_model_config
 
     cfg = dataclasses.replace(tiny_model_config(world.feat_dim, obj_feat_size=world.feat_dim), use_imagination=False)
     shapes = jax.eval_shape(lambda r: duet.init_duet(r, cfg), jax.random.PRNGKey(1))
@@ -320,7 +320,7 @@ def test_duet_reverie_modes_reach_the_task_after_one_data_check_per_version(worl
 
 def test_the_data_check_stops_the_setup_before_the_task(world, tmp_path, monkeypatch):
     """A missing view-feature file is the data check's DataError naming it; the task is never built."""
-    from train.demo import bundled_base_checkpoint
+    from imaginejax.train.demo import bundled_base_checkpoint
 
     built = []
     monkeypatch.setattr(DuetTask, "from_data_dir", staticmethod(lambda *a, **k: built.append(1)))
@@ -373,7 +373,7 @@ def test_train_show_prints_the_docstring_and_the_resolved_values(capsys):
 @pytest.mark.parametrize("name", [D, H])
 def test_eval_episodes_reaches_the_validation(world, recorded, name):
     """settings.eval_episodes=N: the validation runs on the eval split's first N episodes (a quick try)."""
-    from train.demo import bundled_base_checkpoint
+    from imaginejax.train.demo import bundled_base_checkpoint
 
     checkpoint = bundled_base_checkpoint() if name == D else HT.bundled_base_checkpoint()
     assert configs.get_experiment(name).settings["eval_episodes"] is None

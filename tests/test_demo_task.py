@@ -9,7 +9,7 @@ from imaginejax.agents import duet_agent as A
 from imaginejax.data.sample_world import load_sample_world
 from imaginejax.errors import ConfigError, DataError
 from imaginejax.models import duet
-from train.duet_task import DuetTask, goal_only, tiny_model_config, wrong_imaginations
+from imaginejax.train.duet_task import DuetTask, goal_only, tiny_model_config, wrong_imaginations
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +85,7 @@ def test_evaluation_in_every_mode(task):
 
 def test_first_episodes_and_a_partial_score(task):
     """first_episodes cuts one split (file order), the others kept; a partial score needs require_all=False."""
-    from train.evaluation import first_episodes
+    from imaginejax.train.evaluation import first_episodes
 
     eps = task.episodes["val_unseen"]
     cut = first_episodes(task, "val_unseen", 3)
@@ -105,8 +105,8 @@ def test_first_episodes_and_a_partial_score(task):
 
 def test_paper_config_wiring_on_a_data_dir_with_the_official_layout():
     """duet_imagine_r2r's setup on the sample world, which is laid out like the public data."""
-    from train.configs import get_experiment
-    from train.demo import bundled_base_checkpoint
+    from imaginejax.train.configs import get_experiment
+    from imaginejax.train.demo import bundled_base_checkpoint
 
     world = load_sample_world()
     root = world.root

@@ -19,15 +19,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from checkpoints_convert import duet as conv
-from checkpoints_convert import hamt as hamt_conv
+from imaginejax.checkpoints_convert import duet as conv
+from imaginejax.checkpoints_convert import hamt as hamt_conv
 from imaginejax.agents import batching as BT
 from imaginejax.agents import duet_agent as A
 from imaginejax.data.sample_world import load_sample_world
 from imaginejax.errors import CheckpointError, ConfigError, DataError
 from imaginejax.models import duet, hamt
-from train import configs
-from train.duet_task import DuetTask, tiny_model_config
+from imaginejax.train import configs
+from imaginejax.train.duet_task import DuetTask, tiny_model_config
 
 _context = jax.jit(A.episode_context, static_argnames=("model_config", "agent_config"))
 
@@ -298,7 +298,7 @@ def test_imagination_store_is_a_setting(world, tmp_path):
 def test_r2r_config_picks_the_official_store_folder(world, tmp_path):
     """duet_imagine_r2r on the sample world (the official layout): imagine_features_type=hamt-vit reads
     <imagination_dir>/vit-hamt-imagination-features-v2/, off-the-shelf-vit the other folder."""
-    from train.demo import bundled_base_checkpoint
+    from imaginejax.train.demo import bundled_base_checkpoint
 
     _copy_stores(world, tmp_path / "vit-hamt-imagination-features-v2", 3.0)
     common = [f"settings.data_dir={world.root}", f"settings.view_features={world.view_features_path}",
@@ -375,7 +375,7 @@ def test_new_ablations_train_and_evaluate_from_the_command_line(world, tmp_path,
     it compiling the DAgger step); losses 20.05, 14.04; val_unseen SR 25.0 / SPL 11.75 with null
     imaginations (the base DUET's decisions)."""
     from imaginejax import cli
-    from train.metrics_log import read_records
+    from imaginejax.train.metrics_log import read_records
 
     variant = _copy_stores(world, tmp_path / "store", 0.5)
     workdir = tmp_path / "run"

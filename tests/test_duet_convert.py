@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from checkpoints_convert import duet as conv
-from checkpoints_convert import torch_io
+from imaginejax.checkpoints_convert import duet as conv
+from imaginejax.checkpoints_convert import torch_io
 from imaginejax.errors import CheckpointError
 
 IMAGINATION_TENSORS = {
@@ -190,7 +190,7 @@ def test_unreadable_and_missing_files(tmp_path):
 
 
 def test_cli_import_export_round_trip(reference_dir, tmp_path):
-    from checkpoints_convert.__main__ import main
+    from imaginejax.checkpoints_convert.__main__ import main
 
     src = reference_dir / "duet_tiny" / "state_dict.pt"
     assert main(["import", str(src), "--out", str(tmp_path / "model")]) == 0  # heads from config.json

@@ -5,7 +5,7 @@ import sys
 import numpy as np
 import pytest
 
-from checkpoints_convert.duet_fixture import KEY, replay_duet_fixture
+from imaginejax.checkpoints_convert.duet_fixture import KEY, replay_duet_fixture
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from checkpoints_convert.duet_fixture import fixture_start_heading, start_heading_flag
+from imaginejax.checkpoints_convert.duet_fixture import fixture_start_heading, start_heading_flag
 from imaginejax.env import environment as E
 from imaginejax.env import graphs as G
 from imaginejax.errors import ConfigError, DataError

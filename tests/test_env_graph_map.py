@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from checkpoints_convert.duet_fixture import fixture_start_heading
+from imaginejax.checkpoints_convert.duet_fixture import fixture_start_heading
 from imaginejax.env import graph_map as gm
 from imaginejax.env.graphs import load_graphs, neighbour_candidate, view_elevation, view_heading
 from imaginejax.errors import ConfigError, DataError
@@ -576,7 +576,7 @@ def test_env_and_map_rollout_under_scan_matches_fixture(fixture, env_replays, ta
 def test_closed_loop_argmax_rollout_with_the_model(fixture):
     """The model decides: map inputs (padded to N_MAX) -> duet.navigate with the fixture weights ->
     argmax -> the map's move / stop jump. The argmax run's fused logits and trajectories come back."""
-    from checkpoints_convert.duet import import_duet_checkpoint
+    from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
     from imaginejax.models import duet
 
     episodes, arrays, graphs = fixture

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from checkpoints_convert import duet as duet_conv
-from checkpoints_convert import hamt as hamt_conv
-from checkpoints_convert import table as T
+from imaginejax.checkpoints_convert import duet as duet_conv
+from imaginejax.checkpoints_convert import hamt as hamt_conv
+from imaginejax.checkpoints_convert import table as T
 from imaginejax.errors import CheckpointError, ConfigError
 from imaginejax.models.duet import DuetConfig
 from imaginejax.models.hamt import HAMTConfig
-from train.agent_checkpoint import load_agent
-from train.export import export_agent
+from imaginejax.train.agent_checkpoint import load_agent
+from imaginejax.train.export import export_agent
 
 DUET = dict(hidden_size=32, num_attention_heads=2, intermediate_size=48, num_l_layers=1, num_pano_layers=1,
             num_x_layers=1, vocab_size=50, max_position_embeddings=40, image_feat_size=16, max_action_steps=9,
@@ -54,8 +54,8 @@ def write_run(workdir, model, config, iterations, *, scores=None, settings=None)
     import jax.numpy as jnp
     import optax
 
-    from train.checkpointing import TrainCheckpoints, flat_metrics
-    from train.loop import TrainState
+    from imaginejax.train.checkpointing import TrainCheckpoints, flat_metrics
+    from imaginejax.train.loop import TrainState
 
     scores = scores or {}
     ckpts = TrainCheckpoints(workdir / "checkpoints", keep_latest=len(iterations), keep_best=1, async_save=False)
@@ -158,8 +158,8 @@ def test_sweep_run_needs_a_member(tmp_path):
     import jax.numpy as jnp
     import optax
 
-    from train.checkpointing import TrainCheckpoints
-    from train.loop import TrainState
+    from imaginejax.train.checkpointing import TrainCheckpoints
+    from imaginejax.train.loop import TrainState
 
     model, config = FAMILIES["duet_imagine"]
     members = [agent_params(model, config, seed)[0] for seed in (10, 11)]
@@ -180,7 +180,7 @@ def test_sweep_run_needs_a_member(tmp_path):
 
 def test_cli_export_and_converter_import(hamt_run, tmp_path, capsys):
     """`imaginejax export RUN_DIR` -> `checkpoints_convert import` -> the model folder loads as the run."""
-    from checkpoints_convert.__main__ import main as convert_main
+    from imaginejax.checkpoints_convert.__main__ import main as convert_main
     from imaginejax.cli import main
 
     d, written = hamt_run
@@ -204,7 +204,7 @@ def test_cli_export_and_converter_import(hamt_run, tmp_path, capsys):
 
 def test_overwrite_replaces_the_whole_model_folder(reference_dir, tmp_path):
     """A model folder re-imported from a checkpoint without critic keeps no stale critic/."""
-    from checkpoints_convert.__main__ import main as convert_main
+    from imaginejax.checkpoints_convert.__main__ import main as convert_main
 
     src = tmp_path / "fx"
     src.mkdir()

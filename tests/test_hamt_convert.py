@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from checkpoints_convert import hamt as conv
-from checkpoints_convert import table as T
-from checkpoints_convert import torch_io
+from imaginejax.checkpoints_convert import hamt as conv
+from imaginejax.checkpoints_convert import table as T
+from imaginejax.checkpoints_convert import torch_io
 from imaginejax.errors import CheckpointError, ConfigError
 from imaginejax.models import hamt
 

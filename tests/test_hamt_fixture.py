@@ -6,9 +6,9 @@ import shutil
 import numpy as np
 import pytest
 
-from checkpoints_convert.compare import ATOL
-from checkpoints_convert.hamt import import_hamt_checkpoint
-from checkpoints_convert.hamt_fixture import is_hamt_fixture, replay_hamt_fixture
+from imaginejax.checkpoints_convert.compare import ATOL
+from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint
+from imaginejax.checkpoints_convert.hamt_fixture import is_hamt_fixture, replay_hamt_fixture
 from imaginejax.errors import DataError
 from imaginejax.models import hamt
 

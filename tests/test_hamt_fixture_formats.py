@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from checkpoints_convert.hamt import convert_state_dicts, critic_rules, export_hamt_checkpoint, hamt_rules
-from checkpoints_convert.hamt_fixture import replay_hamt_fixture
+from imaginejax.checkpoints_convert.hamt import convert_state_dicts, critic_rules, export_hamt_checkpoint, hamt_rules
+from imaginejax.checkpoints_convert.hamt_fixture import replay_hamt_fixture
 from imaginejax.models import hamt
 
 JSON_INPUTS = ("sub_instr_segs", "sub_instr_imag_flag", "noun_phrase_segs", "obs_instr_ids")

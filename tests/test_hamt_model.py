@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from checkpoints_convert.hamt import import_hamt_checkpoint
+from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint
 from imaginejax.errors import ConfigError, DataError
 from imaginejax.models import hamt
 

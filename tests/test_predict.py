@@ -15,16 +15,16 @@ import jax
 import numpy as np
 import pytest
 
-from checkpoints_convert.duet import export_duet_checkpoint
-from checkpoints_convert.hamt import export_hamt_checkpoint
+from imaginejax.checkpoints_convert.duet import export_duet_checkpoint
+from imaginejax.checkpoints_convert.hamt import export_hamt_checkpoint
 from imaginejax import cli
 from imaginejax.agents import hamt_agent as H
 from imaginejax.data.features import ImaginationStore, write_h5_atomic
 from imaginejax.data.sample_world import load_sample_world
 from imaginejax.errors import ConfigError
 from imaginejax.models import duet
-from train import hamt_task as HT
-from train.duet_task import DuetTask, tiny_model_config
+from imaginejax.train import hamt_task as HT
+from imaginejax.train.duet_task import DuetTask, tiny_model_config
 
 
 SPLIT = "val_unseen"

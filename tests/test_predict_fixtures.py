@@ -15,18 +15,18 @@ import math
 import numpy as np
 import pytest
 
-from checkpoints_convert.duet_fixture import fixture_start_heading, start_heading_flag
-from checkpoints_convert.hamt import import_hamt_checkpoint, load_config_json
-from checkpoints_convert import hamt_fixture as F
+from imaginejax.checkpoints_convert.duet_fixture import fixture_start_heading, start_heading_flag
+from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint, load_config_json
+from imaginejax.checkpoints_convert import hamt_fixture as F
 from fixture_worlds import duet_tiny_world, hamt_tiny_episodes
 from imaginejax import parallel
 from imaginejax.agents import batching as BT
 from imaginejax.agents import duet_agent as A
 from imaginejax.agents import hamt_agent as H
-from train.agent_checkpoint import load_agent
-from train.duet_task import DuetTask, _buckets
-from train.hamt_task import HamtTask, _text_buckets
-from train.hamt_task import make_env as make_hamt_env
+from imaginejax.train.agent_checkpoint import load_agent
+from imaginejax.train.duet_task import DuetTask, _buckets
+from imaginejax.train.hamt_task import HamtTask, _text_buckets
+from imaginejax.train.hamt_task import make_env as make_hamt_env
 
 
 SPLIT = "fixture"

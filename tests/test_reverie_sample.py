@@ -175,7 +175,7 @@ def test_records_are_unchanged_copies_of_shared_data(world):
 @pytest.fixture(scope="module")
 def reverie_task(world):
     from imaginejax.agents import duet_agent as A
-    from train.duet_task import DuetTask, tiny_model_config
+    from imaginejax.train.duet_task import DuetTask, tiny_model_config
 
     cfg = tiny_model_config(world.feat_dim, obj_feat_size=world.feat_dim)
     return DuetTask.from_sample_world(world, cfg, A.AgentConfig(n_max=48, detach_text=False),
@@ -259,7 +259,7 @@ def test_train_devices_reach_the_base_training(monkeypatch, tmp_path):
     from imaginejax import parallel
     from imaginejax.cli import main
     from imaginejax.models import duet
-    from train import reverie_base
+    from imaginejax.train import reverie_base
 
     def base(task, init, cfg, **kw):
         raise _BaseReached(parallel.data_size(kw["mesh"]))
@@ -273,7 +273,7 @@ def test_train_devices_reach_the_base_training(monkeypatch, tmp_path):
 
 
 def _val_records(workdir):
-    from train.metrics_log import METRICS_FILE, read_records
+    from imaginejax.train.metrics_log import METRICS_FILE, read_records
 
     return [r for r in read_records(workdir / METRICS_FILE) if r.get("split") == "val_seen"]
 
@@ -293,7 +293,7 @@ def test_cli_short_finetune_reports_reverie_metrics(cli_run):
 
 
 def _read_train(workdir):
-    from train.metrics_log import METRICS_FILE, read_records
+    from imaginejax.train.metrics_log import METRICS_FILE, read_records
 
     return [r for r in read_records(workdir / METRICS_FILE) if r.get("split") == "train" and "OG_loss" in r]
 
@@ -317,11 +317,11 @@ def test_real_data_config_wires_on_the_sample_layout(world, tmp_path):
     from random weights."""
     import dataclasses
 
-    from checkpoints_convert.duet import export_duet_checkpoint
+    from imaginejax.checkpoints_convert.duet import export_duet_checkpoint
     from imaginejax.checkpoint import tree_to_numpy
     from imaginejax.models import duet
-    from train.configs import get_experiment
-    from train.duet_task import tiny_model_config
+    from imaginejax.train.configs import get_experiment
+    from imaginejax.train.duet_task import tiny_model_config
 
     cfg = tiny_model_config(world.feat_dim, obj_feat_size=world.feat_dim)
     params = duet.init_duet(jax.random.PRNGKey(1), cfg)

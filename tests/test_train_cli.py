@@ -5,8 +5,8 @@ import pytest
 
 from imaginejax import cli
 from imaginejax.errors import ConfigError
-from train import configs
-from train.metrics_log import read_records
+from imaginejax.train import configs
+from imaginejax.train.metrics_log import read_records
 
 SHORT = ["iters=4", "log_every=2", "eval_every=2", "checkpoint_every=2", "progress=False", "tensorboard=False",
          "num_examples=16", "settings.num_val_examples=8"]

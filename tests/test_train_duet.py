@@ -14,7 +14,7 @@ import jax
 import numpy as np
 import pytest
 
-from train import configs, loop
+from imaginejax.train import configs, loop
 
 ITERS = 2  # stage 1 (base frozen) at iteration 1, stage 3 at 2
 

@@ -1,4 +1,4 @@
-"""HAMT-Imagine finetuning through train.loop on the bundled sample world: parameter groups (every
+"""HAMT-Imagine finetuning through imaginejax.train.loop on the bundled sample world: parameter groups (every
 parameter once, the never-trained ones are exactly those autograd gives no gradient), checkpoint /
 resume of the {VLN-BERT, critic} train state, and a short finetune that raises SR, run once start to end
 and once killed at iteration 12 and resumed, which must end bit-identical to it (one device, one compile).
@@ -19,7 +19,7 @@ from imaginejax.errors import ConfigError
 from imaginejax.models import hamt
 from imaginejax.optim import BASE, CRITIC, IMAGINATION_MLP, IMAGINATION_TYPE_EMBEDDING, group_labels, parameter_names
 from imaginejax.optim.three_stage import _assign
-from train import hamt_task as HT
+from imaginejax.train import hamt_task as HT
 
 FEAT = 64
 
@@ -113,13 +113,13 @@ def test_never_trained_parameters_are_exactly_those_without_a_gradient():
 
 
 # ----------------------------------------------------------------------------------------------------
-# Training through train.loop on the sample world
+# Training through imaginejax.train.loop on the sample world
 #
 # The finetune starts from the untrained HAMT-Imagine (N(0, 0.02) / torch-init weights, as `init_params`)
 # so that a run short enough for a test measurably changes navigation: stage 1 (the first 10%) trains
 # the imagination parts alone, then every group (critic included) trains at 1e-3 (the rate of the base
 # HAMT and DUET of the main job). It is scored on its own training episodes (the original's
-# val_train_seen): the machinery test is that the loss through train.loop teaches the agent, and that a
+# val_train_seen): the machinery test is that the loss through imaginejax.train.loop teaches the agent, and that a
 # run killed half-way and resumed is that run, not a claim about unseen scans (the main job's table is).
 # Both runs are on one device and share one compiled step (the sharded step equals the one-device one:
 # tests/test_train_loop.py checks 1 vs 4 devices, tests/test_train_duet.py trains DUET on 4).
@@ -130,7 +130,7 @@ AGENT = dict(max_action_len=10)  # sample-world paths have at most 7 viewpoints
 
 
 def finetune_config(cfg, **kw):
-    from train import loop
+    from imaginejax.train import loop
 
     opt = HT.hamt_imagine_optimizer(ITERS, 1e-3, cfg, critic_lr=1e-3, stage1_fraction=0.1, stage1_new_multiplier=1.0,
                                     stage2_new_multiplier=1.0, stage2_base_multiplier=1.0, stage3_multiplier=1.0)
@@ -153,7 +153,7 @@ def sample():
 
 def _finetune(sample, workdir, devices, **kw):
     from imaginejax import parallel
-    from train import loop
+    from imaginejax.train import loop
 
     task, init, _ = sample
     return loop.train(finetune_config(task.model_config, **kw.pop("train", {})), loss_fn=task.loss_fn,
@@ -201,7 +201,7 @@ class Stop(Exception):
 # tests/test_train_loop.py::test_four_devices_match_one_device's).
 @pytest.mark.slow
 def test_finetune_killed_and_resumed(sample, uninterrupted, tmp_path):
-    from train.checkpointing import TrainCheckpoints
+    from imaginejax.train.checkpointing import TrainCheckpoints
 
     workdir = tmp_path / "run"
     seen = {}
@@ -241,7 +241,7 @@ def test_paper_config_wiring_on_a_data_dir_with_the_official_layout(tmp_path):
     """hamt_imagine_r2r's setup on the sample world (laid out like the public data), from a base HAMT
     checkpoint in the original layout (here the untrained tiny base, exported)."""
     from imaginejax.data.sample_world import load_sample_world
-    from train.configs import get_experiment
+    from imaginejax.train.configs import get_experiment
 
     world = load_sample_world()
     base_cfg = HT.tiny_hamt_config(world.feat_dim, imagine=False)
@@ -296,7 +296,7 @@ def test_imagination_modes_and_base_task():
 
 
 def test_sample_config_starts_from_the_bundled_base_hamt():
-    from train.configs import get_experiment
+    from imaginejax.train.configs import get_experiment
 
     exp = get_experiment("hamt_imagine_sample", ["iters=4"])
     setup = exp.setup(exp)

@@ -14,9 +14,9 @@ import pytest
 from imaginejax import parallel
 from imaginejax.errors import CheckpointError, ConfigError
 from imaginejax.optim.three_stage import ThreeStageConfig
-from train import loop, toy
-from train.checkpointing import TrainCheckpoints
-from train.metrics_log import Progress, read_records
+from imaginejax.train import loop, toy
+from imaginejax.train.checkpointing import TrainCheckpoints
+from imaginejax.train.metrics_log import Progress, read_records
 
 ITERS = 8
 
@@ -110,7 +110,7 @@ ONE_DEVICE_SCRIPT = textwrap.dedent("""
     import json, sys
     import jax
     from imaginejax.optim.three_stage import ThreeStageConfig
-    from train import loop, toy
+    from imaginejax.train import loop, toy
     assert len(jax.devices()) == 1, jax.devices()
     cfg = loop.TrainConfig(iters={iters}, batch_size=8, optimizer=ThreeStageConfig(iters={iters}, lr=1e-2),
                            log_every=4, checkpoint_every=100, progress=False, tensorboard=False)
@@ -275,7 +275,7 @@ def test_metrics_jsonl_and_tensorboard(data, tmp_path):
 
 def test_progress_rate_and_eta(monkeypatch):
     clock = iter([10.0, 12.0, 14.0])
-    monkeypatch.setattr("train.metrics_log.time.perf_counter", lambda: next(clock))
+    monkeypatch.setattr("imaginejax.train.metrics_log.time.perf_counter", lambda: next(clock))
     p = Progress(total=10, initial=2, enabled=False)
     assert p.rate() == 0.0 and p.eta() == float("inf")
     p.update(3)

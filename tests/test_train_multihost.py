@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from imaginejax.optim.three_stage import ThreeStageConfig
-from train import loop, toy
+from imaginejax.train import loop, toy
 
 SCRIPT = textwrap.dedent("""
     import json, sys
@@ -19,7 +19,7 @@ SCRIPT = textwrap.dedent("""
     from imaginejax import parallel
     assert parallel.initialize_distributed() is True   # from JAX_COORDINATOR_ADDRESS / _NUM_PROCESSES / _PROCESS_ID
     from imaginejax.optim.three_stage import ThreeStageConfig
-    from train import loop, toy
+    from imaginejax.train import loop, toy
     assert (jax.process_count(), len(jax.devices()), len(jax.local_devices())) == (2, 4, 2)
     cfg = loop.TrainConfig(iters=8, batch_size=8, optimizer=ThreeStageConfig(iters=8, lr=1e-2), log_every=4,
                            checkpoint_every=4, progress=False, tensorboard=False)

@@ -8,7 +8,7 @@ from jax.sharding import PartitionSpec as P
 
 from imaginejax import parallel
 from imaginejax.errors import ConfigError
-from train import toy
+from imaginejax.train import toy
 
 
 @pytest.fixture(scope="module")

@@ -14,8 +14,8 @@ import pytest
 
 from imaginejax.errors import CheckpointError
 from imaginejax.optim.three_stage import ThreeStageConfig
-from train import loop, toy
-from train.metrics_log import read_records
+from imaginejax.train import loop, toy
+from imaginejax.train.metrics_log import read_records
 
 ITERS = 12
 
@@ -99,7 +99,7 @@ def test_resume_refuses_another_trajectory_config(problem, tmp_path):
 KILL_SCRIPT = textwrap.dedent("""
     import os, signal, sys
     from imaginejax.optim.three_stage import ThreeStageConfig
-    from train import loop, toy
+    from imaginejax.train import loop, toy
 
     def kill(iteration, state):
         if iteration == int(sys.argv[2]):
@@ -154,7 +154,7 @@ def test_resume_refuses_any_changed_setting_unless_forced(problem, tmp_path):
 def test_sigterm_writes_a_checkpoint_and_the_resume_is_bit_identical(tmp_path):
     """A real SIGTERM to the `imaginejax train` command: it finishes the step, writes the checkpoint, says
     where and exits 75; the same command resumes it to the state of an uninterrupted run, bit for bit."""
-    from train import configs
+    from imaginejax.train import configs
 
     overrides = ["iters=40", "log_every=1", "eval_every=0", "checkpoint_every=40", "progress=False",
                  "tensorboard=False"]

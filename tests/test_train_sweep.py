@@ -6,8 +6,8 @@ import pytest
 
 from imaginejax import parallel
 from imaginejax.optim.three_stage import ThreeStageConfig
-from train import loop, toy
-from train.metrics_log import read_records
+from imaginejax.train import loop, toy
+from imaginejax.train.metrics_log import read_records
 
 ITERS = 8
 SEEDS = (0, 1, 2)

@@ -285,7 +285,7 @@ def test_show_episode_from_the_main_jobs_checkpoint(world, images_dir, tmp_path)
     what `imaginejax predict` writes), and the decoded steps (GraphMap, decisions) are consistent with them."""
     import argparse
 
-    from train.demo import bundled_base_checkpoint
+    from imaginejax.train.demo import bundled_base_checkpoint
     from imaginejax.viz.cli import add_arguments
     from imaginejax.viz.rollout import records_from_checkpoint
 

@@ -79,7 +79,7 @@ def config_from_dict(model: str, d: Any, *, where: str):
 
             return DuetConfig.from_dict(d)
         if model == "hamt":
-            from checkpoints_convert.hamt import config_from_dict as hamt_config
+            from imaginejax.checkpoints_convert.hamt import config_from_dict as hamt_config
 
             return hamt_config(d)
     except (ConfigError, TypeError) as exc:
@@ -148,19 +148,19 @@ def _numpy(tree):
 
 
 def _load_original(path: pathlib.Path, *, num_heads, og_head) -> LoadedAgent:
-    from checkpoints_convert import torch_io
+    from imaginejax.checkpoints_convert import torch_io
 
     loaded = torch_io.load_torch_file(path)
     model = torch_io.detect_model(torch_io.split_agent_checkpoint(loaded, path=path)["vln_bert"], where=str(path))
     if model == "duet":
-        from checkpoints_convert.duet import import_duet_checkpoint
+        from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
 
         params, critic, config = import_duet_checkpoint(path, num_heads=num_heads, og_head_path=og_head,
                                                         loaded=loaded)
     else:
         if og_head is not None:
             raise ConfigError(f"og_head is for a DUET REVERIE checkpoint; {path} is a HAMT checkpoint")
-        from checkpoints_convert.hamt import import_hamt_checkpoint
+        from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint
 
         params, critic, config = import_hamt_checkpoint(path, num_heads=num_heads, loaded=loaded)
     return _agent(model, config, params, critic, source=path)
@@ -190,7 +190,7 @@ def run_checkpoints(workdir: str | os.PathLike):
 
 def choose_iteration(manager, which: str | int, *, where: str) -> int:
     """The iteration `which` names among the complete checkpoints of a run (CheckpointError otherwise)."""
-    from train.checkpointing import SCORE
+    from imaginejax.train.checkpointing import SCORE
 
     iterations = sorted(manager.all_steps())
     if not iterations:

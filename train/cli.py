@@ -56,8 +56,8 @@ def run(args: argparse.Namespace) -> int:
     import jax
 
     from imaginejax.locking import output_lock
-    from train import configs
-    from train.loop import train
+    from imaginejax.train import configs
+    from imaginejax.train.loop import train
 
     if args.list:
         for name, fn in configs.CONFIGS.items():

@@ -24,12 +24,12 @@ from typing import Any, Callable, Mapping
 from imaginejax.data import layout
 from imaginejax.errors import ConfigError
 from imaginejax.optim.three_stage import ThreeStageConfig
-from train.loop import Sweep, TrainConfig
+from imaginejax.train.loop import Sweep, TrainConfig
 
 
 @dataclasses.dataclass
 class Setup:
-    """What `train.loop.train` needs besides the config."""
+    """What `imaginejax.train.loop.train` needs besides the config."""
 
     loss_fn: Callable
     data: Any
@@ -235,7 +235,7 @@ def toy() -> Experiment:
 def _toy_setup(experiment: Experiment) -> Setup:
     import functools
 
-    from train import toy as T
+    from imaginejax.train import toy as T
 
     s = experiment.settings
     examples = T.toy_examples(int(s["num_examples"]) + int(s["num_val_examples"]), seed=int(s["data_seed"]))
@@ -342,11 +342,11 @@ def _duet_setup(experiment: Experiment) -> Setup:
 
     import jax
 
-    from checkpoints_convert.duet import import_duet_checkpoint
+    from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
     from imaginejax.agents import duet_agent as A
     from imaginejax.models import duet
-    from train.duet_task import DuetTask
-    from train.loop import initial_params
+    from imaginejax.train.duet_task import DuetTask
+    from imaginejax.train.loop import initial_params
 
     experiment = _with_data_defaults(experiment, "duet")
     s = experiment.settings
@@ -431,14 +431,14 @@ def _duet_tiny_setup(experiment: Experiment) -> Setup:
 
     import numpy as np
 
-    from checkpoints_convert.duet import import_duet_checkpoint
+    from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
     from imaginejax.agents import batching as BT
     from imaginejax.agents import duet_agent as A
     from imaginejax.data.r2r import Episode
     from imaginejax.env import environment as E
     from imaginejax.env.graphs import load_graphs
     from imaginejax.eval.evaluator import GroundTruth, R2REvaluator
-    from train.loop import BucketedBatches, evaluator_eval_fn
+    from imaginejax.train.loop import BucketedBatches, evaluator_eval_fn
 
     s = experiment.settings
     ref = pathlib.Path(s["fixture_dir"])
@@ -539,8 +539,8 @@ def _duet_sample_setup(experiment: Experiment) -> Setup:
     from imaginejax.agents import duet_agent as A
     from imaginejax.data.sample_world import load_sample_world
     from imaginejax.models import duet
-    from train import demo
-    from train.duet_task import DuetTask, tiny_model_config
+    from imaginejax.train import demo
+    from imaginejax.train.duet_task import DuetTask, tiny_model_config
 
     s = experiment.settings
     world = load_sample_world()
@@ -630,8 +630,8 @@ def _duet_reverie_sample_setup(experiment: Experiment, mesh=None) -> Setup:
     from imaginejax.agents import duet_agent as A
     from imaginejax.data.sample_world import load_sample_world
     from imaginejax.models import duet
-    from train.duet_task import DuetTask, tiny_model_config
-    from train.reverie_base import reverie_base_params
+    from imaginejax.train.duet_task import DuetTask, tiny_model_config
+    from imaginejax.train.reverie_base import reverie_base_params
 
     s = experiment.settings
     world = load_sample_world()
@@ -713,11 +713,11 @@ def _duet_reverie_setup(experiment: Experiment) -> Setup:
 
     import jax
 
-    from checkpoints_convert.duet import import_duet_checkpoint
+    from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
     from imaginejax.agents import duet_agent as A
     from imaginejax.models import duet
-    from train.duet_task import DuetTask
-    from train.loop import initial_params
+    from imaginejax.train.duet_task import DuetTask
+    from imaginejax.train.loop import initial_params
 
     experiment = _with_data_defaults(experiment, "duet")
     s = experiment.settings
@@ -816,7 +816,7 @@ def hamt_imagine_r2r() -> Experiment:
     The wiring is exercised on the bundled sample world, which has the same layout (tests).
     """
     from imaginejax.models.hamt import HAMTConfig
-    from train.hamt_task import hamt_imagine_optimizer
+    from imaginejax.train.hamt_task import hamt_imagine_optimizer
 
     optimizer = hamt_imagine_optimizer(100_000, 1e-5, HAMTConfig.imagine_r2r(), critic_lr=1e-5, chunk=2000)
     return Experiment(
@@ -838,7 +838,7 @@ def _hamt_r2r_setup(experiment: Experiment) -> Setup:
     import jax
 
     from imaginejax.agents import hamt_agent as H
-    from train import hamt_task as HT
+    from imaginejax.train import hamt_task as HT
 
     experiment = _with_data_defaults(experiment, "hamt")
     s = experiment.settings
@@ -874,7 +874,7 @@ def _hamt_r2r_setup(experiment: Experiment) -> Setup:
 
 def _check_hamt_groups(experiment: Experiment, cfg) -> None:
     """The optimizer's never-trained parameters must be those of the model's fix_* flags."""
-    from train.hamt_task import never_trained_patterns
+    from imaginejax.train.hamt_task import never_trained_patterns
 
     want = never_trained_patterns(cfg)
     if tuple(experiment.train.optimizer_config().never_trained_patterns) != want:
@@ -903,7 +903,7 @@ def hamt_imagine_sample() -> Experiment:
               rest 1e-5, then 1e-5), the critic at lr (as the original's critic optimizer, which uses
               args.lr) in every stage; 'sample' feedback (0.2 x teacher IL + A2C) + 0.5 x cosine.
     """
-    from train.hamt_task import hamt_imagine_optimizer, tiny_hamt_config
+    from imaginejax.train.hamt_task import hamt_imagine_optimizer, tiny_hamt_config
 
     iters, lr = 100, 1e-4
     optimizer = hamt_imagine_optimizer(iters, lr, tiny_hamt_config(64), critic_lr=lr)
@@ -922,7 +922,7 @@ def _hamt_sample_setup(experiment: Experiment) -> Setup:
     import jax
 
     from imaginejax.data.sample_world import load_sample_world
-    from train import hamt_task as HT
+    from imaginejax.train import hamt_task as HT
 
     s = experiment.settings
     world = load_sample_world()

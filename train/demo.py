@@ -154,8 +154,8 @@ def run_duet(args, world, workdir, common, results) -> dict:
     from imaginejax.agents.duet_agent import AgentConfig
     from imaginejax.models import duet
     from imaginejax.optim.three_stage import ThreeStageConfig
-    from train import loop
-    from train.duet_task import DuetTask, tiny_model_config
+    from imaginejax.train import loop
+    from imaginejax.train.duet_task import DuetTask, tiny_model_config
 
     cfg = tiny_model_config(world.feat_dim)
     task = DuetTask.from_sample_world(world, cfg, AgentConfig(n_max=args.train_map_nodes),
@@ -208,8 +208,8 @@ def run_hamt(args, world, workdir, common, results) -> dict:
     base path without imagination tokens (HamtTask's docstring)."""
     import jax
 
-    from train import hamt_task as HT
-    from train import loop
+    from imaginejax.train import hamt_task as HT
+    from imaginejax.train import loop
 
     cfg = HT.tiny_hamt_config(world.feat_dim)
     task = HT.HamtTask.from_sample_world(world, cfg, splits=("train", args.eval_split), batch_size=args.batch_size,
@@ -275,8 +275,8 @@ def bundled_base_checkpoint() -> pathlib.Path:
 
 def convert_base(args, init, cfg):
     """The bundled base DUET (original PyTorch layout) -> params; imagination parts from `init`."""
-    from checkpoints_convert.duet import import_duet_checkpoint
-    from train.loop import initial_params
+    from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
+    from imaginejax.train.loop import initial_params
 
     path = pathlib.Path(args.base_checkpoint) if args.base_checkpoint else bundled_base_checkpoint()
     params, _, base_cfg = import_duet_checkpoint(path, num_heads=cfg.num_attention_heads)
@@ -300,10 +300,10 @@ def train_base(args, task, init, cfg, workdir, common):
     (no imagination tokens) and are kept out of the optimizer entirely so they stay at their init."""
     import dataclasses as dc
 
-    from checkpoints_convert.duet import export_duet_checkpoint
+    from imaginejax.checkpoints_convert.duet import export_duet_checkpoint
     from imaginejax.checkpoint import tree_to_numpy
     from imaginejax.optim.three_stage import ThreeStageConfig
-    from train import loop
+    from imaginejax.train import loop
 
     base_opt = ThreeStageConfig(iters=args.base_iters, lr=args.base_lr, stage1_fraction=0.0, stage2_fraction=0.0,
                                 stage3_multiplier=1.0,
@@ -353,7 +353,7 @@ def _overflow(result) -> str:
 
 
 def _plot(results, run_dirs, path: pathlib.Path):
-    from train.metrics_log import METRICS_FILE, read_records
+    from imaginejax.train.metrics_log import METRICS_FILE, read_records
 
     import matplotlib
 

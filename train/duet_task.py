@@ -1,7 +1,7 @@
 """Everything a DUET-Imagine run needs on one data directory, wired to the train loop and the evaluator.
 
     task = DuetTask.from_sample_world(load_sample_world(), model_config, agent_config)
-    data = task.batches("train")                       # train.loop.BucketedBatches
+    data = task.batches("train")                       # imaginejax.train.loop.BucketedBatches
     loss_fn = task.loss_fn                             # DAgger: teacher (ml_weight) + sampled rollout
     task.evaluate(params, "val_unseen", imaginations="wrong")   # the original's metrics (x100)
 
@@ -35,8 +35,8 @@ from imaginejax.agents.continuous import ContinuousArgmax
 from imaginejax.data.r2r import Episode
 from imaginejax.errors import ConfigError
 from imaginejax.models import duet
-from train.evaluation import first_episodes, has_ground_truth, predict_episodes, reads_flags, score_records
-from train.loop import BucketedBatches
+from imaginejax.train.evaluation import first_episodes, has_ground_truth, predict_episodes, reads_flags, score_records
+from imaginejax.train.loop import BucketedBatches
 
 IMAGINATION_MODES = ("normal", "none", "null", "wrong", "goal")
 BATCHING = ("continuous", "static")   # DuetTask.predict's schedules
@@ -343,7 +343,7 @@ class DuetTask:
                              require_all=require_all)
 
     def eval_fn(self, split: str = "val_unseen", imaginations: str = "normal", *, limit: int | None = None):
-        """For train.loop.train: validation on `split` every eval_every iterations, over the run's mesh;
+        """For imaginejax.train.loop.train: validation on `split` every eval_every iterations, over the run's mesh;
         ``limit``: on the split's first ``limit`` episodes only (a quick check; not the split's score)."""
         first_episodes(self, split, limit)  # a bad limit is refused now, not at the first validation
 

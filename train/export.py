@@ -63,7 +63,7 @@ def placeholder_critic(seed: int = 0) -> dict:
 
 
 def export_agent(agent, out: str | pathlib.Path, *, critic: str = "auto") -> dict:
-    """Write `agent` (a `train.agent_checkpoint.LoadedAgent`) to `out` in the original layout, atomically.
+    """Write `agent` (a `imaginejax.train.agent_checkpoint.LoadedAgent`) to `out` in the original layout, atomically.
 
     critic: 'auto' (the agent's, else a placeholder), 'none' (the agent's, else none). -> a summary dict.
     """
@@ -74,11 +74,11 @@ def export_agent(agent, out: str | pathlib.Path, *, critic: str = "auto") -> dic
         weights, placeholder = placeholder_critic(), True
     epoch = (agent.iteration or 0) + 1
     if agent.model == "duet":
-        from checkpoints_convert.duet import export_duet_checkpoint
+        from imaginejax.checkpoints_convert.duet import export_duet_checkpoint
 
         export_duet_checkpoint(out, agent.params, agent.config, weights, epoch=epoch)
     elif agent.model == "hamt":
-        from checkpoints_convert.hamt import export_hamt_checkpoint
+        from imaginejax.checkpoints_convert.hamt import export_hamt_checkpoint
 
         config = agent.config
         if weights is not None:  # the critic's own sizes (a HAMT of another hidden size keeps 768 -> 512)
@@ -99,7 +99,7 @@ def export_agent(agent, out: str | pathlib.Path, *, critic: str = "auto") -> dic
 
 
 def run(args: argparse.Namespace) -> int:
-    from train.agent_checkpoint import load_agent
+    from imaginejax.train.agent_checkpoint import load_agent
 
     out = pathlib.Path(args.out)
     if out.exists() and not args.overwrite:

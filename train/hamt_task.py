@@ -1,7 +1,7 @@
 """Everything a HAMT / HAMT-Imagine run needs on one data directory, wired to the train loop and the evaluator.
 
     task = HamtTask.from_sample_world(load_sample_world(), tiny_hamt_config(64), HamtAgentConfig())
-    data = task.batches("train")                        # train.loop.BucketedBatches
+    data = task.batches("train")                        # imaginejax.train.loop.BucketedBatches
     loss_fn = task.loss_fn                              # 0.2 x teacher IL + sampled A2C (+ 0.5 x cosine per rollout)
     optimizer = hamt_imagine_optimizer(iters, lr, task.model_config)   # three stages + the critic at 1e-5
     task.evaluate(params, "val_unseen", imaginations="wrong")          # the original's metrics (x100)
@@ -20,7 +20,7 @@ top level plus 'critic' (`init_params`), so one gradient covers both. The three-
                               detached), the history embeddings (fix_hist_embedding): torch never gives
                               them a gradient, so they get no update, weight decay or Adam moments.
 
-Imagination modes are DuetTask's (`train.duet_task`): normal, none (no imagination tokens: the
+Imagination modes are DuetTask's (`imaginejax.train.duet_task`): normal, none (no imagination tokens: the
 agent's `imagination=False`, the base HAMT path with the same weights), null (tokens present, every imagination mask and alignment anchor zeroed),
 wrong (another instruction's imagination features), goal (only the last 'True' sub-instruction's).
 Note for HAMT with the paper's 'language' concatenation a masked imagination token gets an attention
@@ -42,9 +42,9 @@ from imaginejax.data.r2r import Episode
 from imaginejax.errors import ConfigError
 from imaginejax.models import hamt
 from imaginejax.optim.three_stage import ThreeStageConfig
-from train.duet_task import IMAGINATION_MODES, goal_only, wrong_imaginations
-from train.evaluation import first_episodes, has_ground_truth, predict_episodes, reads_flags, score_records
-from train.loop import BucketedBatches
+from imaginejax.train.duet_task import IMAGINATION_MODES, goal_only, wrong_imaginations
+from imaginejax.train.evaluation import first_episodes, has_ground_truth, predict_episodes, reads_flags, score_records
+from imaginejax.train.loop import BucketedBatches
 
 # The parts VLN-Imagine adds to HAMT: the only leaves a base HAMT checkpoint may lack.
 NEW_PREFIXES = ("imagination_mlp", "imagination_type_embedding", "imagination_encoder")
@@ -124,7 +124,7 @@ def imagine_params_from_base(rng: jax.Array, model_config: hamt.HAMTConfig, base
     """HAMT-Imagine params from a base HAMT's `agent_params`: every base leaf copied (strict:
     a missing, extra or mis-shaped one is a CheckpointError), the imagination parts at their N(0, 0.02)
     init as in the official finetuning. Returns (params, names left at their init)."""
-    from train.loop import initial_params
+    from imaginejax.train.loop import initial_params
 
     if not model_config.imagine:
         raise ConfigError("imagine_params_from_base: the model config has imagine=False")
@@ -148,7 +148,7 @@ def import_base_checkpoint(path, model_config: hamt.HAMTConfig | None = None, *,
     """A base HAMT checkpoint in the original layout (`Seq2SeqCMTAgent.save`: {'vln_bert', 'critic'})
     -> (`agent_params`, its config). With `model_config`, the sizes that decide the parameter shapes
     must agree with it (and its head count is used)."""
-    from checkpoints_convert.hamt import import_hamt_checkpoint
+    from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint
     from imaginejax.errors import CheckpointError
 
     if num_heads is None and model_config is not None:
@@ -169,7 +169,7 @@ def import_base_checkpoint(path, model_config: hamt.HAMTConfig | None = None, *,
 
 def export_base_checkpoint(params, model_config: hamt.HAMTConfig, path) -> None:
     """`agent_params` of a base HAMT -> the original layout (atomic), readable by `import_base_checkpoint`."""
-    from checkpoints_convert.hamt import export_hamt_checkpoint
+    from imaginejax.checkpoints_convert.hamt import export_hamt_checkpoint
     from imaginejax.checkpoint import tree_to_numpy
 
     vln_bert, critic = H.split_agent_params(tree_to_numpy(params))
@@ -386,7 +386,7 @@ class HamtTask:
         return score_records(self.evaluators, records, split, imaginations, require_all=require_all)
 
     def eval_fn(self, split: str = "val_unseen", imaginations: str = "normal", *, limit: int | None = None):
-        """For train.loop.train: validation on `split` every eval_every iterations, over the run's mesh;
+        """For imaginejax.train.loop.train: validation on `split` every eval_every iterations, over the run's mesh;
         ``limit``: on the split's first ``limit`` episodes only (a quick check; not the split's score)."""
         first_episodes(self, split, limit)  # a bad limit is refused now, not at the first validation
 

@@ -62,8 +62,8 @@ from imaginejax.errors import CheckpointError, ConfigError, ImagineJaxError
 from imaginejax.optim.three_stage import (
     IMAGINATION_MLP, IMAGINATION_TYPE_EMBEDDING, ThreeStageConfig, effective_learning_rates,
     parameter_names, three_stage_adamw)
-from train.checkpointing import TrainCheckpoints, flat_metrics, validation_score
-from train.metrics_log import MetricsLogger, Progress
+from imaginejax.train.checkpointing import TrainCheckpoints, flat_metrics, validation_score
+from imaginejax.train.metrics_log import MetricsLogger, Progress
 
 COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 

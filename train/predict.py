@@ -201,7 +201,7 @@ def build_task(agent, data: PredictData, *, batch_size: int, seed: int, start_he
     settings = agent.settings or {}
     if agent.model == "hamt":
         from imaginejax.agents import hamt_agent as H
-        from train.hamt_task import HamtTask
+        from imaginejax.train.hamt_task import HamtTask
 
         agent_config = H.HamtAgentConfig(imagination=imag_files is not None, start_heading=start_heading,
                                          max_action_len=max_action_len)
@@ -211,7 +211,7 @@ def build_task(agent, data: PredictData, *, batch_size: int, seed: int, start_he
             seed=seed, max_instr_len=None if agent.config.imagine else settings.get("max_instr_len", 60),
             candidate_order=candidate_order, scans=scans)
     from imaginejax.agents import duet_agent as A
-    from train.duet_task import DuetTask
+    from imaginejax.train.duet_task import DuetTask
 
     agent_config = A.AgentConfig(start_heading=start_heading, max_action_len=max_action_len,
                                  sub_instruction_text=bool(settings.get("sub_instruction_text", False)))
@@ -261,7 +261,7 @@ def print_summary(summary: dict, split: str, mode: str, stats) -> None:
 def run(args) -> int:
     # jax and the checkpoint readers are imported when the command runs, so `imaginejax --help` stays fast
     from imaginejax import parallel
-    from train.agent_checkpoint import load_agent
+    from imaginejax.train.agent_checkpoint import load_agent
 
     t_start = time.perf_counter()
     if args.batch_size < 1:

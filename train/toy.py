@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from train.loop import BucketedBatches
+from imaginejax.train.loop import BucketedBatches
 
 FEATURES = 6
 HIDDEN = 8

@@ -1030,7 +1030,7 @@ def dagger_loss(
     loss = teacher.loss + sampled.loss
     beyond_plan = jnp.any(teacher.plan_exceeded)
     if agent_config.teacher_map_widths is not None:
-        # a batch the teacher plan does not cover has no valid loss: NaN stops a train.loop run, whose
+        # a batch the teacher plan does not cover has no valid loss: NaN stops an imaginejax.train.loop run, whose
         # finite check names the 'plan_exceeded' metric
         loss = jnp.where(beyond_plan, jnp.nan, loss)
     metrics = {

@@ -6,7 +6,7 @@ recorded run.
 
 DIR is a recording in the duet_tiny fixture format (``inputs_outputs.npz`` + ``episodes.json``, see
 ``imaginejax.analysis.recorded``); the checkpoint defaults to ``DIR/state_dict.pt`` (the original agent
-layout, converted with ``checkpoints_convert.duet.import_duet_checkpoint``). The output JSON has one row
+layout, converted with ``imaginejax.checkpoints_convert.duet.import_duet_checkpoint``). The output JSON has one row
 per (item, imagination, layer, head): the attention mass and lift of the imagination on its
 sub-instruction's tokens, its top-k text tokens and, at the step its referent is first a candidate view,
 its top-k viewpoint tokens. ``--chunk-views`` gives FG-R2R ``chunk_view`` spans per item (a JSON list in
@@ -42,7 +42,7 @@ def register(subparsers) -> None:
 
 
 def run_attention(args) -> int:
-    from checkpoints_convert.duet import import_duet_checkpoint
+    from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
     from imaginejax.analysis import attention, recorded
 
     try:

@@ -2,7 +2,7 @@
 
 A recording directory holds ``inputs_outputs.npz`` with every model call of a run named
 ``<run>.<cc>.<mode>.<in|out|derived>.<name>`` and ``episodes.json`` with the python-side inputs (the
-format of ``tests/data/reference/duet_tiny``, see its README and ``checkpoints_convert.duet_fixture``).
+format of ``tests/data/reference/duet_tiny``, see its README and ``imaginejax.checkpoints_convert.duet_fixture``).
 ``load_recorded_run`` gathers, for one run, the episode context (text embeddings, aligned imaginations,
 their masks, sub-instruction spans, flags) and the inputs of every navigation step, with the step's
 candidate viewpoints, so that ``imaginejax.analysis.attention`` can be

@@ -6,7 +6,7 @@
   probability and decision, the episode's metrics. Axes-level pieces (``draw_graph``, ``draw_path``,
   ``mark_start_goal``, ...) for notebooks.
 * :mod:`imaginejax.viz.rollout`: the per-episode records those figures draw, from a checkpoint's rollout
-  (``predict``'s task and ``train.evaluation.predict_episodes``) or from a predictions file.
+  (``predict``'s task and ``imaginejax.train.evaluation.predict_episodes``) or from a predictions file.
 * :mod:`imaginejax.viz.images`: the images of an ``imaginejax imagine generate`` output folder.
 * :mod:`imaginejax.viz.grid`: the imagination grid (sub-instructions and noun phrases next to their images).
 * :mod:`imaginejax.viz.html`: a static page of many episode figures.

@@ -1,7 +1,7 @@
 """The records the episode figures draw: from a checkpoint's rollout, or from a predictions file.
 
-* :func:`records_from_checkpoint`: ``imaginejax predict``'s own pieces (``train.predict``: checkpoint,
-  imagination mode, data files, data check, task) and ``train.evaluation.predict_episodes`` run the
+* :func:`records_from_checkpoint`: ``imaginejax predict``'s own pieces (``imaginejax.train.predict``: checkpoint,
+  imagination mode, data files, data check, task) and ``imaginejax.train.evaluation.predict_episodes`` run the
   chosen episodes; for DUET the rollout's per-step outputs are decoded too: the stop probability
   (softmax of the decision logits at [stop]), the chosen GraphMap node, and the GraphMap's visited and
   frontier nodes (``RolloutOutput.gmap_vp_ids``: [stop] + visited + unvisited; visited nodes are the
@@ -153,7 +153,7 @@ def duet_rollout(task, params, split: str, mode: str, instr_ids: Sequence[str], 
     """{instr_id: (DUET prediction record, steps)} of the argmax rollouts of ``instr_ids``, as
     ``DuetTask.predict`` runs them (same imagination modes, same overflow-free GraphMap)."""
     from imaginejax.agents import duet_agent as A
-    from train.evaluation import predict_episodes
+    from imaginejax.train.evaluation import predict_episodes
 
     eps, feats, _, rollout, where = task.argmax_pass(split, mode)
     wanted = set(instr_ids)
@@ -187,8 +187,8 @@ def records_from_checkpoint(args, instr_ids: Sequence[str] | None, limit: int | 
     """Roll the checkpoint out on the chosen episodes. ``args`` carries predict's options (checkpoint,
     which, num_heads, split, data_dir, stores, imaginations_mode, batch_size, devices, seed, max_action_len)."""
     from imaginejax import parallel
-    from train import predict as P
-    from train.agent_checkpoint import load_agent
+    from imaginejax.train import predict as P
+    from imaginejax.train.agent_checkpoint import load_agent
 
     agent = load_agent(args.checkpoint, which=args.which, num_heads=args.num_heads)
     task_name = P.resolve_task(agent, None)
