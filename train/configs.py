@@ -64,7 +64,7 @@ def toy() -> Experiment:
 def duet_imagine_r2r() -> Experiment:
     """DUET-Imagine finetuning on R2R with the three-stage schedule (the paper's R2R result).
 
-    Command:  imaginejax train --config duet_imagine_r2r --workdir runs/duet_imagine_r2r --override \
+    Command:  imaginejax train --config duet_imagine_r2r --workdir runs/duet_imagine_r2r --override \\
                 settings.data_dir=DATA settings.init_checkpoint=ckpts/duet_r2r/best_val_unseen
               The stores default to the official names under DATA (imaginejax/data/layout.py; set
               settings.view_features / imagination_dir / noun_phrase_dir to use others):
@@ -99,6 +99,8 @@ def duet_imagine_r2r() -> Experiment:
                                           A missing store file is a DataError naming it.
     Hardware: one GPU (batch 8), or a mesh of 2, 4 or 8 devices with the batch split over them.
     Runtime:  100k iterations; not measured (no real features or GPU on the project machines).
+              A quick try: iters=N with settings.eval_episodes=M (validate on the eval split's first M
+              episodes, file order: not the split's score; default None, the whole split).
     Expected: the original's run reports val_unseen SR 71.90 / SPL 60.41 (the released checkpoint,
               iteration 44000 of stage 2: SR 72.12 / SPL 60.48); the best checkpoint is kept by
               val_unseen SR + SPL.
@@ -303,6 +305,8 @@ def hamt_imagine_r2r() -> Experiment:
               embedding it lacks start from N(0, 0.02); the iteration count restarts at 0, as the original.
     Hardware: one GPU (batch 8), or a mesh of 2, 4 or 8 devices with the batch split over them.
     Runtime:  100k iterations; not measured (no real features or GPU on the project machines).
+              A quick try: iters=N with settings.eval_episodes=M (validate on the eval split's first M
+              episodes, file order: not the split's score; default None, the whole split).
     Expected: the released checkpoint (iteration 32000, stage 2) logs val_unseen SR 67.26 / SPL 62.01
               (val_seen 77.06 / 73.59); the best checkpoint is kept by val_unseen SR + SPL.
     Schedule: scripts/run_r2r.sh of VLN-Imagine's HAMT: lr 1e-5 in 2000-iteration chunks (stage 1 =

@@ -195,11 +195,16 @@ class R2RImagineSettings(R2RDataSettings):
                                                 "over its sub-instruction's tokens")
     bypass_imag_encoder: bool = setting(True, "False: the transformer imagination encoder")
     concat_imagine_with: ConcatImagineWith = setting("language", "visual: imaginations in the visual streams")
+    eval_episodes: int | None = setting(None, "validate on the eval split's first N episodes only (file order; a "
+                                              "quick try, not the split's score; None: the whole split)")
 
     model: ClassVar[str]   # the model family whose official view features are the default
 
     def validate(self) -> None:
         _check_eval_split(self.eval_split, self.splits)
+        if self.eval_episodes is not None and self.eval_episodes < 1:
+            raise ConfigError(f"settings.eval_episodes: {self.eval_episodes!r} is not a positive integer "
+                              "(None: the whole split)")
 
     def with_data_defaults(self) -> "R2RImagineSettings":
         """The settings with the unset stores at the official names under data_dir (imaginejax/data/layout.py):

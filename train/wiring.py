@@ -254,7 +254,7 @@ def _duet_r2r(experiment: Experiment, mesh=None) -> Setup:
         loss_fn=task.loss_fn,
         data=task.batches("train", s.train_imaginations),
         init_params=params,
-        eval_fn=task.eval_fn(s.eval_split, s.eval_imaginations),
+        eval_fn=task.eval_fn(s.eval_split, s.eval_imaginations, limit=s.eval_episodes),
         device_inputs=task.env,
         model_meta={"model": "duet", "config": json.loads(cfg.to_json())},
     )
@@ -381,8 +381,8 @@ def _hamt_r2r(experiment: Experiment, mesh=None) -> Setup:
         seed=experiment.train.seed)
     params, _ = HT.imagine_params_from_base(jax.random.PRNGKey(experiment.train.seed), cfg, base)
     return Setup(loss_fn=task.loss_fn_for(s.train_imaginations), data=task.batches("train", s.train_imaginations),
-                 init_params=params, eval_fn=task.eval_fn(s.eval_split, s.eval_imaginations), device_inputs=task.env,
-                 model_meta={"model": "hamt", "config": dataclasses.asdict(cfg), "agent": dataclasses.asdict(agent)})
+                 init_params=params, eval_fn=task.eval_fn(s.eval_split, s.eval_imaginations, limit=s.eval_episodes),
+                 device_inputs=task.env, model_meta={"model": "hamt", "config": dataclasses.asdict(cfg), "agent": dataclasses.asdict(agent)})
 
 
 @task("hamt_sample", HamtSampleSettings)
