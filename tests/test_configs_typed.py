@@ -145,7 +145,7 @@ def test_show_prints_the_typed_settings_with_their_docs(capsys):
 RECORDED_R2R_SETTINGS = json.loads("""{"data_dir": "DATA", "view_features": null, "imagination_dir": null,
  "noun_phrase_dir": null, "imagination_pattern": "pth_vit_base_patch16_224_imagenet_imagine_{split}.hdf5",
  "noun_phrase_pattern": "fgr2r_nounphrase_segmentation_data_{split}.json", "init_checkpoint": "C", "num_heads": 12,
- "splits": ["train", "val_seen", "val_unseen"], "ml_weight": 0.2, "cosine_weight": 0.5, "feat_dropout": 0.4,
+ "splits": ["train", "val_seen", "val_unseen"], "eval_episodes": null, "ml_weight": 0.2, "cosine_weight": 0.5, "feat_dropout": 0.4,
  "eval_split": "val_unseen", "imagine_features_type": null, "unroll_steps": true, "teacher_plan": true,
  "train_imaginations": "normal", "eval_imaginations": "normal", "sub_instruction_text": false,
  "bypass_imag_encoder": true, "concat_imagine_with": "language"}""")
