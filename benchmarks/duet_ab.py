@@ -14,16 +14,16 @@ Variants ('+'-joined modifiers of the current defaults):
   default          the current code path
   old_width        panoramas padded to C + 35 slots (the width before WorldArrays.pano_view_ids) and no
                    panorama buckets, i.e. the previous behaviour
-  no_view_buckets  AgentConfig.view_buckets=()      no_map_buckets  AgentConfig.map_buckets=()
+  no_view_buckets  CompileConfig.view_buckets=()    no_map_buckets  CompileConfig.map_buckets=()
   train_buckets    explicit map_buckets=(16, 24, 40), view_buckets=(38,): the buckets also in training
-  early_exit       AgentConfig.early_exit=True (the ended-step lax.cond also in training)
-  no_early_exit    AgentConfig.early_exit=False
-  unroll           AgentConfig.unroll_steps=True   no_unroll  AgentConfig.unroll_steps=False
-  remat            AgentConfig.bucket_remat=True   no_remat   AgentConfig.bucket_remat=False
+  early_exit       CompileConfig.early_exit=True (the ended-step lax.cond also in training)
+  no_early_exit    CompileConfig.early_exit=False
+  unroll           CompileConfig.unroll_steps=True   no_unroll  CompileConfig.unroll_steps=False
+  remat            CompileConfig.bucket_remat=True   no_remat   CompileConfig.bucket_remat=False
   map_buckets      explicit map_buckets=(16, 24, 40) only (the panorama keeps its defaults)
   no_cap           the unrolled loop without the per-step GraphMap width cap (duet_agent.map_width_cap)
   plain_dense      layers.dense as a plain jnp.matmul (autodiff's backward, no optimization barrier)
-  plan             AgentConfig.teacher_map_widths planned over the run's episodes (teacher / train kinds)
+  plan             CompileConfig.teacher_map_widths planned over the run's episodes (teacher / train kinds)
   threefry         dropout masks from jax.random.bernoulli (threefry) instead of layers.keyed_bits
 Train variants share the parameters and are not donated unless ``--donate`` (each variant then
 trains its own copy, donated, as duet_speed.py run 3); undonated times include allocating the new
@@ -66,13 +66,14 @@ def build(variant: str, su, kind: str, opt, donate: bool = False):
     unknown = mods - set(MODIFIERS)
     if unknown:
         raise SystemExit(f"unknown variant modifier(s) {sorted(unknown)}; known: {', '.join(MODIFIERS)}")
-    env, agent = su.env, dataclasses.replace(su.agent, force_max_steps=(kind == "argmax15"))
+    env, agent = su.env, su.agent
+    compiled = dataclasses.replace(su.compile, force_max_steps=(kind == "argmax15"))
     if "old_width" in mods:
         W = env.world
         C, P = W.cand_nodes.shape[-1], W.pano_view_ids.shape[-1]
         env = env._replace(world=W._replace(pano_view_ids=jnp.pad(
             W.pano_view_ids, ((0, 0), (0, 0), (0, C + 35 - P)), constant_values=-1)))
-        agent = dataclasses.replace(agent, view_buckets=())
+        compiled = dataclasses.replace(compiled, view_buckets=())
     for mod, field, value in (("no_view_buckets", "view_buckets", ()), ("no_map_buckets", "map_buckets", ()),
                               ("train_buckets", "map_buckets", (16, 24, 40)), ("train_buckets", "view_buckets", (38,)),
                               ("early_exit", "early_exit", True), ("no_early_exit", "early_exit", False),
@@ -80,19 +81,20 @@ def build(variant: str, su, kind: str, opt, donate: bool = False):
                               ("remat", "bucket_remat", True), ("no_remat", "bucket_remat", False),
                               ("map_buckets", "map_buckets", (16, 24, 40))):
         if mod in mods:
-            agent = dataclasses.replace(agent, **{field: value})
+            compiled = dataclasses.replace(compiled, **{field: value})
     if "plan" in mods:
-        agent = dataclasses.replace(agent, teacher_map_widths=A.teacher_map_widths(su.world, su.episodes,
-                                                                                   agent.max_action_len))
+        compiled = dataclasses.replace(compiled, teacher_map_widths=A.teacher_map_widths(su.world, su.episodes,
+                                                                                         agent.max_action_len))
     if kind in ("argmax", "argmax15", "teacher"):
         mode = "teacher" if kind == "teacher" else "argmax"
         f = jax.jit(lambda p, b, e: A.rollout(p, b, jax.random.PRNGKey(0), env=e, model_config=su.cfg,
-                                              agent_config=agent, mode=mode, train=False).logits)
+                                              agent_config=agent, mode=mode, train=False,
+                                              compile_config=compiled).logits)
         return lambda i: f(su.params, su.device_batches[i % len(su.device_batches)], env)
 
     def loss_fn(params, batch, rng):
         return A.rollout(params, batch, rng, env=env, model_config=su.cfg, agent_config=agent, mode="teacher",
-                         train=True).loss
+                         train=True, compile_config=compiled).loss
 
     def train_step(params, opt_state, batch, rng):
         loss, grads = jax.value_and_grad(loss_fn)(params, batch, rng)

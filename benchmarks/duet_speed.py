@@ -9,7 +9,7 @@ Reproduces the five runs the original code was timed on with the project's own c
                   ("half a DAgger iteration")
   4 tiny_argmax   DuetConfig.tiny() (64; 2/1/2), argmax, 15-step cap
   5 tiny_train    tiny teacher forcing + backward + AdamW
-  6 full_argmax_15 / 7 tiny_argmax_15: runs 1 / 4 with STOP masked (AgentConfig.force_max_steps), so every
+  6 full_argmax_15 / 7 tiny_argmax_15: runs 1 / 4 with STOP masked (CompileConfig.force_max_steps), so every
                   episode makes all 15 decisions: the like-for-like comparison with the original, whose
                   random-weight agents ran ~15 steps, while ours (HF init) stop after a few
 
@@ -211,6 +211,18 @@ def model_config(size: str, args):
     return set_fields(DuetConfig.tiny(), args.tiny_set, "--tiny-set")
 
 
+def split_agent_set(pairs) -> tuple[list, list]:
+    """``--agent-set`` pairs as (AgentConfig pairs, CompileConfig pairs): a key goes to the config that
+    has that field (what the agent computes / how its rollouts are compiled)."""
+    from imaginejax.agents.duet_agent import CompileConfig
+
+    compile_keys = {f.name for f in dataclasses.fields(CompileConfig)}
+    agent, compiled = [], []
+    for kv in pairs or ():
+        (compiled if split_assignment(kv)[0] in compile_keys else agent).append(kv)
+    return agent, compiled
+
+
 def gmap_bound(world, scans, max_action_len: int) -> int:
     """GraphMap slots that a ``max_action_len``-step rollout can never exceed on ``scans``."""
     from imaginejax.agents import duet_agent as A
@@ -254,8 +266,9 @@ class Setup:
             n_max = gmap_bound(self.world, scans, max_action_len)
         else:
             n_max = int(args.n_max)
-        self.agent = set_fields(A.AgentConfig(max_action_len=max_action_len, n_max=n_max),
-                                args.agent_set, "--agent-set")
+        agent_pairs, compile_pairs = split_agent_set(args.agent_set)
+        self.agent = set_fields(A.AgentConfig(max_action_len=max_action_len, n_max=n_max), agent_pairs, "--agent-set")
+        self.compile = set_fields(A.CompileConfig(), compile_pairs, "--agent-set")
         self.buckets = BT.BucketConfig(batch_size=BATCH, text_lengths=(args.text_len,),
                                        imagination_counts=(NUM_SUB,))
         self.host_batches = [self.make_batch(self.episodes[i * BATCH:(i + 1) * BATCH])
@@ -301,6 +314,7 @@ class Setup:
         return {
             "model_config": dataclasses.asdict(self.cfg),
             "agent_config": dataclasses.asdict(self.agent),
+            "compile_config": dataclasses.asdict(self.compile),
             "parameters": self.n_params,
             "batch": BATCH,
             "text_len": int(b.txt_ids.shape[1]),
@@ -354,7 +368,7 @@ def summarise(samples_ms) -> dict:
 def rollout_stats(out, n_max: int) -> dict:
     """Steps the episodes really took and GraphMap nodes they really used (the scan skips the steps after
     every episode ended, the coarse encoder runs on the smallest compiled map width that holds the used
-    nodes: ``AgentConfig.gmap_widths()``)."""
+    nodes: ``CompileConfig.gmap_widths``)."""
     import numpy as np
 
     active = np.asarray(out.active)                       # (T, B)
@@ -377,11 +391,12 @@ def run_rollout(spec: RunSpec, args, clock) -> dict:
     lengths = (5, 6)
     su = Setup(spec.size, args, pool=4 * BATCH, path_lengths=lengths, max_action_len=T)
     if spec.name.endswith("_15"):
-        su.agent = dataclasses.replace(su.agent, force_max_steps=True)
+        su.compile = dataclasses.replace(su.compile, force_max_steps=True)
     if spec.kind == "teacher":
-        su.agent = paper_training_agent(su, args)
+        su.compile = paper_training_compile(su, args)
     nb = len(su.device_batches)
-    kw = dict(env=su.env, model_config=su.cfg, agent_config=su.agent, mode=spec.kind, train=False)
+    kw = dict(env=su.env, model_config=su.cfg, agent_config=su.agent, compile_config=su.compile, mode=spec.kind,
+              train=False)
 
     def fn(i):
         return A.jit_rollout(su.params, su.device_batches[i % nb], None, **kw)
@@ -391,10 +406,10 @@ def run_rollout(spec: RunSpec, args, clock) -> dict:
         out = fn(0)
     A.check_output(out, su.host_batches[0][1], where=spec.name)
     stats = rollout_stats(out, su.agent.n_max)
-    plan = su.agent.teacher_map_widths if spec.kind == "teacher" else None
+    plan = su.compile.teacher_map_widths if spec.kind == "teacher" else None
     # the rolled teacher loop with a plan compiles the widths up to the plan's widest
     cap = None if plan is None else min(su.agent.n_max + 1, max(plan))
-    stats["gmap_widths"] = list(su.agent.gmap_widths(cap=cap))
+    stats["gmap_widths"] = list(su.compile.gmap_widths(su.agent.n_max + 1, cap=cap))
     if plan is not None:
         stats["teacher_plan"] = list(plan)
     steps = rollout_flop_steps(out, su, stats["gmap_widths"], plan)
@@ -434,8 +449,8 @@ def rollout_flop_steps(out, su, map_widths, plan) -> list[tuple[int, int]]:
     return steps
 
 
-def paper_training_agent(su, args):
-    """The run's AgentConfig as the paper experiments train (train/configs.py, duet_imagine_r2r): the
+def paper_training_compile(su, args):
+    """The run's CompileConfig as the paper experiments train (train/configs.py, duet_imagine_r2r): the
     unrolled step loop (training rollouts only) and the teacher plan over the run's episodes, as
     DuetTask.with_teacher_plan plans over the train split; a field set by --agent-set is kept."""
     from imaginejax.agents import duet_agent as A
@@ -443,13 +458,13 @@ def paper_training_agent(su, args):
 
     settings = duet_imagine_r2r().settings
     given = {split_assignment(kv)[0] for kv in args.agent_set or ()}
-    agent = su.agent
+    compiled = su.compile
     if "unroll_steps" not in given:
-        agent = dataclasses.replace(agent, unroll_steps=settings.unroll_steps)
+        compiled = dataclasses.replace(compiled, unroll_steps=settings.unroll_steps)
     if "teacher_map_widths" not in given and settings.teacher_plan:
-        agent = dataclasses.replace(agent, teacher_map_widths=A.teacher_map_widths(
-            su.world, su.episodes, agent.max_action_len))
-    return agent
+        compiled = dataclasses.replace(compiled, teacher_map_widths=A.teacher_map_widths(
+            su.world, su.episodes, su.agent.max_action_len))
+    return compiled
 
 
 def make_optimizer(args):
@@ -481,10 +496,10 @@ def run_train(spec: RunSpec, args, clock) -> dict:
     from imaginejax.agents import duet_agent as A
 
     su = Setup(spec.size, args, pool=4 * BATCH, path_lengths=(5, 6), max_action_len=args.teacher_steps)
-    su.agent = paper_training_agent(su, args)
+    su.compile = paper_training_compile(su, args)
     nb = len(su.device_batches)
     opt, opt_name = make_optimizer(args)
-    cfg, agent = su.cfg, su.agent
+    cfg, agent, compiled = su.cfg, su.agent, su.compile
 
     dtype = args.dtype
 
@@ -496,7 +511,7 @@ def run_train(spec: RunSpec, args, clock) -> dict:
 
             params, batch = cast_floating(params, COMPUTE_DTYPES[dtype]), cast_floating(batch, COMPUTE_DTYPES[dtype])
         out = A.rollout(params, batch, rng, env=env, model_config=cfg, agent_config=agent, mode="teacher",
-                        train=True)
+                        train=True, compile_config=compiled)
         return out.loss.astype("float32"), out.il_loss
 
     def train_step(params, opt_state, batch, rng, env):
@@ -532,19 +547,19 @@ def train_flops(step, state, su, key, args) -> dict:
     again) against the analytic count of its teacher rollout x 3 (forward + backward). With the unrolled
     step loop the program is straight-line code, so XLA's count is the FLOPs of a call; a rolled loop's
     body is counted once, and the analytic count is used instead."""
-    agent = su.agent
+    agent, compiled = su.agent, su.compile
     cost = F.compiled_cost(step, state["params"], state["opt"], su.device_batches[0], key, su.env)
     P = panorama_width(su)
-    if agent.teacher_map_widths:
-        steps = [(P, int(w)) for w in agent.teacher_map_widths]
+    if compiled.teacher_map_widths:
+        steps = [(P, int(w)) for w in compiled.teacher_map_widths]
     else:
         from imaginejax.agents import duet_agent as A
 
         full = agent.n_max + 1
-        steps = [(P, A.map_width_cap(t, su.world.max_candidates, full) if agent.unrolls_steps(True) else full)
+        steps = [(P, A.map_width_cap(t, su.world.max_candidates, full) if compiled.unrolls_steps(True) else full)
                  for t in range(agent.max_action_len)]
     analytic = F.duet_rollout_flops(su.cfg, BATCH, args.text_len, NUM_SUB, steps, backward=True)
-    whole = agent.unrolls_steps(True)
+    whole = compiled.unrolls_steps(True)
     out = {"xla": cost, "analytic": analytic, "per_call": cost.get("xla_flops") if whole else analytic["total"],
            "per_call_source": "xla (straight-line program)" if whole else
            "analytic (XLA counts a rolled step loop's body once)"}
@@ -594,7 +609,8 @@ def run_eval(spec: RunSpec, args, clock) -> dict:
 
     n = args.eval
     su = Setup(spec.size, args, pool=max(n, BATCH), path_lengths=(5, 6, 7), max_action_len=15, batches=1)
-    kw = dict(env=su.env, model_config=su.cfg, agent_config=su.agent, mode="argmax", train=False)
+    kw = dict(env=su.env, model_config=su.cfg, agent_config=su.agent, compile_config=su.compile, mode="argmax",
+              train=False)
     chunks = [su.episodes[i:min(i + BATCH, n)] for i in range(0, n, BATCH)]
     with clock:
         t0 = time.perf_counter()
@@ -774,10 +790,13 @@ def print_table(records: dict, load_start, load_end) -> None:
                   f"episodes took {r['steps_taken_mean']} steps on average (max {r['steps_taken_max']}), "
                   f"used at most {r['gmap_nodes_used_max']} map nodes"
                   + (f"; teacher plan {r['teacher_plan']}" if r.get("teacher_plan") else ""))
-        plan = rec.get("setup", {}).get("agent_config", {}).get("teacher_map_widths")
+        # the speed options: the record's compile_config (older records kept them in agent_config)
+        setup = rec.get("setup", {})
+        compiled = setup.get("compile_config", setup.get("agent_config", {}))
+        plan = compiled.get("teacher_map_widths")
         if rec.get("kind") == "train" and plan:
             print(f"  {rec['name']}: teacher plan {list(plan)} (steps x GraphMap widths; unrolled loop: "
-                  f"{rec['setup']['agent_config'].get('unroll_steps')})")
+                  f"{compiled.get('unroll_steps')})")
         if rec.get("kind") == "eval":
             print(f"  {rec['name']}: {rec['episodes']} episodes in {rec['total_s']} s "
                   f"(make_batch {rec['make_batch_s']} s, rollout + decode {rec['rollout_and_decode_s']} s); "
@@ -830,7 +849,8 @@ def parse_args(argv=None):
     p.add_argument("--peak-dtype", default="float32", help="dtype of that matmul loop (the models run in float32)")
     p.add_argument("--full-set", action="append", metavar="KEY=VALUE", help="override a DuetConfig field (full size)")
     p.add_argument("--tiny-set", action="append", metavar="KEY=VALUE", help="override a DuetConfig field (tiny size)")
-    p.add_argument("--agent-set", action="append", metavar="KEY=VALUE", help="override an AgentConfig field (all runs)")
+    p.add_argument("--agent-set", action="append", metavar="KEY=VALUE",
+                   help="override an AgentConfig or CompileConfig field (all runs)")
     p.add_argument("--in-process", action="store_true",
                    help="run everything in this process (default: one subprocess per run, so peak RSS is per run)")
     p.add_argument("--out", default=None, help="JSON record path (default: benchmarks/results/<host>-<date>.json)")
@@ -838,14 +858,18 @@ def parse_args(argv=None):
     p.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     # a bad --*-set key or value is refused here, before any run starts
-    from imaginejax.agents.duet_agent import AgentConfig
+    from imaginejax.agents.duet_agent import AgentConfig, CompileConfig
     from imaginejax.models.duet import DuetConfig
+    agent_pairs, compile_pairs = split_agent_set(args.agent_set)
     for flag, cls, pairs in (("--full-set", DuetConfig, args.full_set), ("--tiny-set", DuetConfig, args.tiny_set),
-                             ("--agent-set", AgentConfig, args.agent_set)):
+                             ("--agent-set", AgentConfig, agent_pairs), ("--agent-set", CompileConfig, compile_pairs)):
         try:
             parse_overrides(cls, pairs or ())
         except ConfigError as e:
-            p.error(f"{flag}: {e}")
+            # an --agent-set key of neither config is reported against AgentConfig: name the other too
+            also = (f"; CompileConfig fields: {sorted(f.name for f in dataclasses.fields(CompileConfig))}"
+                    if cls is AgentConfig and flag == "--agent-set" else "")
+            p.error(f"{flag}: {e}{also}")
     ids = []
     for tok in args.runs.split(","):
         tok = tok.strip()

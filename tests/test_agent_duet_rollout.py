@@ -9,8 +9,8 @@ trajectories (segment lists, incl. the stop-time jump) exactly, the env actions 
 rollout is checked against a float64 host implementation of the `spl` expert and the graph, and the
 DAgger loss for finite, non-zero gradients. The REVERIE `teacher` run (objects in the panorama,
 object-grounding loss, pred_objid) is reproduced the same way, with the objects rebuilt too. The checks
-that compare two programs of one model (a speed option changes nothing), the DAgger loss and
-force_max_steps run a one-layer random-weight model (the `small` fixture) on the same world and batch:
+that compare two programs of one model (a speed option of ``CompileConfig`` changes nothing), the DAgger
+loss and force_max_steps run a one-layer random-weight model (the `small` fixture) on the same world and batch:
 what they check does not depend on the trained weights, and their compile time grows with the layers.
 """
 import dataclasses
@@ -43,9 +43,10 @@ BUCKETS = BT.BucketConfig(batch_size=4, text_lengths=(24, 32), imagination_count
 N_MAX = 53
 # the fixture's mock simulator kept the continuous start heading (config.json "start_heading")
 START = fixture_start_heading(pathlib.Path(__file__).resolve().parent / "data" / "reference" / "duet_tiny")
-# view buckets below the fixture world's longest panorama (38 views), so the panorama / fine-encoder
-# switch is exercised by every replay of this module
-AGENT = A.AgentConfig(n_max=N_MAX, view_buckets=(36, 37), start_heading=START)
+AGENT = A.AgentConfig(n_max=N_MAX, start_heading=START)
+# how this module's rollouts are compiled: view buckets below the fixture world's longest panorama (38
+# views), so the panorama / fine-encoder switch is exercised by every replay of this module
+FAST = A.CompileConfig(view_buckets=(36, 37))
 
 
 @pytest.fixture(scope="module")
@@ -74,9 +75,10 @@ def fx(data_dir):
                 batch=batch, meta=meta, eps=eps, imags=imags, nps=nps)
 
 
-def _run(fx, mode, batch=None, rng=None, train=False, train_ml=1.0, agent=AGENT):
+def _run(fx, mode, batch=None, rng=None, train=False, train_ml=1.0, agent=AGENT, compiled=FAST):
     out = A.jit_rollout(fx["params"], fx["batch"] if batch is None else batch, rng, env=fx["env"],
-                        model_config=fx["cfg"], agent_config=agent, mode=mode, train=train, train_ml=train_ml)
+                        model_config=fx["cfg"], agent_config=agent, mode=mode, train=train, train_ml=train_ml,
+                        compile_config=compiled)
     return jax.tree.map(np.asarray, out)
 
 
@@ -89,11 +91,12 @@ def _run(fx, mode, batch=None, rng=None, train=False, train_ml=1.0, agent=AGENT)
 SMALL_JIT = dict(compiler_options={"xla_backend_optimization_level": 0})
 
 
-def _small_rollout(fx, small, mode, agent, rng=None, train=False, train_ml=1.0):
+def _small_rollout(fx, small, mode, compiled, agent=AGENT, rng=None, train=False, train_ml=1.0):
     """A rollout of the ``small`` model on the fixture's batch (compiled with SMALL_JIT), as numpy."""
-    f = jax.jit(A.rollout, static_argnames=("model_config", "agent_config", "mode", "train", "train_ml"), **SMALL_JIT)
+    f = jax.jit(A.rollout, static_argnames=("model_config", "agent_config", "compile_config", "mode", "train",
+                                            "train_ml"), **SMALL_JIT)
     out = f(small["params"], fx["batch"], rng, env=fx["env"], model_config=small["cfg"], agent_config=agent,
-            mode=mode, train=train, train_ml=train_ml)
+            mode=mode, train=train, train_ml=train_ml, compile_config=compiled)
     return jax.tree.map(np.asarray, out)
 
 
@@ -203,31 +206,52 @@ def test_same_bucket_reuses_the_compilation_and_items_are_independent(fx, teache
 
 # ------------------------------------------------------------------ speed options change nothing
 
-PLAIN = A.AgentConfig(n_max=N_MAX, map_buckets=(), view_buckets=(), early_exit=False,  # full widths, every step run
-                      start_heading=START)
+PLAIN = A.CompileConfig(map_buckets=(), view_buckets=(), early_exit=False)  # full widths, every step run
+FULL = N_MAX + 1   # GraphMap entries: [stop] + the n_max node slots
 
 
 def test_gmap_widths():
-    assert AGENT.gmap_widths() == (16, 24, 40, 54)
-    assert AGENT.gmap_widths(train=True) == (54,)  # automatic buckets are off in training rollouts
-    assert A.AgentConfig(n_max=53, map_buckets=(16,)).gmap_widths(train=True) == (16, 54)
+    assert FAST.gmap_widths(FULL) == (16, 24, 40, 54)
+    assert FAST.gmap_widths(FULL, train=True) == (54,)  # automatic buckets are off in training rollouts
+    assert A.CompileConfig(map_buckets=(16,)).gmap_widths(FULL, train=True) == (16, 54)
     # a step's cap (map_width_cap / the teacher plan): the widths below it, then the cap
-    assert AGENT.gmap_widths(cap=30) == (16, 24, 30) and AGENT.gmap_widths(train=True, cap=20) == (20,)
-    assert PLAIN.gmap_widths() == (54,)
+    assert FAST.gmap_widths(FULL, cap=30) == (16, 24, 30) and FAST.gmap_widths(FULL, train=True, cap=20) == (20,)
+    assert PLAIN.gmap_widths(FULL) == (54,)
     # panorama widths: automatic (38, P) without dropout, P in training; explicit everywhere
-    assert A.AgentConfig().view_widths(41) == (38, 41) and A.AgentConfig().view_widths(41, train=True) == (41,)
-    assert A.AgentConfig().view_widths(38) == (38,) and AGENT.view_widths(38, train=True) == (36, 37, 38)
+    assert A.CompileConfig().view_widths(41) == (38, 41) and A.CompileConfig().view_widths(41, train=True) == (41,)
+    assert A.CompileConfig().view_widths(38) == (38,) and FAST.view_widths(38, train=True) == (36, 37, 38)
     assert PLAIN.view_widths(38) == (38,)
     with pytest.raises(ConfigError, match="view_buckets"):
-        A.AgentConfig(view_buckets=(37, 37))
+        A.CompileConfig(view_buckets=(37, 37))
     # the ended-step skip: automatic = only without dropout; explicit values apply everywhere
-    assert AGENT.skips_ended_steps() and not AGENT.skips_ended_steps(train=True)
-    assert A.AgentConfig(early_exit=True).skips_ended_steps(train=True)
+    assert FAST.skips_ended_steps() and not FAST.skips_ended_steps(train=True)
+    assert A.CompileConfig(early_exit=True).skips_ended_steps(train=True)
     assert not PLAIN.skips_ended_steps() and not PLAIN.skips_ended_steps(train=True)
-    assert A.AgentConfig(n_max=15).gmap_widths() == (16,)
-    assert A.AgentConfig(n_max=40, map_buckets=[8, 20, 64]).gmap_widths() == (8, 20, 41)
+    assert A.CompileConfig().gmap_widths(16) == (16,)   # n_max 15
+    assert A.CompileConfig(map_buckets=[8, 20, 64]).gmap_widths(41) == (8, 20, 41)
     with pytest.raises(ConfigError, match="map_buckets"):
-        A.AgentConfig(map_buckets=(24, 16))
+        A.CompileConfig(map_buckets=(24, 16))
+
+
+def test_compile_config_is_apart_from_the_agent_and_static():
+    """What the agent computes (AgentConfig) and how its rollouts compile (CompileConfig) share no option;
+    a CompileConfig is hashable (a static jit argument: lists become tuples) and refused where it does not
+    fit the agent (a teacher plan longer than its steps) or is not one."""
+    agent_fields = {f.name for f in dataclasses.fields(A.AgentConfig)}
+    compile_fields = {f.name for f in dataclasses.fields(A.CompileConfig)}
+    assert compile_fields == {"map_buckets", "view_buckets", "early_exit", "unroll_steps", "force_max_steps",
+                              "bucket_remat", "teacher_map_widths"}
+    assert not agent_fields & compile_fields
+    c = A.CompileConfig(map_buckets=[8, 20], teacher_map_widths=[3, 5])
+    assert hash(c) == hash(A.CompileConfig(map_buckets=(8, 20), teacher_map_widths=(3, 5)))
+    cfg = duet.DuetConfig.tiny()
+    A._check_static(cfg, A.AgentConfig(max_action_len=2), "teacher", A.CompileConfig(teacher_map_widths=(3, 5)))
+    with pytest.raises(ConfigError, match="teacher_map_widths must be 1 to max_action_len=1"):
+        A._check_static(cfg, A.AgentConfig(max_action_len=1), "teacher", c)
+    with pytest.raises(ConfigError, match="teacher_map_widths"):
+        A.CompileConfig(teacher_map_widths=(1,))
+    with pytest.raises(ConfigError, match="compile_config must be a CompileConfig"):
+        A._check_static(cfg, AGENT, "argmax", AGENT)
 
 
 def test_batch_wide_branch_values_stay_unbatched_under_vmap():
@@ -252,7 +276,7 @@ def test_map_buckets_and_early_exit_change_nothing(fx, teacher, argmax, mode):
     """The bucketed coarse encoder + skipped ended steps give the full-width, every-step rollout's
     results: same decisions and moves, logits equal on active steps, documented fill on skipped ones."""
     fast = teacher if mode == "teacher" else argmax
-    plain = _run(fx, mode, agent=PLAIN)
+    plain = _run(fx, mode, compiled=PLAIN)
     np.testing.assert_array_equal(fast.active, plain.active)
     for k in ("actions", "targets", "move_ids", "jump_ids", "final_node", "stop_node"):
         np.testing.assert_array_equal(getattr(fast, k), getattr(plain, k), err_msg=k)
@@ -275,12 +299,12 @@ def _assert_same_gradients(grads, ref, tol=1e-5):
     assert sum(float(np.square(np.asarray(g)).sum()) for g in jax.tree.leaves(grads)) > 0
 
 
-def _train_teacher(fx, small, agent):
-    """A training teacher rollout (dropout on, PRNGKey(3)) of the ``small`` model and its gradient:
-    ((loss, output), grads)."""
+def _train_teacher(fx, small, compiled):
+    """A training teacher rollout (dropout on, PRNGKey(3)) of the ``small`` model compiled as ``compiled``
+    and its gradient: ((loss, output), grads)."""
     def loss(p):
         out = A.rollout(p, fx["batch"], jax.random.PRNGKey(3), env=fx["env"], model_config=small["cfg"],
-                        agent_config=agent, mode="teacher", train=True, train_ml=1.0)
+                        agent_config=AGENT, mode="teacher", train=True, train_ml=1.0, compile_config=compiled)
         return out.loss, out
     return jax.jit(jax.value_and_grad(loss, has_aux=True), **SMALL_JIT)(small["params"])
 
@@ -290,7 +314,7 @@ def plain_train_teacher(fx, small):
     """The reference of the training speed options: the full-width, every-step program's teacher
     rollout (the ``small`` model; teacher forcing walks the ground truth whatever the weights, so the
     maps, steps and widths are those of the checkpoint's run)."""
-    assert small["cfg"].hidden_dropout_prob > 0 and PLAIN.feat_dropout > 0
+    assert small["cfg"].hidden_dropout_prob > 0 and AGENT.feat_dropout > 0
     return _train_teacher(fx, small, PLAIN)
 
 
@@ -299,15 +323,15 @@ def test_map_buckets_gradients_match_the_full_width(fx, small, plain_train_teach
     """Backward through lax.switch (remat'd branches, as in rolled training loops) / lax.cond: the
     gradients of a training rollout's teacher loss (train=True, dropout on: keyed_bits draws the same
     masks at a cropped width) are the full-width every-step program's (the ``small`` model)."""
-    fast = dataclasses.replace(AGENT, map_buckets=(16, 24, 40), early_exit=True)
-    assert len(fast.gmap_widths(train=True)) == 4 and fast.skips_ended_steps(train=True)
+    fast = dataclasses.replace(FAST, map_buckets=(16, 24, 40), early_exit=True)
+    assert len(fast.gmap_widths(FULL, train=True)) == 4 and fast.skips_ended_steps(train=True)
     assert fast.remats_buckets(train=True) and not fast.remats_buckets(train=False)
     (l_fast, _), g_fast = _train_teacher(fx, small, fast)
     (l_plain, out_plain), g_plain = plain_train_teacher
     # the mechanisms are exercised: the maps fit the narrowest bucket (16 < the full 54), and steps
     # after every episode ended are skipped by the cond
     used = 1 + (np.asarray(out_plain.gmap_vp_ids) >= 0).sum(-1)
-    assert used.max() < fast.gmap_widths(train=True)[0] < N_MAX + 1
+    assert used.max() < fast.gmap_widths(FULL, train=True)[0] < N_MAX + 1
     assert (~np.asarray(out_plain.active).any(1)).any()
     assert abs(float(l_fast) - float(l_plain)) <= 1e-5
     _assert_same_gradients(g_fast, g_plain)
@@ -315,16 +339,16 @@ def test_map_buckets_gradients_match_the_full_width(fx, small, plain_train_teach
 
 @pytest.mark.slow
 def test_teacher_plan_changes_nothing(fx, small, plain_train_teacher):
-    """AgentConfig.teacher_map_widths (the teacher plan) with the unrolled loop, as the paper experiments
+    """CompileConfig.teacher_map_widths (the teacher plan) with the unrolled loop, as the paper experiments
     train: only the steps the longest ground-truth path needs, each coarse encoder on the planned
     width, give the full-width every-step program's loss, outputs (padded like skipped steps) and
     gradients; the plan is exactly the widest map of each step; a plan too narrow or too short is
     flagged per episode and refused by check_output. On the ``small`` model: teacher forcing (and so
     the plan, the maps and the flags) does not depend on the weights."""
     (l_r, out_r), g_r = plain_train_teacher
-    plan = A.teacher_map_widths(fx["world"], fx["eps"], PLAIN.max_action_len)
+    plan = A.teacher_map_widths(fx["world"], fx["eps"], AGENT.max_action_len)
     lengths = np.array([len(e.path) for e in fx["eps"]])
-    assert len(plan) == lengths.max() < PLAIN.max_action_len
+    assert len(plan) == lengths.max() < AGENT.max_action_len
     # exactly the widest map of each step among the episodes still going ([stop] + used nodes)
     used = 1 + (np.asarray(out_r.gmap_vp_ids) >= 0).sum(-1)
     active = np.asarray(out_r.active)
@@ -332,7 +356,7 @@ def test_teacher_plan_changes_nothing(fx, small, plain_train_teacher):
     assert plan[-1] < N_MAX + 1   # narrower than the full map: the crop is exercised
     lost = dataclasses.replace(fx["eps"][1], path=fx["eps"][1].path + ("no_such_viewpoint",))
     with pytest.raises(DataError, match=f"episode '{lost.instr_id}'.*no_such_viewpoint"):
-        A.teacher_map_widths(fx["world"], [fx["eps"][0], lost], PLAIN.max_action_len)
+        A.teacher_map_widths(fx["world"], [fx["eps"][0], lost], AGENT.max_action_len)
 
     planned = dataclasses.replace(PLAIN, teacher_map_widths=plan, unroll_steps=True)
     (l_p, out_p), g_p = _train_teacher(fx, small, planned)
@@ -365,7 +389,7 @@ def test_teacher_plan_changes_nothing(fx, small, plain_train_teacher):
 
 @pytest.mark.slow
 def test_unrolled_training_rollout_matches_the_rolled_scan(fx, small):
-    """AgentConfig.unroll_steps (the paper experiments' setting): the training rollout's step loop as
+    """CompileConfig.unroll_steps (the paper experiments' setting): the training rollout's step loop as
     straight-line code, each step's coarse encoder cropped to the GraphMap width it can reach
     (map_width_cap), gives the rolled full-width scan's loss and outputs, with dropout on (same keys;
     keyed_bits draws the same masks at the cropped width). The unrolled loop's gradients are checked
@@ -373,7 +397,8 @@ def test_unrolled_training_rollout_matches_the_rolled_scan(fx, small):
     3 steps and a one-layer model (random weights) on the fixture's episodes, since the unrolled
     program compiles the step once per step."""
     cfg, params = small["cfg"], small["params"]
-    rolled = dataclasses.replace(PLAIN, max_action_len=3)
+    agent = dataclasses.replace(AGENT, max_action_len=3)
+    rolled = PLAIN
     unrolled = dataclasses.replace(rolled, unroll_steps=True)
     assert unrolled.unrolls_steps(train=True) and not unrolled.unrolls_steps(train=False)
     assert not rolled.unrolls_steps(train=True)
@@ -382,10 +407,10 @@ def test_unrolled_training_rollout_matches_the_rolled_scan(fx, small):
     caps = [A.map_width_cap(t, max_cands, N_MAX + 1) for t in range(3)]
     assert caps[1] < N_MAX + 1 and caps == sorted(caps), caps
 
-    def run(agent):
+    def run(compiled):
         return jax.jit(lambda p: A.rollout(p, fx["batch"], jax.random.PRNGKey(5), env=fx["env"], model_config=cfg,
-                                           agent_config=agent, mode="teacher", train=True, train_ml=1.0),
-                       **SMALL_JIT)(params)
+                                           agent_config=agent, mode="teacher", train=True, train_ml=1.0,
+                                           compile_config=compiled), **SMALL_JIT)(params)
 
     out_u, out_r = run(unrolled), run(rolled)
     assert abs(float(out_u.loss) - float(out_r.loss)) <= 1e-5 and float(out_r.il_loss) > 0
@@ -399,8 +424,8 @@ def test_unrolled_training_rollout_matches_the_rolled_scan(fx, small):
 @pytest.mark.slow
 def test_force_max_steps_makes_every_episode_decide_each_step(fx, small):
     """(The ``small`` model: the policy is forced whatever the weights.)"""
-    agent = A.AgentConfig(n_max=N_MAX, max_action_len=4, force_max_steps=True, start_heading=START)
-    out = _small_rollout(fx, small, "argmax", agent)
+    agent = A.AgentConfig(n_max=N_MAX, max_action_len=4, start_heading=START)
+    out = _small_rollout(fx, small, "argmax", A.CompileConfig(force_max_steps=True), agent=agent)
     # the real items act at every one of the 4 steps (these scans always leave an unvisited node)
     assert out.active[:, :3].all() and not out.active[:, 3].any()
     assert (out.actions[:3, :3] > 0).all()  # never STOP before the last step
@@ -420,9 +445,9 @@ def test_start_heading_is_snapped_at_t0(fx, argmax):
     step = np.floor(np.mod(cont, 2 * math.pi) / math.radians(30) + 0.5).astype(int) % 12
     snapped_batch = batch._replace(heading=(step * math.radians(30)).astype(np.float32))
     assert np.abs(snapped_batch.heading[:n] - cont[:n]).min() > 0.05   # the fixture's headings are off the grid
-    snap = dataclasses.replace(PLAIN, max_action_len=1, start_heading="snapped")   # one cheap step
-    a = _run(fx, "argmax", agent=snap).logits[0, :n]
-    b = _run(fx, "argmax", batch=snapped_batch, agent=snap).logits[0, :n]
+    snap = dataclasses.replace(AGENT, max_action_len=1, start_heading="snapped")   # one cheap step
+    a = _run(fx, "argmax", agent=snap, compiled=PLAIN).logits[0, :n]
+    b = _run(fx, "argmax", batch=snapped_batch, agent=snap, compiled=PLAIN).logits[0, :n]
     c = _run(fx, "argmax", batch=snapped_batch).logits[0, :n]   # AGENT: unsnapped, as the replays
     d = argmax.logits[0, :n]                                      # unsnapped, continuous headings
     np.testing.assert_array_equal(a, b)
@@ -522,9 +547,10 @@ def test_dagger_loss_gradients(fx, small):
     """The DAgger loss of the ``small`` model (what is checked, the losses' bookkeeping, the expert, the
     graph, which parts get gradients, the planned pair equal to the vmapped one, holds for any weights)."""
     f = jax.jit(jax.value_and_grad(A.dagger_loss, has_aux=True),
-                static_argnames=("model_config", "agent_config", "return_rollouts"), **SMALL_JIT)
+                static_argnames=("model_config", "agent_config", "compile_config", "return_rollouts"), **SMALL_JIT)
     (loss, (metrics, (t_out, s_out))), grads = f(small["params"], fx["batch"], jax.random.PRNGKey(0), env=fx["env"],
-                                                 model_config=small["cfg"], agent_config=AGENT, return_rollouts=True)
+                                                 model_config=small["cfg"], agent_config=AGENT, compile_config=FAST,
+                                                 return_rollouts=True)
     metrics, t_out, s_out = jax.tree.map(np.asarray, (metrics, t_out, s_out))
     assert np.isfinite(float(loss))
     assert float(loss) == pytest.approx(float(metrics["IL_loss"] + metrics["contrastive_loss"]), abs=1e-5)
@@ -559,12 +585,12 @@ def test_dagger_loss_gradients(fx, small):
     # with a teacher plan the two rollouts run as two programs (the teacher shorter and narrower): the
     # same loss, metrics and rollouts as the vmapped pair (forward only; the planned teacher's gradients
     # are test_teacher_plan_changes_nothing's)
-    planned = dataclasses.replace(AGENT, teacher_map_widths=A.teacher_map_widths(fx["world"], fx["eps"],
-                                                                                 AGENT.max_action_len))
+    planned = dataclasses.replace(FAST, teacher_map_widths=A.teacher_map_widths(fx["world"], fx["eps"],
+                                                                                AGENT.max_action_len))
     p_loss, (p_metrics, (p_t, p_s)) = jax.jit(A.dagger_loss, static_argnames=(
-        "model_config", "agent_config", "return_rollouts"), **SMALL_JIT)(
+        "model_config", "agent_config", "compile_config", "return_rollouts"), **SMALL_JIT)(
         small["params"], fx["batch"], jax.random.PRNGKey(0), env=fx["env"], model_config=small["cfg"],
-        agent_config=planned, return_rollouts=True)
+        agent_config=AGENT, compile_config=planned, return_rollouts=True)
     assert float(p_loss) == pytest.approx(float(loss), abs=1e-5) and float(p_metrics["plan_exceeded"]) == 0.0
     for name in ("IL_loss", "teacher_IL_loss", "sample_IL_loss", "contrastive_loss", "teacher_steps", "sample_steps"):
         assert float(p_metrics[name]) == pytest.approx(float(metrics[name]), abs=1e-5), name

@@ -17,6 +17,7 @@ import jax
 import numpy as np
 import pytest
 
+from imaginejax.agents import duet_agent as A
 from imaginejax.data.sample_world import load_sample_world
 from imaginejax.errors import ConfigError, DataError
 from imaginejax.train import configs, wiring
@@ -224,6 +225,8 @@ def test_duet_r2r_ablations_reach_the_task_after_the_data_check(world, recorded,
         assert getattr(agent_config, field) == value, field
     assert model_config.use_imagination and kw["imagination_files"] == imaginations
     assert kw["noun_phrase_files"] == noun_phrases and kw["splits"] == ("train", "val_unseen")
+    # the speed settings reach the compilation, not the agent: settings.unroll_steps, settings.teacher_plan
+    assert kw["compile_config"] == A.CompileConfig(unroll_steps=True)
     assert rest == [("teacher_plan", "train"), ("batches", "train", train_mode), ("eval_fn", "val_unseen", eval_mode)]
     assert (setup.data, setup.eval_fn) == ("batches", "eval_fn")
     assert setup.model_meta["config"]["concat_imagine_with"] == model_config.concat_imagine_with
@@ -301,6 +304,7 @@ def test_duet_reverie_modes_reach_the_task_after_one_data_check_per_version(worl
     assert v2 == ("check_data", str(root), dict(common, splits=("train",), reverie_version="v2",
                                                 imaginations={"train": stores["train"]}))
     assert task[0] == "task" and task[3]["versions"] == {"train": "v2"} and task[3]["imagination_files"] == stores
+    assert task[3]["compile_config"] == A.CompileConfig(unroll_steps=True)   # settings.unroll_steps
     assert rest == [("batches", "train", train_mode), ("eval_fn", "val_unseen", eval_mode)]
     assert setup.model_meta["task"] == "reverie"
 

@@ -99,7 +99,7 @@ def test_paper_config_wiring_on_a_data_dir_with_the_official_layout():
     assert batch.txt_ids.shape[0] == 8 and batch.imagine_masks.any()
     # settings.teacher_plan: the DAgger teacher runs the train split's plan (at most its longest path)
     task = setup.loss_fn.__self__
-    plan = task.agent_config.teacher_map_widths
+    plan = task.compile_config.teacher_map_widths
     assert plan == A.teacher_map_widths(task.world, task.episodes["train"], task.agent_config.max_action_len)
     assert len(plan) == max(len(e.path) for e in task.episodes["train"]) < task.agent_config.max_action_len
     with pytest.raises(ConfigError, match="R2R tasks only"):

@@ -104,7 +104,7 @@ def duet_imagine_r2r() -> Experiment:
               val_unseen SR + SPL.
     Schedule: the original's 2000-iteration chunks (stage 1 = iterations 1..26,000, stage 2 to 50,000),
               lr 1e-5, AdamW wd 0.01, clip 40, ml_weight 0.2, validation every 2000 iterations.
-    Speed:    settings.unroll_steps=True (AgentConfig.unroll_steps): the training rollouts' 15 steps are
+    Speed:    settings.unroll_steps=True (CompileConfig.unroll_steps): the training rollouts' 15 steps are
               compiled unrolled, minutes more compile once for a faster step all run long
               (benchmarks/README.md); False compiles the rolled loop. settings.teacher_plan=True
               (DuetTask.with_teacher_plan): the teacher rollouts run only the steps and GraphMap

@@ -90,13 +90,16 @@ class DuetTask:
     eval_env: A.AgentEnv | None = None         # REVERIE: every object of a viewpoint (env: the train cap)
     # {split: {instr_id: sub-instruction spans}}, loaded for AgentConfig.sub_instruction_text only
     sub_instructions: dict[str, dict[str, list]] | None = None
+    # how every rollout of the task is compiled (results unchanged): the loss's, predict's, validation's
+    compile_config: A.CompileConfig = dataclasses.field(default_factory=A.CompileConfig)
 
     @classmethod
     def from_data_dir(cls, data_dir, model_config: duet.DuetConfig, agent_config: A.AgentConfig | None = None, *,
                       view_features, imagination_files: Mapping[str, Any] | None,
                       noun_phrase_files: Mapping[str, Any] | None,
                       splits=("train", "val_unseen"), batch_size: int = 8, seed: int = 0,
-                      single_text_bucket: bool = False, candidate_order: str = "mattersim", scans=None) -> "DuetTask":
+                      single_text_bucket: bool = False, candidate_order: str = "mattersim", scans=None,
+                      compile_config: A.CompileConfig | None = None) -> "DuetTask":
         """A data folder laid out like the public data (connectivity/, R2R/, FGR2R/, R2R-Imagine/), the
         view-feature HDF5 ("{scan}_{vp}" -> (36, >= D)), one imagination store per split ("{path_id}_{j}"
         -> (n_true, D)) and one noun-phrase segmentation file per split (the official
@@ -153,14 +156,16 @@ class DuetTask:
             agent_config = A.AgentConfig(n_max=safe)
         env = A.make_env(env_world, table, model_config)
         return cls(env_world, env, model_config, agent_config, buckets, episodes, imaginations, nps, evaluators,
-                   seed, eval_n_max=safe, sub_instructions=subs or None)
+                   seed, eval_n_max=safe, sub_instructions=subs or None,
+                   compile_config=compile_config or A.CompileConfig())
 
     @classmethod
     def from_reverie_data_dir(cls, data_dir, model_config: duet.DuetConfig, agent_config: A.AgentConfig | None = None,
                               *, view_features, object_features, imagination_files: Mapping[str, Any],
                               splits=("train", "val_unseen"), versions: Mapping[str, str] | None = None,
                               bbox_file=None, batch_size: int = 8, seed: int = 0, max_objects: int | None = 20,
-                              single_text_bucket: bool = False, candidate_order: str = "mattersim", scans=None) -> "DuetTask":
+                              single_text_bucket: bool = False, candidate_order: str = "mattersim", scans=None,
+                              compile_config: A.CompileConfig | None = None) -> "DuetTask":
         """REVERIE on a data folder laid out like the public data (connectivity/, REVERIE/data_{v1,v2}/,
         REVERIE/BBoxes.json or ``bbox_file``): the view-feature HDF5, DUET's object-feature HDF5
         (``imaginejax.data.reverie.ObjectFeatureStore``) and one goal-imagination store per split
@@ -213,7 +218,8 @@ class DuetTask:
         env = A.make_env(env_world, table, model_config, objects=A.object_table(env_world, obj, max_objects))
         eval_env = A.make_env(env_world, table, model_config, objects=A.object_table(env_world, obj))
         return cls(env_world, env, model_config, agent_config, buckets, episodes, imaginations,
-                   {s: {} for s in splits}, evaluators, seed, eval_n_max=safe, task="reverie", eval_env=eval_env)
+                   {s: {} for s in splits}, evaluators, seed, eval_n_max=safe, task="reverie", eval_env=eval_env,
+                   compile_config=compile_config or A.CompileConfig())
 
     @classmethod
     def from_sample_world(cls, world, model_config: duet.DuetConfig, agent_config: A.AgentConfig | None = None,
@@ -238,14 +244,14 @@ class DuetTask:
             splits=splits, batch_size=batch_size, seed=seed, single_text_bucket=True)
 
     def with_teacher_plan(self, split: str = "train") -> "DuetTask":
-        """This task with ``AgentConfig.teacher_map_widths`` planned over ``split``'s episodes: its DAgger
+        """This task with ``CompileConfig.teacher_map_widths`` planned over ``split``'s episodes: its DAgger
         teacher rollouts then run only the steps and GraphMap widths that teacher forcing reaches on them
         (results unchanged; ``duet_agent.teacher_map_widths``). R2R only."""
         if self.task != "r2r":
             raise ConfigError(f"with_teacher_plan: R2R tasks only, this one is {self.task!r} (REVERIE's teacher "
                               "is the spl expert)")
         plan = A.teacher_map_widths(self.world, self.episodes[split], self.agent_config.max_action_len)
-        return dataclasses.replace(self, agent_config=dataclasses.replace(self.agent_config, teacher_map_widths=plan))
+        return dataclasses.replace(self, compile_config=dataclasses.replace(self.compile_config, teacher_map_widths=plan))
 
     # -------------------------------------------------------------------------------- batches
 
@@ -288,7 +294,7 @@ class DuetTask:
 
     def loss_fn(self, params, batch, rng, env):
         return A.dagger_loss(params, batch, rng, env=env, model_config=self.model_config,
-                             agent_config=self.agent_config)
+                             agent_config=self.agent_config, compile_config=self.compile_config)
 
     # -------------------------------------------------------------------------------- evaluation
 
@@ -308,7 +314,8 @@ class DuetTask:
             return A.predictions(out, self.world, meta, reverie=self.task == "reverie")
 
         def continuous(p, batches, env, place, context_width):
-            runner = ContinuousArgmax(env=env, model_config=self.model_config, agent_config=agent, place=place)
+            runner = ContinuousArgmax(env=env, model_config=self.model_config, agent_config=agent, place=place,
+                                      compile_config=self.compile_config)
             return runner.run(p, batches, context_width)
 
         records, stats = predict_episodes(
@@ -330,7 +337,7 @@ class DuetTask:
 
         def rollout(p, batch, env):
             return A.jit_rollout(p, batch, None, env=env, model_config=self.model_config, agent_config=agent,
-                                 mode="argmax", attention=attention)
+                                 mode="argmax", attention=attention, compile_config=self.compile_config)
         return eps, feats, agent, rollout, f"{split} ({imaginations} imaginations)"
 
     def evaluate(self, params, split: str, imaginations: str = "normal", *, mesh=None,

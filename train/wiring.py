@@ -242,9 +242,10 @@ def _duet_r2r(experiment: Experiment, mesh=None) -> Setup:
     task = DuetTask.from_data_dir(
         s.data_dir, cfg,
         A.AgentConfig(ml_weight=s.ml_weight, cosine_weight=s.cosine_weight, feat_dropout=s.feat_dropout,
-                      sub_instruction_text=s.sub_instruction_text, unroll_steps=s.unroll_steps),
+                      sub_instruction_text=s.sub_instruction_text),
         view_features=s.view_features, imagination_files=imagination_files, noun_phrase_files=noun_phrase_files,
-        splits=s.splits, batch_size=experiment.train.batch_size, seed=experiment.train.seed)
+        splits=s.splits, batch_size=experiment.train.batch_size, seed=experiment.train.seed,
+        compile_config=A.CompileConfig(unroll_steps=s.unroll_steps))   # how the rollouts compile (speed only)
     if s.teacher_plan:
         task = task.with_teacher_plan("train")
     params, _ = loop.initial_params(jax.random.PRNGKey(experiment.train.seed), lambda r: duet.init_duet(r, cfg), base,
@@ -339,10 +340,11 @@ def _duet_reverie(experiment: Experiment, mesh=None) -> Setup:
     task = DuetTask.from_reverie_data_dir(
         s.data_dir, cfg,
         A.AgentConfig(ml_weight=s.ml_weight, cosine_weight=s.cosine_weight, feat_dropout=s.feat_dropout,
-                      detach_text=s.detach_text, unroll_steps=s.unroll_steps),
+                      detach_text=s.detach_text),
         view_features=s.view_features, object_features=s.object_features,
         imagination_files=imagination_files, splits=s.splits, versions=versions, bbox_file=s.bbox_file,
-        batch_size=experiment.train.batch_size, seed=experiment.train.seed, max_objects=s.max_objects)
+        batch_size=experiment.train.batch_size, seed=experiment.train.seed, max_objects=s.max_objects,
+        compile_config=A.CompileConfig(unroll_steps=s.unroll_steps))   # how the rollouts compile (speed only)
     params, _ = loop.initial_params(jax.random.PRNGKey(experiment.train.seed), lambda r: duet.init_duet(r, cfg), base)
     return Setup(
         loss_fn=task.loss_fn,

@@ -1,7 +1,7 @@
 """Continuous batching of DUET-Imagine's argmax rollouts: a finished episode's slot takes the next episode
 at once, so no step is spent on episodes that have already stopped.
 
-    runner = ContinuousArgmax(env=env, model_config=config, agent_config=agent)
+    runner = ContinuousArgmax(env=env, model_config=config, agent_config=agent)   # compile_config=...
     for meta, output in runner.run(params, batches):   # batches: (AgentBatch, BatchMeta) of one shape
         records += duet_agent.predictions(output, world, meta)
 
@@ -22,10 +22,13 @@ step program serves a whole split (one compile instead of one per text bucket). 
 zero key / value under the additive mask's -10000, whose softmax weight is exactly 0, as for the padding
 a bucket already has; only the summation order of the cross-attentions may differ, in the last bits.
 Padding applies to the paper's model (imaginations concatenated to the text); with LAD fusion or
-imaginations in the visual streams each run of same-shape batches gets its own pool. The bucketed
-encoders (``AgentConfig.map_buckets`` / ``view_buckets``) choose their widths from the pool's current
-slots instead of a fixed batch, as they choose them from a batch in the batched rollout: results are the
-same (tests/test_predict.py compares every trajectory of a split with the batched rollout's).
+imaginations in the visual streams each run of same-shape batches gets its own pool. The runner is where
+the step's compilation is chosen (``duet_agent.CompileConfig``, as ``jit_rollout`` chooses it for a
+batched rollout): the bucketed encoders (``map_buckets`` / ``view_buckets``) choose their widths from
+the pool's current slots instead of a fixed batch, as they choose them from a batch in the batched
+rollout, so results are the same (tests/test_predict.py compares every trajectory of a split with the
+batched rollout's); the step loop options (``early_exit``, ``unroll_steps``, the teacher plan) have
+nothing to do here, where the host runs the loop one step at a time.
 
 Argmax (evaluation) only: training rollouts have a gradient through the whole episode.
 """
@@ -89,9 +92,9 @@ def _begin(params, batch, *, env, model_config, agent_config, context_width=None
     return ep, state
 
 
-def _step(params, ep, state, t, *, env, model_config, agent_config):
+def _step(params, ep, state, t, *, env, model_config, agent_config, compile_config=A.CompileConfig()):
     state, ys = A.navigation_step(params, ep, state, t, None, ARGMAX, env=env, model_config=model_config,
-                                  agent_config=agent_config, train=False)
+                                  agent_config=agent_config, train=False, compile_config=compile_config)
     out = {k: ys[k] for k in ("move_ids", "jump_ids", "stop_ids", "stop_og", "active")}
     out.update(ended=state.env.ended, overflow=state.graph_map.overflow, invalid=state.env.invalid,
                node=state.env.node)
@@ -108,7 +111,7 @@ def _refill(pool, new, src, fresh):
 
 # env is an argument, not a closure: it is a pytree of device arrays (hashing it would be wrong)
 _begin_jit = jax.jit(_begin, static_argnames=("model_config", "agent_config", "context_width", "sharding"))
-_step_jit = jax.jit(_step, static_argnames=("model_config", "agent_config"))
+_step_jit = jax.jit(_step, static_argnames=("model_config", "agent_config", "compile_config"))
 _refill_jit = jax.jit(_refill)
 
 
@@ -126,12 +129,15 @@ class _Episode:
 
 
 class ContinuousArgmax:
-    """Argmax rollouts of many batches of one shape through a pool of ``batch_size`` slots."""
+    """Argmax rollouts of many batches of one shape through a pool of ``batch_size`` slots; the step
+    program compiled as ``compile_config`` says (the encoders' widths, ``force_max_steps``)."""
 
     def __init__(self, *, env: A.AgentEnv, model_config: duet.DuetConfig, agent_config: A.AgentConfig,
-                 place: Callable[[AgentBatch], AgentBatch] | None = None):
-        A._check_static(model_config, agent_config, "argmax")
+                 place: Callable[[AgentBatch], AgentBatch] | None = None,
+                 compile_config: A.CompileConfig = A.CompileConfig()):
+        A._check_static(model_config, agent_config, "argmax", compile_config)
         self.env, self.model_config, self.agent_config = env, model_config, agent_config
+        self.compile_config = compile_config
         self.place = place or (lambda b: b)   # e.g. parallel.shard_batch over a mesh
 
     def _kw(self):
@@ -212,7 +218,8 @@ class ContinuousArgmax:
                     queue = begin_next()
             if all(s is None for s in slots):
                 return
-            pool_state, out = _step_jit(params, pool_ep, pool_state, jnp.asarray(t), **self._kw())
+            pool_state, out = _step_jit(params, pool_ep, pool_state, jnp.asarray(t), compile_config=self.compile_config,
+                                        **self._kw())
             out = jax.tree.map(np.asarray, jax.device_get(out))
             for s, e in enumerate(slots):
                 if e is None:

@@ -2,19 +2,24 @@
 
 Public API (stable; the train loop codes against it):
 
-  AgentConfig                 frozen dataclass: max_action_len, ml_weight, cosine_weight, feat_dropout,
+  AgentConfig                 frozen dataclass of what the agent computes (the paper's and the original's
+                              run options): max_action_len, ml_weight, cosine_weight, feat_dropout,
                               expert, n_max (GraphMap node slots), alignment options, null_imaginations,
                               start_heading (snapped, as the simulator; unsnapped for fixture replays)
+  CompileConfig               frozen dataclass of how a rollout is compiled (the speed options, results
+                              unchanged, and force_max_steps, a timing option): see "How it is compiled"
   AgentEnv(world, view_feats) the device-resident world (environment.WorldArrays) + (R, 36, D) view
                               features in ``World.feature_keys`` row order (``ViewFeatureStore.table``);
                               build it with make_env(world, table, model_config)
   safe_n_max(world, T)        GraphMap slots that cannot overflow on that world
-  teacher_map_widths(world, episodes, T)   the teacher plan of those episodes (AgentConfig.teacher_map_widths)
-  rollout(params, batch, rng, *, env, model_config, agent_config, mode, train=None, train_ml=None)
+  teacher_map_widths(world, episodes, T)   the teacher plan of those episodes (CompileConfig.teacher_map_widths)
+  rollout(params, batch, rng, *, env, model_config, agent_config, mode, train=None, train_ml=None,
+          compile_config=CompileConfig())
         -> RolloutOutput      mode 'teacher' | 'argmax' | 'sample'; a pure function, jit it with
-                              ``jit_rollout`` (static: model_config, agent_config, mode, train, train_ml)
+                              ``jit_rollout`` (static: model_config, agent_config, compile_config, mode,
+                              train, train_ml)
   dagger_loss(params, batch, rng, *, env, model_config, agent_config, sample_batch=None,
-              return_rollouts=False)
+              return_rollouts=False, compile_config=CompileConfig())
         -> (scalar loss, metrics dict)   teacher rollout (ml_weight) + sampled rollout (1.0), one
                                          vmapped program when both batches have the same shapes
   trajectories(output, world, meta) / predictions(output, world, meta)   host-side decoding
@@ -24,35 +29,22 @@ Public API (stable; the train loop codes against it):
                               one decision; t may be one index per item (agents/continuous.py, where
                               every slot of the batch is at its own step)
 
-One rollout = ``begin_episodes`` (language + imagine + align once per episode), then ``lax.scan`` of
-``navigation_step`` over ``max_action_len`` steps of: observe (env) -> panorama (drop_env on view features in training) -> GraphMap update ->
-navigation inputs -> navigate -> decision logits -> record the stop probability -> targets
-(teacher: next ground-truth viewpoint, 0 at the goal; sample / argmax: the ``spl`` expert) -> action
-(teacher: the target; argmax; sample: categorical) -> act (teleport along the map path, the stop-time
-jump to the visited node with the best stop probability) -> env move. Stopping: argmax 0 (argmax
-mode), at the ground-truth goal (teacher / sample), no unvisited node left, or the last step; a
-sampled 0 away from the goal ends the episode without the jump (as the original, where
+What one rollout computes (the paper's agent; ``begin_episodes`` and ``navigation_step`` read top to
+bottom): ``begin_episodes`` (language + imagine + align once per episode), then ``max_action_len``
+times ``navigation_step``: observe (env) -> panorama (drop_env on view features in training) ->
+GraphMap update -> navigation inputs -> navigate -> decision logits -> record the stop probability ->
+targets (teacher: next ground-truth viewpoint, 0 at the goal; sample / argmax: the ``spl`` expert) ->
+action (teacher: the target; argmax; sample: categorical) -> act (teleport along the map path, the
+stop-time jump to the visited node with the best stop probability) -> env move. Stopping: argmax 0
+(argmax mode), at the ground-truth goal (teacher / sample), no unvisited node left, or the last step;
+a sampled 0 away from the goal ends the episode without the jump (as the original, where
 ``nav_vpids[0]`` is None).
 
-Speed, results unchanged (``AgentConfig.map_buckets`` / ``early_exit``): the GraphMap has n_max + 1
-fixed slots, but the coarse encoder runs on the smallest of a few compiled widths that holds every
-used node of the batch (a ``lax.switch``; the navigation inputs put used nodes first), and a step
-where every episode has already ended is skipped by a ``lax.cond`` (the original breaks its loop
-then). The panorama and fine-scale encoders likewise run on the smallest compiled panorama width that
-holds the batch's views (``AgentConfig.view_buckets``). By default none of these branches is used in
-training rollouts (``AgentConfig.gmap_widths`` / ``skips_ended_steps``: under a gradient they cost
-more than they save); explicit buckets there get jax.checkpoint'ed branches. Training rollouts
-can instead be compiled with the step loop unrolled (``AgentConfig.unroll_steps``, on in the paper
-experiments: the backward then uses each step's residuals in place instead of stacking and slicing them,
-and each step's coarse encoder runs on the widest GraphMap that step can reach, ``map_width_cap``: no
-branch, and exact under dropout since ``layers.keyed_bits`` keys the masks by coordinates).
-Teacher rollouts can also follow a plan (``AgentConfig.teacher_map_widths``, from
-``teacher_map_widths`` over the training episodes): teacher forcing walks the ground truth, so the
-GraphMap of every step is known before the run, and a teacher rollout then runs only the steps the
-longest path needs, each coarse encoder on that step's widest map (the original pads to the batch's
-nodes and stops once every episode has); a batch the plan does not cover is flagged, never cropped.
-The branches depend on batch-wide values that stay unbatched under ``vmap`` (the two DAgger rollouts
-share one branch), so they remain real branches and only the chosen one runs, forward and backward.
+How it is compiled (``CompileConfig``, chosen by the runner: ``rollout`` / ``jit_rollout`` /
+``dagger_loss`` and ``continuous.ContinuousArgmax``): the step loop as a ``lax.scan`` or unrolled, ended
+steps skipped, the encoders on the smallest compiled width that holds the batch, the teacher plan.
+None of it changes a result; the class documents each option, and the helpers that carry them out
+(``_encode_panorama_compiled``, ``_navigate_compiled``, ``_rollout``'s loop) sit in a section of their own.
 
 Losses (as ``GMapNavAgent``): IL = sum over steps of CrossEntropy(ignore -100, reduction sum) of the
 decision logits, times ``train_ml`` / B (B = real items of the batch); plus ``cosine_weight`` x the
@@ -87,7 +79,8 @@ MODES = ("teacher", "argmax", "sample")
 
 @dataclasses.dataclass(frozen=True)
 class AgentConfig:
-    """Run options of the agent (the original's args). Hashable: a static argument under jit."""
+    """What the agent computes: the paper's and the original's run options (its args). Hashable: a
+    static argument under jit. How a rollout is compiled is :class:`CompileConfig`'s."""
 
     max_action_len: int = 15
     ml_weight: float = 0.2          # train_ml of the teacher rollout in a DAgger iteration
@@ -107,32 +100,6 @@ class AgentConfig:
     # map ViT features into the text space and pull them to the noun-phrase text means, while this
     # substitute already is text (aligning text to text would be a trivial regression).
     sub_instruction_text: bool = False
-    # Speed (results unchanged): the coarse encoder runs on the smallest of these GraphMap widths that
-    # holds every used node of the batch (None: automatic, geometric from 16 up to n_max + 1, in
-    # rollouts without dropout, full width in training; (): always the full n_max + 1), and
-    # steps after every episode of the batch has ended are skipped (``early_exit``).
-    map_buckets: tuple[int, ...] | None = None
-    # Speed (results unchanged), R2R: the panorama and fine-scale encoders run on the smallest of these
-    # panorama widths that holds every view of the batch (None: automatic, (38, P) where P is the
-    # world's longest panorama; in training as ``map_buckets``; (): always P).
-    view_buckets: tuple[int, ...] | None = None
-    # None: automatic, on in rollouts without dropout, off in training (see ``skips_ended_steps``)
-    early_exit: bool | None = None
-    # Speed of long training runs: the training rollouts' step loop as straight-line code instead of a
-    # rolled lax.scan (see ``unrolls_steps``); the paper experiments (train/configs.py) turn it on.
-    unroll_steps: bool = False
-    # Timing / analysis: the argmax policy never picks STOP before the last step (every episode makes
-    # max_action_len decisions unless no unvisited node is left), for like-for-like speed comparisons.
-    force_max_steps: bool = False
-    # Speed, training rollouts with buckets: each bucket branch a jax.checkpoint (None: automatic, see
-    # ``remats_buckets``).
-    bucket_remat: bool | None = None
-    # Speed of teacher-forcing rollouts (results unchanged): per step, the GraphMap width ([stop] +
-    # nodes) that teacher forcing reaches on the training episodes, from ``teacher_map_widths``; its
-    # length is the number of steps a teacher rollout runs (the longest ground-truth path). Teacher
-    # rollouts then run only those steps, each coarse encoder on that width, and a batch that needs
-    # more is flagged (``RolloutOutput.plan_exceeded``, a ConfigError in check_output). R2R only.
-    teacher_map_widths: tuple[int, ...] | None = None
     # Model behaviour: the agent's heading at t = 0 (GraphMap / viewpoint position features, REVERIE's
     # object angles). 'snapped': the simulator's, which snaps the episode's start heading to the 30 deg
     # grid (discretized views); 'unsnapped': the continuous start heading until the first move, only for
@@ -152,18 +119,86 @@ class AgentConfig:
             raise ConfigError(f"AgentConfig.start_heading must be snapped | unsnapped, got {self.start_heading!r}")
         if self.n_max < 2:
             raise ConfigError(f"AgentConfig.n_max must be >= 2, got {self.n_max}")
+
+
+@dataclasses.dataclass(frozen=True)
+class CompileConfig:
+    """How a rollout is compiled: the speed options (results unchanged, tested against the plain
+    program: tests/test_agent_duet_rollout.py) and one timing option. Hashable: a static argument under
+    jit. Chosen by the runner (``rollout`` / ``jit_rollout`` / ``dagger_loss``, ``ContinuousArgmax``);
+    the step itself (``navigation_step``) only hands it to the helpers that carry it out.
+
+    Widths. The GraphMap has n_max + 1 fixed slots, but the coarse encoder runs on the smallest of a
+    few compiled widths that holds every used node of the batch (a ``lax.switch``; the navigation
+    inputs put used nodes first), and the panorama and fine-scale encoders on the smallest compiled
+    panorama width that holds the batch's views (``gmap_widths`` / ``view_widths``). Ended steps. A step
+    where every episode has already ended is skipped by a ``lax.cond`` (the original breaks its loop
+    then; ``skips_ended_steps``). By default neither is used in training rollouts: under a gradient they
+    cost more than they save; explicit buckets there get jax.checkpoint'ed branches (``remats_buckets``).
+    The branches depend on batch-wide values that stay unbatched under ``vmap`` (the two DAgger
+    rollouts share one branch), so they remain real branches and only the chosen one runs, forward and
+    backward.
+
+    Unrolled training loops (``unroll_steps``, on in the paper experiments): the backward then uses each
+    step's residuals in place instead of stacking and slicing them, and each step's coarse encoder runs
+    on the widest GraphMap that step can reach (``map_width_cap``): no branch, and exact under dropout
+    since ``layers.keyed_bits`` keys the masks by coordinates.
+
+    The teacher plan (``teacher_map_widths``, from the function ``teacher_map_widths`` over the training
+    episodes): teacher forcing walks the ground truth, so the GraphMap of every step is known before
+    the run, and a teacher rollout then runs only the steps the longest path needs, each coarse encoder
+    on that step's widest map (the original pads to the batch's nodes and stops once every episode
+    has); a batch the plan does not cover is flagged, never cropped.
+    """
+
+    # The coarse encoder runs on the smallest of these GraphMap widths that holds every used node of
+    # the batch (None: automatic, geometric from 16 up to n_max + 1, in rollouts without dropout, full
+    # width in training; (): always the full n_max + 1).
+    map_buckets: tuple[int, ...] | None = None
+    # R2R: the panorama and fine-scale encoders run on the smallest of these panorama widths that holds
+    # every view of the batch (None: automatic, (38, P) where P is the world's longest panorama; in
+    # training as ``map_buckets``; (): always P).
+    view_buckets: tuple[int, ...] | None = None
+    # Steps after every episode of the batch has ended are skipped. None: automatic, on in rollouts
+    # without dropout, off in training (see ``skips_ended_steps``).
+    early_exit: bool | None = None
+    # Long training runs: the training rollouts' step loop as straight-line code instead of a rolled
+    # lax.scan (see ``unrolls_steps``); the paper experiments (train/configs.py) turn it on.
+    unroll_steps: bool = False
+    # Timing / analysis, not a speed option: the argmax policy never picks STOP before the last step
+    # (every episode makes max_action_len decisions unless no unvisited node is left), for like-for-like
+    # speed comparisons.
+    force_max_steps: bool = False
+    # Training rollouts with buckets: each bucket branch a jax.checkpoint (None: automatic, see
+    # ``remats_buckets``).
+    bucket_remat: bool | None = None
+    # Teacher-forcing rollouts: per step, the GraphMap width ([stop] + nodes) that teacher forcing
+    # reaches on the training episodes, from ``teacher_map_widths``; its length is the number of steps a
+    # teacher rollout runs (the longest ground-truth path, at most AgentConfig.max_action_len). Teacher
+    # rollouts then run only those steps, each coarse encoder on that width, and a batch that needs more
+    # is flagged (``RolloutOutput.plan_exceeded``, a ConfigError in check_output). R2R only.
+    teacher_map_widths: tuple[int, ...] | None = None
+
+    def __post_init__(self):
         for name in ("map_buckets", "view_buckets"):
             if getattr(self, name) is not None:
                 b = tuple(int(x) for x in getattr(self, name))
                 if any(x < 2 for x in b) or list(b) != sorted(set(b)):
-                    raise ConfigError(f"AgentConfig.{name} must be increasing widths >= 2, got {getattr(self, name)}")
+                    raise ConfigError(f"CompileConfig.{name} must be increasing widths >= 2, got {getattr(self, name)}")
                 object.__setattr__(self, name, b)  # hashable: the config is a static jit argument
         if self.teacher_map_widths is not None:
             w = tuple(int(x) for x in self.teacher_map_widths)
-            if not 1 <= len(w) <= self.max_action_len or min(w) < 2:
-                raise ConfigError(f"AgentConfig.teacher_map_widths must be 1 to max_action_len="
-                                  f"{self.max_action_len} widths >= 2, got {self.teacher_map_widths}")
+            if not w or min(w) < 2:
+                raise ConfigError(f"CompileConfig.teacher_map_widths must be 1 to max_action_len widths >= 2, "
+                                  f"got {self.teacher_map_widths}")
             object.__setattr__(self, "teacher_map_widths", w)
+
+    def check(self, agent_config: AgentConfig) -> None:
+        """ConfigError when this compilation does not fit the agent (a plan longer than its steps)."""
+        w = self.teacher_map_widths
+        if w is not None and len(w) > agent_config.max_action_len:
+            raise ConfigError(f"CompileConfig.teacher_map_widths must be 1 to max_action_len="
+                              f"{agent_config.max_action_len} widths >= 2, got {w}")
 
     def skips_ended_steps(self, train: bool = False) -> bool:
         """Whether the rollout wraps each step in a lax.cond that skips it once every episode ended.
@@ -208,10 +243,10 @@ class AgentConfig:
         widths = AUTO_VIEW_BUCKETS if self.view_buckets is None else self.view_buckets
         return tuple(int(w) for w in widths if int(w) < full) + (full,)
 
-    def gmap_widths(self, train: bool = False, cap: int | None = None) -> tuple[int, ...]:
-        """The coarse-encoder widths the rollout compiles (the last is always the full n_max + 1, or
-        ``cap``: a step that can never need more, ``map_width_cap`` / the teacher plan, compiles only
-        the widths below it and the cap itself).
+    def gmap_widths(self, full: int, train: bool = False, cap: int | None = None) -> tuple[int, ...]:
+        """The coarse-encoder widths the rollout compiles for a GraphMap of ``full`` entries (n_max + 1;
+        the last width is always ``full``, or ``cap``: a step that can never need more,
+        ``map_width_cap`` / the teacher plan, compiles only the widths below it and the cap itself).
 
         Automatic buckets are off in training rollouts (``train``: dropout on). There an explicit
         ``map_buckets`` / ``view_buckets`` makes every switch branch a jax.checkpoint (the switch saves
@@ -219,7 +254,6 @@ class AgentConfig:
         (benchmarks/README.md: full-size train step, donated, 12.2 s bucketed vs 11.3 s full width in
         one process; +30 s compile). An explicit ``map_buckets`` applies to every rollout.
         """
-        full = self.n_max + 1
         if self.map_buckets is None and train:
             widths = []
         elif self.map_buckets is None:
@@ -250,7 +284,7 @@ def safe_n_max(world: E.World, max_action_len: int = 15, scans=None) -> int:
 
 
 def teacher_map_widths(world: E.World, episodes, max_action_len: int = 15) -> tuple[int, ...]:
-    """The plan of ``AgentConfig.teacher_map_widths`` for teacher forcing on ``episodes`` (anything with
+    """The plan of ``CompileConfig.teacher_map_widths`` for teacher forcing on ``episodes`` (anything with
     ``scan`` and ``path``, the ground-truth viewpoints): per step t, 1 + the most GraphMap nodes an
     episode still going at t has, and as many steps as the longest path needs (capped at
     ``max_action_len``).
@@ -379,7 +413,7 @@ class RolloutOutput(NamedTuple):
     final_node: jax.Array    # (B,) node where the env agent ended (before the jump: the jump is bookkeeping)
     stop_node: jax.Array     # (B,) node of the stop-time jump target (-1: ended without a jump)
     overflow: jax.Array      # (B,) bool the map ran out of node slots
-    plan_exceeded: jax.Array  # (B,) bool the teacher plan (AgentConfig.teacher_map_widths) did not cover it
+    plan_exceeded: jax.Array  # (B,) bool the teacher plan (CompileConfig.teacher_map_widths) did not cover it
     invalid: jax.Array       # (B,) bool the env was asked for an impossible move
     obj_targets: jax.Array   # (T, B) int32 REVERIE object-grounding targets (index into the 1+V local slots)
     og_ce: jax.Array         # (T,) object-grounding CrossEntropy sum per step (0 for R2R)
@@ -449,13 +483,18 @@ def object_targets(cur, end_vps, gt_obj_id, obj_ids, obj_lens, view_lens):
     return jnp.where(at_end & found, tgt, IGNORE_ID).astype(jnp.int32)
 
 
-def _check_static(model_config: duet.DuetConfig, agent_config: AgentConfig, mode: str) -> None:
+def _check_static(model_config: duet.DuetConfig, agent_config: AgentConfig, mode: str,
+                  compile_config: CompileConfig | None = None) -> None:
     if mode not in MODES:
         raise ConfigError(f"rollout mode must be one of {MODES}, got {mode!r}")
     if model_config.fusion == "local":
         raise ConfigError("rollout: fusion 'local' (a local action space) is not supported; use dynamic | avg | global")
     if not isinstance(agent_config, AgentConfig):
         raise ConfigError(f"agent_config must be an AgentConfig, got {type(agent_config).__name__}")
+    if compile_config is not None:
+        if not isinstance(compile_config, CompileConfig):
+            raise ConfigError(f"compile_config must be a CompileConfig, got {type(compile_config).__name__}")
+        compile_config.check(agent_config)
 
 
 def episode_context(params, batch: AgentBatch, *, model_config: duet.DuetConfig, agent_config: AgentConfig, rng=None):
@@ -546,6 +585,12 @@ def _defaults(agent_config: AgentConfig, mode: str, train, train_ml):
     return train, float(train_ml)
 
 
+# ----------------------------------------------------------- how a step is compiled (CompileConfig)
+# The helpers below carry out a CompileConfig: the bucketed encoders, the ended-step skip's fill, the
+# teacher plan's widths. navigation_step calls them in place of the plain encoders; they compute the
+# same values (the plain program is the one with every option off: tests/test_agent_duet_rollout.py).
+
+
 # Outputs of a skipped step (every episode ended): "nothing happened".
 _SKIPPED_FILL = {"logits": -jnp.inf, "targets": IGNORE_ID, "obj_targets": IGNORE_ID, "move_ids": -1,
                  "jump_ids": -1, "stop_ids": -1, "gmap_vp_ids": -1, "stop_og": -1, "attn_vp_cand_ids": -1}
@@ -613,21 +658,26 @@ def map_width_cap(step: int, max_cands: int, full: int) -> int:
     return min(full, 2 + (step + 1) * max_cands)
 
 
-def _navigate_bucketed(params, ctx, nav: dict, num_nodes, view_index, lad_imaginations, rng, *, reverie: bool,
-                       model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool = False,
-                       width_cap: int | None = None, attention: bool = False):
+def _navigate_compiled(params, ctx, nav: dict, num_nodes, view_index, lad_imaginations, rng, active, t, *,
+                       max_cands: int, plan: tuple[int, ...] | None, reverie: bool, model_config: duet.DuetConfig,
+                       compile_config: CompileConfig, train: bool = False, attention: bool = False):
     """duet.navigate with the coarse encoder on the smallest compiled GraphMap width that holds every used
     node of the batch ([stop] + num_nodes entries: the navigation inputs put used nodes first, pads after)
     and the fine encoder on the panorama width chosen by ``view_index`` ([stop] + the views: pads after);
     the encoder outputs are zero-padded back and the heads run at full width, where every pad ends as
-    -inf, so the result is the full-width one. Returns (decision logits, object logits or None).
+    -inf, so the result is the full-width one. Returns ((decision logits, object logits or None), the
+    (B,) flag of active episodes whose map is wider than the step compiles: ``beyond_plan``).
 
-    ``width_cap`` (the unrolled loop, which traces each step on its own: ``map_width_cap``): only the
-    widths up to it are compiled, the cap itself the widest.
+    The widest compiled width is the step's cap (``_step_width_cap``): the teacher ``plan``'s width of
+    step ``t``, or in the unrolled loop (``t`` a Python int, each step traced on its own) the width the
+    step can reach (``map_width_cap``); only the widths up to it are compiled.
 
     ``attention`` (static): also return {'graph_map', 'viewpoint'}, each encoder's cross-attention
     (layers, B, heads, full width, Lc), zero on the rows of a crop's padding."""
     full = nav["gmap_masks"].shape[1]
+    width_cap = _step_width_cap(t, plan, max_cands, full)
+    # a width below the batch's nodes would crop used nodes: flagged, never silent
+    beyond_plan = active & (1 + num_nodes > (full if width_cap is None else width_cap))
     vp_full = nav["vp_masks"].shape[1]
     r_g, r_l = layers.split_rng(rng, 2)   # as duet.navigate: the same dropout streams at full width
 
@@ -650,17 +700,17 @@ def _navigate_bucketed(params, ctx, nav: dict, num_nodes, view_index, lad_imagin
             params, ctx, nav["vp_img_embeds"][:, :width], nav["vp_pos_fts"][:, :width], nav["vp_masks"][:, :width],
             model_config, rng=rng, return_attention=attention), width)
 
-    widths = agent_config.gmap_widths(train, cap=width_cap)
+    widths = compile_config.gmap_widths(full, train, cap=width_cap)
     # concat_imagine_with='visual': the imagination tokens follow the nodes / views, so a crop would
     # move them and, under dropout, change their masks; training rollouts then keep the full widths
     visual_dropout = train and ctx.imagine_tokens is not None
     if visual_dropout:
         widths = (full,)
-    remat = agent_config.remats_buckets(train)
+    remat = compile_config.remats_buckets(train)
     index = _bucket_index(1 + _across_batch_max(num_nodes), widths) if len(widths) > 1 else 0
     gmap_embeds = _cropped(coarse, widths, index, full, (nav, r_g), remat=remat)
     vp_widths = (vp_full,) if reverie or visual_dropout else tuple(
-        w + 1 for w in agent_config.view_widths(vp_full - 1, train))
+        w + 1 for w in compile_config.view_widths(vp_full - 1, train))
     vp_embeds = _cropped(fine, vp_widths, view_index, vp_full, (nav, r_l), remat=remat)
     if attention:
         (gmap_embeds, g_att), (vp_embeds, v_att) = gmap_embeds, vp_embeds
@@ -671,15 +721,15 @@ def _navigate_bucketed(params, ctx, nav: dict, num_nodes, view_index, lad_imagin
         vp_obj_masks=nav["vp_obj_masks"] if reverie else None, imagine_embeds=lad_imaginations, config=model_config,
     )
     logits, obj_logits = duet.decision_logits(out, model_config), (out["obj_logits"] if reverie else None)
-    return (logits, obj_logits, cross) if attention else (logits, obj_logits)
+    return ((logits, obj_logits, cross) if attention else (logits, obj_logits)), beyond_plan
 
 
-def _encode_panorama_bucketed(params, view_fts, o: E.DuetObservation, rng, *, model_config: duet.DuetConfig,
-                              agent_config: AgentConfig, train: bool):
+def _encode_panorama_compiled(params, view_fts, o: E.DuetObservation, rng, *, model_config: duet.DuetConfig,
+                              compile_config: CompileConfig, train: bool):
     """duet.encode_panorama (R2R) on the smallest compiled panorama width that holds the batch's views
-    (``AgentConfig.view_widths``); the padded rows come back as zeros, masked everywhere downstream.
+    (``CompileConfig.view_widths``); the padded rows come back as zeros, masked everywhere downstream.
     Returns (panorama embeddings, masks, the chosen width's index, which the fine encoder reuses)."""
-    view_widths = agent_config.view_widths(o.loc_fts.shape[1], train)
+    view_widths = compile_config.view_widths(o.loc_fts.shape[1], train)
     view_index = _bucket_index(_across_batch_max(o.view_lens), view_widths)
 
     def panorama(width, view_fts, loc_fts, nav_types, view_lens, rng):
@@ -687,7 +737,7 @@ def _encode_panorama_bucketed(params, view_fts, o: E.DuetObservation, rng, *, mo
                                     view_lens, model_config, rng=rng)
     pano, pano_masks = _cropped(panorama, view_widths, view_index, o.loc_fts.shape[1],
                                 (view_fts, o.loc_fts, o.nav_types, o.view_lens, rng),
-                                remat=agent_config.remats_buckets(train))
+                                remat=compile_config.remats_buckets(train))
     return pano, pano_masks, view_index
 
 
@@ -698,6 +748,14 @@ def _step_width_cap(t, plan, max_cands: int, full_width: int) -> int | None:
     if plan is not None:
         return min(full_width, plan[t] if isinstance(t, int) else max(plan))
     return map_width_cap(t, max_cands, full_width) if isinstance(t, int) else None
+
+
+def _greedy_actions(logits, t, T: int, compile_config: CompileConfig):
+    """The argmax policy's action: the best entry of ``logits``; under ``force_max_steps`` (timing) STOP
+    is masked before the last step."""
+    if compile_config.force_max_steps:
+        logits = logits.at[:, 0].set(jnp.where(t < T - 1, -jnp.inf, logits[:, 0]))
+    return jnp.argmax(logits, -1).astype(jnp.int32)
 
 
 def episode_geometry(batch: AgentBatch):
@@ -720,6 +778,7 @@ def rollout(
     mode: str,
     train: bool | None = None,
     train_ml: float | None = None,
+    compile_config: CompileConfig = CompileConfig(),
 ) -> RolloutOutput:
     """One batched DUET-Imagine rollout (see the module docstring). Pure and traceable.
 
@@ -728,10 +787,11 @@ def rollout(
     train_ml: the IL weight; default ``agent_config.ml_weight`` for teacher, ``sample_ml_weight``
       otherwise (the fixture's teacher run used 1.0).
     The mode enters the program as a value, so under ``jit_rollout`` the three modes share one
-    compilation per (batch shapes, configs, train); with a teacher plan (``AgentConfig.teacher_map_widths``)
+    compilation per (batch shapes, configs, train); with a teacher plan (``CompileConfig.teacher_map_widths``)
     teacher mode is its own, shorter program.
+    compile_config: how the rollout is compiled (results unchanged; ``CompileConfig``).
     """
-    _check_static(model_config, agent_config, mode)
+    _check_static(model_config, agent_config, mode, compile_config)
     _check_reverie(env, batch, model_config)
     train, train_ml = _defaults(agent_config, mode, train, train_ml)
     if rng is None:
@@ -739,18 +799,18 @@ def rollout(
             raise ConfigError(f"rollout(mode={mode!r}, train={train}) needs a PRNG key")
         rng = jax.random.PRNGKey(0)  # unused: no dropout, no sampling
     return _rollout(params, batch, rng, jnp.int32(MODES.index(mode)), jnp.float32(train_ml), env=env,
-                    model_config=model_config, agent_config=agent_config, train=train,
-                    plan=_teacher_plan(env, agent_config, mode))
+                    model_config=model_config, agent_config=agent_config, compile_config=compile_config,
+                    train=train, plan=_teacher_plan(env, compile_config, mode))
 
 
-def _teacher_plan(env: AgentEnv, agent_config: AgentConfig, mode: str) -> tuple[int, ...] | None:
-    """``agent_config.teacher_map_widths`` for a teacher rollout, None for the other modes."""
-    if mode != "teacher" or agent_config.teacher_map_widths is None:
+def _teacher_plan(env: AgentEnv, compile_config: CompileConfig, mode: str) -> tuple[int, ...] | None:
+    """``compile_config.teacher_map_widths`` for a teacher rollout, None for the other modes."""
+    if mode != "teacher" or compile_config.teacher_map_widths is None:
         return None
     if env.objects is not None:
-        raise ConfigError("AgentConfig.teacher_map_widths is for R2R teacher forcing (REVERIE's teacher is the "
+        raise ConfigError("CompileConfig.teacher_map_widths is for R2R teacher forcing (REVERIE's teacher is the "
                           "spl expert, whose path the plan does not follow)")
-    return agent_config.teacher_map_widths
+    return compile_config.teacher_map_widths
 
 
 class EpisodeInputs(NamedTuple):
@@ -804,7 +864,8 @@ def begin_episodes(params, batch: AgentBatch, rng, *, env: AgentEnv, model_confi
 
 def navigation_step(params, ep: EpisodeInputs, state: StepState, t, key, mode_code, *, env: AgentEnv,
                     model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool,
-                    plan: tuple[int, ...] | None = None, attention: bool = False) -> tuple[StepState, dict]:
+                    compile_config: CompileConfig = CompileConfig(), plan: tuple[int, ...] | None = None,
+                    attention: bool = False) -> tuple[StepState, dict]:
     """One decision of DUET-Imagine for every episode of the batch (paper Sec. 3 with DUET's steps):
     observe the panorama -> encode it -> update the GraphMap -> the coarse (GraphMap) and fine
     (viewpoint) cross-modal encoders attend to text + imaginations -> fused decision logits -> targets
@@ -814,11 +875,14 @@ def navigation_step(params, ep: EpisodeInputs, state: StepState, t, key, mode_co
     continuous-batching runner, where every slot is at its own step). key: the step's PRNG key (None
     without dropout and sampling). mode_code: index into MODES. Returns (next state, step outputs).
     attention (static): the step outputs also hold the per-step entries of ``ATTENTION_FIELDS``, each
-    under 'attn_<name>'."""
+    under 'attn_<name>'.
+
+    How the encoders are compiled is the runner's choice, handed through: ``compile_config`` and the
+    teacher ``plan`` (``CompileConfig.teacher_map_widths`` of a teacher rollout, else None) go to the
+    ``_compiled`` encoders, which compute what the plain ones do."""
     W, view_feats, objects = env.world, env.view_feats, env.objects
     reverie = objects is not None
     T = agent_config.max_action_len
-    full_width = agent_config.n_max + 1
     is_teacher, is_argmax = mode_code == 0, mode_code == 1
     ctx = ep.ctx
     m, st, heading, elevation, moved = state
@@ -842,19 +906,17 @@ def navigation_step(params, ep: EpisodeInputs, state: StepState, t, key, mode_co
         view_index = 0   # REVERIE panoramas (views + objects) keep their full width
     else:
         nav_types = o.nav_types
-        pano, pano_masks, view_index = _encode_panorama_bucketed(params, view_fts, o, k_pano, model_config=model_config,
-                                                                 agent_config=agent_config, train=train)
+        pano, pano_masks, view_index = _encode_panorama_compiled(params, view_fts, o, k_pano, model_config=model_config,
+                                                                 compile_config=compile_config, train=train)
     m = gm.update_graph(m, W.positions[st.scan], st.node, o.candidates.nodes, active)
     m = gm.update_node_embeds(m, t, pano, pano_masks, active)
     # gmap / vp position features use the agent's heading: the camera's (the snapped start heading
     # before the first move), or under start_heading 'unsnapped' the episode's until the first move
     nav = gm.navigation_inputs(m, heading, elevation, pano, pano_masks, nav_types)
-    width_cap = _step_width_cap(t, plan, W.cand_nodes.shape[-1], full_width)
-    # a width below the batch's nodes would crop used nodes: flagged, never silent
-    beyond_plan = active & (1 + m.num_nodes > (full_width if width_cap is None else width_cap))
-    nav_out = _navigate_bucketed(params, ctx, nav, m.num_nodes, view_index, ep.lad_imaginations, k_nav,
-                                 reverie=reverie, model_config=model_config, agent_config=agent_config, train=train,
-                                 width_cap=width_cap, attention=attention)
+    nav_out, beyond_plan = _navigate_compiled(
+        params, ctx, nav, m.num_nodes, view_index, ep.lad_imaginations, k_nav, active, t,
+        max_cands=W.cand_nodes.shape[-1], plan=plan, reverie=reverie, model_config=model_config,
+        compile_config=compile_config, train=train, attention=attention)
     logits, obj_logits = nav_out[:2]
     frozen = jax.lax.stop_gradient(logits)
     if reverie:
@@ -881,11 +943,7 @@ def navigation_step(params, ep: EpisodeInputs, state: StepState, t, key, mode_co
     targets = jnp.where(active, targets, IGNORE_ID)
     ce = cross_entropy_sum(logits, targets)
 
-    if agent_config.force_max_steps:
-        frozen_greedy = frozen.at[:, 0].set(jnp.where(t < T - 1, -jnp.inf, frozen[:, 0]))
-    else:
-        frozen_greedy = frozen
-    greedy = jnp.argmax(frozen_greedy, -1).astype(jnp.int32)
+    greedy = _greedy_actions(frozen, t, T, compile_config)
     if k_sample is None:   # no key: argmax only (a sampled action would need one)
         sampled = greedy
     else:
@@ -918,12 +976,13 @@ def navigation_step(params, ep: EpisodeInputs, state: StepState, t, key, mode_co
 
 def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentEnv,
              model_config: duet.DuetConfig, agent_config: AgentConfig, train: bool,
-             plan: tuple[int, ...] | None = None, attention: bool = False) -> RolloutOutput:
+             compile_config: CompileConfig = CompileConfig(), plan: tuple[int, ...] | None = None,
+             attention: bool = False) -> RolloutOutput:
     """The rollout with the mode (index into MODES) and the IL weight as traced scalars: begin_episodes,
-    then navigation_step over the steps (how the step loop is compiled: ``AgentConfig``'s speed options),
-    then the losses.
+    then navigation_step over the steps (how the step loop is compiled: ``compile_config``), then the
+    losses.
 
-    plan: the teacher plan (``AgentConfig.teacher_map_widths``), only for teacher mode (``_teacher_plan``):
+    plan: the teacher plan (``CompileConfig.teacher_map_widths``), only for teacher mode (``_teacher_plan``):
     len(plan) steps are run (the outputs padded to max_action_len like skipped steps), step t's coarse
     encoder on plan[t] GraphMap slots.
 
@@ -939,10 +998,11 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
     def step(carry, xs):
         t, key = xs
         return navigation_step(params, ep, carry, t, key, mode_code, env=env, model_config=model_config,
-                               agent_config=agent_config, train=train, plan=plan, attention=attention)
+                               agent_config=agent_config, train=train, compile_config=compile_config, plan=plan,
+                               attention=attention)
 
     xs = (jnp.arange(K, dtype=jnp.int32), step_keys[:K])
-    if agent_config.skips_ended_steps(train):
+    if compile_config.skips_ended_steps(train):
         # The original breaks out of its loop once every episode has ended; a step with no active
         # episode changes nothing, so it is skipped (lax.cond runs one branch) with "nothing happened"
         # outputs: logits all -inf, targets -100, no moves.
@@ -958,7 +1018,7 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
     else:
         step_fn = step
 
-    if agent_config.unrolls_steps(train):
+    if compile_config.unrolls_steps(train):
         # Straight-line code, each step traced with its index as a Python int: the backward uses every
         # step's residuals where they were computed, and a step compiles only the GraphMap widths it
         # can reach (map_width_cap).
@@ -996,17 +1056,20 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
     )
 
 
-_rollout_jit = jax.jit(_rollout, static_argnames=("model_config", "agent_config", "train", "plan", "attention"))
+_rollout_jit = jax.jit(_rollout, static_argnames=("model_config", "agent_config", "compile_config", "train", "plan",
+                                                  "attention"))
 
 
 def jit_rollout(params, batch: AgentBatch, rng, *, env: AgentEnv, model_config: duet.DuetConfig,
                 agent_config: AgentConfig, mode: str, train: bool | None = None,
-                train_ml: float | None = None, attention: bool = False) -> RolloutOutput:
-    """:func:`rollout`, compiled once per (batch shapes, model_config, agent_config, train) for all modes.
+                train_ml: float | None = None, attention: bool = False,
+                compile_config: CompileConfig = CompileConfig()) -> RolloutOutput:
+    """:func:`rollout`, compiled once per (batch shapes, model_config, agent_config, compile_config, train)
+    for all modes.
 
     attention (static): a separate program whose output also holds the per-step cross-attention
     (``RolloutOutput.attention``, ``ATTENTION_FIELDS``); the default program is unchanged by it."""
-    _check_static(model_config, agent_config, mode)
+    _check_static(model_config, agent_config, mode, compile_config)
     _check_reverie(env, batch, model_config)
     train, train_ml = _defaults(agent_config, mode, train, train_ml)
     if rng is None:
@@ -1015,8 +1078,8 @@ def jit_rollout(params, batch: AgentBatch, rng, *, env: AgentEnv, model_config: 
         rng = jax.random.PRNGKey(0)
     kw = {"attention": True} if attention else {}
     return _rollout_jit(params, batch, rng, np.int32(MODES.index(mode)), np.float32(train_ml), env=env,
-                        model_config=model_config, agent_config=agent_config, train=train,
-                        plan=_teacher_plan(env, agent_config, mode), **kw)
+                        model_config=model_config, agent_config=agent_config, compile_config=compile_config,
+                        train=train, plan=_teacher_plan(env, compile_config, mode), **kw)
 
 
 def check_token_ids(batch: AgentBatch, model_config: duet.DuetConfig) -> None:
@@ -1031,24 +1094,25 @@ def check_token_ids(batch: AgentBatch, model_config: duet.DuetConfig) -> None:
 
 
 def dagger_rollouts(params, batch: AgentBatch, rng, *, env: AgentEnv, model_config: duet.DuetConfig,
-                    agent_config: AgentConfig, sample_batch: AgentBatch | None = None):
+                    agent_config: AgentConfig, sample_batch: AgentBatch | None = None,
+                    compile_config: CompileConfig = CompileConfig()):
     """The two rollouts of a DAgger iteration with dropout on: (teacher, sampled) RolloutOutputs.
 
     When both batches have the same shapes the two rollouts run as ONE vmapped program (one
-    compiled scan body for both); otherwise, or with a teacher plan (``AgentConfig.teacher_map_widths``:
+    compiled scan body for both); otherwise, or with a teacher plan (``CompileConfig.teacher_map_widths``:
     the teacher rollout is then its own, shorter and narrower program), one after the other.
     """
     if rng is None:
         raise ConfigError("dagger_loss needs a PRNG key (dropout and sampling)")
-    _check_static(model_config, agent_config, "sample")
+    _check_static(model_config, agent_config, "sample", compile_config)
     sample_batch = batch if sample_batch is None else sample_batch
     _check_reverie(env, batch, model_config)
     _check_reverie(env, sample_batch, model_config)
     keys = jax.random.split(rng, 2)
     codes = jnp.array([MODES.index("teacher"), MODES.index("sample")], jnp.int32)
     weights = jnp.array([agent_config.ml_weight, agent_config.sample_ml_weight], jnp.float32)
-    kw = dict(env=env, model_config=model_config, agent_config=agent_config, train=True)
-    plan = _teacher_plan(env, agent_config, "teacher")
+    kw = dict(env=env, model_config=model_config, agent_config=agent_config, compile_config=compile_config, train=True)
+    plan = _teacher_plan(env, compile_config, "teacher")
     if plan is None and same_shapes(batch, sample_batch):
         both = jax.tree.map(lambda a, b: jnp.stack([jnp.asarray(a), jnp.asarray(b)]), batch, sample_batch)
         outs = jax.vmap(lambda bt, k, c, w: _rollout(params, bt, k, c, w, **kw))(both, keys, codes, weights)
@@ -1068,6 +1132,7 @@ def dagger_loss(
     agent_config: AgentConfig,
     sample_batch: AgentBatch | None = None,
     return_rollouts: bool = False,
+    compile_config: CompileConfig = CompileConfig(),
 ):
     """One DAgger iteration's loss: a teacher rollout (IL weight ``ml_weight``) plus a sampled rollout
     (``sample_ml_weight``) with dropout on, on the same params. The original resets the env between the
@@ -1076,12 +1141,15 @@ def dagger_loss(
 
     Returns (loss, metrics) with scalar metrics (IL / OG / contrastive losses, steps, overflow and
     invalid flags); with ``return_rollouts`` (static) (loss, (metrics, (teacher, sampled))).
+    ``compile_config``: how the two rollouts are compiled (``plan_exceeded`` joins the metrics with a
+    teacher plan).
     """
     teacher, sampled = dagger_rollouts(params, batch, rng, env=env, model_config=model_config,
-                                       agent_config=agent_config, sample_batch=sample_batch)
+                                       agent_config=agent_config, sample_batch=sample_batch,
+                                       compile_config=compile_config)
     loss = teacher.loss + sampled.loss
     beyond_plan = jnp.any(teacher.plan_exceeded)
-    if agent_config.teacher_map_widths is not None:
+    if compile_config.teacher_map_widths is not None:
         # a batch the teacher plan does not cover has no valid loss: NaN stops an imaginejax.train.loop run, whose
         # finite check names the 'plan_exceeded' metric
         loss = jnp.where(beyond_plan, jnp.nan, loss)
@@ -1097,7 +1165,7 @@ def dagger_loss(
         "overflow": jnp.any(teacher.overflow) | jnp.any(sampled.overflow),
         "invalid": jnp.any(teacher.invalid) | jnp.any(sampled.invalid),
     }
-    if agent_config.teacher_map_widths is not None:
+    if compile_config.teacher_map_widths is not None:
         metrics["plan_exceeded"] = jnp.where(beyond_plan, jnp.nan, 0.0)
     if return_rollouts:
         return loss, (metrics, (teacher, sampled))
@@ -1117,7 +1185,7 @@ def check_output(output: RolloutOutput, meta: BatchMeta, where: str = "rollout")
     beyond = np.flatnonzero(np.asarray(output.plan_exceeded)[:n])
     if len(beyond):
         raise ConfigError(f"{where}: episodes {[meta.instr_ids[i] for i in beyond]} needed more steps or GraphMap "
-                          "slots than AgentConfig.teacher_map_widths plans (computed on other episodes? rebuild "
+                          "slots than CompileConfig.teacher_map_widths plans (computed on other episodes? rebuild "
                           "it with teacher_map_widths over these)")
     bad = np.flatnonzero(np.asarray(output.invalid)[:n])
     if len(bad):
