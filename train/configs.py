@@ -43,14 +43,14 @@ def toy() -> Experiment:
     """The train loop end to end on the toy problem of `train/toy.py` (DUET-Imagine's parameter groups,
     two shape buckets, dropout, a validation with 'sr'/'spl' names).
 
-    Command:  imaginejax train --config toy --workdir /tmp/toy
+    Command:  imaginejax train --config toy --workdir runs/toy
     Hardware: any CPU (the batch of 8 is split over every device: 1, 2, 4 or 8).
     Runtime:  about 35 s on 2 shared CPU cores with 4 forced host devices, most of it compilation
               (2 buckets); the steady state is a few hundred it/s.
     Expected (measured, seed 0, 4 CPU devices): the train loss (mse + 0.1 alignment) is 0.34 over the
               first window of 20 iterations and 0.19 over the last; val_unseen "sr" (100 / (1 + mse))
               rises from 74.4 at iteration 50 to 88.7 at 300; checkpoint 300 (latest and best by
-              sr + spl) stays in /tmp/toy/checkpoints.
+              sr + spl) stays in runs/toy/checkpoints.
     """
     optimizer = ThreeStageConfig(iters=300, lr=1e-2)
     return Experiment(
@@ -136,7 +136,7 @@ def duet_tiny() -> Experiment:
     original's val_train_seen). View features and imaginations are seeded noise (the fixture ships
     none): this checks the training machinery, not navigation skill.
 
-    Command:  imaginejax train --config duet_tiny --workdir /tmp/duet_tiny   (from any folder: the fixture
+    Command:  imaginejax train --config duet_tiny --workdir runs/duet_tiny   (from any folder: the fixture
               is found under settings.data_root, default $IMAGINEJAX_FIXTURES, else the repository's
               tests/data; settings.fixture_dir / settings.connectivity_dir point elsewhere)
     Hardware: any CPU; the batch of 4 is split over 1, 2 or 4 devices.
