@@ -178,14 +178,33 @@ def test_sweep_run_needs_a_member(tmp_path):
         load_agent(tmp_path, which="latest", member=2)
 
 
-def test_cli_export_and_converter_import(hamt_run, tmp_path, capsys):
+def test_orbax_read_only_notes_are_dropped():
+    """Reading a run prints none of Orbax's read-only notes; its other warnings pass."""
+    import logging
+
+    from train.agent_checkpoint import _ReadOnlyNotes
+
+    keep = _ReadOnlyNotes().filter
+    record = lambda msg: logging.LogRecord("absl", logging.WARNING, __file__, 1, msg, None, None)  # noqa: E731
+    for note in ("CheckpointManagerOptions.read_only=True, setting save_interval_steps=0.",
+                 "Given directory is read only=/x/run/checkpoints",
+                 "Metadata file does not exist: /x/run/checkpoints/3/state/_CHECKPOINT_METADATA"):
+        assert not keep(record(note)), note
+    assert keep(record("Metadata file does not exist: /x/other_file")) and keep(record("something else"))
+
+
+def test_cli_export_and_converter_import(hamt_run, tmp_path, capsys, caplog):
     """`imaginejax export RUN_DIR` -> `checkpoints_convert import` -> the model folder loads as the run."""
+    import logging
+
     from checkpoints_convert.__main__ import main as convert_main
     from imaginejax.cli import main
 
     d, written = hamt_run
     out = tmp_path / "latest_dict"
-    assert main(["export", str(d), "--which", "latest", "--out", str(out)]) == 0
+    with caplog.at_level(logging.WARNING):
+        assert main(["export", str(d), "--which", "latest", "--out", str(out)]) == 0
+    assert not [r.getMessage() for r in caplog.records if "read only" in r.getMessage() or "read_only" in r.getMessage()]
     printed = capsys.readouterr().out
     assert "hamt_imagine (r2r) iteration 6," in printed and "critic 32x24 from the source" in printed
     assert main(["export", str(d), "--out", str(out)]) == 2  # exists, no --overwrite

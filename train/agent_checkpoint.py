@@ -17,6 +17,7 @@ back), never reshaped.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import pathlib
 from typing import Any
@@ -176,6 +177,23 @@ def _load_model_folder(path: pathlib.Path) -> LoadedAgent:
 
 
 # ---------------------------------------------------------------------------------------------------- runs
+
+
+class _ReadOnlyNotes(logging.Filter):
+    """Orbax's notes on a read-only manager (it sets save_interval_steps=0, the folder is read-only, an item
+    folder has no step metadata file of its own) are what a reader asks for, not problems: dropped, so
+    `export` / `predict` / `show` of a run print no WARNING lines."""
+
+    NOTES = ("CheckpointManagerOptions.read_only=True", "Given directory is read only",
+             "/_CHECKPOINT_METADATA")
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        return not any(note in message for note in self.NOTES[:2]) and not (
+            message.startswith("Metadata file does not exist") and message.endswith(self.NOTES[2]))
+
+
+logging.getLogger("absl").addFilter(_ReadOnlyNotes())
 
 
 def run_checkpoints(workdir: str | os.PathLike):
