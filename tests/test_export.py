@@ -195,13 +195,9 @@ def test_orbax_read_only_notes_are_dropped():
 
 def test_cli_export_and_converter_import(hamt_run, tmp_path, capsys, caplog):
     """`imaginejax export RUN_DIR` -> `checkpoints_convert import` -> the model folder loads as the run."""
-<<<<<<< HEAD
-    from imaginejax.checkpoints_convert.__main__ import main as convert_main
-=======
     import logging
 
     from imaginejax.checkpoints_convert.__main__ import main as convert_main
->>>>>>> helper-c
     from imaginejax.cli import main
 
     d, written = hamt_run
