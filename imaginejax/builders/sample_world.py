@@ -382,12 +382,7 @@ def stage_annotate(out: Path, config: BuildConfig) -> dict:
     for sp in SPLITS:
         fg_path = out / "FGR2R" / f"FGR2R_{sp}.json"
         segs = segment_fgr2r_file(fg_path)
-        rows = []
-        for s in segs:
-            row = s.to_json()
-            row["instruction_id"] = row.pop("instr_id")
-            row["noun_phrase_indices"] = filt.noun_phrase_spans(s)
-            rows.append(row)
+        rows = filt.segmentation_rows(segs)
         _write_json_atomic(out / "noun_phrases" / f"noun_phrases_{sp}.json", rows, indent=None)
         predicted = filt.flag_segmentations(segs)
         paper = read_json(out / "R2R-Imagine" / f"generated_flags_{sp}.json", "flags file")

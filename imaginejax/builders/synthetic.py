@@ -296,18 +296,11 @@ def segmentation_rows(segs, method: str) -> list[dict]:
     """Rows as ``imaginejax imagine filter --segments-out`` writes them (``instruction_id``, ``instruction``,
     ``sub_instructions``, ``instr_segmentation_indices``, ``noun_phrase_indices``); noun phrases from the
     landmark filter (``spacy``) or ``sub-instruction`` (filled in later from the flags)."""
-    filt = None
     if method == "spacy":
-        from imaginejax.imagine.landmarks import LandmarkFilter
+        from imaginejax.imagine.landmarks import LandmarkFilter   # spaCy: loaded only when asked for
 
-        filt = LandmarkFilter()
-    rows = []
-    for s in segs:
-        row = s.to_json()
-        row["instruction_id"] = row.pop("instr_id")
-        row["noun_phrase_indices"] = filt.noun_phrase_spans(s) if filt is not None else None
-        rows.append(row)
-    return rows
+        return LandmarkFilter().segmentation_rows(segs)
+    return [s.segmentation_row(None) for s in segs]
 
 
 # ------------------------------------------------------------------------------------------------

@@ -78,13 +78,7 @@ def cmd_filter(args):
     n_true = sum(f == "True" for v in flags.values() for f in v)
     print(f"{len(flags)} instructions, {n} sub-instructions, {n_true} 'True' -> {args.out}")
     if args.segments_out:
-        filt = LandmarkFilter(spacy_model=args.spacy_model)
-        rows = []
-        for s in segs:
-            row = s.to_json()
-            row["instruction_id"] = row.pop("instr_id")
-            row["noun_phrase_indices"] = filt.noun_phrase_spans(s)
-            rows.append(row)
+        rows = LandmarkFilter(spacy_model=args.spacy_model).segmentation_rows(segs)
         write_json_atomic(args.segments_out, rows)
         print(f"segmentations and noun-phrase spans -> {args.segments_out}")
     if args.reference:

@@ -127,6 +127,10 @@ class LandmarkFilter:
             out.append(self._spans_in_piece(seg.tokens, s, e))
         return out
 
+    def segmentation_rows(self, segs: list[SubInstructions]) -> list[dict]:
+        """A noun-phrase segmentation file's rows for ``segs``, noun phrases from this filter."""
+        return [s.segmentation_row(self.noun_phrase_spans(s)) for s in segs]
+
     def _spans_in_piece(self, tokens: list[str], s: int, e: int) -> list[list[int]]:
         # Merge word pieces into words, remembering each word's token range in the instruction.
         words, ranges = [], []

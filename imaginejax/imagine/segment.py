@@ -49,6 +49,15 @@ class SubInstructions:
         return {"instr_id": self.instr_id, "instruction": self.instruction,
                 "sub_instructions": self.sub_instructions, "instr_segmentation_indices": [list(s) for s in self.spans]}
 
+    def segmentation_row(self, noun_phrase_indices) -> dict:
+        """This instruction as a row of a noun-phrase segmentation file (the official layout, what
+        ``imagine filter --segments-out`` writes): instruction, sub-instructions, their token spans,
+        ``instruction_id`` and the given ``noun_phrase_indices``."""
+        row = self.to_json()
+        row["instruction_id"] = row.pop("instr_id")
+        row["noun_phrase_indices"] = noun_phrase_indices
+        return row
+
 
 def fuzz_ratio(a: str, b: str) -> int:
     """fuzzywuzzy's `fuzz.ratio` (python-Levenshtein backend): round(100 * 2 * LCS / (len a + len b)).
