@@ -1,6 +1,6 @@
 """DUET / DUET-Imagine (R2R and REVERIE) checkpoints <-> imaginejax params.
 
-`duet_rules(config)` is the declarative table (torch name -> params path + transform);
+The table (torch name -> params path + transform) is the model's own `imaginejax.models.duet.param_table`;
 `infer_duet_config(sd)` reads the model configuration off the tensor shapes;
 `import_duet_checkpoint` / `export_duet_checkpoint` convert whole agent checkpoints.
 """
@@ -17,118 +17,12 @@ import numpy as np
 from imaginejax.checkpoints_convert import table as T
 from imaginejax.checkpoints_convert import torch_io
 from imaginejax.errors import CheckpointError
+from imaginejax.models import duet
+from imaginejax.models import param_table as PT
 from imaginejax.models.duet import DuetConfig
 
 # Tensors of the LAD late-fusion branch (branch `aperinch-imagine-reverie-LAD-fusion`).
 LAD_PREFIXES = ("node_dis_reg_head.", "global_distsap_head.")
-
-
-def duet_rules(config: DuetConfig) -> list[T.Rule]:
-    h, i = config.hidden_size, config.intermediate_size
-    rules: list[T.Rule] = [
-        *T.embedding("embeddings.word_embeddings", ("text_embeddings", "word"), config.vocab_size, h),
-        *T.embedding("embeddings.position_embeddings", ("text_embeddings", "position"), config.max_position_embeddings, h),
-        *T.embedding("embeddings.token_type_embeddings", ("text_embeddings", "token_type"), config.type_vocab_size, h),
-        *T.layer_norm("embeddings.LayerNorm", ("text_embeddings", "norm"), h),
-    ]
-    for n in range(config.num_l_layers):
-        rules += T.bert_layer(f"lang_encoder.layer.{n}", ("text_encoder", n), h, i)
-
-    pe = ("panorama_embeddings",)
-    rules += [
-        *T.linear("img_embeddings.img_linear", pe + ("img_linear",), config.image_feat_size, h),
-        *T.layer_norm("img_embeddings.img_layer_norm", pe + ("img_norm",), h),
-        *T.linear("img_embeddings.loc_linear", pe + ("loc_linear",), config.angle_feat_size + 3, h),
-        *T.layer_norm("img_embeddings.loc_layer_norm", pe + ("loc_norm",), h),
-        *T.embedding("img_embeddings.nav_type_embedding", pe + ("nav_type",), 3, h),
-        *T.layer_norm("img_embeddings.layer_norm", pe + ("norm",), h),
-    ]
-    if config.separate_object_linear:
-        rules += [
-            *T.linear("img_embeddings.obj_linear", pe + ("obj_linear",), config.obj_feat_size, h),
-            *T.layer_norm("img_embeddings.obj_layer_norm", pe + ("obj_norm",), h),
-        ]
-    for n in range(config.num_pano_layers):
-        src, dst = f"img_embeddings.pano_encoder.layers.{n}", ("panorama_encoder", "layers", n)
-        rules += [
-            *T.torch_mha(f"{src}.self_attn", dst + ("self_attn",), h),
-            *T.linear(f"{src}.linear1", dst + ("linear1",), h, i),
-            *T.linear(f"{src}.linear2", dst + ("linear2",), i, h),
-            *T.layer_norm(f"{src}.norm1", dst + ("norm1",), h),
-            *T.layer_norm(f"{src}.norm2", dst + ("norm2",), h),
-        ]
-    rules += T.layer_norm("img_embeddings.pano_encoder.norm", ("panorama_encoder", "norm"), h)
-
-    def x_layers(src_enc: str, dst_enc: tuple) -> list[T.Rule]:
-        out = []
-        for n in range(config.num_x_layers):
-            src, dst = f"{src_enc}.encoder.x_layers.{n}", dst_enc + ("layers", n)
-            out += T.bert_attention(f"{src}.visual_attention.att", f"{src}.visual_attention.output",
-                                    dst + ("cross_attention",), h)
-            out += T.bert_attention(f"{src}.visn_self_att.self", f"{src}.visn_self_att.output",
-                                    dst + ("self_attention",), h)
-            out += T.bert_ffn(f"{src}.visn_inter", f"{src}.visn_output", dst + ("ffn",), h, i)
-        return out
-
-    rules += [
-        *T.linear("local_encoder.vp_pos_embeddings.0", ("local_encoder", "vp_pos_linear"), 2 * config.angle_feat_size + 6, h),
-        *T.layer_norm("local_encoder.vp_pos_embeddings.1", ("local_encoder", "vp_pos_norm"), h),
-        *x_layers("local_encoder", ("local_encoder",)),
-        *T.linear("global_encoder.gmap_pos_embeddings.0", ("global_encoder", "gmap_pos_linear"), config.angle_feat_size + 3, h),
-        *T.layer_norm("global_encoder.gmap_pos_embeddings.1", ("global_encoder", "gmap_pos_norm"), h),
-        *T.embedding("global_encoder.gmap_step_embeddings", ("global_encoder", "gmap_step"), config.max_action_steps, h),
-        *x_layers("global_encoder", ("global_encoder",)),
-        *T.classification_head("global_sap_head", ("global_action_head",), h, h),
-        *T.classification_head("local_sap_head", ("local_action_head",), h, h),
-    ]
-    if config.graph_sprels:
-        rules += T.linear("global_encoder.sprel_linear", ("global_encoder", "sprel"), 1, 1)
-    if config.fusion == "dynamic":
-        rules += T.classification_head("sap_fuse_linear", ("fusion_gate",), 2 * h, h)
-    if config.object_head:
-        rules += T.classification_head("og_head", ("object_head",), h, h)
-    if config.lad_fusion:
-        rules += [
-            *T.bert_attention("node_dis_reg_head.cross_attn.att", "node_dis_reg_head.cross_attn.output",
-                              ("lad_head", "cross_attention"), h),
-            # score_net is a bare Sequential (no `.net`), unused by the original's forward
-            *T.linear("node_dis_reg_head.score_net.0", ("lad_head", "score_net", "dense"), h, h),
-            *T.layer_norm("node_dis_reg_head.score_net.2", ("lad_head", "score_net", "norm"), h),
-            *T.linear("node_dis_reg_head.score_net.3", ("lad_head", "score_net", "out"), h, 1),
-            *T.classification_head("node_dis_reg_head.dreamer_fuse_linear", ("lad_head", "fusion_gate"), 2 * h, h),
-            *T.classification_head("node_dis_reg_head.dist_sap_head", ("lad_head", "distance_head"), h, h),
-            *T.classification_head("global_distsap_head", ("lad_node_head",), h, h),
-        ]
-    if config.use_imagination:
-        f = config.imagination_feat_size
-        m = config.imagination_mlp_hidden
-        rules += [
-            *T.embedding("imagine_embeddings.type_embedding", ("imagination_type_embedding",), 1, h),
-            *T.linear("contrastive_alignment_model.image_proj.fc1", ("imagination_mlp", "fc1"), f, m, bias=False),
-            *T.linear("contrastive_alignment_model.image_proj.fc2", ("imagination_mlp", "fc2"), m, m, bias=False),
-            *T.linear("contrastive_alignment_model.image_proj.fc3", ("imagination_mlp", "fc3"), m, h, bias=False),
-        ]
-        if not config.bypass_imag_encoder:
-            # The transformer-encoder ablation: the tensors the original's `ImagineEmbeddings` (HAMT's
-            # class, which the DUET code would instantiate without --bypass_imag_encoder) names.
-            ie = ("imagination_encoder",)
-            rules += [
-                *T.embedding("imagine_embeddings.position_embeddings", ie + ("position",), config.max_imagination_len, h),
-                *T.layer_norm("imagine_embeddings.layer_norm", ie + ("norm",), h),
-                *T.linear("imagine_embeddings.pano_img_linear", ie + ("pano_image",), f, h),
-                *T.layer_norm("imagine_embeddings.pano_img_layer_norm", ie + ("pano_image_norm",), h),
-            ]
-            for n in range(config.num_imagination_layers):
-                rules += T.bert_layer(f"imagine_embeddings.pano_encoder.layer.{n}", ie + ("pano_encoder", n), h, i)
-    return rules
-
-
-def critic_rules(hidden: int, inner: int) -> list[T.Rule]:
-    """Critic `state2value` = Seq(Linear(H, 512), ReLU, Dropout, Linear(512, 1))."""
-    return [
-        *T.linear("state2value.0", ("hidden",), hidden, inner),
-        *T.linear("state2value.3", ("value",), inner, 1),
-    ]
 
 
 def _count_layers(sd: Mapping[str, np.ndarray], pattern: str) -> int:
@@ -206,7 +100,7 @@ def convert_duet_state_dict(
 ) -> tuple[dict, DuetConfig]:
     """Prefix-free numpy state dict -> (params, config). Strict: one error for every problem."""
     config = infer_duet_config(sd, num_heads=num_heads, where=where, **overrides)
-    params = T.import_tensors(sd, duet_rules(config), what=where)
+    params = T.import_tensors(sd, duet.param_table(config), what=where)
     return params, config
 
 
@@ -244,12 +138,14 @@ def import_duet_checkpoint(path: str | os.PathLike, *, num_heads: int | None = N
     if parts["critic"]:
         csd = parts["critic"]
         inner, hidden = _shape(csd, "state2value.0.weight", f"{path} [critic]")
-        critic = T.import_tensors(csd, critic_rules(hidden, inner), what=f"{path} [critic]")
+        critic = T.import_tensors(csd, duet.critic_param_table(hidden, inner), what=f"{path} [critic]")
     return params, critic, config
 
 
 def export_duet_state_dict(params, config: DuetConfig) -> dict[str, np.ndarray]:
-    return T.export_tensors(params, duet_rules(config))
+    table = duet.param_table(config)
+    PT.check_params(params, table, what="DUET params to export")   # nothing left out silently
+    return T.export_tensors(params, table)
 
 
 def export_duet_checkpoint(path: str | os.PathLike, params, config: DuetConfig, critic=None, *, epoch: int = 0) -> None:
@@ -259,5 +155,7 @@ def export_duet_checkpoint(path: str | os.PathLike, params, config: DuetConfig, 
     if critic is not None:
         inner = np.asarray(critic["hidden"]["kernel"]).shape[1]
         hidden = np.asarray(critic["hidden"]["kernel"]).shape[0]
-        critic_sd = T.export_tensors(critic, critic_rules(hidden, inner))
+        critic_table = duet.critic_param_table(hidden, inner)
+        PT.check_params(critic, critic_table, what="DUET critic params to export")
+        critic_sd = T.export_tensors(critic, critic_table)
     torch_io.save_agent_checkpoint(path, model_sd, critic_sd, epoch=epoch)

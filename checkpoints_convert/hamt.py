@@ -25,92 +25,9 @@ import numpy as np
 from imaginejax.checkpoints_convert import table as T
 from imaginejax.checkpoints_convert import torch_io
 from imaginejax.errors import CheckpointError, ConfigError
+from imaginejax.models import hamt
+from imaginejax.models import param_table as PT
 from imaginejax.models.hamt import HAMTConfig
-
-Rule = T.Rule
-
-
-# ----------------------------------------------------------------------------- the table
-
-
-def _image_angle(src: str, tgt: tuple, c: HAMTConfig, src_pre: str = "", tgt_pre: str = "") -> list[Rule]:
-    h = c.hidden_size
-    return [
-        *T.linear(f"{src}.{src_pre}img_linear", tgt + (f"{tgt_pre}image",), c.image_feat_size, h),
-        *T.layer_norm(f"{src}.{src_pre}img_layer_norm", tgt + (f"{tgt_pre}image_norm",), h),
-        *T.linear(f"{src}.{src_pre}ang_linear", tgt + (f"{tgt_pre}angle",), c.angle_feat_size, h),
-        *T.layer_norm(f"{src}.{src_pre}ang_layer_norm", tgt + (f"{tgt_pre}angle_norm",), h),
-    ]
-
-
-def hamt_rules(config: HAMTConfig) -> list[Rule]:
-    """NavCMT state-dict names (no `vln_bert.` prefix) -> params paths."""
-    c = config
-    h, inter = c.hidden_size, c.intermediate_size
-    rules: list[Rule] = [
-        *T.embedding("embeddings.word_embeddings", ("text_embeddings", "word"), c.vocab_size, h),
-        *T.embedding("embeddings.position_embeddings", ("text_embeddings", "position"), c.max_position_embeddings, h),
-        *T.embedding("embeddings.token_type_embeddings", ("text_embeddings", "token_type"), c.type_vocab_size, h),
-        *T.layer_norm("embeddings.LayerNorm", ("text_embeddings", "norm"), h),
-    ]
-    for i in range(c.num_l_layers):
-        rules += T.bert_layer(f"encoder.layer.{i}", ("text_encoder", i), h, inter)
-
-    ob = ("observation_embeddings",)
-    rules += _image_angle("img_embeddings", ob, c)
-    rules += T.embedding("img_embeddings.nav_type_embedding", ob + ("nav_type",), 3, h)
-    rules += T.layer_norm("img_embeddings.layer_norm", ob + ("norm",), h)
-
-    he = ("history_embeddings",)
-    rules.append(Rule("hist_embeddings.cls_token", he + ("cls_token",), (1, 1, h)))
-    rules += _image_angle("hist_embeddings", he, c)
-    rules += T.embedding("hist_embeddings.position_embeddings", he + ("position",), c.max_action_steps, h)
-    rules += T.embedding("hist_embeddings.type_embedding", he + ("type",), 1, h)
-    rules += T.layer_norm("hist_embeddings.layer_norm", he + ("norm",), h)
-    if c.hist_enc_pano:
-        rules += _image_angle("hist_embeddings", he, c, src_pre="pano_", tgt_pre="pano_")
-        for i in range(c.num_h_pano_layers):
-            rules += T.bert_layer(f"hist_embeddings.pano_encoder.layer.{i}", he + ("pano_encoder", i), h, inter)
-
-    for i in range(c.num_x_layers):
-        src, tgt = f"encoder.x_layers.{i}", ("cross_modal_encoder", i)
-        rules += T.bert_attention(f"{src}.visual_attention.att", f"{src}.visual_attention.output",
-                                  tgt + ("cross_attention",), h)
-        for stream, name in (("lang", "language_layer"), ("visn", "visual_layer")):
-            rules += T.bert_attention(f"{src}.{stream}_self_att.self", f"{src}.{stream}_self_att.output",
-                                      tgt + (name, "attention"), h)
-            rules += T.bert_ffn(f"{src}.{stream}_inter", f"{src}.{stream}_output", tgt + (name, "ffn"), h, inter)
-
-    # NextActionPrediction.net = [0] Linear, [1] ReLU, [2] LayerNorm, [3] Dropout, [4] Linear(H, 1)
-    rules += T.linear("next_action.net.0", ("action_head", "dense"), h, h)
-    rules += T.layer_norm("next_action.net.2", ("action_head", "norm"), h)
-    rules += T.linear("next_action.net.4", ("action_head", "out"), h, 1)
-
-    if c.imagine:
-        rules += T.embedding("imagine_embeddings.type_embedding", ("imagination_type_embedding",), 1, h)
-        if c.alignment:
-            mlp = "contrastive_alignment_model.image_proj"
-            rules += T.linear(f"{mlp}.fc1", ("imagination_mlp", "fc1"), c.imagine_feat_size, c.mlp_hidden_size, bias=False)
-            rules += T.linear(f"{mlp}.fc2", ("imagination_mlp", "fc2"), c.mlp_hidden_size, c.mlp_hidden_size, bias=False)
-            rules += T.linear(f"{mlp}.fc3", ("imagination_mlp", "fc3"), c.mlp_hidden_size, h, bias=False)
-        if not c.bypass_imag_encoder:
-            ie = ("imagination_encoder",)
-            rules += T.embedding("imagine_embeddings.position_embeddings", ie + ("position",), c.max_imagination_len, h)
-            rules += T.layer_norm("imagine_embeddings.layer_norm", ie + ("norm",), h)
-            rules += T.linear("imagine_embeddings.pano_img_linear", ie + ("pano_image",), c.image_feat_size, h)
-            rules += T.layer_norm("imagine_embeddings.pano_img_layer_norm", ie + ("pano_image_norm",), h)
-            for i in range(c.num_h_pano_layers):
-                rules += T.bert_layer(f"imagine_embeddings.pano_encoder.layer.{i}", ie + ("pano_encoder", i), h, inter)
-    return rules
-
-
-def critic_rules(config: HAMTConfig) -> list[Rule]:
-    """Critic.state2value = [0] Linear(768, 512), [1] ReLU, [2] Dropout, [3] Linear(512, 1)."""
-    return [
-        *T.linear("state2value.0", ("hidden",), config.critic_input_size, config.critic_hidden_size),
-        *T.linear("state2value.3", ("value",), config.critic_hidden_size, 1),
-    ]
-
 
 # ----------------------------------------------------------------------------- config inference
 
@@ -307,8 +224,8 @@ def convert_state_dicts(
     *,
     where: str = "checkpoint",
 ) -> tuple[dict, dict | None]:
-    params = T.import_tensors(sd, hamt_rules(config), what=f"{where} (vln_bert)")
-    critic = T.import_tensors(critic_sd, critic_rules(config), what=f"{where} (critic)") if critic_sd else None
+    params = T.import_tensors(sd, hamt.param_table(config), what=f"{where} (vln_bert)")
+    critic = T.import_tensors(critic_sd, hamt.critic_param_table(config), what=f"{where} (critic)") if critic_sd else None
     return params, critic
 
 
@@ -336,8 +253,13 @@ def import_hamt_checkpoint(
 
 
 def export_state_dicts(params: Mapping, critic: Mapping | None, config: HAMTConfig):
-    sd = _writable(T.export_tensors(params, hamt_rules(config)))
-    csd = _writable(T.export_tensors(critic, critic_rules(config))) if critic is not None else None
+    table, critic_table = hamt.param_table(config), hamt.critic_param_table(config)
+    PT.check_params(params, table, what="HAMT params to export")   # nothing left out silently
+    sd = _writable(T.export_tensors(params, table))
+    if critic is None:
+        return sd, None
+    PT.check_params(critic, critic_table, what="HAMT critic params to export")
+    csd = _writable(T.export_tensors(critic, critic_table))
     return sd, csd
 
 
@@ -351,16 +273,8 @@ def export_hamt_checkpoint(
 ) -> None:
     """Write the original `Seq2SeqCMTAgent.save` layout (`vln_bert.` keys, critic `state2value.*`),
     atomically; `import_hamt_checkpoint` gives the same params back bit for bit."""
-    extra = _unexported(params, hamt_rules(config))
-    if extra:
-        raise CheckpointError(f"params have entries the HAMT table does not export: {extra[:5]}")
     sd, csd = export_state_dicts(params, critic, config)
     torch_io.save_agent_checkpoint(path, sd, csd, epoch=epoch, prefix="vln_bert.")
-
-
-def _unexported(params: Mapping, rules: list[Rule]) -> list[str]:
-    targets = {r.target for r in rules}
-    return ["/".join(map(str, p)) for p, _ in T.flatten_params(params) if p not in targets]
 
 
 def config_dict(config: HAMTConfig) -> dict:

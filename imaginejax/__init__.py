@@ -1,4 +1,4 @@
-"""imaginejax: VLN-Imagine (visual imaginations for vision-and-language navigation) in JAX/Flax."""
+"""imaginejax: VLN-Imagine (visual imaginations for vision-and-language navigation) in JAX (pure functions over plain-pytree params)."""
 import importlib.abc as _abc
 import importlib.util as _util
 import os as _os

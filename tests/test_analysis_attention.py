@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from imaginejax import cli
 from imaginejax.analysis import attention as A
 from imaginejax.analysis import recorded as R
-from imaginejax.models import duet, layers
+from imaginejax.models import duet
 from pivot_checks import assert_not_blank, figure_px as _px, summary_from_rows
 
 HIDDEN, HEADS = 8, 2
@@ -38,8 +38,12 @@ def _identity_attention(scale: float):
         "key": {"kernel": eye, "bias": z},
         "value": {"kernel": eye, "bias": z},
         "output": {"kernel": eye, "bias": z},
-        "output_norm": layers.init_layer_norm(HIDDEN),
+        "output_norm": _layer_norm(HIDDEN),
     }
+
+
+def _layer_norm(d):
+    return {"scale": jnp.ones((d,), jnp.float32), "bias": jnp.zeros((d,), jnp.float32)}
 
 
 def _np_dense(rng, d_in, d_out):
@@ -54,11 +58,11 @@ def _np_layer(seed, config):
 
     def att():
         return {"query": _np_dense(rng, h, h), "key": _np_dense(rng, h, h), "value": _np_dense(rng, h, h),
-                "output": _np_dense(rng, h, h), "output_norm": layers.init_layer_norm(h)}
+                "output": _np_dense(rng, h, h), "output_norm": _layer_norm(h)}
 
     return {"cross_attention": att(), "self_attention": att(),
             "ffn": {"intermediate": _np_dense(rng, h, i), "output": _np_dense(rng, i, h),
-                    "output_norm": layers.init_layer_norm(h)}}
+                    "output_norm": _layer_norm(h)}}
 
 
 def _known_layer(seed, config, scale=20.0):
@@ -74,7 +78,7 @@ def _viewpoint_params(layer_list, hidden=HIDDEN):
     """A fine-scale encoder whose position term is exactly 0 (zero kernel and bias; LayerNorm(0) = its
     bias = 0), so the viewpoint tokens enter the x-layers as given."""
     return {"local_encoder": {"vp_pos_linear": {"kernel": jnp.zeros((VP_POS, hidden)), "bias": jnp.zeros((hidden,))},
-                              "vp_pos_norm": layers.init_layer_norm(hidden), "layers": list(layer_list)}}
+                              "vp_pos_norm": _layer_norm(hidden), "layers": list(layer_list)}}
 
 
 def _e(i):

@@ -71,12 +71,19 @@ def test_out_of_vocabulary_ids_are_refused(task):
 def test_evaluation_in_every_mode(task):
     params = duet.init_duet(jax.random.PRNGKey(0), task.model_config)
     eps = task.episodes["val_unseen"]
-    summaries = {}
+    graphs = task.evaluators["val_unseen"].graphs
+    by_id = {e.instr_id: e for e in eps}
     for mode in ("normal", "none", "null", "wrong", "goal"):
-        summaries[mode] = task.evaluate(params, "val_unseen", mode)
-        assert 0.0 <= summaries[mode]["sr"] <= 100.0 and summaries[mode]["lengths"] >= 0.0
+        recs = task.predict(params, "val_unseen", mode)
+        summary = task.evaluate(params, "val_unseen", mode)
+        # SR and the path length recomputed here from the graphs: success = stopping within 3 m of the goal
+        final = [(by_id[r["instr_id"]], r["trajectory"][-1][-1]) for r in recs]
+        sr = 100.0 * np.mean([graphs[e.scan].distance(vp, e.path[-1]) < 3.0 for e, vp in final])
+        walked = [[vp for step in r["trajectory"] for vp in step] for r in recs]
+        lengths = np.mean([sum(graphs[by_id[r["instr_id"]].scan].distance(a, b) for a, b in zip(w, w[1:]))
+                           for r, w in zip(recs, walked)])
+        assert summary["sr"] == pytest.approx(sr, abs=1e-9) and summary["lengths"] == pytest.approx(lengths, rel=1e-9), mode
     # every episode is predicted exactly once, and every step of a trajectory is a list of viewpoints
-    recs = task.predict(params, "val_unseen", "null")
     assert sorted(r["instr_id"] for r in recs) == sorted(e.instr_id for e in eps)
     assert all(r["trajectory"] and all(isinstance(step, list) and step for step in r["trajectory"]) for r in recs)
     # a validation on the first 5 episodes (settings.eval_episodes) = the full pass's records of those 5

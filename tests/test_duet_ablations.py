@@ -20,7 +20,6 @@ import numpy as np
 import pytest
 
 from imaginejax.checkpoints_convert import duet as conv
-from imaginejax.checkpoints_convert import hamt as hamt_conv
 from imaginejax.agents import batching as BT
 from imaginejax.data import segmentation as SEG
 from imaginejax.agents import duet_agent as A
@@ -178,7 +177,7 @@ def test_transformer_encoder_converts_both_ways_with_the_original_names(encoder_
     # the names HAMT's ImagineEmbeddings has for the same module (HAMT's strict table)
     hcfg = hamt.HAMTConfig(hidden_size=64, num_attention_heads=4, intermediate_size=128, image_feat_size=64,
                            imagine=True, bypass_imag_encoder=False, num_h_pano_layers=2, imagine_feat_size=64)
-    hamt_names = sorted({r.source for r in hamt_conv.hamt_rules(hcfg)
+    hamt_names = sorted({r.source for r in hamt.param_table(hcfg)
                          if r.source.startswith("imagine_embeddings.") and "type_embedding" not in r.source})
     assert new == hamt_names and "imagine_embeddings.pano_encoder.layer.1.output.LayerNorm.weight" in new
     params, config = conv.convert_duet_state_dict(sd, num_heads=4)

@@ -11,6 +11,7 @@ import torch
 from imaginejax.checkpoints_convert import duet as duet_conv
 from imaginejax.checkpoints_convert import hamt as hamt_conv
 from imaginejax.checkpoints_convert import table as T
+from imaginejax.models import duet, hamt, param_table
 from imaginejax.errors import CheckpointError, ConfigError
 from imaginejax.models.duet import DuetConfig
 from imaginejax.models.hamt import HAMTConfig
@@ -44,8 +45,8 @@ def random_tree(rules, seed):
 def agent_params(model, config, seed):
     """(VLN-BERT params, critic or None) as a run holds them: HAMT trains a critic, DUET none."""
     if model == "duet":
-        return random_tree(duet_conv.duet_rules(config), seed), None
-    return random_tree(hamt_conv.hamt_rules(config), seed), random_tree(hamt_conv.critic_rules(config), seed + 1)
+        return random_tree(duet.param_table(config), seed), None
+    return random_tree(hamt.param_table(config), seed), random_tree(hamt.critic_param_table(config), seed + 1)
 
 
 def write_run(workdir, model, config, iterations, *, scores=None, settings=None):
@@ -76,7 +77,7 @@ def write_run(workdir, model, config, iterations, *, scores=None, settings=None)
 
 
 def assert_trees_bit_equal(a, b):
-    la, lb = dict(T.flatten_params(a)), dict(T.flatten_params(b))
+    la, lb = dict(param_table.flatten_params(a)), dict(param_table.flatten_params(b))
     assert la.keys() == lb.keys()
     for k in la:
         x, y = np.asarray(la[k]), np.asarray(lb[k])
@@ -241,14 +242,14 @@ def test_overwrite_replaces_the_whole_model_folder(reference_dir, tmp_path):
 
 
 def test_original_files_of_the_fixtures(reference_dir):
-    duet = load_agent(reference_dir / "duet_tiny" / "state_dict.pt")  # heads from the config.json beside it
-    assert (duet.model, duet.family, duet.task, duet.config.num_attention_heads) == ("duet", "duet_imagine", "r2r", 4)
+    duet_agent = load_agent(reference_dir / "duet_tiny" / "state_dict.pt")  # heads from the config.json beside it
+    assert (duet_agent.model, duet_agent.family, duet_agent.task, duet_agent.config.num_attention_heads) == ("duet", "duet_imagine", "r2r", 4)
     reverie = load_agent(reference_dir / "duet_tiny" / "state_dict.pt", og_head=reference_dir / "duet_tiny" /
                          "reverie_og_head.pt")
     assert (reverie.family, reverie.task) == ("duet_imagine_reverie", "reverie")
-    hamt = load_agent(reference_dir / "hamt_tiny" / "state_dict.pt")
-    assert (hamt.family, hamt.task, hamt.config.hidden_size) == ("hamt_imagine", "r2r", 64)
-    assert "critic" not in hamt.params and np.shape(hamt.critic["hidden"]["kernel"]) == (64, 512)
+    hamt_agent = load_agent(reference_dir / "hamt_tiny" / "state_dict.pt")
+    assert (hamt_agent.family, hamt_agent.task, hamt_agent.config.hidden_size) == ("hamt_imagine", "r2r", 64)
+    assert "critic" not in hamt_agent.params and np.shape(hamt_agent.critic["hidden"]["kernel"]) == (64, 512)
 
 
 def test_hamt_of_another_size_keeps_its_768_critic(reference_dir, tmp_path):

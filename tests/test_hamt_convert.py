@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from imaginejax.checkpoints_convert import hamt as conv
-from imaginejax.checkpoints_convert import table as T
+from imaginejax.models import param_table
 from imaginejax.checkpoints_convert import torch_io
 from imaginejax.errors import CheckpointError, ConfigError
 from imaginejax.models import hamt
@@ -34,7 +34,7 @@ def converted(fixture_dir):
 
 
 def _leaves(tree):
-    return dict(T.flatten_params(tree))
+    return dict(param_table.flatten_params(tree))
 
 
 def _assert_trees_bit_equal(a, b):
@@ -263,10 +263,10 @@ def test_config_dict_round_trip(converted):
 
 def test_full_size_table_sizes():
     """387 NavCMT tensors for HAMT, +4 for HAMT-Imagine (paper), 430 for the non-bypass ablation."""
-    assert len(conv.hamt_rules(hamt.HAMTConfig())) == 387
-    assert len(conv.hamt_rules(hamt.HAMTConfig.imagine_r2r())) == 391
-    assert len(conv.hamt_rules(hamt.HAMTConfig.imagine_r2r(bypass_imag_encoder=False))) == 430
-    assert len(conv.critic_rules(hamt.HAMTConfig())) == 4
+    assert len(hamt.param_table(hamt.HAMTConfig())) == 387
+    assert len(hamt.param_table(hamt.HAMTConfig.imagine_r2r())) == 391
+    assert len(hamt.param_table(hamt.HAMTConfig.imagine_r2r(bypass_imag_encoder=False))) == 430
+    assert len(hamt.critic_param_table(hamt.HAMTConfig())) == 4
 
 
 def test_hf_init_statistics():

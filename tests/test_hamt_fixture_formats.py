@@ -7,8 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from imaginejax.checkpoints_convert.hamt import (convert_state_dicts, critic_rules, export_hamt_checkpoint, hamt_rules,
-                                                import_hamt_checkpoint)
+from imaginejax.checkpoints_convert.hamt import convert_state_dicts, export_hamt_checkpoint, import_hamt_checkpoint
 from imaginejax.models import hamt
 from imaginejax.testing.hamt_fixture import replay_hamt_fixture
 
@@ -193,7 +192,7 @@ def other_size_dir(tmp_path_factory):
         return {r.source: (rng.standard_normal(r.shape) / np.sqrt(r.shape[-1]) + (r.source.endswith("LayerNorm.weight")
                            or r.source.endswith("norm.weight"))).astype(np.float32) for r in rules}
 
-    params, critic = convert_state_dicts(tensors(hamt_rules(config)), tensors(critic_rules(config)), config)
+    params, critic = convert_state_dicts(tensors(hamt.param_table(config)), tensors(hamt.critic_param_table(config)), config)
     d = tmp_path_factory.mktemp("hamt_other_size")
     export_hamt_checkpoint(params, critic, config, d / "state_dict.pt")
     arrays, calls = _record_other_size(config, params, critic)

@@ -29,7 +29,7 @@ from imaginejax.data import sample_world as sw
 from imaginejax.data.features import write_h5_atomic
 from imaginejax.data.reverie import ObjectFeatureStore, load_obj2vps
 from imaginejax.errors import DataError
-from imaginejax.models import imagination
+from imaginejax.models import imagination, param_table
 from imaginejax.train import wiring
 from imaginejax.train.configs import get_experiment
 
@@ -200,7 +200,7 @@ def test_reverie_task_batches_and_alignment_anchor_on_all_text_tokens(reverie_ta
     # the loss is 1 - cos(MLP(imagination), mean of all valid text embeddings), and the text gets a gradient
     rng = np.random.default_rng(0)
     H = world.feat_dim
-    params = imagination.init_imagination(jax.random.PRNGKey(0), H, H, 128)
+    params = param_table.init_params(jax.random.PRNGKey(0), imagination.param_table(H, H, 128))
     txt = jnp.asarray(rng.standard_normal((batch.txt_ids.shape[0], batch.txt_ids.shape[1], H)), jnp.float32)
     imag = imagination.embed_imaginations(params, jnp.asarray(batch.imagine_feats))
     masks, counts = jnp.asarray(batch.imagine_masks), jnp.asarray(batch.np_token_counts)

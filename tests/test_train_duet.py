@@ -49,7 +49,10 @@ def test_dagger_training_runs_validates_and_resumes_bit_identical(experiment, tm
     # validation: argmax rollouts -> DUET predictions -> R2REvaluator, at the last iteration
     (val,) = full.eval_log
     assert val["iteration"] == ITERS and val["split"] == "val_train_seen"
-    assert 0.0 <= val["sr"] <= 100.0 and 0.0 <= val["spl"] <= val["sr"] and val["nav_error"] >= 0.0
+    # the logged metrics are the returned parameters' own: the same validation run again outside the loop
+    direct = experiment[1].eval_fn(full.params, ITERS)["val_train_seen"]
+    assert set(direct) == set(val) - {"iteration", "split", "time"}
+    assert {k: val[k] for k in direct} == pytest.approx(direct, rel=1e-12, abs=1e-12)
     assert full.best_iteration == ITERS
     # after stage 3 the base moved too (stage 1 is checked below: the base stays bit-identical)
     moved = {k: not np.array_equal(np.asarray(jax.tree.leaves(full.params[k])[0]), np.asarray(jax.tree.leaves(init[k])[0]))

@@ -67,7 +67,7 @@ def load_spacy(name: str | None = None):
     errors = []
     for n in names:
         try:
-            # NER and the lemmatiser are not needed: 4x faster (STACK_NOTES).
+            # NER and the lemmatiser are not needed (noun chunks use the parser): about 4x faster.
             return spacy.load(n, disable=["ner", "lemmatizer"])
         except OSError as exc:
             errors.append(f"{n}: {exc}")

@@ -3,7 +3,7 @@ and demos).
 
 Nothing is downloaded: the two CLIP BPE tokenizers get a byte-level vocabulary written here (the 256
 byte-unicode symbols, the same with the end-of-word mark, a few merges and the two special tokens),
-and the text encoders, UNet and VAE are built from small configs (../shared/reference/STACK_NOTES.md).
+and the text encoders, UNet and VAE are built from small configs.
 `save_pretrained` writes a directory that `generate.load_pipeline` opens like real SDXL weights.
 Two steps at 64x64 take well under a second on a CPU.
 """

@@ -8,12 +8,13 @@ The original `GlocalTextPathNavCMT.forward(mode, batch)` has one function per mo
   'navigation'                   -> `navigate` (coarse-scale GraphMap encoder, fine-scale local
                                      encoder, dynamic fusion, action + object heads)
 
-Params (nested dicts, see imaginejax.models.layers for leaf layouts):
+Params (nested dicts, see imaginejax.models.layers for leaf layouts; every tensor is one row of
+`param_table(config)`, from which init, the PyTorch name map and the shape checks are derived):
   text_embeddings, text_encoder                      the language BERT
   panorama_embeddings {img_linear, img_norm, loc_linear, loc_norm, nav_type, norm, [obj_linear, obj_norm]}
   panorama_encoder {layers: [{norm1, self_attn{query,key,value,out}, norm2, linear1, linear2}], norm}
   local_encoder  {vp_pos_linear, vp_pos_norm, layers: [cross_modal_layer]}       fine scale
-  global_encoder {gmap_pos_linear, gmap_pos_norm, gmap_step, sprel, layers: [...]}  coarse scale
+  global_encoder {gmap_pos_linear, gmap_pos_norm, gmap_step, [sprel], layers: [...]}  coarse scale
     cross_modal_layer = {cross_attention, self_attention: attention, ffn}
   global_action_head, local_action_head, fusion_gate, [object_head]   ClsPrediction heads
   imagination_type_embedding, imagination_mlp                         the VLN-Imagine parts
@@ -47,6 +48,7 @@ import jax.numpy as jnp
 
 from imaginejax.errors import ConfigError
 from imaginejax.models import imagination, layers, text_encoder
+from imaginejax.models import param_table as PT
 from imaginejax.models.layers import Params
 
 PANO_LN_EPS = 1e-5  # torch.nn.LayerNorm default inside the DETR-style panorama encoder layers
@@ -493,7 +495,8 @@ def navigation_heads(
     else:
         w = jnp.full((gmap_embeds.shape[0], 1), 0.5, gmap_embeds.dtype)
     neg_inf = jnp.array(-jnp.inf, gmap_embeds.dtype)
-    # The fusion weight scales the logits BEFORE masking (pitfall 2).
+    # The fusion weight scales the logits BEFORE masking, in the original order: a masked slot is -inf
+    # whatever the weight (masking first would make a zero weight 0 * -inf = NaN).
     global_logits = layers.classification_head(params["global_action_head"], gmap_embeds)[..., 0] * w
     global_logits = jnp.where(gmap_visited_masks | ~gmap_masks, neg_inf, global_logits)
     local_logits = layers.classification_head(params["local_action_head"], vp_embeds)[..., 0] * (1.0 - w)
@@ -539,93 +542,108 @@ def decision_logits(out: dict[str, jax.Array], config: DuetConfig) -> jax.Array:
     return out[_DECISION[config.fusion]]
 
 
-# ----------------------------------------------------------------------------- init
+# ----------------------------------------------------------------------------- parameters (defined once)
 
 
-def _init_cross_modal_layer(rng, config: DuetConfig) -> Params:
-    r1, r2, r3 = jax.random.split(rng, 3)
-    h = config.hidden_size
-    return {
-        "cross_attention": layers.init_attention(r1, h),
-        "self_attention": layers.init_attention(r2, h),
-        "ffn": layers.init_ffn(r3, h, config.intermediate_size),
-    }
+def param_table(config: DuetConfig) -> list[PT.Tensor]:
+    """Every tensor of the model: its params path, its name and shape in the original
+    `GlocalTextPathNavCMT` state dict (no `vln_bert.` prefix), the transform and its init (HF BERT:
+    N(0, 0.02) weights, zero biases, unit LayerNorms). `init_duet`, the converters
+    (imaginejax.checkpoints_convert.duet) and the shape checks all read this table."""
+    c = config
+    h, i = c.hidden_size, c.intermediate_size
+    rows = text_encoder.param_table("lang_encoder.layer", vocab_size=c.vocab_size, hidden_size=h,
+                                    intermediate_size=i, num_layers=c.num_l_layers,
+                                    max_position_embeddings=c.max_position_embeddings,
+                                    type_vocab_size=c.type_vocab_size)
+    pe = ("panorama_embeddings",)
+    rows += [
+        *PT.linear("img_embeddings.img_linear", pe + ("img_linear",), c.image_feat_size, h),
+        *PT.layer_norm("img_embeddings.img_layer_norm", pe + ("img_norm",), h),
+        *PT.linear("img_embeddings.loc_linear", pe + ("loc_linear",), c.angle_feat_size + 3, h),
+        *PT.layer_norm("img_embeddings.loc_layer_norm", pe + ("loc_norm",), h),
+        *PT.embedding("img_embeddings.nav_type_embedding", pe + ("nav_type",), 3, h),
+        *PT.layer_norm("img_embeddings.layer_norm", pe + ("norm",), h),
+    ]
+    if c.separate_object_linear:
+        rows += [
+            *PT.linear("img_embeddings.obj_linear", pe + ("obj_linear",), c.obj_feat_size, h),
+            *PT.layer_norm("img_embeddings.obj_layer_norm", pe + ("obj_norm",), h),
+        ]
+    for n in range(c.num_pano_layers):   # DETR-style torch TransformerEncoderLayer (packed in_proj)
+        src, dst = f"img_embeddings.pano_encoder.layers.{n}", ("panorama_encoder", "layers", n)
+        rows += [
+            *PT.torch_mha(f"{src}.self_attn", dst + ("self_attn",), h),
+            *PT.linear(f"{src}.linear1", dst + ("linear1",), h, i),
+            *PT.linear(f"{src}.linear2", dst + ("linear2",), i, h),
+            *PT.layer_norm(f"{src}.norm1", dst + ("norm1",), h),
+            *PT.layer_norm(f"{src}.norm2", dst + ("norm2",), h),
+        ]
+    rows += PT.layer_norm("img_embeddings.pano_encoder.norm", ("panorama_encoder", "norm"), h)
+
+    def cross_modal_layers(src_enc: str, dst_enc: tuple) -> list[PT.Tensor]:
+        out = []
+        for n in range(c.num_x_layers):
+            src, dst = f"{src_enc}.encoder.x_layers.{n}", dst_enc + ("layers", n)
+            out += PT.bert_attention(f"{src}.visual_attention.att", f"{src}.visual_attention.output",
+                                     dst + ("cross_attention",), h)
+            out += PT.bert_attention(f"{src}.visn_self_att.self", f"{src}.visn_self_att.output",
+                                     dst + ("self_attention",), h)
+            out += PT.bert_ffn(f"{src}.visn_inter", f"{src}.visn_output", dst + ("ffn",), h, i)
+        return out
+
+    rows += [   # fine scale (the current viewpoint), then coarse scale (the GraphMap)
+        *PT.linear("local_encoder.vp_pos_embeddings.0", ("local_encoder", "vp_pos_linear"), 2 * c.angle_feat_size + 6, h),
+        *PT.layer_norm("local_encoder.vp_pos_embeddings.1", ("local_encoder", "vp_pos_norm"), h),
+        *cross_modal_layers("local_encoder", ("local_encoder",)),
+        *PT.linear("global_encoder.gmap_pos_embeddings.0", ("global_encoder", "gmap_pos_linear"), c.angle_feat_size + 3, h),
+        *PT.layer_norm("global_encoder.gmap_pos_embeddings.1", ("global_encoder", "gmap_pos_norm"), h),
+        *PT.embedding("global_encoder.gmap_step_embeddings", ("global_encoder", "gmap_step"), c.max_action_steps, h),
+        *cross_modal_layers("global_encoder", ("global_encoder",)),
+        *PT.classification_head("global_sap_head", ("global_action_head",), h, h),
+        *PT.classification_head("local_sap_head", ("local_action_head",), h, h),
+    ]
+    if c.graph_sprels:
+        rows += PT.linear("global_encoder.sprel_linear", ("global_encoder", "sprel"), 1, 1)
+    if c.fusion == "dynamic":
+        rows += PT.classification_head("sap_fuse_linear", ("fusion_gate",), 2 * h, h)
+    if c.object_head:
+        rows += PT.classification_head("og_head", ("object_head",), h, h)
+    if c.lad_fusion:
+        rows += [
+            *PT.bert_attention("node_dis_reg_head.cross_attn.att", "node_dis_reg_head.cross_attn.output",
+                               ("lad_head", "cross_attention"), h),
+            # score_net is a bare Sequential (no `.net`), unused by the original's forward
+            *PT.linear("node_dis_reg_head.score_net.0", ("lad_head", "score_net", "dense"), h, h),
+            *PT.layer_norm("node_dis_reg_head.score_net.2", ("lad_head", "score_net", "norm"), h),
+            *PT.linear("node_dis_reg_head.score_net.3", ("lad_head", "score_net", "out"), h, 1),
+            *PT.classification_head("node_dis_reg_head.dreamer_fuse_linear", ("lad_head", "fusion_gate"), 2 * h, h),
+            *PT.classification_head("node_dis_reg_head.dist_sap_head", ("lad_head", "distance_head"), h, h),
+            *PT.classification_head("global_distsap_head", ("lad_node_head",), h, h),
+        ]
+    if c.use_imagination:
+        rows += imagination.param_table(c.imagination_feat_size, h, c.imagination_mlp_hidden)
+        if not c.bypass_imag_encoder:
+            # The transformer-encoder ablation: the tensors of the original's `ImagineEmbeddings` (HAMT's
+            # class, which the DUET code would instantiate without --bypass_imag_encoder).
+            rows += imagination.encoder_param_table(c.imagination_feat_size, h, i, c.num_imagination_layers,
+                                                    c.max_imagination_len)
+    return rows
 
 
 def init_duet(rng: jax.Array, config: DuetConfig) -> Params:
-    """Random DUET(-Imagine) params with the HF BERT init (N(0, 0.02), zero biases, unit LayerNorm)."""
-    h, i = config.hidden_size, config.intermediate_size
-    keys = iter(jax.random.split(rng, 64))
-    params = text_encoder.init_text_encoder(
-        next(keys), vocab_size=config.vocab_size, hidden_size=h, intermediate_size=i,
-        num_layers=config.num_l_layers, max_position_embeddings=config.max_position_embeddings,
-        type_vocab_size=config.type_vocab_size,
-    )
-    pe = {
-        "img_linear": layers.init_dense(next(keys), config.image_feat_size, h),
-        "img_norm": layers.init_layer_norm(h),
-        "loc_linear": layers.init_dense(next(keys), config.angle_feat_size + 3, h),
-        "loc_norm": layers.init_layer_norm(h),
-        "nav_type": layers.init_embedding(next(keys), 3, h),
-        "norm": layers.init_layer_norm(h),
-    }
-    if config.separate_object_linear:
-        pe["obj_linear"] = layers.init_dense(next(keys), config.obj_feat_size, h)
-        pe["obj_norm"] = layers.init_layer_norm(h)
-    params["panorama_embeddings"] = pe
+    """Random DUET(-Imagine) params: `param_table`'s inits, each tensor from its own key."""
+    return PT.init_params(rng, param_table(config))
 
-    def pano_layer(r):
-        ra, r1, r2, r3 = jax.random.split(r, 4)
-        att = layers.init_attention(ra, h)
-        return {
-            "norm1": layers.init_layer_norm(h),
-            "self_attn": {"query": att["query"], "key": att["key"], "value": att["value"], "out": att["output"]},
-            "norm2": layers.init_layer_norm(h),
-            "linear1": layers.init_dense(r1, h, i),
-            "linear2": layers.init_dense(r2, i, h),
-        }
 
-    params["panorama_encoder"] = {
-        "layers": [pano_layer(k) for k in jax.random.split(next(keys), config.num_pano_layers)],
-        "norm": layers.init_layer_norm(h),
-    }
-    params["local_encoder"] = {
-        "vp_pos_linear": layers.init_dense(next(keys), 2 * config.angle_feat_size + 6, h),
-        "vp_pos_norm": layers.init_layer_norm(h),
-        "layers": [_init_cross_modal_layer(k, config) for k in jax.random.split(next(keys), config.num_x_layers)],
-    }
-    params["global_encoder"] = {
-        "gmap_pos_linear": layers.init_dense(next(keys), config.angle_feat_size + 3, h),
-        "gmap_pos_norm": layers.init_layer_norm(h),
-        "gmap_step": layers.init_embedding(next(keys), config.max_action_steps, h),
-        "sprel": layers.init_dense(next(keys), 1, 1),
-        "layers": [_init_cross_modal_layer(k, config) for k in jax.random.split(next(keys), config.num_x_layers)],
-    }
-    params["global_action_head"] = layers.init_classification_head(next(keys), h, h)
-    params["local_action_head"] = layers.init_classification_head(next(keys), h, h)
-    if config.fusion == "dynamic":
-        params["fusion_gate"] = layers.init_classification_head(next(keys), 2 * h, h)
-    if config.object_head:
-        params["object_head"] = layers.init_classification_head(next(keys), h, h)
-    if config.lad_fusion:
-        params["lad_head"] = {
-            "cross_attention": layers.init_attention(next(keys), h),
-            "score_net": layers.init_classification_head(next(keys), h, h),   # unused by the original too
-            "fusion_gate": layers.init_classification_head(next(keys), 2 * h, h),
-            "distance_head": layers.init_classification_head(next(keys), h, h),
-        }
-        params["lad_node_head"] = layers.init_classification_head(next(keys), h, h)
-    if config.use_imagination:
-        params.update(imagination.init_imagination(
-            next(keys), config.imagination_feat_size, h, config.imagination_mlp_hidden))
-        if not config.bypass_imag_encoder:
-            params["imagination_encoder"] = imagination.init_imagination_encoder(
-                next(keys), config.imagination_feat_size, h, i, config.num_imagination_layers,
-                config.max_imagination_len)
-    return params
+def critic_param_table(hidden_size: int = 768, inner: int = 512) -> list[PT.Tensor]:
+    """The agent's critic `state2value` = Seq(Linear(H, 512), ReLU, Dropout, Linear(512, 1)) (unused by
+    DUET's IL training, kept for checkpoint round trips)."""
+    return [
+        *PT.linear("state2value.0", ("hidden",), hidden_size, inner),
+        *PT.linear("state2value.3", ("value",), inner, 1),
+    ]
 
 
 def init_critic(rng: jax.Array, hidden_size: int = 768, inner: int = 512) -> Params:
-    """The agent's critic (unused by DUET's IL training, kept for checkpoint round trips)."""
-    r1, r2 = jax.random.split(rng)
-    return {"hidden": layers.init_dense(r1, hidden_size, inner), "value": layers.init_dense(r2, inner, 1)}
+    return PT.init_params(rng, critic_param_table(hidden_size, inner))

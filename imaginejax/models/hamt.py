@@ -1,6 +1,7 @@
 """HAMT (History Aware Multimodal Transformer, `NavCMT` + `VLNBertCMT` + `Critic`) and HAMT-Imagine.
 
-Pure functions over plain dict params; fixed shapes + masks, so everything jits and vmaps.
+Pure functions over plain dict params; fixed shapes + masks, so everything jits and vmaps. Every
+tensor is one row of `param_table(config)` (init, the PyTorch name map and the shape checks come from it).
 
 params = {
   'text_embeddings', 'text_encoder':    the language stream (shared `text_encoder` module); the
@@ -33,6 +34,7 @@ import numpy as np
 
 from imaginejax.errors import ConfigError, DataError
 from imaginejax.models import imagination, layers, text_encoder
+from imaginejax.models import param_table as PT
 from imaginejax.models.layers import Params
 
 ACT_PRED_TOKENS = ("ob_txt", "ob", "ob_hist", "ob_txt_hist", "ob_imagine_text")
@@ -573,84 +575,82 @@ def critic(critic_params: Params, state: jax.Array, *, config: HAMTConfig, rng: 
     return layers.dense(critic_params["value"], h)[..., 0]
 
 
-# ----------------------------------------------------------------------------- init
+# ----------------------------------------------------------------------------- parameters (defined once)
 
 
-def _init_image_angle(rng, feat: int, angle: int, hidden: int, prefix: str = "") -> Params:
-    r1, r2 = jax.random.split(rng)
-    return {
-        f"{prefix}image": layers.init_dense(r1, feat, hidden),
-        f"{prefix}image_norm": layers.init_layer_norm(hidden),
-        f"{prefix}angle": layers.init_dense(r2, angle, hidden),
-        f"{prefix}angle_norm": layers.init_layer_norm(hidden),
-    }
+def _image_angle(src: str, dst: tuple, c: HAMTConfig, src_pre: str = "", dst_pre: str = "") -> list[PT.Tensor]:
+    h = c.hidden_size
+    return [
+        *PT.linear(f"{src}.{src_pre}img_linear", dst + (f"{dst_pre}image",), c.image_feat_size, h),
+        *PT.layer_norm(f"{src}.{src_pre}img_layer_norm", dst + (f"{dst_pre}image_norm",), h),
+        *PT.linear(f"{src}.{src_pre}ang_linear", dst + (f"{dst_pre}angle",), c.angle_feat_size, h),
+        *PT.layer_norm(f"{src}.{src_pre}ang_layer_norm", dst + (f"{dst_pre}angle_norm",), h),
+    ]
+
+
+def param_table(config: HAMTConfig) -> list[PT.Tensor]:
+    """Every tensor of the model: its params path, its `NavCMT` state-dict name (no `vln_bert.`
+    prefix), the transform and its init (HF `BertPreTrainedModel._init_weights`: Linear / Embedding
+    N(0, 0.02), biases 0, LayerNorm 1 / 0, the word embedding's padding row 0 zeroed; `cls_token`
+    zeros, a raw Parameter HF does not touch). `init_hamt`, the converters
+    (imaginejax.checkpoints_convert.hamt) and the shape checks all read this table."""
+    c = config
+    h, inter = c.hidden_size, c.intermediate_size
+    rows = text_encoder.param_table("encoder.layer", vocab_size=c.vocab_size, hidden_size=h,
+                                    intermediate_size=inter, num_layers=c.num_l_layers,
+                                    max_position_embeddings=c.max_position_embeddings,
+                                    type_vocab_size=c.type_vocab_size, padding_idx=0)
+    ob = ("observation_embeddings",)
+    rows += _image_angle("img_embeddings", ob, c)
+    rows += PT.embedding("img_embeddings.nav_type_embedding", ob + ("nav_type",), 3, h)
+    rows += PT.layer_norm("img_embeddings.layer_norm", ob + ("norm",), h)
+
+    he = ("history_embeddings",)
+    rows.append(PT.Tensor("hist_embeddings.cls_token", he + ("cls_token",), (1, 1, h), "copy", PT.ZEROS))
+    rows += _image_angle("hist_embeddings", he, c)
+    rows += PT.embedding("hist_embeddings.position_embeddings", he + ("position",), c.max_action_steps, h)
+    rows += PT.embedding("hist_embeddings.type_embedding", he + ("type",), 1, h)
+    rows += PT.layer_norm("hist_embeddings.layer_norm", he + ("norm",), h)
+    if c.hist_enc_pano:
+        rows += _image_angle("hist_embeddings", he, c, src_pre="pano_", dst_pre="pano_")
+        for n in range(c.num_h_pano_layers):
+            rows += PT.bert_layer(f"hist_embeddings.pano_encoder.layer.{n}", he + ("pano_encoder", n), h, inter)
+
+    for n in range(c.num_x_layers):
+        src, dst = f"encoder.x_layers.{n}", ("cross_modal_encoder", n)
+        rows += PT.bert_attention(f"{src}.visual_attention.att", f"{src}.visual_attention.output",
+                                  dst + ("cross_attention",), h)
+        for stream, name in (("lang", "language_layer"), ("visn", "visual_layer")):
+            rows += PT.bert_attention(f"{src}.{stream}_self_att.self", f"{src}.{stream}_self_att.output",
+                                      dst + (name, "attention"), h)
+            rows += PT.bert_ffn(f"{src}.{stream}_inter", f"{src}.{stream}_output", dst + (name, "ffn"), h, inter)
+
+    # NextActionPrediction.net = [0] Linear, [1] ReLU, [2] LayerNorm, [3] Dropout, [4] Linear(H, 1)
+    rows += PT.linear("next_action.net.0", ("action_head", "dense"), h, h)
+    rows += PT.layer_norm("next_action.net.2", ("action_head", "norm"), h)
+    rows += PT.linear("next_action.net.4", ("action_head", "out"), h, 1)
+
+    if c.imagine:
+        rows += imagination.param_table(c.imagine_feat_size, h, c.mlp_hidden_size, mlp=c.alignment)
+        if not c.bypass_imag_encoder:
+            rows += imagination.encoder_param_table(c.image_feat_size, h, inter, c.num_h_pano_layers,
+                                                    c.max_imagination_len)
+    return rows
 
 
 def init_hamt(rng: jax.Array, config: HAMTConfig) -> Params:
-    """HF `BertPreTrainedModel._init_weights`: Linear / Embedding N(0, 0.02), biases 0, LayerNorm 1/0,
-    the word-embedding padding row 0 zeroed, `cls_token` zeros (a raw Parameter HF does not touch)."""
-    c = config
-    h = c.hidden_size
-    k = jax.random.split(rng, 10)
-    params = text_encoder.init_text_encoder(
-        k[0], vocab_size=c.vocab_size, hidden_size=h, intermediate_size=c.intermediate_size,
-        num_layers=c.num_l_layers, max_position_embeddings=c.max_position_embeddings,
-        type_vocab_size=c.type_vocab_size,
-    )
-    word = params["text_embeddings"]["word"]["embedding"]
-    params["text_embeddings"]["word"]["embedding"] = word.at[0].set(0.0)  # padding_idx=0
+    """Random HAMT(-Imagine) params: `param_table`'s inits, each tensor from its own key."""
+    return PT.init_params(rng, param_table(config))
 
-    params["observation_embeddings"] = {
-        **_init_image_angle(k[1], c.image_feat_size, c.angle_feat_size, h),
-        "nav_type": layers.init_embedding(k[2], 3, h),
-        "norm": layers.init_layer_norm(h),
-    }
-    kh = jax.random.split(k[3], 5 + c.num_h_pano_layers)
-    hist = {
-        "cls_token": jnp.zeros((1, 1, h), jnp.float32),
-        **_init_image_angle(kh[0], c.image_feat_size, c.angle_feat_size, h),
-        "position": layers.init_embedding(kh[1], c.max_action_steps, h),
-        "type": layers.init_embedding(kh[2], 1, h),
-        "norm": layers.init_layer_norm(h),
-    }
-    if c.hist_enc_pano:
-        hist.update(_init_image_angle(kh[3], c.image_feat_size, c.angle_feat_size, h, prefix="pano_"))
-        hist["pano_encoder"] = [layers.init_bert_layer(r, h, c.intermediate_size) for r in kh[5:]]
-    params["history_embeddings"] = hist
 
-    params["cross_modal_encoder"] = []
-    for r in jax.random.split(k[4], c.num_x_layers):
-        ra, rl, rv = jax.random.split(r, 3)
-        params["cross_modal_encoder"].append({
-            "cross_attention": layers.init_attention(ra, h),
-            "language_layer": layers.init_bert_layer(rl, h, c.intermediate_size),
-            "visual_layer": layers.init_bert_layer(rv, h, c.intermediate_size),
-        })
-    params["action_head"] = layers.init_classification_head(k[5], h, h)
-
-    if c.imagine:
-        new = imagination.init_imagination(k[6], c.imagine_feat_size, h, c.mlp_hidden_size)
-        params["imagination_type_embedding"] = new["imagination_type_embedding"]
-        if c.alignment:
-            params["imagination_mlp"] = new["imagination_mlp"]
-        if not c.bypass_imag_encoder:
-            params["imagination_encoder"] = imagination.init_imagination_encoder(
-                k[7], c.image_feat_size, h, c.intermediate_size, c.num_h_pano_layers, c.max_imagination_len)
-    return params
+def critic_param_table(config: HAMTConfig) -> list[PT.Tensor]:
+    """Critic.state2value = [0] Linear(768, 512), [1] ReLU, [2] Dropout, [3] Linear(512, 1); a plain torch
+    module, so torch's default Linear init U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
+    return [
+        *PT.torch_default_linear("state2value.0", ("hidden",), config.critic_input_size, config.critic_hidden_size),
+        *PT.torch_default_linear("state2value.3", ("value",), config.critic_hidden_size, 1),
+    ]
 
 
 def init_critic(rng: jax.Array, config: HAMTConfig) -> Params:
-    """The Critic is a plain torch module: torch's default Linear init U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
-    def torch_linear(r, d_in, d_out):
-        rw, rb = jax.random.split(r)
-        bound = 1.0 / np.sqrt(d_in)
-        return {
-            "kernel": jax.random.uniform(rw, (d_in, d_out), jnp.float32, -bound, bound),
-            "bias": jax.random.uniform(rb, (d_out,), jnp.float32, -bound, bound),
-        }
-
-    r1, r2 = jax.random.split(rng)
-    return {
-        "hidden": torch_linear(r1, config.critic_input_size, config.critic_hidden_size),
-        "value": torch_linear(r2, config.critic_hidden_size, 1),
-    }
+    return PT.init_params(rng, critic_param_table(config))

@@ -30,6 +30,7 @@ import numpy as np
 
 from imaginejax.errors import DataError
 from imaginejax.models import layers
+from imaginejax.models import param_table as PT
 from imaginejax.models.layers import Params
 
 MLP_INPUT_DROPOUT = 0.15
@@ -116,17 +117,20 @@ def encode_imaginations_transformer(
     return layers.dropout(layers.layer_norm(p["norm"], x), hidden_dropout, r2)
 
 
-def init_imagination_encoder(rng: jax.Array, feat_size: int, hidden_size: int, intermediate_size: int,
-                             num_layers: int, max_len: int) -> Params:
-    """HF init N(0, 0.02) of the `ImagineEmbeddings` encoder (without the type embedding, shared with bypass)."""
-    keys = jax.random.split(rng, 2 + num_layers)
-    return {
-        "position": layers.init_embedding(keys[0], max_len, hidden_size),
-        "norm": layers.init_layer_norm(hidden_size),
-        "pano_image": layers.init_dense(keys[1], feat_size, hidden_size),
-        "pano_image_norm": layers.init_layer_norm(hidden_size),
-        "pano_encoder": [layers.init_bert_layer(k, hidden_size, intermediate_size) for k in keys[2:]],
-    }
+def encoder_param_table(feat_size: int, hidden_size: int, intermediate_size: int, num_layers: int,
+                        max_len: int) -> list[PT.Tensor]:
+    """The rows of the original's `ImagineEmbeddings` encoder (the type embedding is `param_table`'s)."""
+    ie, src = ("imagination_encoder",), "imagine_embeddings"
+    rows = [
+        *PT.embedding(f"{src}.position_embeddings", ie + ("position",), max_len, hidden_size),
+        *PT.layer_norm(f"{src}.layer_norm", ie + ("norm",), hidden_size),
+        *PT.linear(f"{src}.pano_img_linear", ie + ("pano_image",), feat_size, hidden_size),
+        *PT.layer_norm(f"{src}.pano_img_layer_norm", ie + ("pano_image_norm",), hidden_size),
+    ]
+    for n in range(num_layers):
+        rows += PT.bert_layer(f"{src}.pano_encoder.layer.{n}", ie + ("pano_encoder", n), hidden_size,
+                              intermediate_size)
+    return rows
 
 
 def align_imaginations(
@@ -237,14 +241,15 @@ def _flag_true(flag: str | bool) -> bool:
     return bool(flag)
 
 
-def init_imagination(rng: jax.Array, feat_size: int, hidden_size: int, mlp_hidden: int = 512) -> Params:
-    """New parameters of VLN-Imagine, HF init N(0, 0.02) as in the official finetuning."""
-    r_type, r1, r2, r3 = jax.random.split(rng, 4)
-    return {
-        "imagination_type_embedding": layers.init_embedding(r_type, 1, hidden_size),
-        "imagination_mlp": {
-            "fc1": layers.init_dense(r1, feat_size, mlp_hidden, bias=False),
-            "fc2": layers.init_dense(r2, mlp_hidden, mlp_hidden, bias=False),
-            "fc3": layers.init_dense(r3, mlp_hidden, hidden_size, bias=False),
-        },
-    }
+def param_table(feat_size: int, hidden_size: int, mlp_hidden: int = 512, *, mlp: bool = True) -> list[PT.Tensor]:
+    """The new parameters of VLN-Imagine (HF init N(0, 0.02), as in the official finetuning): the
+    imagination type embedding and, with `mlp`, the bias-free 3-layer alignment MLP."""
+    rows = PT.embedding("imagine_embeddings.type_embedding", ("imagination_type_embedding",), 1, hidden_size)
+    if mlp:
+        src, dst = "contrastive_alignment_model.image_proj", ("imagination_mlp",)
+        rows += [
+            *PT.linear(f"{src}.fc1", dst + ("fc1",), feat_size, mlp_hidden, bias=False),
+            *PT.linear(f"{src}.fc2", dst + ("fc2",), mlp_hidden, mlp_hidden, bias=False),
+            *PT.linear(f"{src}.fc3", dst + ("fc3",), mlp_hidden, hidden_size, bias=False),
+        ]
+    return rows

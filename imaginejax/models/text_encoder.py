@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from imaginejax.models import layers
+from imaginejax.models import param_table as PT
 from imaginejax.models.layers import Params
 
 
@@ -51,25 +52,12 @@ def encode_text(
     )
 
 
-def init_text_encoder(
-    rng: jax.Array,
-    *,
-    vocab_size: int,
-    hidden_size: int,
-    intermediate_size: int,
-    num_layers: int,
-    max_position_embeddings: int = 512,
-    type_vocab_size: int = 2,
-) -> Params:
-    keys = jax.random.split(rng, 3 + num_layers)
-    return {
-        "text_embeddings": {
-            "word": layers.init_embedding(keys[0], vocab_size, hidden_size),
-            "position": layers.init_embedding(keys[1], max_position_embeddings, hidden_size),
-            "token_type": layers.init_embedding(keys[2], type_vocab_size, hidden_size),
-            "norm": layers.init_layer_norm(hidden_size),
-        },
-        "text_encoder": [
-            layers.init_bert_layer(k, hidden_size, intermediate_size) for k in keys[3:]
-        ],
-    }
+def param_table(layer_source: str, *, vocab_size: int, hidden_size: int, intermediate_size: int,
+                num_layers: int, max_position_embeddings: int = 512, type_vocab_size: int = 2,
+                padding_idx: int | None = None) -> list[PT.Tensor]:
+    """The rows of the BERT embeddings (torch `embeddings.*`) and the N layers (`{layer_source}.{n}.*`)."""
+    rows = PT.bert_embeddings("embeddings", ("text_embeddings",), vocab_size, max_position_embeddings,
+                              type_vocab_size, hidden_size, padding_idx=padding_idx)
+    for n in range(num_layers):
+        rows += PT.bert_layer(f"{layer_source}.{n}", ("text_encoder", n), hidden_size, intermediate_size)
+    return rows
