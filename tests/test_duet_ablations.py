@@ -378,17 +378,24 @@ def test_new_ablations_train_and_evaluate_from_the_command_line(world, tmp_path,
 
     variant = _copy_stores(world, tmp_path / "store", 0.5)
     workdir = tmp_path / "run"
+    settings = ["settings.sub_instruction_text=True", "settings.bypass_imag_encoder=False",
+                "settings.concat_imagine_with=visual", f"settings.imagination_dir={variant}",
+                "settings.eval_imaginations=null"]
     argv = ["train", "--config", "duet_imagine_sample", "--workdir", str(workdir), "--devices", "1", "--override",
             "iters=2", "log_every=1", "eval_every=2", "checkpoint_every=2", "progress=False", "tensorboard=False",
-            "settings.sub_instruction_text=True", "settings.bypass_imag_encoder=False",
-            "settings.concat_imagine_with=visual", f"settings.imagination_dir={variant}",
-            "settings.eval_imaginations=null"]
+            *settings]
     assert cli.main(argv) == 0
     lines = capsys.readouterr().out.splitlines()       # progress lines, then the summary JSON
     out = json.loads("\n".join(lines[max(i for i, line in enumerate(lines) if line == "{"):]))
     assert out["iteration"] == 2
     val = out["validation"]["val_unseen"]
-    assert 0.0 <= val["sr"] <= 100.0 and val["lengths"] > 0.0
+    # the reported validation is the saved checkpoint's own: its params validated again by the same setup
+    from imaginejax.train.agent_checkpoint import load_agent
+
+    saved = load_agent(workdir, which="latest")
+    assert saved.iteration == 2
+    direct = wiring.setup(configs.get_experiment("duet_imagine_sample", settings)).eval_fn(saved.params, 2)
+    assert {k: val[k] for k in direct["val_unseen"]} == pytest.approx(direct["val_unseen"], rel=1e-12, abs=1e-12)
     train = [r for r in read_records(workdir / "metrics.jsonl") if r["split"] == "train"]
     assert len(train) == 2 and all(np.isfinite(r["loss"]) and r["loss"] > 0 for r in train)
     assert all(r["contrastive_loss"] == 0.0 for r in train)   # the text substitute has no alignment loss

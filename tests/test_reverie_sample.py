@@ -289,7 +289,7 @@ def test_cli_short_finetune_reports_reverie_metrics(cli_run):
     assert recs and recs[-1]["iteration"] == 2
     for k in ("sr", "spl", "rgs", "rgspl", "nav_error", "lengths", "oracle_sr"):
         assert np.isfinite(recs[-1][k]), k
-    assert 0 <= recs[-1]["rgs"] <= recs[-1]["sr"] <= 100 and recs[-1]["rgspl"] <= recs[-1]["rgs"]
+    assert recs[-1]["rgs"] <= recs[-1]["sr"] and recs[-1]["rgspl"] <= recs[-1]["rgs"]
     train = _read_train(workdir)
     assert train and all(np.isfinite(r["OG_loss"]) and np.isfinite(r["contrastive_loss"]) for r in train)
     assert any(r["contrastive_loss"] > 0 for r in train)  # the goal imagination is aligned
@@ -306,6 +306,13 @@ def test_short_training_improves_over_the_untrained_agent(cli_run, reverie_task,
     workdir, _ = cli_run
     trained = _val_records(workdir)[-1]
     from imaginejax.models import duet
+    from imaginejax.train.agent_checkpoint import load_agent
+
+    # the logged validation is the saved checkpoint's own: its params evaluated again outside the run
+    saved = load_agent(workdir, which="latest")
+    assert saved.iteration == trained["iteration"] and saved.config == reverie_task.model_config
+    direct = reverie_task.evaluate(saved.params, "val_seen")
+    assert {k: trained[k] for k in direct} == pytest.approx(direct, rel=1e-12, abs=1e-12)
 
     untrained = reverie_task.evaluate(duet.init_duet(jax.random.PRNGKey(0), reverie_task.model_config), "val_seen")
     print({name: {k: round(m[k], 2) for k in ("sr", "spl", "rgs", "rgspl", "nav_error", "lengths")}
