@@ -25,6 +25,7 @@ path end, the official ``eval_release.py`` nav_error). 'goal' equals 'normal' th
 from __future__ import annotations
 
 import dataclasses
+import os
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -33,8 +34,13 @@ from imaginejax.agents import batching as BT
 from imaginejax.data import segmentation as SEG
 from imaginejax.agents import duet_agent as A
 from imaginejax.agents.continuous import ContinuousArgmax
-from imaginejax.data.r2r import Episode
+from imaginejax.data.features import ImaginationStore, ViewFeatureStore
+from imaginejax.data.r2r import Episode, check_episodes_on_graphs, load_r2r_split, required_viewpoints
+from imaginejax.data.reverie import ObjectFeatureStore, load_obj2vps, load_reverie_split, with_goal_imagination
+from imaginejax.env.environment import build_world
+from imaginejax.env.graphs import load_graphs
 from imaginejax.errors import ConfigError
+from imaginejax.eval.evaluator import R2REvaluator, ReverieEvaluator
 from imaginejax.models import duet
 from imaginejax.train.evaluation import first_episodes, has_ground_truth, predict_episodes, reads_flags, score_records
 from imaginejax.train.loop import BucketedBatches
@@ -114,14 +120,6 @@ class DuetTask:
         scans: the scans of the world (default: every connectivity file); predict loads only its split's,
         so only their view features are read (results do not depend on the other scans).
         """
-        import os
-
-        from imaginejax.data.features import ImaginationStore, ViewFeatureStore
-        from imaginejax.data.r2r import check_episodes_on_graphs, load_r2r_split, required_viewpoints
-        from imaginejax.env.environment import build_world
-        from imaginejax.env.graphs import load_graphs
-        from imaginejax.eval.evaluator import R2REvaluator
-
         feat_dim = model_config.image_feat_size
         graphs = load_graphs(os.path.join(os.fspath(data_dir), "connectivity"), scans)
         env_world = build_world(graphs, candidate_order)
@@ -172,15 +170,6 @@ class DuetTask:
         (``"{path_id}_{objId}_{j}"`` -> exactly one row). ``versions``: REVERIE version per split (default v1).
         Validated up front: goal viewpoints on the graph, the target's features at every goal viewpoint,
         one imagination row per instruction."""
-        import os
-
-        from imaginejax.data.features import ImaginationStore, ViewFeatureStore
-        from imaginejax.data.r2r import check_episodes_on_graphs, required_viewpoints
-        from imaginejax.data.reverie import ObjectFeatureStore, load_obj2vps, load_reverie_split, with_goal_imagination
-        from imaginejax.env.environment import build_world
-        from imaginejax.env.graphs import load_graphs
-        from imaginejax.eval.evaluator import ReverieEvaluator
-
         if not model_config.obj_feat_size:
             raise ConfigError("REVERIE needs a model with obj_feat_size > 0 (object tokens and the og head)")
         versions = dict(versions or {})
