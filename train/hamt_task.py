@@ -30,22 +30,30 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import pathlib
 from typing import Any, Mapping, Sequence
 
 import jax
 import numpy as np
 
+import imaginejax
 from imaginejax.agents import batching as BT
 from imaginejax.data import segmentation as SEG
 from imaginejax.agents import hamt_agent as H
 from imaginejax.agents.duet_agent import check_token_ids
-from imaginejax.data.r2r import Episode
-from imaginejax.errors import ConfigError
+from imaginejax.checkpoint import tree_to_numpy
+from imaginejax.checkpoints_convert.hamt import export_hamt_checkpoint, import_hamt_checkpoint
+from imaginejax.data.features import ImaginationStore, ViewFeatureStore
+from imaginejax.data.r2r import Episode, check_episodes_on_graphs, load_r2r_split, required_viewpoints
+from imaginejax.env.environment import build_world
+from imaginejax.env.graphs import load_graphs
+from imaginejax.errors import CheckpointError, ConfigError
+from imaginejax.eval.evaluator import R2REvaluator
 from imaginejax.models import hamt
 from imaginejax.optim.three_stage import ThreeStageConfig
 from imaginejax.train.duet_task import IMAGINATION_MODES, goal_only, wrong_imaginations
 from imaginejax.train.evaluation import first_episodes, has_ground_truth, predict_episodes, reads_flags, score_records
-from imaginejax.train.loop import BucketedBatches
+from imaginejax.train.loop import BucketedBatches, initial_params
 
 # The parts VLN-Imagine adds to HAMT: the only leaves a base HAMT checkpoint may lack.
 NEW_PREFIXES = ("imagination_mlp", "imagination_type_embedding", "imagination_encoder")
@@ -125,8 +133,6 @@ def imagine_params_from_base(rng: jax.Array, model_config: hamt.HAMTConfig, base
     """HAMT-Imagine params from a base HAMT's `agent_params`: every base leaf copied (strict:
     a missing, extra or mis-shaped one is a CheckpointError), the imagination parts at their N(0, 0.02)
     init as in the official finetuning. Returns (params, names left at their init)."""
-    from imaginejax.train.loop import initial_params
-
     if not model_config.imagine:
         raise ConfigError("imagine_params_from_base: the model config has imagine=False")
     return initial_params(rng, lambda r: init_params(r, model_config), dict(base), new_prefixes=NEW_PREFIXES)
@@ -137,10 +143,6 @@ BUNDLED_BASE = "sample_world_hamt_base.pt"
 
 def bundled_base_checkpoint():
     """The sample world's base HAMT (original PyTorch layout), bundled with the package."""
-    import pathlib
-
-    import imaginejax
-
     return pathlib.Path(imaginejax.__file__).parent / "data" / "assets" / BUNDLED_BASE
 
 
@@ -149,9 +151,6 @@ def import_base_checkpoint(path, model_config: hamt.HAMTConfig | None = None, *,
     """A base HAMT checkpoint in the original layout (`Seq2SeqCMTAgent.save`: {'vln_bert', 'critic'})
     -> (`agent_params`, its config). With `model_config`, the sizes that decide the parameter shapes
     must agree with it (and its head count is used)."""
-    from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint
-    from imaginejax.errors import CheckpointError
-
     if num_heads is None and model_config is not None:
         num_heads = model_config.num_attention_heads
     params, critic, cfg = import_hamt_checkpoint(path, num_heads=num_heads)
@@ -170,9 +169,6 @@ def import_base_checkpoint(path, model_config: hamt.HAMTConfig | None = None, *,
 
 def export_base_checkpoint(params, model_config: hamt.HAMTConfig, path) -> None:
     """`agent_params` of a base HAMT -> the original layout (atomic), readable by `import_base_checkpoint`."""
-    from imaginejax.checkpoints_convert.hamt import export_hamt_checkpoint
-    from imaginejax.checkpoint import tree_to_numpy
-
     vln_bert, critic = H.split_agent_params(tree_to_numpy(params))
     export_hamt_checkpoint(vln_bert, critic, model_config, path)
 
@@ -211,12 +207,6 @@ class HamtTask:
         (the original comments the slice out), and truncation with imaginations is refused because the
         noun-phrase spans index the full instruction.
         """
-        from imaginejax.data.features import ImaginationStore, ViewFeatureStore
-        from imaginejax.data.r2r import check_episodes_on_graphs, load_r2r_split, required_viewpoints
-        from imaginejax.env.environment import build_world
-        from imaginejax.env.graphs import load_graphs
-        from imaginejax.eval.evaluator import R2REvaluator
-
         if imagination_files is not None and max_instr_len is not None:
             raise ConfigError("HamtTask: max_instr_len truncates instructions, which HAMT-Imagine does not do "
                               "(the noun-phrase spans index the full instruction); use None with imaginations")
