@@ -18,6 +18,14 @@ from __future__ import annotations
 import dataclasses
 import pathlib
 
+from imaginejax.checkpoint import tree_to_numpy
+from imaginejax.checkpoints_convert.duet import export_duet_checkpoint, import_duet_checkpoint
+from imaginejax.errors import CheckpointError
+from imaginejax.optim.three_stage import ThreeStageConfig
+from imaginejax.train import loop
+from imaginejax.train.demo import bundled_base_checkpoint
+from imaginejax.train.loop import initial_params
+
 REVERIE_BASE_FILE = "duet_reverie_base.pt"
 NEW_PARTS = ("imagination_mlp", "imagination_type_embedding", "lad_head", "lad_node_head")
 
@@ -25,10 +33,6 @@ NEW_PARTS = ("imagination_mlp", "imagination_type_embedding", "lad_head", "lad_n
 def convert(path, init, cfg, new_prefixes=NEW_PARTS):
     """A DUET checkpoint in the original PyTorch layout -> params of ``cfg``; the parts it lacks (only under
     ``new_prefixes``) keep ``init``."""
-    from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
-    from imaginejax.errors import CheckpointError
-    from imaginejax.train.loop import initial_params
-
     params, _, base_cfg = import_duet_checkpoint(path, num_heads=cfg.num_attention_heads)
     mismatch = {k: (getattr(base_cfg, k), getattr(cfg, k)) for k in
                 ("hidden_size", "num_l_layers", "num_pano_layers", "num_x_layers", "image_feat_size", "vocab_size")
@@ -48,11 +52,6 @@ def reverie_base_params(task, init, cfg, *, base_checkpoint=None, base_iters: in
     if base_checkpoint:
         log(f"base REVERIE DUET: converting {base_checkpoint}")
         return convert(base_checkpoint, init, cfg)
-    from imaginejax.checkpoints_convert.duet import export_duet_checkpoint
-    from imaginejax.checkpoint import tree_to_numpy
-    from imaginejax.optim.three_stage import ThreeStageConfig
-    from imaginejax.train import loop
-    from imaginejax.train.demo import bundled_base_checkpoint
 
     start = convert(bundled_base_checkpoint(), init, cfg, NEW_PARTS + ("object_head",))
     opt = ThreeStageConfig(iters=base_iters, lr=base_lr, stage1_fraction=0.0, stage2_fraction=0.0,
