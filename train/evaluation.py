@@ -23,11 +23,13 @@ from typing import Any, Callable, Sequence
 
 import jax
 import numpy as np
+from tqdm.auto import tqdm
 
 from imaginejax import parallel
 from imaginejax.agents import batching as BT
 from imaginejax.data import layout
 from imaginejax.errors import ConfigError
+from imaginejax.eval.evaluator import parse_predictions
 from imaginejax.runtime import CompileClock
 
 
@@ -80,8 +82,6 @@ def predict_episodes(episodes: Sequence, buckets: BT.BucketConfig, *,
     groups = BT.bucketed_batches(list(episodes), global_buckets)
     bar = None
     if progress and jax.process_index() == 0:
-        from tqdm.auto import tqdm
-
         bar = tqdm(total=len(episodes), desc=desc, unit="ep", dynamic_ncols=True)
     t0 = time.perf_counter()
     records: list[dict] = []
@@ -140,8 +140,6 @@ def score_records(evaluators, records: list[dict], split: str, imaginations: str
     """(summary, EvalResult) of prediction records on ``split`` with the task's evaluator (the original's
     metrics, x100); REVERIE's summary gains NE (the official eval_release.py nav_error, which DUET omits).
     require_all=False scores the records given (a validation on the split's first episodes only)."""
-    from imaginejax.eval.evaluator import parse_predictions
-
     if split not in evaluators:
         raise ConfigError(f"split {split!r} has no ground truth to score (scored splits: {sorted(evaluators)})")
     preds = parse_predictions(records, source=f"{split} predictions ({imaginations} imaginations)")

@@ -18,6 +18,8 @@ import pathlib
 import time
 from typing import Any, Mapping
 
+from tqdm.auto import tqdm
+
 from imaginejax.atomic import atomic_write_text
 from imaginejax.errors import DataError
 
@@ -99,7 +101,7 @@ class MetricsLogger:
             self.path.unlink()  # a fresh run starts a fresh log
         self._file = open(self.path, "a")
         if tensorboard:
-            from tensorboardX import SummaryWriter
+            from tensorboardX import SummaryWriter   # lazy, heavy (~3 s to import): only a TensorBoard run
 
             self._tb = SummaryWriter(str(self.workdir / "tensorboard"),
                                      purge_step=resume_iteration + 1 if resume_iteration > 0 else None)
@@ -144,8 +146,6 @@ class Progress:
         self._n0 = initial
         self._bar = None
         if enabled:
-            from tqdm.auto import tqdm
-
             self._bar = tqdm(total=total, initial=initial, desc=desc, unit="it", dynamic_ncols=True)
 
     def update(self, iteration: int, **postfix: Any) -> None:
