@@ -14,7 +14,9 @@ import os
 import pathlib
 from typing import Any
 
+import jax
 import numpy as np
+import orbax.checkpoint as ocp
 
 from imaginejax import jsonio
 from imaginejax.atomic import replacing_folder
@@ -22,8 +24,6 @@ from imaginejax.errors import CheckpointError
 
 
 def _checkpointer():
-    import orbax.checkpoint as ocp
-
     return ocp.StandardCheckpointer()
 
 
@@ -72,6 +72,4 @@ def load_model(directory: str | os.PathLike) -> tuple[Any, Any, dict]:
 
 
 def tree_to_numpy(tree: Any) -> Any:
-    import jax
-
     return jax.tree_util.tree_map(np.asarray, tree)
