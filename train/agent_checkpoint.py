@@ -22,9 +22,17 @@ import os
 import pathlib
 from typing import Any
 
+import jax
 import numpy as np
+import orbax.checkpoint as ocp
 
+from imaginejax.checkpoint import load_model
+from imaginejax.checkpoints_convert import torch_io
+from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
+from imaginejax.checkpoints_convert.hamt import config_from_dict as hamt_config, import_hamt_checkpoint
 from imaginejax.errors import CheckpointError, ConfigError
+from imaginejax.models.duet import DuetConfig
+from imaginejax.train.checkpointing import SCORE
 
 FAMILIES = ("duet", "duet_imagine", "duet_lad", "duet_reverie", "duet_imagine_reverie", "hamt", "hamt_imagine")
 MODELS = ("duet", "hamt")
@@ -76,12 +84,8 @@ def config_from_dict(model: str, d: Any, *, where: str):
         raise CheckpointError(f"{where}: the model config is not a JSON object (got {type(d).__name__})")
     try:
         if model == "duet":
-            from imaginejax.models.duet import DuetConfig
-
             return DuetConfig.from_dict(d)
         if model == "hamt":
-            from imaginejax.checkpoints_convert.hamt import config_from_dict as hamt_config
-
             return hamt_config(d)
     except (ConfigError, TypeError) as exc:
         raise CheckpointError(f"{where}: the recorded model config does not fit this version: {exc}") from exc
@@ -140,8 +144,6 @@ def _agent(model, config, params, critic, *, source, iteration=None, settings=No
 
 
 def _numpy(tree):
-    import jax
-
     return jax.tree_util.tree_map(np.asarray, tree)
 
 
@@ -149,27 +151,19 @@ def _numpy(tree):
 
 
 def _load_original(path: pathlib.Path, *, num_heads, og_head) -> LoadedAgent:
-    from imaginejax.checkpoints_convert import torch_io
-
     loaded = torch_io.load_torch_file(path)
     model = torch_io.detect_model(torch_io.split_agent_checkpoint(loaded, path=path)["vln_bert"], where=str(path))
     if model == "duet":
-        from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
-
         params, critic, config = import_duet_checkpoint(path, num_heads=num_heads, og_head_path=og_head,
                                                         loaded=loaded)
     else:
         if og_head is not None:
             raise ConfigError(f"og_head is for a DUET REVERIE checkpoint; {path} is a HAMT checkpoint")
-        from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint
-
         params, critic, config = import_hamt_checkpoint(path, num_heads=num_heads, loaded=loaded)
     return _agent(model, config, params, critic, source=path)
 
 
 def _load_model_folder(path: pathlib.Path) -> LoadedAgent:
-    from imaginejax.checkpoint import load_model
-
     params, critic, meta = load_model(path)
     model = meta.get("model")
     config = config_from_dict(model, meta.get("config"), where=str(path / "config.json"))
@@ -199,8 +193,6 @@ logging.getLogger("absl").addFilter(_ReadOnlyNotes())
 def run_checkpoints(workdir: str | os.PathLike):
     """A read-only Orbax manager of `workdir/checkpoints` (never cleans up or creates anything, so a
     run still writing there is left alone)."""
-    import orbax.checkpoint as ocp
-
     directory = pathlib.Path(workdir).absolute() / "checkpoints"
     options = ocp.CheckpointManagerOptions(read_only=True, create=False)
     return ocp.CheckpointManager(directory, options=options, item_names=("state", "meta"))
@@ -208,8 +200,6 @@ def run_checkpoints(workdir: str | os.PathLike):
 
 def choose_iteration(manager, which: str | int, *, where: str) -> int:
     """The iteration `which` names among the complete checkpoints of a run (CheckpointError otherwise)."""
-    from imaginejax.train.checkpointing import SCORE
-
     iterations = sorted(manager.all_steps())
     if not iterations:
         raise CheckpointError(f"{where}: no complete checkpoint")
@@ -236,8 +226,6 @@ def choose_iteration(manager, which: str | int, *, where: str) -> int:
 
 
 def _load_workdir(workdir: pathlib.Path, which, member) -> LoadedAgent:
-    import orbax.checkpoint as ocp
-
     where = str(workdir / "checkpoints")
     manager = run_checkpoints(workdir)
     try:
@@ -259,8 +247,6 @@ def _load_workdir(workdir: pathlib.Path, which, member) -> LoadedAgent:
                                   "with member= (imaginejax export --member M)")
         if not 0 <= int(member) < len(sweep):
             raise ConfigError(f"member {member}: the sweep run has members 0..{len(sweep) - 1}")
-        import jax
-
         params = jax.tree_util.tree_map(lambda x: x[int(member)], params)
     elif member is not None:
         raise ConfigError(f"member {member}: {step_dir} is not a sweep run")
@@ -270,9 +256,6 @@ def _load_workdir(workdir: pathlib.Path, which, member) -> LoadedAgent:
 
 def _restore_params(state_dir: pathlib.Path):
     """The `params` subtree of a saved TrainState as numpy arrays, shapes read from the checkpoint itself."""
-    import jax
-    import orbax.checkpoint as ocp
-
     checkpointer = ocp.PyTreeCheckpointer()
     try:
         tree = checkpointer.metadata(state_dir).item_metadata.tree
@@ -290,8 +273,6 @@ def _restore_params(state_dir: pathlib.Path):
 
 def describe(agent: LoadedAgent) -> str:
     """One line: family, task, iteration, size, critic."""
-    import jax
-
     leaves = jax.tree_util.tree_leaves(agent.params)
     critic = "no critic" if agent.critic is None else "critic " + "x".join(
         str(s) for s in np.shape(agent.critic["hidden"]["kernel"]))
