@@ -44,9 +44,12 @@ import platform
 import sys
 import time
 
+from imaginejax import jsonio
 from imaginejax.atomic import check_replaceable, is_temp_of, replacing_folder
-from imaginejax.data import layout
+from imaginejax.data import check as data_check, layout
 from imaginejax.errors import ConfigError
+from imaginejax.eval.evaluator import parse_predictions
+from imaginejax.eval.submission import build_submission, load_submission_episodes, validate_records
 from imaginejax.locking import output_lock
 
 IMAGINATION_MODES = ("normal", "null", "wrong", "goal", "none")
@@ -166,29 +169,26 @@ def resolve_task(agent, task: str | None) -> str:
 
 def check_data(data: PredictData, agent) -> None:
     """`imaginejax data check` of the split's files: every problem in one DataError, before compiling."""
-    from imaginejax.data.check import check_data as check
-
     cfg = agent.config
     imag_dim = None
     if data.imaginations is not None:
         imag_dim = cfg.imagine_feat_size if agent.model == "hamt" else cfg.imagination_feat_size
-    report = check(data.data_dir, task=data.task, splits=[data.split], model=agent.model,
-                   view_features=data.view_features,
-                   imaginations=data.imaginations if data.imaginations is not None else False,
-                   noun_phrases=data.noun_phrases if data.noun_phrases is not None else False,
-                   object_features=data.object_features, feat_dim=cfg.image_feat_size,
-                   imagination_dim=imag_dim, reverie_version=data.reverie_version, bbox_file=data.bbox_file)
+    report = data_check.check_data(data.data_dir, task=data.task, splits=[data.split], model=agent.model,
+                                     view_features=data.view_features,
+                                     imaginations=data.imaginations if data.imaginations is not None else False,
+                                     noun_phrases=data.noun_phrases if data.noun_phrases is not None else False,
+                                     object_features=data.object_features, feat_dim=cfg.image_feat_size,
+                                     imagination_dim=imag_dim, reverie_version=data.reverie_version,
+                                     bbox_file=data.bbox_file)
     report.raise_if_problems()
 
 
 def split_scans(data: PredictData) -> list[str]:
     """The scans the split's episodes are in: the world is built from these only, so only their view
     features are read (a whole R2R view store is 2.7 GB; val_unseen needs 11 of its 90 scans)."""
-    from imaginejax.jsonio import read_json
-
     path = (layout.reverie_annotations(data.data_dir, data.split, data.reverie_version) if data.task == "reverie"
             else layout.r2r_annotations(data.data_dir, data.split))
-    return sorted({str(r["scan"]) for r in read_json(path, "annotation file")})
+    return sorted({str(r["scan"]) for r in jsonio.read_json(path, "annotation file")})
 
 
 def build_task(agent, data: PredictData, *, batch_size: int, seed: int, start_heading: str = "snapped",
@@ -200,21 +200,22 @@ def build_task(agent, data: PredictData, *, batch_size: int, seed: int, start_he
     np_files = None if data.noun_phrases is None else {split: data.noun_phrases}
     settings = agent.settings or {}
     if agent.model == "hamt":
+        # lazy, heavy: jax (the agents, the tasks), kept out of `imaginejax --help`, which imports this module
         from imaginejax.agents import hamt_agent as H
         from imaginejax.train.hamt_task import HamtTask
 
         agent_config = H.HamtAgentConfig(imagination=imag_files is not None, start_heading=start_heading,
-                                         max_action_len=max_action_len)
+                                               max_action_len=max_action_len)
         return HamtTask.from_data_dir(
             data.data_dir, agent.config, agent_config, view_features=data.view_features,
             imagination_files=imag_files, noun_phrase_files=np_files, splits=(split,), batch_size=batch_size,
             seed=seed, max_instr_len=None if agent.config.imagine else settings.get("max_instr_len", 60),
             candidate_order=candidate_order, scans=scans)
-    from imaginejax.agents import duet_agent as A
+    from imaginejax.agents import duet_agent as A   # lazy, heavy: jax (as above)
     from imaginejax.train.duet_task import DuetTask
 
     agent_config = A.AgentConfig(start_heading=start_heading, max_action_len=max_action_len,
-                                 sub_instruction_text=bool(settings.get("sub_instruction_text", False)))
+                                       sub_instruction_text=bool(settings.get("sub_instruction_text", False)))
     if data.task == "reverie":
         return DuetTask.from_reverie_data_dir(
             data.data_dir, agent.config, dataclasses.replace(agent_config, detach_text=False),
@@ -235,7 +236,7 @@ def r2r_checkpoint_task(args, why: str, check=None):
     batch_size, seed, max_action_len); the data are checked before anything compiles. ``why``: the
     reason a REVERIE checkpoint is refused, for the error; ``check(agent, mode)``: the command's own
     refusals, before any data file is read."""
-    from imaginejax.train.agent_checkpoint import load_agent
+    from imaginejax.train.agent_checkpoint import load_agent   # lazy, heavy: jax, kept out of `imaginejax --help`
 
     agent = load_agent(args.checkpoint, which=args.which, num_heads=args.num_heads)
     task_name = resolve_task(agent, None)
@@ -264,9 +265,6 @@ def output_files(out: pathlib.Path, split: str) -> dict[str, pathlib.Path]:
 
 def submission_records(records, task_obj, data: PredictData, model: str) -> list[dict]:
     """Leaderboard records of the predictions, validated as `imaginejax submission validate` does."""
-    from imaginejax.eval.evaluator import parse_predictions
-    from imaginejax.eval.submission import build_submission, load_submission_episodes, validate_records
-
     episodes = load_submission_episodes(data.data_dir, data.task, data.split, version=data.reverie_version)
     graphs = task_obj.world.graphs
     if model == "hamt":  # HAMT's rows already are [viewpoint, heading, elevation]
@@ -309,14 +307,14 @@ def run(args) -> int:
 
 
 def _predict(args, agent, data, mode, out, files, t_start) -> int:
-    from imaginejax import jsonio, parallel
+    from imaginejax import parallel   # lazy, heavy: jax, kept out of `imaginejax --help`
 
     task = build_task(agent, data, batch_size=args.batch_size, seed=args.seed, start_heading=args.start_heading,
                       candidate_order=args.candidate_order, max_action_len=args.max_action_len)
     mesh = parallel.data_mesh(args.devices)
     batching = {} if args.batching is None else {"batching": args.batching}
     records, stats = task.predict(agent.params, args.split, mode, mesh=mesh, per_device_batch=args.batch_size,
-                                  progress=not args.no_progress, with_stats=True, **batching)
+                                        progress=not args.no_progress, with_stats=True, **batching)
     main_process = parallel.jax.process_index() == 0
     written = {}
     summary = None
@@ -344,7 +342,7 @@ def _predict(args, agent, data, mode, out, files, t_start) -> int:
                 "command": "imaginejax predict", "argv": sys.argv[1:],
                 "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                 "checkpoint": {"path": str(args.checkpoint), "family": agent.family, "model": agent.model,
-                               "iteration": agent.iteration, "source": agent.source},
+                                     "iteration": agent.iteration, "source": agent.source},
                 "data": dataclasses.asdict(data), "imaginations_mode": mode, "split": args.split,
                 "batching": args.batching or ("static" if agent.model == "hamt" else "continuous"),
                 "batch_size": args.batch_size, **stats.as_dict(),

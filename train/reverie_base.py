@@ -24,7 +24,6 @@ from imaginejax.errors import CheckpointError
 from imaginejax.optim.three_stage import ThreeStageConfig
 from imaginejax.train import loop
 from imaginejax.train.demo import bundled_base_checkpoint
-from imaginejax.train.loop import initial_params
 
 REVERIE_BASE_FILE = "duet_reverie_base.pt"
 NEW_PARTS = ("imagination_mlp", "imagination_type_embedding", "lad_head", "lad_node_head")
@@ -39,7 +38,7 @@ def convert(path, init, cfg, new_prefixes=NEW_PARTS):
                 if getattr(base_cfg, k) != getattr(cfg, k)}
     if mismatch:
         raise CheckpointError(f"{path}: checkpoint does not fit the model (checkpoint, model): {mismatch}")
-    merged, _ = initial_params(None, lambda _: init, params, new_prefixes=new_prefixes)
+    merged, _ = loop.initial_params(None, lambda _: init, params, new_prefixes=new_prefixes)
     return merged
 
 
