@@ -16,6 +16,8 @@ import inspect
 import json
 import pathlib
 
+from imaginejax.locking import output_lock
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train (or resume) an experiment config",
@@ -55,9 +57,9 @@ def run(args: argparse.Namespace) -> int:
 
     parallel.initialize_distributed(auto_detect=args.distributed)
 
+    # also lazy (jax), and after initialize_distributed: jax.distributed must start before any device is used
     import jax
 
-    from imaginejax.locking import output_lock
     from imaginejax.train import configs, wiring
     from imaginejax.train.experiment import show_settings
     from imaginejax.train.loop import train

@@ -74,11 +74,12 @@ def export_agent(agent, out: str | pathlib.Path, *, critic: str = "auto") -> dic
         weights, placeholder = placeholder_critic(), True
     epoch = (agent.iteration or 0) + 1
     if agent.model == "duet":
+        # lazy, heavy: the converters import jax; `imaginejax --help` imports this module
         from imaginejax.checkpoints_convert.duet import export_duet_checkpoint
 
         export_duet_checkpoint(out, agent.params, agent.config, weights, epoch=epoch)
     elif agent.model == "hamt":
-        from imaginejax.checkpoints_convert.hamt import export_hamt_checkpoint
+        from imaginejax.checkpoints_convert.hamt import export_hamt_checkpoint   # lazy, heavy: jax (as above)
 
         config = agent.config
         if weights is not None:  # the critic's own sizes (a HAMT of another hidden size keeps 768 -> 512)
@@ -87,7 +88,7 @@ def export_agent(agent, out: str | pathlib.Path, *, critic: str = "auto") -> dic
         export_hamt_checkpoint(agent.params, weights, config, out, epoch=epoch)
     else:
         raise CheckpointError(f"{agent.source}: unknown model kind {agent.model!r}")
-    import jax
+    import jax   # lazy, heavy: kept out of `imaginejax --help`
 
     leaves = jax.tree_util.tree_leaves(agent.params)
     return {"out": str(out), "family": agent.family, "model": agent.model, "task": agent.task,
@@ -99,7 +100,7 @@ def export_agent(agent, out: str | pathlib.Path, *, critic: str = "auto") -> dic
 
 
 def run(args: argparse.Namespace) -> int:
-    from imaginejax.train.agent_checkpoint import load_agent
+    from imaginejax.train.agent_checkpoint import load_agent   # lazy, heavy: jax, kept out of `imaginejax --help`
 
     out = pathlib.Path(args.out)
     if out.exists() and not args.overwrite:
