@@ -38,11 +38,17 @@ starts warm; `imaginejax --no-compile-cache demo` compiles everything again and 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import pathlib
+import shutil
 import sys
 import time
 
+import imaginejax
+from imaginejax import jsonio
 from imaginejax.atomic import atomic_path
+from imaginejax.errors import CheckpointError, ConfigError
+from imaginejax.train.metrics_log import METRICS_FILE, read_records
 
 METRICS = (("sr", "SR"), ("spl", "SPL"), ("nav_error", "NE"), ("lengths", "TL"), ("nDTW", "nDTW"))
 MODELS = ("duet", "hamt")
@@ -95,12 +101,12 @@ def run(args: argparse.Namespace) -> int:
     models = _parse_models(args.models)
     workdir = pathlib.Path(args.workdir).absolute()
     if args.overwrite and workdir.exists():
-        import shutil
-
         shutil.rmtree(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
 
-    import jax   # the compilation cache is set up by the `imaginejax` command (cli.main), not here
+    # lazy, heavy: jax (and the sample world's loader, which imports it), kept out of `imaginejax --help`;
+    # the compilation cache is set up by the `imaginejax` command (cli.main), not here
+    import jax
 
     from imaginejax.data.sample_world import load_sample_world
 
@@ -123,9 +129,7 @@ def run(args: argparse.Namespace) -> int:
 
     table = format_table(results, args.eval_split)
     out["seconds"] = time.time() - t_start
-    from imaginejax.checkpoint import write_json_atomic
-
-    write_json_atomic(workdir / "results.json", out)
+    jsonio.write_json_atomic(workdir / "results.json", out, indent=1, sort_keys=True)
     runs = [d for d in runs if d.is_dir()]
     plot = _plot(results, runs, workdir / "results.png")
     _log("[7/7] results\n" + table)
@@ -138,8 +142,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _parse_models(text: str) -> tuple[str, ...]:
-    from imaginejax.errors import ConfigError
-
     models = tuple(m.strip() for m in text.split(",") if m.strip())
     unknown = [m for m in models if m not in MODELS]
     if unknown or not models:
@@ -149,6 +151,7 @@ def _parse_models(text: str) -> tuple[str, ...]:
 
 def run_duet(args, world, workdir, common, results) -> dict:
     """Steps 2-5: base DUET, three-stage DUET-Imagine, evaluation; rows added to `results`."""
+    # lazy, heavy: jax, the models, the optimizer and the train loop, kept out of `imaginejax --help`
     import jax
 
     from imaginejax.agents.duet_agent import AgentConfig
@@ -206,7 +209,7 @@ def run_hamt(args, world, workdir, common, results) -> dict:
     adds them at N(0, 0.02). 'null' imaginations are not a row: with the paper's 'language'
     concatenation a masked imagination token has attention weight exactly 0, so they navigate as the
     base path without imagination tokens (HamtTask's docstring)."""
-    import jax
+    import jax   # lazy, heavy: jax and the HAMT task / train loop below, kept out of `imaginejax --help`
 
     from imaginejax.train import hamt_task as HT
     from imaginejax.train import loop
@@ -268,13 +271,12 @@ BUNDLED_BASE = "sample_world_duet_base.pt"
 
 
 def bundled_base_checkpoint() -> pathlib.Path:
-    import imaginejax
-
     return pathlib.Path(imaginejax.__file__).parent / "data" / "assets" / BUNDLED_BASE
 
 
 def convert_base(args, init, cfg):
     """The bundled base DUET (original PyTorch layout) -> params; imagination parts from `init`."""
+    # lazy, heavy: the converter and the train loop import jax, kept out of `imaginejax --help`
     from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
     from imaginejax.train.loop import initial_params
 
@@ -284,8 +286,6 @@ def convert_base(args, init, cfg):
                 ("hidden_size", "num_l_layers", "num_pano_layers", "num_x_layers", "image_feat_size", "vocab_size")
                 if getattr(base_cfg, k) != getattr(cfg, k)}
     if mismatch:
-        from imaginejax.errors import CheckpointError
-
         raise CheckpointError(f"{path}: base checkpoint does not fit the demo model: {mismatch}")
     merged, from_init = initial_params(None, lambda _: init, params,
                                        new_prefixes=("imagination_mlp", "imagination_type_embedding",
@@ -298,8 +298,7 @@ def convert_base(args, init, cfg):
 def train_base(args, task, init, cfg, workdir, common):
     """Base DUET: one stage, every base parameter at base_lr; the imagination parts get no gradient
     (no imagination tokens) and are kept out of the optimizer entirely so they stay at their init."""
-    import dataclasses as dc
-
+    # lazy, heavy: jax (the converter, the checkpoint writer, the optimizer, the loop), kept out of `--help`
     from imaginejax.checkpoints_convert.duet import export_duet_checkpoint
     from imaginejax.checkpoint import tree_to_numpy
     from imaginejax.optim.three_stage import ThreeStageConfig
@@ -317,7 +316,7 @@ def train_base(args, task, init, cfg, workdir, common):
                       model_meta={"model": "duet", "config": _asdict(cfg)})
     _log(f"      done in {time.time() - t:.0f} s; final loss {_last_loss(base):.3f}; {_overflow(base)}")
     params = tree_to_numpy(base.params)
-    plain = dc.replace(cfg, use_imagination=False)
+    plain = dataclasses.replace(cfg, use_imagination=False)
     base_only = {k: v for k, v in params.items() if not k.startswith("imagination_")}
     export_duet_checkpoint(workdir / BUNDLED_BASE, base_only, plain)
     _log(f"      exported the base DUET in the original PyTorch layout: {workdir / BUNDLED_BASE}")
@@ -333,8 +332,6 @@ def format_table(results: dict[str, dict[str, float]], split: str) -> str:
 
 
 def _asdict(cfg) -> dict:
-    import dataclasses
-
     return dataclasses.asdict(cfg)
 
 
@@ -353,12 +350,10 @@ def _overflow(result) -> str:
 
 
 def _plot(results, run_dirs, path: pathlib.Path):
-    from imaginejax.train.metrics_log import METRICS_FILE, read_records
-
-    import matplotlib
+    import matplotlib   # lazy, heavy (~1 s with pyplot): only the results plot needs it
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt   # lazy (as above), after choosing the Agg backend
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.2))
     offset = 0
     for run_dir in run_dirs:
