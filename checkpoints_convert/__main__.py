@@ -13,20 +13,21 @@ import pathlib
 import sys
 import time
 
+from imaginejax.checkpoints_convert import torch_io
+from imaginejax.cli import HelpFormatter
 from imaginejax.errors import ImagineJaxError
+from imaginejax.locking import output_lock
 
 
 def _detect_model(path: pathlib.Path, forced: str | None, loaded) -> str:
     if forced:
         return forced
-    from imaginejax.checkpoints_convert import torch_io
-
     sd = torch_io.split_agent_checkpoint(loaded, path=path)["vln_bert"]
     return torch_io.detect_model(sd, where=str(path))
 
 
 def cmd_import(args) -> int:
-    from imaginejax.checkpoints_convert import torch_io
+    # lazy, heavy: jax and orbax (the checkpoint writer, the converters), kept out of `imaginejax-convert --help`
     from imaginejax.checkpoint import save_model, tree_to_numpy
 
     src = pathlib.Path(args.checkpoint)
@@ -34,22 +35,20 @@ def cmd_import(args) -> int:
     loaded = torch_io.load_torch_file(src)
     model = _detect_model(src, args.model, loaded)
     if model == "duet":
-        from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
+        from imaginejax.checkpoints_convert.duet import import_duet_checkpoint   # lazy, heavy: jax (as above)
 
         params, critic, config = import_duet_checkpoint(src, num_heads=args.num_heads, og_head_path=args.og_head,
                                                         loaded=loaded)
     else:
-        from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint
+        from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint   # lazy, heavy: jax (as above)
 
         params, critic, config = import_hamt_checkpoint(src, num_heads=args.num_heads, loaded=loaded)
-    from imaginejax.locking import output_lock
-
     # one writer per model folder; the lock sits beside it (--overwrite swaps the whole folder)
     with output_lock(args.out, "checkpoints_convert import --out", inside=False):
         out = save_model(args.out, tree_to_numpy(params), model=model, config=dataclasses.asdict(config),
                          critic=None if critic is None else tree_to_numpy(critic), source=str(src),
                          overwrite=args.overwrite)
-    import jax
+    import jax   # lazy, heavy (as above)
 
     n = sum(x.size for x in jax.tree_util.tree_leaves(params))
     print(f"{model}: {n:,} parameters ({len(jax.tree_util.tree_leaves(params))} tensors"
@@ -59,6 +58,7 @@ def cmd_import(args) -> int:
 
 
 def cmd_export(args) -> int:
+    # lazy, heavy: jax and orbax (the checkpoint reader, the converters), kept out of `imaginejax-convert --help`
     from imaginejax.checkpoint import load_model
 
     params, critic, meta = load_model(args.model_dir)
@@ -68,7 +68,7 @@ def cmd_export(args) -> int:
 
         export_duet_checkpoint(args.out, params, DuetConfig.from_dict(meta["config"]), critic)
     elif meta["model"] == "hamt":
-        from imaginejax.checkpoints_convert import hamt
+        from imaginejax.checkpoints_convert import hamt   # lazy, heavy: jax (as above)
 
         hamt.export_hamt_checkpoint(params, critic, hamt.config_from_dict(meta["config"]), args.out)
     else:
@@ -78,7 +78,8 @@ def cmd_export(args) -> int:
 
 
 def cmd_check_fixture(args) -> int:
-    # the replay harnesses (imaginejax.testing) take converted parameters: convert here, then replay
+    # the replay harnesses (imaginejax.testing) take converted parameters: convert here, then replay; they and
+    # the converters import jax, so they are imported here, not when `imaginejax-convert --help` starts
     from imaginejax.testing.duet_fixture import (fixture_num_heads, is_duet_fixture, replay_duet_fixture,
                                                  uses_object_inputs)
     from imaginejax.testing.hamt_fixture import is_hamt_fixture, replay_hamt_fixture, replay_hamt_rollouts
@@ -86,7 +87,7 @@ def cmd_check_fixture(args) -> int:
     d = pathlib.Path(args.fixture_dir)
     t0 = time.time()
     if is_hamt_fixture(d):
-        from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint
+        from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint   # lazy, heavy: jax (as above)
         from imaginejax.testing.hamt_fixture import load_recording
 
         recording = load_recording(d)
@@ -95,7 +96,7 @@ def cmd_check_fixture(args) -> int:
         results = (replay_hamt_fixture(d, *converted, recording=recording)
                    + replay_hamt_rollouts(d, *converted, recording=recording))
     elif is_duet_fixture(d):
-        from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
+        from imaginejax.checkpoints_convert.duet import import_duet_checkpoint   # lazy, heavy: jax (as above)
 
         heads = fixture_num_heads(d, args.num_heads)
         params, _, config = import_duet_checkpoint(d / "state_dict.pt", num_heads=heads)
@@ -119,8 +120,6 @@ def cmd_check_fixture(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from imaginejax.cli import HelpFormatter
-
     p = argparse.ArgumentParser(prog="python -m imaginejax.checkpoints_convert", description=__doc__,
                                 formatter_class=HelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
