@@ -20,7 +20,7 @@ from imaginejax.errors import CheckpointError
 
 
 def load_torch_file(path: str | os.PathLike) -> Any:
-    import torch
+    import torch   # lazy, heavy (~4 s): only reading / writing a PyTorch file needs it, not the converters' tables
 
     path = pathlib.Path(path)
     if not path.is_file():
@@ -48,7 +48,7 @@ def _unpickler_reason(exc: Exception) -> str:
 
 
 def to_numpy_state_dict(sd: Mapping[str, Any], *, where: str) -> dict[str, np.ndarray]:
-    import torch
+    import torch   # lazy, heavy (as above)
 
     out, bad = {}, []
     for k, v in sd.items():
@@ -126,7 +126,7 @@ def save_agent_checkpoint(
     prefix: str = "vln_bert.",
 ) -> None:
     """Write the original `Seq2SeqAgent.save` layout atomically (no optimizer state: empty dicts)."""
-    import torch
+    import torch   # lazy, heavy (as above)
 
     def tensors(sd, pre):
         return {pre + k: torch.from_numpy(np.array(v, copy=True, order="C")) for k, v in sd.items()}
