@@ -11,7 +11,8 @@ import importlib
 import os
 import sys
 
-from imaginejax.errors import ImagineJaxError
+from imaginejax.errors import ConfigError, ImagineJaxError
+from imaginejax.runtime import reexec_with_jemalloc, use_compile_cache
 
 # sub-command name -> module defining `register(subparsers)`; the module's parser sets `func`.
 SUBCOMMANDS = {
@@ -80,8 +81,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     if argv is None:
         # the command itself (not a call from Python): XLA:CPU on jemalloc when installed (runtime.py)
-        from imaginejax.errors import ConfigError
-        from imaginejax.runtime import reexec_with_jemalloc
         try:
             reexec_with_jemalloc()
         except ConfigError as e:
@@ -94,7 +93,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     debug = args.debug or os.environ.get("IMAGINEJAX_DEBUG", "") not in ("", "0")
     # before anything compiles: JAX's persistent compilation cache in the per-user folder (runtime.py)
-    from imaginejax.runtime import use_compile_cache
     use_compile_cache(not args.no_compile_cache)
     try:
         return int(args.func(args) or 0)

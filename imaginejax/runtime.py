@@ -121,6 +121,8 @@ class CompileClock:
     def __init__(self):
         self.totals = {v: 0.0 for v in self.EVENTS.values()}
         if not CompileClock._listening:
+            # lazy: `imaginejax` imports this module before jax (the allocator re-exec and the cache variables
+            # must come first), so jax is imported only where it is used
             import jax.monitoring
 
             jax.monitoring.register_event_duration_secs_listener(CompileClock._on_event)
@@ -210,7 +212,7 @@ def use_compile_cache(enabled: bool = True, environ=os.environ) -> dict:
     else:
         environ[JAX_CACHE_ENABLE_ENV] = "false"
     if "jax" in sys.modules:
-        import jax
+        import jax   # only when already loaded: otherwise the variables above configure it when it is imported
 
         jax.config.update("jax_enable_compilation_cache", plan["enabled"])
         if plan["enabled"]:
