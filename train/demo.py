@@ -48,7 +48,6 @@ import imaginejax
 from imaginejax import jsonio
 from imaginejax.atomic import atomic_path
 from imaginejax.errors import CheckpointError, ConfigError
-from imaginejax.train.metrics_log import METRICS_FILE, read_records
 
 METRICS = (("sr", "SR"), ("spl", "SPL"), ("nav_error", "NE"), ("lengths", "TL"), ("nDTW", "nDTW"))
 MODELS = ("duet", "hamt")
@@ -350,6 +349,9 @@ def _overflow(result) -> str:
 
 
 def _plot(results, run_dirs, path: pathlib.Path):
+    # lazy: metrics_log imports tqdm.auto (~75 ms of CPU), kept out of `imaginejax --help`
+    from imaginejax.train.metrics_log import METRICS_FILE, read_records
+
     import matplotlib   # lazy, heavy (~1 s with pyplot): only the results plot needs it
 
     matplotlib.use("Agg")

@@ -33,10 +33,16 @@ from __future__ import annotations
 import argparse
 import os
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Mapping
 
 from imaginejax.data import layout
+from imaginejax.data.features import ImaginationStore, NUM_VIEWS, ViewFeatureStore
+from imaginejax.data.r2r import attach_imagine_flags, check_episodes_on_graphs, episodes_of_records, imagine_flags_of
+from imaginejax.data.reverie import ObjectFeatureStore, load_obj2vps, reverie_episodes_of, with_goal_imagination
+from imaginejax.data.segmentation import check_noun_phrase_spans, sub_instruction_masks
+from imaginejax.data.tokenizer import load_bert_tokenizer
+from imaginejax.env.graphs import load_scan_graph
 from imaginejax.errors import ConfigError, DataError
 from imaginejax.jsonio import read_json
 
@@ -141,8 +147,6 @@ class _Checker:
 
     def encode(self, text: str) -> list[int]:
         if self._tok is None:
-            from imaginejax.data.tokenizer import load_bert_tokenizer
-
             self._tok = load_bert_tokenizer()
         ids = self._enc_cache.get(text)
         if ids is None:
@@ -195,8 +199,6 @@ class _Checker:
 
     # -- graphs --------------------------------------------------------------------------------
     def graphs(self, episodes_by_split: Mapping[str, list]) -> dict:
-        from imaginejax.env.graphs import load_scan_graph
-
         users: dict[str, list[str]] = {}
         for split, eps in episodes_by_split.items():
             for s in dict.fromkeys(e.scan for e in eps):
@@ -218,8 +220,6 @@ class _Checker:
         return graphs
 
     def on_graphs(self, split, eps, graphs) -> None:
-        from imaginejax.data.r2r import check_episodes_on_graphs
-
         n = 0
         for e in eps:
             if e.scan not in graphs:
@@ -234,8 +234,6 @@ class _Checker:
 
     # -- view features -------------------------------------------------------------------------
     def view_store(self, path, graphs) -> None:
-        from imaginejax.data.features import NUM_VIEWS, ViewFeatureStore
-
         def label(scans):
             return ",".join(dict.fromkeys(s for sc in scans for s in self._scan_users[sc]))
 
@@ -289,8 +287,6 @@ class _Checker:
 
     # -- imaginations --------------------------------------------------------------------------
     def imaginations(self, split, path, eps) -> None:
-        from imaginejax.data.features import ImaginationStore
-
         eps = [e for e in eps if e.imagine_flags is not None]  # the others' missing flags are reported
         if not os.path.isfile(path):
             self.problem(split, path, "not found (imagination features)")
@@ -324,8 +320,6 @@ class _Checker:
 
     # -- noun phrases --------------------------------------------------------------------------
     def noun_phrases(self, split, path, eps) -> None:
-        from imaginejax.data.segmentation import check_noun_phrase_spans, sub_instruction_masks
-
         data = self.read(split, path, "noun-phrase segmentation file")
         if data is None:
             return
@@ -395,8 +389,6 @@ class _Checker:
 
     # -- REVERIE object features ---------------------------------------------------------------
     def object_store(self, path, episodes_by_split, graphs) -> None:
-        from imaginejax.data.reverie import ObjectFeatureStore
-
         all_splits = ",".join(episodes_by_split)
         if not os.path.isfile(path):
             self.problem(all_splits, path, "not found (REVERIE object features)")
@@ -440,8 +432,6 @@ def _span_fault(s, n_tokens: int) -> str | None:
 
 
 def _with_encoding(e, tokens):
-    from dataclasses import replace
-
     return replace(e, instr_encoding=tuple(tokens))
 
 
@@ -510,8 +500,6 @@ def check_data(data_dir, *, task: str = "r2r", splits=None, model: str = "duet",
 
 
 def _check_r2r(c: _Checker, splits, view_features, imaginations, noun_phrases) -> None:
-    from imaginejax.data.r2r import attach_imagine_flags, episodes_of_records, imagine_flags_of
-
     d = c.d
     episodes = {}
     for split in splits:
@@ -593,8 +581,6 @@ def _view_check(c: _Checker, view_features, graphs) -> None:
 
 
 def _check_reverie(c: _Checker, splits, view_features, imaginations, noun_phrases, object_features) -> None:
-    from imaginejax.data.reverie import load_obj2vps, reverie_episodes_of, with_goal_imagination
-
     d = c.d
     all_splits = ",".join(splits)
     bbox = os.fspath(c.bbox_file) if c.bbox_file is not None else os.path.join(d, layout.REVERIE_BBOXES)

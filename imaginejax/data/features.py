@@ -22,6 +22,8 @@ NUM_VIEWS = 36
 
 
 def _open_h5(path, what: str = "feature"):
+    # lazy: h5py costs ~50 ms of CPU to import, and `imaginejax --help` imports this module (data check's
+    # parser, the evaluator through data.reverie) without opening a store
     import h5py
 
     path = os.fspath(path)
@@ -180,7 +182,7 @@ def imagination_arrays(flags: Sequence[Sequence[bool]], feats: Sequence[np.ndarr
 def write_h5_atomic(path, arrays: Mapping[str, np.ndarray], dtype=None) -> None:
     """Write ``{key: array}`` to an HDF5 file atomically (``imaginejax.atomic``: a temp file in the same
     folder, fsynced, then os.replace)."""
-    import h5py
+    import h5py   # lazy: see _open_h5
 
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:

@@ -16,6 +16,7 @@ import os
 from dataclasses import dataclass, replace
 from typing import Iterable, Sequence
 
+from imaginejax.data.tokenizer import load_bert_tokenizer
 from imaginejax.errors import DataError
 from imaginejax.jsonio import read_json  # noqa: F401  (the loaders' reader; re-exported)
 
@@ -195,8 +196,6 @@ def load_r2r(path, max_instructions: int | None = DEFAULT_MAX_INSTRUCTIONS, *, t
 
 def encode_instructions(episodes: Sequence[Episode], max_instr_len: int | None = None) -> list[Episode]:
     """Add bert-base-uncased ``instr_encoding`` ([CLS] ... [SEP]) to every episode."""
-    from imaginejax.data.tokenizer import load_bert_tokenizer  # lazy: only when encodings are needed
-
     tok = load_bert_tokenizer()
     out = []
     for e in episodes:

@@ -227,7 +227,7 @@ class ObjectFeatureStore(H5Store):
 def write_object_features_atomic(path, objects: dict) -> None:
     """Write ``{key: {'feats': (n, D), 'obj_ids': (n,), 'directions': (n, 2), 'sizes': (n, 2)}}`` in the
     :class:`ObjectFeatureStore` layout (keys sorted; atomically, ``imaginejax.atomic``)."""
-    import h5py
+    import h5py   # lazy: ~50 ms, and the evaluator (so `imaginejax --help`) imports this module (features._open_h5)
 
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
