@@ -135,6 +135,8 @@ def _all_pairs_distances(weights: np.ndarray, adjacency: np.ndarray) -> np.ndarr
     """All-pairs shortest path lengths in float64 (Dijkstra from every source)."""
     n = weights.shape[0]
     try:
+        # lazy, heavy: scipy.sparse.csgraph costs ~0.4 s of CPU to import and `imaginejax --help` imports this
+        # module (data check, the evaluator); optional too (the numpy fallback below)
         from scipy.sparse import csr_matrix
         from scipy.sparse.csgraph import dijkstra
     except ImportError:  # numpy-only fallback: vectorised Floyd-Warshall
