@@ -15,6 +15,8 @@ import json
 import time
 
 from imaginejax.errors import ConfigError
+from imaginejax.eval.evaluator import R2REvaluator, ReverieEvaluator, load_predictions
+from imaginejax.jsonio import write_json_atomic
 
 
 def register(subparsers) -> None:
@@ -36,9 +38,6 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from imaginejax.eval.evaluator import R2REvaluator, ReverieEvaluator, load_predictions
-    from imaginejax.jsonio import write_json_atomic
-
     # bad input is a project error: one `error:` line and exit 2 (imaginejax.cli)
     if args.official and args.allow_subset:
         raise ConfigError("--allow-subset cannot be combined with --official "

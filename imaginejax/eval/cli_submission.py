@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 
+from imaginejax.eval.submission import validate_submission, write_submission
+
 
 
 def _common(p) -> None:
@@ -38,8 +40,6 @@ def register(subparsers) -> None:
 
 
 def run_write(args) -> int:
-    from imaginejax.eval.submission import write_submission
-
     # a bad file is a project error: one `error:` line and exit 2 (imaginejax.cli)
     info = write_submission(args.preds, args.out, args.task, args.split, args.data_dir,
                             version=args.reverie_version, missing_obj_id=args.missing_obj_id)
@@ -48,8 +48,6 @@ def run_write(args) -> int:
 
 
 def run_validate(args) -> int:
-    from imaginejax.eval.submission import validate_submission
-
     info = validate_submission(args.submission, args.task, args.split, args.data_dir, version=args.reverie_version)
     print(f"{args.submission}: valid {args.task} {args.split} submission, {info['records']} records, "
           f"{info['scans']} scans, at most {info['max_steps']} moves")

@@ -23,6 +23,7 @@ from typing import Iterable, Mapping, Sequence
 
 
 from imaginejax.data.reverie import load_obj2vps
+from imaginejax.env.graphs import load_graphs
 from imaginejax.errors import DataError
 from imaginejax.jsonio import read_json
 from imaginejax.eval import metrics as M
@@ -415,8 +416,6 @@ class R2REvaluator(_Evaluator):
 
     @classmethod
     def from_data_dir(cls, data_dir, split: str, *, official: bool = False, graphs=None):
-        from imaginejax.env.graphs import load_graphs
-
         gt = load_r2r_ground_truth(data_dir, split, official=official)
         if graphs is None:
             graphs = load_graphs(os.path.join(os.fspath(data_dir), "connectivity"),
@@ -457,8 +456,6 @@ class ReverieEvaluator(_Evaluator):
     @classmethod
     def from_data_dir(cls, data_dir, split: str, *, official: bool = False, version: str = "v1",
                       graphs=None, bbox_file=None):
-        from imaginejax.env.graphs import load_graphs
-
         gt = load_reverie_ground_truth(data_dir, split, version=version, bbox_file=bbox_file)
         if graphs is None:
             graphs = load_graphs(os.path.join(os.fspath(data_dir), "connectivity"),

@@ -16,6 +16,7 @@ import os
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
+from imaginejax.env.graphs import load_graphs
 from imaginejax.errors import DataError
 from imaginejax.eval.evaluator import (
     DUET_FORMAT, R2R_INSTRUCTIONS_PER_PATH, Prediction, _heading, is_real_number, parse_predictions,
@@ -77,8 +78,6 @@ def load_submission_episodes(data_dir, task: str, split: str, *, version: str = 
 def _graphs_for(episodes: Mapping[str, SubmissionEpisode], data_dir=None, graphs=None):
     if graphs is not None:
         return graphs
-    from imaginejax.env.graphs import load_graphs
-
     return load_graphs(os.path.join(os.fspath(data_dir), "connectivity"),
                        sorted({e.scan for e in episodes.values()}))
 
