@@ -16,6 +16,10 @@ from pathlib import Path
 
 from imaginejax import jsonio
 from imaginejax.errors import DataError
+from imaginejax.imagine.generate import GenerationConfig, build_items, generate_imaginations, parse_shard
+from imaginejax.imagine.landmarks import LandmarkFilter, agreement
+from imaginejax.imagine.prompts import DEFAULT_NEGATIVE, DEFAULT_POSITIVE, DEFAULT_TEMPLATE, PromptConfig
+from imaginejax.imagine.segment import load_json_list, rule_based_segment, segment_fgr2r_file, segment_reverie_records
 from imaginejax.locking import output_lock
 
 
@@ -28,8 +32,6 @@ def add_source_arguments(p):
 
 
 def load_segmentations(args):
-    from imaginejax.imagine.segment import load_json_list, rule_based_segment, segment_fgr2r_file, segment_reverie_records
-
     if args.fgr2r:
         return segment_fgr2r_file(args.fgr2r)
     if args.reverie:
@@ -60,8 +62,6 @@ def write_json_atomic(path: str | Path, obj):
 
 
 def compute_flags(args, segs):
-    from imaginejax.imagine.landmarks import LandmarkFilter
-
     if args.reverie:
         # REVERIE: one goal imagination per whole instruction.
         return {s.instr_id: ["True"] for s in segs}
@@ -69,8 +69,6 @@ def compute_flags(args, segs):
 
 
 def cmd_filter(args):
-    from imaginejax.imagine.landmarks import LandmarkFilter, agreement
-
     segs = load_segmentations(args)
     flags = compute_flags(args, segs)
     write_json_atomic(args.out, flags)
@@ -89,9 +87,6 @@ def cmd_filter(args):
 
 
 def cmd_generate(args):
-    from imaginejax.imagine.generate import GenerationConfig, build_items, generate_imaginations, parse_shard
-    from imaginejax.imagine.prompts import PromptConfig
-
     segs = load_segmentations(args)
     flags = load_flags(args.flags) if args.flags else compute_flags(args, segs)
     prompt_cfg = PromptConfig(positive=args.positive, negative=args.negative, template=args.template)
@@ -109,6 +104,7 @@ def cmd_generate(args):
 
 
 def cmd_encode(args):
+    # lazy, heavy: the encoder imports jax (the ViT), kept out of `imaginejax --help`
     from imaginejax.imagine.encode import PreprocessConfig, ViTEncoder, build_imagination_store, load_vit_weights
 
     params, vit_cfg = load_vit_weights(args.vit)
@@ -122,14 +118,12 @@ def cmd_encode(args):
 
 
 def cmd_fidelity(args):
-    from imaginejax.imagine.fidelity import run
+    from imaginejax.imagine.fidelity import run   # not at the top: fidelity imports this module (a cycle)
 
     return run(args)
 
 
 def register(subparsers):
-    from imaginejax.imagine.prompts import DEFAULT_NEGATIVE, DEFAULT_POSITIVE, DEFAULT_TEMPLATE
-
     parser = subparsers.add_parser("imagine", help="imagination pipeline: filter, generate, encode, show, fidelity")
     sub = parser.add_subparsers(dest="imagine_command", metavar="STEP", required=True)
 
@@ -174,6 +168,7 @@ def register(subparsers):
     p.add_argument("--crop-pct", type=float, default=0.9, help="centre-crop fraction of the ViT preprocessing")
     p.set_defaults(func=cmd_encode)
 
+    # not at the top: imaginejax.imagine.fidelity imports this module (load_flags, load_segmentations)
     from imaginejax.imagine.fidelity import add_arguments as add_fidelity_arguments
 
     p = sub.add_parser("fidelity", help="open-vocabulary detector (OWLv2): is each imagination's noun phrase in it? "

@@ -15,11 +15,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
+import h5py
+import jax
 import numpy as np
+from safetensors.numpy import load_file
 
 from imaginejax.atomic import atomic_path
 from imaginejax.errors import CheckpointError, DataError
 from imaginejax.imagine.generate import read_image, read_manifests
+from imaginejax.models.vit import import_vit, vit_cls_features
 
 
 @dataclass(frozen=True)
@@ -32,8 +37,6 @@ class PreprocessConfig:
 
 def preprocess_bgr(img: np.ndarray, config: PreprocessConfig = PreprocessConfig()) -> np.ndarray:
     """OpenCV BGR uint8 (H, W, 3) -> normalised RGB float32 (size, size, 3)."""
-    import cv2
-
     h, w = img.shape[:2]
     scale_size = int(np.floor(config.size / config.crop_pct))
     if h <= w:
@@ -50,8 +53,6 @@ def preprocess_bgr(img: np.ndarray, config: PreprocessConfig = PreprocessConfig(
 
 
 def decode_image(data: bytes, *, source: str):
-    import cv2
-
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise DataError(f"{source}: not a readable image")
@@ -73,8 +74,6 @@ def load_vit_weights(path: str | Path):
     Accepts .safetensors, .npz and torch files (.pth/.pt/.bin, loaded with weights_only=True), or a
     folder with model.safetensors / pytorch_model.bin (transformers `save_pretrained`).
     """
-    from imaginejax.models.vit import import_vit
-
     path = Path(path)
     if path.is_dir():
         for name in ("model.safetensors", "pytorch_model.bin"):
@@ -87,13 +86,12 @@ def load_vit_weights(path: str | Path):
         raise CheckpointError(f"ViT weights {path} do not exist")
     try:
         if path.suffix == ".safetensors":
-            from safetensors.numpy import load_file
             sd = load_file(str(path))
         elif path.suffix == ".npz":
             with np.load(path) as z:
                 sd = {k: z[k] for k in z.files}
         else:
-            import torch
+            import torch   # lazy, heavy (~4 s): only torch weight files (.pth / .pt / .bin) need it
             sd = torch.load(path, map_location="cpu", weights_only=True)
             for wrapper in ("state_dict", "model"):
                 if isinstance(sd, dict) and wrapper in sd and isinstance(sd[wrapper], dict):
@@ -109,10 +107,6 @@ class ViTEncoder:
     """Jitted CLS-feature extractor with a fixed batch size (the last batch is padded, no recompiles)."""
 
     def __init__(self, params, config, *, batch_size: int = 16, preprocess: PreprocessConfig = PreprocessConfig()):
-        import jax
-
-        from imaginejax.models.vit import vit_cls_features
-
         if preprocess.size != config.image_size:
             raise DataError(f"preprocess size {preprocess.size} != ViT image size {config.image_size}")
         self.params, self.config, self.batch_size, self.preprocess = params, config, batch_size, preprocess
@@ -133,8 +127,6 @@ class ViTEncoder:
 
 def write_imagination_store(path: str | Path, features: dict[str, np.ndarray], *, attrs: dict | None = None):
     """Atomically write `{instr_id: (n, D)}` as HDF5 datasets."""
-    import h5py
-
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             for key, arr in features.items():
@@ -148,8 +140,6 @@ def write_imagination_store(path: str | Path, features: dict[str, np.ndarray], *
 
 def read_imagination_store(path: str | Path, image_feat_size: int = 768) -> dict[str, np.ndarray]:
     """All keys of a store, read as the official loader does: `f[key][...][:, :size].astype(float32)`."""
-    import h5py
-
     path = Path(path)
     try:
         with h5py.File(path, "r") as f:

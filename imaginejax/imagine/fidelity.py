@@ -68,12 +68,21 @@ import json
 import math
 import os
 import re
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Callable, Sequence
 
-from imaginejax.atomic import atomic_write_json
+from imaginejax.atomic import atomic_write_json, is_temp_of
+from imaginejax.data.segmentation import load_noun_phrase_segments, phrase_text
 from imaginejax.errors import ConfigError, DataError
+from imaginejax.imagine.cli import load_flags, load_segmentations
+from imaginejax.imagine.generate import Manifest, model_fingerprint
+from imaginejax.imagine.images import ImageFolder
+from imaginejax.imagine.landmarks import LandmarkFilter
+from imaginejax.locking import output_lock
 
 DEFAULT_THRESHOLD = 0.1
 DEFAULT_QUERY_TEMPLATE = "{phrase}"
@@ -127,10 +136,6 @@ def parse_flags_args(values: Sequence[str]) -> list[tuple[str, Path]]:
 
 def load_sub_instructions(args) -> dict:
     """{instr_id: SubInstructions} of every ``--fgr2r`` / ``--reverie`` / ``--instructions`` file."""
-    from types import SimpleNamespace
-
-    from imaginejax.imagine.cli import load_segmentations
-
     out: dict = {}
     for kind in ("fgr2r", "reverie", "instructions"):
         for path in getattr(args, kind) or ():
@@ -147,11 +152,7 @@ def noun_phrases_of(segs: dict, wanted: Sequence[str], *, files: Sequence[str] =
                     spacy_model: str | None = None) -> dict[str, list[list[str]]]:
     """{instr_id: per sub-instruction, its noun phrases (text, unique, in order)} for the ``wanted`` ids:
     from the spans of segmentation ``files``, else from the landmark filter's spaCy noun chunks."""
-    from imaginejax.data.segmentation import phrase_text
-
     if files:
-        from imaginejax.data.segmentation import load_noun_phrase_segments
-
         spans: dict = {}
         for path in files:
             for iid, nps in load_noun_phrase_segments(path).items():
@@ -163,8 +164,6 @@ def noun_phrases_of(segs: dict, wanted: Sequence[str], *, files: Sequence[str] =
             raise DataError(f"--noun-phrases {', '.join(map(str, files))}: no record of instruction "
                             f"{missing[0]}" + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""))
     else:
-        from imaginejax.imagine.landmarks import LandmarkFilter
-
         filt = LandmarkFilter(spacy_model=spacy_model)
         spans = {i: filt.noun_phrase_spans(segs[i]) for i in wanted}
     out = {}
@@ -259,11 +258,9 @@ class OwlDetector:
     boxes and that box. The processor loads at once; the model when the first batch is scored."""
 
     def __init__(self, folder: str | Path, *, device: str = "auto", dtype: str = "float32"):
-        from imaginejax.imagine.generate import model_fingerprint
-
         if dtype not in ("float32", "float16", "bfloat16"):
             raise ConfigError(f"--dtype {dtype!r}: use float32, float16 or bfloat16")
-        import torch
+        import torch   # lazy, heavy (~4 s): `imaginejax --help` imports this module (the parser)
 
         self.folder = check_detector_folder(folder)
         if device == "auto":
@@ -272,7 +269,7 @@ class OwlDetector:
             raise ConfigError(f"--device {device}: torch sees no CUDA device here (--device cpu, or auto)")
         self.device, self.dtype = device, dtype
         self.sha256 = model_fingerprint(self.folder)[1]
-        from transformers import Owlv2Processor
+        from transformers import Owlv2Processor   # lazy, optional: the `imagine` extra
 
         try:
             self.processor = Owlv2Processor.from_pretrained(self.folder, local_files_only=True)
@@ -288,6 +285,7 @@ class OwlDetector:
     @property
     def model(self):
         if self._model is None:
+            # lazy: heavy (see __init__); transformers is optional (the `imagine` extra)
             import torch
             from transformers import Owlv2ForObjectDetection
 
@@ -307,7 +305,7 @@ class OwlDetector:
     def score(self, images: list, queries: list[list[str]]) -> list[tuple[list[float], list[list[float]]]]:
         """Per image (PIL, RGB): for each of its queries, (highest probability over the boxes, that box
         [x0, y0, x1, y1] in the image's pixels), as two lists."""
-        import torch
+        import torch   # lazy, heavy (see __init__)
 
         return self.score_pixels(torch.cat([self.pixels(im) for im in images]),
                                  [(im.width, im.height) for im in images], queries)
@@ -315,7 +313,7 @@ class OwlDetector:
     def score_pixels(self, pixel_values, sizes: list[tuple[int, int]],
                      queries: list[list[str]]) -> list[tuple[list[float], list[list[float]]]]:
         """:meth:`score` of images given as their stacked :meth:`pixels` and their (width, height)."""
-        import torch
+        import torch   # lazy, heavy (see __init__)
 
         model = self.model
         inputs = dict(self.processor(text=queries, return_tensors="pt", truncation=True))
@@ -354,8 +352,6 @@ class RecordLog:
     discipline: a line is appended and fsynced, a torn last line is dropped atomically on the next run)."""
 
     def __init__(self, path: str | Path):
-        from imaginejax.imagine.generate import Manifest
-
         self.path = Path(path)
         self._log = Manifest(self.path.parent)
         self._log.path = self.path
@@ -392,7 +388,7 @@ def _valid(rec: dict | None, im: Imagination) -> bool:
 
 
 def _load_image(images, im: Imagination):
-    from PIL import Image, UnidentifiedImageError
+    from PIL import Image, UnidentifiedImageError   # lazy: ~20 ms, kept out of `imaginejax --help`
 
     data = images.read_bytes(im.instr_id, im.index)       # checked against the manifest's sha256
     try:
@@ -413,9 +409,7 @@ def score_imaginations(imaginations: Sequence[Imagination], images, detector, lo
     """Score the ready imaginations that have no valid record yet (at most ``limit``), in the fixed batches
     of the module docstring; returns (all records by key, this run's counts). ``workers`` threads read,
     check and preprocess the images of the next two batches while the detector scores one."""
-    from collections import deque
-    from concurrent.futures import ThreadPoolExecutor
-
+    # lazy: torch is heavy (~4 s) and tqdm ~40 ms, and `imaginejax --help` imports this module (the parser)
     import torch
     from tqdm import tqdm
 
@@ -583,8 +577,6 @@ def add_arguments(p) -> None:
 
 def _remove_orphans(*paths: Path) -> None:
     """Delete the temp files a killed run left of its report and records (``imaginejax.atomic`` names)."""
-    from imaginejax.atomic import is_temp_of
-
     folder = paths[0].parent
     if not folder.is_dir():
         return
@@ -594,10 +586,6 @@ def _remove_orphans(*paths: Path) -> None:
 
 
 def run(args, *, after_record: Callable[[dict], None] | None = None) -> int:
-    from imaginejax.imagine.cli import load_flags
-    from imaginejax.locking import output_lock
-    from imaginejax.imagine.images import ImageFolder
-
     out = Path(args.out)
     if not out.name.endswith(".json") or out.name == ".json":
         raise ConfigError(f"--out {out}: a FILE.json name (the records go to FILE{RECORDS_SUFFIX} beside it)")
