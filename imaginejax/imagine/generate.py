@@ -240,10 +240,12 @@ def read_manifests(out_dir: str | Path, *, ignore_torn_tail: bool = True) -> dic
 def load_pipeline(model_dir: str | Path, *, device: str = "auto", dtype: str = "auto", progress: bool = True):
     """Any diffusers text-to-image pipeline from a local directory (never downloads). progress=False also
     silences diffusers' / transformers' loading bars (process-wide switches)."""
+    # lazy: diffusers is optional (the `imagine` extra), torch heavy (~4 s); `imaginejax --help` imports this module
     import torch
     from diffusers import DiffusionPipeline
 
     if not progress:
+        # lazy, optional: the `imagine` extra (as above)
         import diffusers.utils.logging
         import transformers.utils.logging
 
@@ -292,6 +294,7 @@ def generate_imaginations(items: list[ImaginationItem], out_dir: str | Path, *, 
                           pipeline=None, progress: bool = True, verify_hash: bool = False,
                           after_image: Callable[[dict], None] | None = None) -> dict:
     """Make the images of this shard's items that are not finished yet; returns a summary."""
+    # lazy: torch is heavy (~4 s) and tqdm ~40 ms, and `imaginejax --help` imports this module
     import torch
     from tqdm import tqdm
 

@@ -48,7 +48,7 @@ class ImageFolder:
 
 
 def decode_png(data: bytes, *, source: str) -> np.ndarray:
-    from PIL import Image, UnidentifiedImageError
+    from PIL import Image, UnidentifiedImageError   # lazy: ~20 ms, kept out of `imaginejax --help` (fidelity)
 
     try:
         with Image.open(io.BytesIO(data)) as img:

@@ -10,6 +10,7 @@ Two steps at 64x64 take well under a second on a CPU.
 from __future__ import annotations
 
 import json
+import tempfile
 from pathlib import Path
 
 
@@ -41,8 +42,7 @@ def write_clip_bpe(folder: Path) -> tuple[Path, Path]:
 
 def build_tiny_sdxl(seed: int = 0):
     """A StableDiffusionXLPipeline with tiny random weights (in memory)."""
-    import tempfile
-
+    # lazy, optional: diffusers / transformers (and their torch) are the `imagine` extra
     import torch
     from diffusers import AutoencoderKL, EulerDiscreteScheduler, StableDiffusionXLPipeline, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel, CLIPTextModelWithProjection, CLIPTokenizer
@@ -89,8 +89,7 @@ def save_tiny_owlv2(folder: str | Path, seed: int = 0, *, image_size: int = 64) 
     Owlv2Processor (the byte-level CLIP BPE above, 16-token queries, images resized to ``image_size``),
     saved with ``save_pretrained`` as ``imagine fidelity --detector`` opens real OWLv2 weights. Weights are
     drawn at a tenth of the usual scale so the detection probabilities stay off 0 and 1."""
-    import tempfile
-
+    # lazy, optional: transformers (and its torch) is the `imagine` extra
     import torch
     from transformers import CLIPTokenizer, Owlv2Config, Owlv2ForObjectDetection, Owlv2Processor
     from transformers.models.owlv2 import Owlv2ImageProcessorPil
