@@ -47,7 +47,14 @@ import numpy as np
 
 from imaginejax.atomic import atomic_copy, atomic_path, atomic_write_text, recover_folder, replacing_folder
 from imaginejax.data import layout
+from imaginejax.data.features import ImaginationStore, ViewFeatureStore
+from imaginejax.data.r2r import check_episodes_on_graphs, load_imagine_flags, load_r2r_split, required_viewpoints
+from imaginejax.data.segmentation import load_noun_phrase_segments, load_sub_instruction_spans
+from imaginejax.data.tokenizer import load_bert_tokenizer
+from imaginejax.env.graphs import list_scans, load_graphs
 from imaginejax.errors import ConfigError, DataError
+from imaginejax.imagine.landmarks import LandmarkFilter, NOUN_PHRASE_EXCLUDED, VISUAL_BLACKLIST, load_spacy
+from imaginejax.imagine.segment import rule_based_segment, segment_fgr2r_file
 from imaginejax.jsonio import read_json, write_json_atomic
 from imaginejax.locking import output_lock
 
@@ -106,6 +113,8 @@ class SynthConfig:
 # Synthetic features (seeded per key)
 # ------------------------------------------------------------------------------------------------
 def _rng(seed: int, *parts: str) -> np.random.Generator:
+    # lazy, heavy: the sample-world builder imports jax (through the world's env); `imaginejax --help` imports
+    # this module (data synthesize's parser)
     from imaginejax.builders.sample_world import _seeded_rng
 
     return _seeded_rng(seed, *parts)
@@ -133,7 +142,7 @@ def imagination_feature(instr_id: str, n_true: int, seed: int = 0) -> np.ndarray
 def _h5_atomic(path: Path):
     """An h5py file open on a temp file next to ``path``; renamed to ``path`` only when the block ends
     without an error (so a store under its final name is always complete)."""
-    import h5py
+    import h5py   # lazy: ~50 ms, kept out of `imaginejax --help` (this module's parser)
 
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
@@ -157,7 +166,7 @@ def _write_text(path: Path, text: str) -> None:
 def _progress(iterable, total: int, desc: str, unit: str, enabled: bool):
     if not enabled:
         return iterable
-    from tqdm import tqdm
+    from tqdm import tqdm   # lazy: ~40 ms, kept out of `imaginejax --help` (this module's parser)
 
     return tqdm(iterable, total=total, desc=desc, unit=unit, file=sys.stderr, mininterval=1.0, smoothing=0.05)
 
@@ -249,9 +258,6 @@ def derive_fgr2r_records(r2r_records: Sequence[dict], flags: Mapping[str, list] 
     """FG-R2R records from R2R records: ``new_instructions`` from the rule-based splitter (lower-case words;
     FG-R2R's are lemmatised), fitted to the real flags' sub-instruction count when ``flags`` has the
     instruction; ``chunk_view`` from :func:`even_chunk_view`. Instructions j < 3 only, as FG-R2R."""
-    from imaginejax.data.tokenizer import load_bert_tokenizer
-    from imaginejax.imagine.segment import rule_based_segment
-
     tok = load_bert_tokenizer()
     out = []
     for r in r2r_records:
@@ -275,17 +281,13 @@ def derive_fgr2r_records(r2r_records: Sequence[dict], flags: Mapping[str, list] 
 def rule_flags(sub_instruction_words: Sequence[str]) -> bool:
     """The flag rule without spaCy: "True" iff a word is neither on the landmark filter's blacklist or
     excluded words nor a stop or motion word of the sample world."""
-    from imaginejax.builders.sample_world import MOTION_WORDS, STOP_WORDS
-    from imaginejax.imagine.landmarks import NOUN_PHRASE_EXCLUDED, VISUAL_BLACKLIST
-
+    from imaginejax.builders.sample_world import MOTION_WORDS, STOP_WORDS   # lazy, heavy: jax (see _rng)
     skip = VISUAL_BLACKLIST | NOUN_PHRASE_EXCLUDED | STOP_WORDS | MOTION_WORDS
     return any(w.isalpha() and w not in skip for w in sub_instruction_words)
 
 
 def spacy_available() -> bool:
     try:
-        from imaginejax.imagine.landmarks import load_spacy
-
         load_spacy()
         return True
     except (ImportError, ConfigError):
@@ -297,8 +299,6 @@ def segmentation_rows(segs, method: str) -> list[dict]:
     ``sub_instructions``, ``instr_segmentation_indices``, ``noun_phrase_indices``); noun phrases from the
     landmark filter (``spacy``) or ``sub-instruction`` (filled in later from the flags)."""
     if method == "spacy":
-        from imaginejax.imagine.landmarks import LandmarkFilter   # spaCy: loaded only when asked for
-
         return LandmarkFilter().segmentation_rows(segs)
     return [s.segmentation_row(None) for s in segs]
 
@@ -338,8 +338,6 @@ class _Builder:
         conn = self.source / layout.CONNECTIVITY_DIR
         if not conn.is_dir():
             raise DataError(f"source has no {layout.CONNECTIVITY_DIR}/ folder: {conn}")
-        from imaginejax.env.graphs import list_scans
-
         all_scans = list_scans(conn)
         if not all_scans:
             raise DataError(f"{conn}: no scans")
@@ -424,8 +422,6 @@ class _Builder:
                if self.real_flags is not None else "") + "; chunk_view spans the path evenly")
 
     def _segments(self, sp: str):
-        from imaginejax.imagine.segment import segment_fgr2r_file
-
         return segment_fgr2r_file(self.dst(layout.FGR2R_FILE.format(split=sp)))
 
     def _flags(self, sp: str) -> None:
@@ -446,8 +442,6 @@ class _Builder:
         if not self.skip(dst):
             segs = self._segments(sp)
             if self.use_spacy:
-                from imaginejax.imagine.landmarks import LandmarkFilter
-
                 flags = LandmarkFilter().flag_segmentations(segs)
             else:
                 flags = {s.instr_id: ["True" if rule_flags(t.split()) else "False" for t in s.sub_instructions]
@@ -457,8 +451,6 @@ class _Builder:
                                          "not the paper's flags")
 
     def noun_phrases(self) -> None:
-        from imaginejax.data.r2r import load_imagine_flags
-
         method = "spacy" if self.use_spacy else "sub-instruction"
         self.manifest["noun_phrase_method"] = method
         for sp in self.config.splits:
@@ -501,8 +493,6 @@ class _Builder:
             self.manifest["timings_s"][f"view_features_{model}"] = round(time.time() - t, 1)
 
     def imaginations(self) -> None:
-        from imaginejax.data.r2r import load_imagine_flags
-
         for sp in self.config.splits:
             path = Path(layout.imaginations(self.out, sp))
             flags = load_imagine_flags(layout.imagine_flags(self.out, sp))
@@ -523,11 +513,6 @@ def verify_folder(root, splits: Sequence[str], *, check_features: bool = True) -
     graphs, one flag per sub-instruction, noun-phrase rows for every instruction (one list per
     sub-instruction, spans inside its bert-base-uncased tokens), imagination rows == "True" flags, view
     features (36, >= 768) for every viewpoint the episodes can reach. Returns the counts per split."""
-    from imaginejax.data.segmentation import load_noun_phrase_segments, load_sub_instruction_spans
-    from imaginejax.data.features import ImaginationStore, ViewFeatureStore
-    from imaginejax.data.r2r import check_episodes_on_graphs, load_r2r_split, required_viewpoints
-    from imaginejax.env.graphs import load_graphs
-
     graphs = load_graphs(layout.connectivity(root))
     counts = {}
     views = ViewFeatureStore(layout.view_features(root), VIT_DIM) if check_features else None
