@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from imaginejax.agents.duet_agent import cross_entropy_sum
+from imaginejax.env.environment import START_HEADINGS
 from imaginejax.errors import CheckpointError, DataError
 from imaginejax.models import duet, imagination
 from imaginejax.testing.compare import Comparison, compare
@@ -105,8 +106,6 @@ def start_heading_flag(cfg_json, where: str) -> str:
     ('unsnapped': a mock simulator kept the continuous start heading until the first move); a fixture
     without the key was recorded as the simulator does ('snapped'). Pass it as the agent config's
     ``start_heading`` when replaying the fixture's rollouts. DataError for another value."""
-    from imaginejax.env.environment import START_HEADINGS
-
     flag = cfg_json.get("start_heading", "snapped") if isinstance(cfg_json, dict) else "snapped"
     if flag not in START_HEADINGS:
         raise DataError(f"{where}: start_heading must be one of {' | '.join(START_HEADINGS)}, got {flag!r}")

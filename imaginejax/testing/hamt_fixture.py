@@ -24,8 +24,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from imaginejax.agents import hamt_agent as HA
+from imaginejax.agents.batching import AgentBatch, BatchMeta
 from imaginejax.agents.duet_agent import cross_entropy_sum
-from imaginejax.agents.hamt_agent import categorical_entropy, categorical_log_probs
+from imaginejax.agents.hamt_agent import HamtAgentConfig, categorical_entropy, categorical_log_probs
+from imaginejax.env import environment as E, graphs as G
 from imaginejax.errors import DataError
 from imaginejax.jsonio import read_json
 from imaginejax.models import hamt
@@ -349,9 +352,6 @@ def fixture_world(arrays: dict[str, np.ndarray], scan: str = FIXTURE_SCAN):
     """The fixture's synthetic world as an :class:`imaginejax.env.environment.World` with its explicit
     candidate table (`world/neighbours` rows [from, to, pointId, abs heading, abs elevation] in
     candidate order), and the (V, 36, D) view-feature table in ``World.feature_keys`` order."""
-    from imaginejax.env import environment as E
-    from imaginejax.env import graphs as G
-
     vps = [str(v) for v in arrays["world/viewpoints"]]
     pos = np.asarray(arrays["world/positions"], np.float64)
     n = len(vps)
@@ -385,9 +385,6 @@ def fixture_batch(arrays: dict[str, np.ndarray], world, *, hidden_size: int):
     Imagination slots follow `_create_diffusion_imaginations_v2`: each 'True' feature at its
     sub-instruction index; the noun-phrase counts follow HAMT's alignment (`hamt_noun_phrase_token_counts`).
     """
-    from imaginejax.agents.batching import AgentBatch, BatchMeta
-    from imaginejax.env import environment as E
-
     episodes = _fixture_json(arrays, "world/episodes")
     imag = _fixture_json(arrays, "world/imagination")
     B = len(episodes)
@@ -435,8 +432,6 @@ def fixture_batch(arrays: dict[str, np.ndarray], world, *, hidden_size: int):
 def fixture_agent_config(cfg_json: dict, run_cfg: dict):
     """The HamtAgentConfig of one fixture run, from `agent_args`, the run's flags and the fixture's
     `start_heading` ('snapped' unless config.json says 'unsnapped')."""
-    from imaginejax.agents.hamt_agent import HamtAgentConfig
-
     a = cfg_json.get("agent_args", {})
     return HamtAgentConfig(
         max_action_len=int(a.get("max_action_len", 15)), ml_weight=float(a.get("ml_weight", 0.2)),
@@ -464,8 +459,6 @@ def replay_hamt_rollouts(fixture_dir: str | pathlib.Path, params, critic, config
     (params, critic, config): the fixture's converted checkpoint. Names are `rollout:<recorded key>`.
     `recording`: ``load_recording(fixture_dir)``, when the caller has it already.
     """
-    from imaginejax.agents import hamt_agent as HA
-
     d = pathlib.Path(fixture_dir)
     cfg_json, arrays = load_recording(d) if recording is None else recording
     world, table = fixture_world(arrays)
@@ -485,8 +478,6 @@ def replay_hamt_rollouts(fixture_dir: str | pathlib.Path, params, critic, config
 
 def run_fixture_rollout(run: str, run_cfg: dict, cfg_json: dict, arrays, params, critic, config, env, batch):
     """The compiled rollout of one fixture run (mode / IL / RL flags and replayed actions from the files)."""
-    from imaginejax.agents import hamt_agent as HA
-
     agent_config = fixture_agent_config(cfg_json, run_cfg)
     mode = run_cfg.get("feedback")
     train_rl = bool(run_cfg.get("train_rl", False))
@@ -501,8 +492,6 @@ def run_fixture_rollout(run: str, run_cfg: dict, cfg_json: dict, arrays, params,
 
 
 def _replay_rollout(run, run_cfg, cfg_json, arrays, params, critic, config, env, world, batch, meta):
-    from imaginejax.agents import hamt_agent as HA
-
     out, agent_config = run_fixture_rollout(run, run_cfg, cfg_json, arrays, params, critic, config, env, batch)
     res: list[Comparison] = []
     calls = _run_calls(arrays, run, run_cfg.get("calls"))
