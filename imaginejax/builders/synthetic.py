@@ -53,7 +53,7 @@ from imaginejax.data.segmentation import load_noun_phrase_segments, load_sub_ins
 from imaginejax.data.tokenizer import load_bert_tokenizer
 from imaginejax.env.graphs import list_scans, load_graphs
 from imaginejax.errors import ConfigError, DataError
-from imaginejax.imagine.landmarks import LandmarkFilter, NOUN_PHRASE_EXCLUDED, VISUAL_BLACKLIST, load_spacy
+from imaginejax.imagine.landmarks import NOUN_PHRASE_EXCLUDED, VISUAL_BLACKLIST, LandmarkFilter, load_spacy
 from imaginejax.imagine.segment import rule_based_segment, segment_fgr2r_file
 from imaginejax.jsonio import read_json, write_json_atomic
 from imaginejax.locking import output_lock

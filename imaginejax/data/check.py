@@ -37,7 +37,7 @@ from dataclasses import dataclass, field, replace
 from typing import Mapping
 
 from imaginejax.data import layout
-from imaginejax.data.features import ImaginationStore, NUM_VIEWS, ViewFeatureStore
+from imaginejax.data.features import NUM_VIEWS, ImaginationStore, ViewFeatureStore
 from imaginejax.data.r2r import attach_imagine_flags, check_episodes_on_graphs, episodes_of_records, imagine_flags_of
 from imaginejax.data.reverie import ObjectFeatureStore, load_obj2vps, reverie_episodes_of, with_goal_imagination
 from imaginejax.data.segmentation import check_noun_phrase_spans, sub_instruction_masks

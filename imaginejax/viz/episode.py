@@ -32,6 +32,11 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+
+from imaginejax.atomic import atomic_path
 
 GT_COLOR = "#2ca02c"
 AGENT_COLOR = "#d62728"
@@ -115,8 +120,6 @@ def draw_graph(ax, graph, rows=None, *, node_size: float = 8.0):
     xy = graph.positions[:, :2]
     ii, jj = np.nonzero(np.triu(graph.adjacency) & keep[:, None] & keep[None, :])
     if len(ii):
-        from matplotlib.collections import LineCollection
-
         ax.add_collection(LineCollection(np.stack([xy[ii], xy[jj]], 1), colors=GRAPH_COLOR, linewidths=0.8,
                                          zorder=1))
     ax.scatter(xy[rows, 0], xy[rows, 1], s=node_size, color="0.6", zorder=2, linewidths=0)
@@ -249,9 +252,6 @@ def metrics_text(metrics: dict) -> str:
 def episode_figure(record: EpisodeRecord, graph, images: dict[int, np.ndarray | None] | None = None,
                    *, gmap_columns: int = 6, dpi: int = DPI):
     """The episode's figure (a matplotlib Figure on the Agg canvas; nothing is shown or kept by pyplot)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     images = images or {}
     steps = record.steps
     gmap_steps = [s for s in steps if s.visited is not None]
@@ -367,8 +367,6 @@ def project(geometry: dict, xy: np.ndarray) -> np.ndarray:
 
 def save_figure(fig, out: str | os.PathLike, metadata: dict | None = None) -> None:
     """PNG, written atomically (``imaginejax.atomic``)."""
-    from imaginejax.atomic import atomic_path
-
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(out) as tmp:

@@ -16,8 +16,12 @@ from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
+from imaginejax.data.segmentation import phrase_text
 from imaginejax.errors import DataError
+from imaginejax.viz.episode import save_figure
 
 IMAGINED_COLOR = "#6a1b9a"
 
@@ -42,8 +46,6 @@ def grid_entries(segmentations, flags: Mapping[str, Sequence], *, images=None,
     ('True' / 'False' strings or bools), images from an :class:`imaginejax.imagine.images.ImageFolder` and noun
     phrases: ``noun_phrases`` {instr_id: per sub-instruction inclusive BERT-token spans} (the official
     segmentation file's ``noun_phrase_indices``), or None for none."""
-    from imaginejax.data.segmentation import phrase_text
-
     out = []
     for seg in segmentations:
         if seg.instr_id not in flags:
@@ -73,9 +75,6 @@ def _flag(value, instr_id, source) -> bool:
 def imagination_grid(entries: Sequence[GridEntry], *, cell: float = 2.1, text_width: float = 4.6, dpi: int = 80,
                      title: str | None = None):
     """The grid as a Figure (see the module docstring)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     if not entries:
         raise DataError("imagination grid: no instructions to draw")
     cols = max([len(e.imagined) for e in entries] + [1])
@@ -124,8 +123,6 @@ def imagination_grid(entries: Sequence[GridEntry], *, cell: float = 2.1, text_wi
 
 def save_imagination_grid(entries: Sequence[GridEntry], out, **kwargs) -> tuple[int, int]:
     """Write the grid's PNG atomically; returns its (width, height) in pixels."""
-    from imaginejax.viz.episode import save_figure
-
     fig = imagination_grid(entries, **kwargs)
     save_figure(fig, out, {"Software": "imaginejax imagine show"})
     return fig.canvas.get_width_height()

@@ -13,7 +13,8 @@ import os
 from pathlib import Path
 from typing import Sequence
 
-from imaginejax.viz.episode import METRIC_LABELS, EpisodeRecord
+from imaginejax.atomic import atomic_write_text
+from imaginejax.viz.episode import METRIC_LABELS, EpisodeRecord, save_episode_figure
 
 FIGURES = "episodes"
 
@@ -86,11 +87,7 @@ def write_page(folder: str | os.PathLike, records: Sequence[EpisodeRecord], grap
                *, title: str, dpi: int = 80) -> Path:
     """Draw every record's figure into ``folder``/episodes/ and write ``folder``/index.html (atomically).
     ``images_of(record)`` -> the record's {k: image} (or {})."""
-    from imaginejax.viz.episode import save_episode_figure
-
     folder = Path(folder)
     for r in records:
         save_episode_figure(r, graphs[r.scan], folder / figure_name(r.instr_id), images_of(r), dpi=dpi)
-    from imaginejax.atomic import atomic_write_text
-
     return atomic_write_text(folder / "index.html", page(records, title=title))
