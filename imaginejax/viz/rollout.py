@@ -21,9 +21,16 @@ from typing import Sequence
 
 import numpy as np
 
-from imaginejax.data.segmentation import phrase_text
+from imaginejax.data import layout
+from imaginejax.data.r2r import check_episodes_on_graphs, load_r2r_split
+from imaginejax.data.segmentation import load_noun_phrase_segments, phrase_text
+from imaginejax.data.tokenizer import load_bert_tokenizer
+from imaginejax.env.graphs import load_graphs
 from imaginejax.errors import ConfigError, DataError
-from imaginejax.viz.episode import EpisodeRecord, Step
+from imaginejax.eval.evaluator import R2REvaluator, parse_predictions
+from imaginejax.jsonio import read_json
+from imaginejax.train import predict as P
+from imaginejax.viz.episode import EpisodeRecord, Step, flatten_trajectory
 
 DEFAULT_LIMIT = 12
 
@@ -47,8 +54,6 @@ def select_ids(episodes, instr_ids: Sequence[str] | None, limit: int | None, *, 
 def _tokens(encoding) -> list[str] | None:
     if encoding is None:
         return None
-    from imaginejax.data.tokenizer import load_bert_tokenizer
-
     return load_bert_tokenizer().convert_ids_to_tokens(list(encoding))
 
 
@@ -72,8 +77,6 @@ def episode_text(episode, noun_phrase_spans=None) -> dict:
 
 def metrics_of(evaluator, records) -> dict[str, dict[str, float]]:
     """{instr_id: the evaluator's per-episode metrics} of the given records only."""
-    from imaginejax.eval.evaluator import parse_predictions
-
     if evaluator is None:
         return {}
     result = evaluator.evaluate(parse_predictions(records, source="episodes to show"), require_all=False)
@@ -84,8 +87,6 @@ def metrics_of(evaluator, records) -> dict[str, dict[str, float]]:
 def steps_from_trajectory(trajectory) -> list[Step]:
     """Steps of a trajectory without decision scores: each DUET segment after the start (or each
     leaderboard row that moves) is a move, the end a stop."""
-    from imaginejax.viz.episode import flatten_trajectory
-
     duet = all(isinstance(v, str) for seg in trajectory for v in seg)
     steps, node = [], flatten_trajectory(trajectory[:1])[0]
     segments = trajectory[1:] if duet else [[row[0]] for row in trajectory[1:]]
@@ -175,6 +176,7 @@ def hamt_rollout(task, params, split: str, mode: str, instr_ids: Sequence[str], 
                  per_device_batch: int | None = None) -> dict[str, tuple[dict, list[Step]]]:
     """{instr_id: (HAMT prediction record, steps)} of the argmax rollouts of ``instr_ids``, as
     ``HamtTask.predict`` runs them (``HamtTask.argmax_pass``)."""
+    # lazy, heavy: jax, which only a checkpoint's rollout needs (a predictions file is drawn without it)
     from imaginejax.agents import hamt_agent as H
     from imaginejax.train.evaluation import predict_episodes
 
@@ -197,6 +199,7 @@ def duet_rollout(task, params, split: str, mode: str, instr_ids: Sequence[str], 
                  per_device_batch: int | None = None) -> dict[str, tuple[dict, list[Step]]]:
     """{instr_id: (DUET prediction record, steps)} of the argmax rollouts of ``instr_ids``, as
     ``DuetTask.predict`` runs them (same imagination modes, same overflow-free GraphMap)."""
+    # lazy, heavy: jax (see hamt_rollout)
     from imaginejax.agents import duet_agent as A
     from imaginejax.train.evaluation import predict_episodes
 
@@ -231,9 +234,7 @@ class ShowData:
 def records_from_checkpoint(args, instr_ids: Sequence[str] | None, limit: int | None) -> ShowData:
     """Roll the checkpoint out on the chosen episodes. ``args`` carries predict's options (checkpoint,
     which, num_heads, split, data_dir, stores, imaginations_mode, batch_size, devices, seed, max_action_len)."""
-    from imaginejax import parallel
-    from imaginejax.train import predict as P
-
+    from imaginejax import parallel   # lazy, heavy: jax (see hamt_rollout)
     agent, data, mode, task = P.r2r_checkpoint_task(args, "`imaginejax show episode` draws R2R episodes")
     # the chosen ids are checked against the episodes the task runs, before anything compiles
     ids = select_ids(task.episodes[data.split], instr_ids, limit, where=f"split {data.split} of {data.data_dir}")
@@ -257,13 +258,6 @@ def records_from_checkpoint(args, instr_ids: Sequence[str] | None, limit: int | 
 def records_from_predictions(preds_path, data_dir, split: str, instr_ids: Sequence[str] | None, limit: int | None,
                              *, noun_phrases: str | None = None) -> ShowData:
     """The episodes of a trajectories file (``imaginejax predict`` output, DUET or leaderboard format)."""
-    from imaginejax.data.segmentation import load_noun_phrase_segments
-    from imaginejax.data import layout
-    from imaginejax.data.r2r import check_episodes_on_graphs, load_r2r_split
-    from imaginejax.env.graphs import load_graphs
-    from imaginejax.eval.evaluator import R2REvaluator, parse_predictions
-    from imaginejax.jsonio import read_json
-
     if not os.path.isdir(data_dir):
         raise ConfigError(f"--data-dir {data_dir}: not a folder")
     raw = read_json(os.fspath(preds_path), "prediction file")
