@@ -282,6 +282,7 @@ def rule_flags(sub_instruction_words: Sequence[str]) -> bool:
     """The flag rule without spaCy: "True" iff a word is neither on the landmark filter's blacklist or
     excluded words nor a stop or motion word of the sample world."""
     from imaginejax.builders.sample_world import MOTION_WORDS, STOP_WORDS   # lazy, heavy: jax (see _rng)
+
     skip = VISUAL_BLACKLIST | NOUN_PHRASE_EXCLUDED | STOP_WORDS | MOTION_WORDS
     return any(w.isalpha() and w not in skip for w in sub_instruction_words)
 

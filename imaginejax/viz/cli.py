@@ -20,8 +20,13 @@ from __future__ import annotations
 
 import argparse
 
-from imaginejax.errors import ConfigError
-from imaginejax.imagine.cli import add_source_arguments
+from imaginejax.data.segmentation import load_noun_phrase_segments
+from imaginejax.errors import ConfigError, DataError
+from imaginejax.imagine.cli import add_source_arguments, compute_flags, load_flags, load_segmentations
+from imaginejax.imagine.images import ImageFolder, images_for
+from imaginejax.imagine.landmarks import LandmarkFilter
+from imaginejax.imagine.segment import MAX_INSTRUCTIONS_PER_PATH, load_json_list, segment_fgr2r_records
+from imaginejax.locking import output_lock
 
 
 def register(subparsers) -> None:
@@ -90,14 +95,13 @@ def parse_ids(values) -> list[str] | None:
 
 
 def run(args) -> int:
+    # lazy, heavy: matplotlib (~1 s) and the figure modules that import it, kept out of `imaginejax --help`
     import matplotlib
 
     matplotlib.use("Agg")
-    from imaginejax.locking import output_lock
-    from imaginejax.viz import rollout
+    from imaginejax.viz import rollout   # lazy, heavy (as above): the episode figures
     from imaginejax.viz.episode import save_episode_figure
     from imaginejax.viz.html import write_page
-    from imaginejax.imagine.images import ImageFolder, images_for
 
     if not args.out and not args.html:
         raise ConfigError("give --out FILE.png (one episode) and / or --html DIR (a page of many)")
@@ -139,8 +143,6 @@ def run(args) -> int:
 def _fgr2r_subset(path, wanted, first_n, with_images):
     """Segment only the FG-R2R records holding the chosen instructions (a whole split's fuzzy span
     matching is slow): ``wanted`` ids, else the first ``first_n`` instructions that have an image."""
-    from imaginejax.imagine.segment import MAX_INSTRUCTIONS_PER_PATH, load_json_list, segment_fgr2r_records
-
     records = load_json_list(path)
     chosen, ids = [], []
     for rec in records:
@@ -157,14 +159,10 @@ def _fgr2r_subset(path, wanted, first_n, with_images):
 
 
 def imagine_show(args) -> int:
-    import matplotlib
+    import matplotlib   # lazy, heavy (see run)
 
     matplotlib.use("Agg")
-    from imaginejax.data.segmentation import load_noun_phrase_segments
-    from imaginejax.errors import DataError
-    from imaginejax.imagine.cli import compute_flags, load_flags, load_segmentations
-    from imaginejax.viz.grid import grid_entries, save_imagination_grid
-    from imaginejax.imagine.images import ImageFolder
+    from imaginejax.viz.grid import grid_entries, save_imagination_grid   # lazy, heavy: matplotlib (see run)
 
     if not str(args.out).lower().endswith(".png"):
         raise ConfigError(f"--out {args.out}: a .png file name")
@@ -194,8 +192,6 @@ def imagine_show(args) -> int:
     if args.noun_phrases:
         nps = load_noun_phrase_segments(args.noun_phrases)
     else:
-        from imaginejax.imagine.landmarks import LandmarkFilter
-
         filt = LandmarkFilter(spacy_model=args.spacy_model)
         nps = {s.instr_id: filt.noun_phrase_spans(s) for s in chosen}
     entries = grid_entries(chosen, flags, images=images, noun_phrases=nps, flags_source=args.flags or "computed flags")

@@ -235,6 +235,7 @@ def records_from_checkpoint(args, instr_ids: Sequence[str] | None, limit: int | 
     """Roll the checkpoint out on the chosen episodes. ``args`` carries predict's options (checkpoint,
     which, num_heads, split, data_dir, stores, imaginations_mode, batch_size, devices, seed, max_action_len)."""
     from imaginejax import parallel   # lazy, heavy: jax (see hamt_rollout)
+
     agent, data, mode, task = P.r2r_checkpoint_task(args, "`imaginejax show episode` draws R2R episodes")
     # the chosen ids are checked against the episodes the task runs, before anything compiles
     ids = select_ids(task.episodes[data.split], instr_ids, limit, where=f"split {data.split} of {data.data_dir}")
