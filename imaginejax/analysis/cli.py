@@ -29,7 +29,12 @@ from __future__ import annotations
 import argparse
 import pathlib
 
+from imaginejax import jsonio
+from imaginejax.data.segmentation import load_sub_instruction_spans
 from imaginejax.errors import ConfigError
+from imaginejax.locking import output_lock
+from imaginejax.train import predict as P
+from imaginejax.viz.cli import parse_ids
 
 
 def register(subparsers) -> None:
@@ -98,19 +103,21 @@ def _check_args(args) -> str:
 
 
 def _output_files(out: pathlib.Path, name: str) -> dict[str, pathlib.Path]:
+    # lazy, heavy: figures.py imports matplotlib (~1 s), kept out of `imaginejax --help`
     from imaginejax.analysis.figures import figure_paths
 
     return {"pivots": out / f"pivots_{name}.json", **figure_paths(out, name)}
 
 
 def _check_scale(args, model: str) -> None:
-    from imaginejax.analysis.attention import SCALES
+    from imaginejax.analysis.attention import SCALES   # lazy, heavy: jax, kept out of `imaginejax --help`
 
     if args.scale is not None and args.scale not in SCALES[model]:
         raise ConfigError(f"--scale {args.scale}: a {model} model has the text probes {list(SCALES[model])}")
 
 
 def _pivots_of_recording(args):
+    # lazy, heavy: jax (the analysis, the checkpoint reader), kept out of `imaginejax --help`
     from imaginejax.analysis import attention, recorded
     from imaginejax.train.agent_checkpoint import load_agent
 
@@ -122,20 +129,16 @@ def _pivots_of_recording(args):
     run = recorded.load_recorded_run(rec, args.run)
     chunk_views = None
     if args.chunk_views:
-        from imaginejax.jsonio import read_json
-
-        chunk_views = read_json(args.chunk_views, "chunk views file")
+        chunk_views = jsonio.read_json(args.chunk_views, "chunk views file")
     pv = attention.analyze_pivots(recorded.attention_run(agent.params, agent.config, run, chunk_views),
                                   agent.params, agent.config)
     return [pv], {"recording": str(rec), "run": args.run, "checkpoint": agent.source, "family": agent.family}
 
 
 def _pivots_of_checkpoint(args):
+    # lazy, heavy: jax, kept out of `imaginejax --help`
     from imaginejax import parallel
-    from imaginejax.data.segmentation import load_sub_instruction_spans
     from imaginejax.analysis.rollout import analyze_split
-    from imaginejax.viz.cli import parse_ids
-    from imaginejax.train import predict as P
 
     def check(agent, mode):
         if mode == "none":
@@ -158,13 +161,12 @@ def _pivots_of_checkpoint(args):
 
 
 def run_attention(args) -> int:
+    # lazy, heavy: matplotlib (~1 s), jax (the analysis) and the figures, kept out of `imaginejax --help`
     import matplotlib
 
     matplotlib.use("Agg")
-    from imaginejax import jsonio
-    from imaginejax.analysis import attention
+    from imaginejax.analysis import attention   # lazy, heavy (as above)
     from imaginejax.analysis.figures import save_pivot_figures
-    from imaginejax.locking import output_lock
 
     source = _check_args(args)
     name = args.split if source == "checkpoint" else args.run

@@ -15,6 +15,8 @@ import pathlib
 import textwrap
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 from imaginejax.atomic import atomic_path
 
@@ -59,9 +61,6 @@ def figure_size(n_panels: int) -> tuple[float, float]:
 
 
 def _figure(n_panels: int):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     fig = Figure(figsize=figure_size(n_panels), dpi=DPI)
     FigureCanvasAgg(fig)
     axes = [fig.add_subplot(1, n_panels, i + 1) for i in range(n_panels)]

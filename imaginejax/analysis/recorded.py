@@ -23,8 +23,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imaginejax.analysis.attention import AttentionRun, Reading
+from imaginejax.analysis.attention import AttentionRun, Reading, imagination_view_attention
 from imaginejax.errors import DataError
+from imaginejax.models import duet
 
 _KEY = re.compile(r"^(?P<run>.+)\.(?P<cc>\d+)\.(?P<mode>[a-z_]+)\.(?P<kind>in|out|derived)\.(?P<name>.+)$")
 
@@ -152,8 +153,6 @@ def view_labels(cands, width: int) -> list[str]:
 def step_attention(params, ctx, inputs, config):
     """The cross-attention (layers, B, heads, Lq, L + K) of DUET's fine- and coarse-scale encoders on one
     recorded step's inputs (``duet.encode_viewpoint`` / ``encode_graph_map`` with ``return_attention``)."""
-    from imaginejax.models import duet
-
     _, v = duet.encode_viewpoint(params, ctx, inputs["vp_img_embeds"], inputs["vp_pos_fts"], inputs["vp_masks"],
                                  config, return_attention=True)
     _, g = duet.encode_graph_map(params, ctx, inputs["gmap_img_embeds"], inputs["gmap_step_ids"],
@@ -169,9 +168,6 @@ def attention_run(params, config, run: RecordedRun, chunk_views=None) -> Attenti
 
     chunk_views: per item FG-R2R ``chunk_view`` (1-based inclusive path spans per sub-instruction); None:
     ``even_chunk_view`` of the item's ground-truth path (for data without FG-R2R alignment)."""
-    from imaginejax.analysis.attention import imagination_view_attention
-    from imaginejax.models import duet
-
     if run.imagine_embeds is None:
         raise DataError(f"run {run.run!r} has no imaginations: nothing to analyse")
     b = len(run.txt_ids)

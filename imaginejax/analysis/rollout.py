@@ -24,9 +24,10 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from imaginejax.agents import batching as BT
+from imaginejax.agents import batching as BT, duet_agent as DA, hamt_agent as HA
 from imaginejax.analysis import attention as A
 from imaginejax.errors import ConfigError, DataError
+from imaginejax.train.evaluation import predict_episodes
 
 
 def _episode_columns(meta, episodes: Mapping, sub_instr_spans: Mapping, text_len: int, where: str):
@@ -150,10 +151,6 @@ def analyze_split(task, model: str, params, split: str, mode: str = "normal", *,
     """The pivots of ``task``'s argmax rollout of ``split`` (all episodes, or ``instr_ids``), one
     :class:`Pivots` per batch in predict's batch order. ``model``: 'duet' (a ``DuetTask``) or 'hamt' (a
     ``HamtTask``); ``params`` the checkpoint's (HAMT: with or without the critic, never applied)."""
-    from imaginejax.agents import duet_agent as DA
-    from imaginejax.agents import hamt_agent as HA
-    from imaginejax.train.evaluation import predict_episodes
-
     if mode in ("none", "null"):
         raise ConfigError(f"--imaginations-mode {mode}: no imagination takes part, so there is nothing to analyse")
     if model == "duet":
