@@ -63,6 +63,7 @@ def cmd_export(args) -> int:
 
     params, critic, meta = load_model(args.model_dir)
     if meta["model"] == "duet":
+        # lazy, heavy: jax (as above)
         from imaginejax.checkpoints_convert.duet import export_duet_checkpoint
         from imaginejax.models.duet import DuetConfig
 
@@ -87,7 +88,8 @@ def cmd_check_fixture(args) -> int:
     d = pathlib.Path(args.fixture_dir)
     t0 = time.time()
     if is_hamt_fixture(d):
-        from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint   # lazy, heavy: jax (as above)
+        # lazy, heavy: jax (as above)
+        from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint
         from imaginejax.testing.hamt_fixture import load_recording
 
         recording = load_recording(d)

@@ -208,7 +208,8 @@ def run_hamt(args, world, workdir, common, results) -> dict:
     adds them at N(0, 0.02). 'null' imaginations are not a row: with the paper's 'language'
     concatenation a masked imagination token has attention weight exactly 0, so they navigate as the
     base path without imagination tokens (HamtTask's docstring)."""
-    import jax   # lazy, heavy: jax and the HAMT task / train loop below, kept out of `imaginejax --help`
+    # lazy, heavy: jax, the HAMT task and the train loop, kept out of `imaginejax --help`
+    import jax
 
     from imaginejax.train import hamt_task as HT
     from imaginejax.train import loop

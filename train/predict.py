@@ -211,7 +211,8 @@ def build_task(agent, data: PredictData, *, batch_size: int, seed: int, start_he
             imagination_files=imag_files, noun_phrase_files=np_files, splits=(split,), batch_size=batch_size,
             seed=seed, max_instr_len=None if agent.config.imagine else settings.get("max_instr_len", 60),
             candidate_order=candidate_order, scans=scans)
-    from imaginejax.agents import duet_agent as A   # lazy, heavy: jax (as above)
+    # lazy, heavy: jax (as above)
+    from imaginejax.agents import duet_agent as A
     from imaginejax.train.duet_task import DuetTask
 
     agent_config = A.AgentConfig(start_heading=start_heading, max_action_len=max_action_len,

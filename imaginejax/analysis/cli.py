@@ -165,7 +165,8 @@ def run_attention(args) -> int:
     import matplotlib
 
     matplotlib.use("Agg")
-    from imaginejax.analysis import attention   # lazy, heavy (as above)
+    # lazy, heavy (as above)
+    from imaginejax.analysis import attention
     from imaginejax.analysis.figures import save_pivot_figures
 
     source = _check_args(args)

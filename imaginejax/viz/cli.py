@@ -99,7 +99,8 @@ def run(args) -> int:
     import matplotlib
 
     matplotlib.use("Agg")
-    from imaginejax.viz import rollout   # lazy, heavy (as above): the episode figures
+    # lazy, heavy (as above): the episode figures
+    from imaginejax.viz import rollout
     from imaginejax.viz.episode import save_episode_figure
     from imaginejax.viz.html import write_page
 
