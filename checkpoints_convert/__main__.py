@@ -13,7 +13,6 @@ import pathlib
 import sys
 import time
 
-from imaginejax.checkpoints_convert import torch_io
 from imaginejax.cli import HelpFormatter
 from imaginejax.errors import ImagineJaxError
 from imaginejax.locking import output_lock
@@ -22,6 +21,9 @@ from imaginejax.locking import output_lock
 def _detect_model(path: pathlib.Path, forced: str | None, loaded) -> str:
     if forced:
         return forced
+    # lazy: torch_io imports numpy (~160 ms of CPU), which `imaginejax-convert --help` does not load
+    from imaginejax.checkpoints_convert import torch_io
+
     sd = torch_io.split_agent_checkpoint(loaded, path=path)["vln_bert"]
     return torch_io.detect_model(sd, where=str(path))
 
@@ -29,6 +31,7 @@ def _detect_model(path: pathlib.Path, forced: str | None, loaded) -> str:
 def cmd_import(args) -> int:
     # lazy, heavy: jax and orbax (the checkpoint writer, the converters), kept out of `imaginejax-convert --help`
     from imaginejax.checkpoint import save_model, tree_to_numpy
+    from imaginejax.checkpoints_convert import torch_io   # lazy: numpy (see _detect_model)
 
     src = pathlib.Path(args.checkpoint)
     t0 = time.time()
