@@ -16,7 +16,6 @@ from typing import Any
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 
 from imaginejax import jsonio
 from imaginejax.atomic import replacing_folder
@@ -24,6 +23,10 @@ from imaginejax.errors import CheckpointError
 
 
 def _checkpointer():
+    # lazy: importing orbax calls logging.basicConfig() and costs ~0.6 s (train/checkpointing.py); the
+    # callers that only convert trees (tree_to_numpy) or write JSON never pay it
+    import orbax.checkpoint as ocp
+
     return ocp.StandardCheckpointer()
 
 

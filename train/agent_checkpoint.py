@@ -24,7 +24,6 @@ from typing import Any
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 
 from imaginejax.checkpoint import load_model
 from imaginejax.checkpoints_convert import torch_io
@@ -193,6 +192,10 @@ logging.getLogger("absl").addFilter(_ReadOnlyNotes())
 def run_checkpoints(workdir: str | os.PathLike):
     """A read-only Orbax manager of `workdir/checkpoints` (never cleans up or creates anything, so a
     run still writing there is left alone)."""
+    # lazy: importing orbax calls logging.basicConfig() and costs ~0.6 s (train/checkpointing.py); an
+    # original checkpoint file is read without it
+    import orbax.checkpoint as ocp
+
     directory = pathlib.Path(workdir).absolute() / "checkpoints"
     options = ocp.CheckpointManagerOptions(read_only=True, create=False)
     return ocp.CheckpointManager(directory, options=options, item_names=("state", "meta"))
@@ -226,6 +229,8 @@ def choose_iteration(manager, which: str | int, *, where: str) -> int:
 
 
 def _load_workdir(workdir: pathlib.Path, which, member) -> LoadedAgent:
+    import orbax.checkpoint as ocp   # lazy: see run_checkpoints
+
     where = str(workdir / "checkpoints")
     manager = run_checkpoints(workdir)
     try:
@@ -256,6 +261,8 @@ def _load_workdir(workdir: pathlib.Path, which, member) -> LoadedAgent:
 
 def _restore_params(state_dir: pathlib.Path):
     """The `params` subtree of a saved TrainState as numpy arrays, shapes read from the checkpoint itself."""
+    import orbax.checkpoint as ocp   # lazy: see run_checkpoints
+
     checkpointer = ocp.PyTreeCheckpointer()
     try:
         tree = checkpointer.metadata(state_dir).item_metadata.tree

@@ -19,8 +19,6 @@ import pathlib
 from typing import Any, Mapping, Sequence
 
 import jax
-import orbax.checkpoint as ocp
-from orbax.checkpoint import checkpoint_managers as cm
 
 from imaginejax.errors import CheckpointError, ConfigError
 
@@ -67,6 +65,11 @@ class TrainCheckpoints:
 
     def __init__(self, directory: str | os.PathLike, *, keep_latest: int = 1, keep_best: int = 1,
                  async_save: bool = True):
+        # lazy: importing orbax calls logging.basicConfig() (a root handler on stderr, so later warnings print
+        # differently) and costs ~0.6 s over jax; only a run that writes checkpoints needs it
+        import orbax.checkpoint as ocp
+        from orbax.checkpoint import checkpoint_managers as cm
+
         if keep_latest < 1:
             raise ConfigError(f"keep_latest must be >= 1 (resume needs the latest), got {keep_latest}")
         if keep_best < 0:
