@@ -205,7 +205,7 @@ def build_task(agent, data: PredictData, *, batch_size: int, seed: int, start_he
         from imaginejax.train.hamt_task import HamtTask
 
         agent_config = H.HamtAgentConfig(imagination=imag_files is not None, start_heading=start_heading,
-                                               max_action_len=max_action_len)
+                                         max_action_len=max_action_len)
         return HamtTask.from_data_dir(
             data.data_dir, agent.config, agent_config, view_features=data.view_features,
             imagination_files=imag_files, noun_phrase_files=np_files, splits=(split,), batch_size=batch_size,
@@ -216,7 +216,7 @@ def build_task(agent, data: PredictData, *, batch_size: int, seed: int, start_he
     from imaginejax.train.duet_task import DuetTask
 
     agent_config = A.AgentConfig(start_heading=start_heading, max_action_len=max_action_len,
-                                       sub_instruction_text=bool(settings.get("sub_instruction_text", False)))
+                                 sub_instruction_text=bool(settings.get("sub_instruction_text", False)))
     if data.task == "reverie":
         return DuetTask.from_reverie_data_dir(
             data.data_dir, agent.config, dataclasses.replace(agent_config, detach_text=False),
@@ -315,7 +315,7 @@ def _predict(args, agent, data, mode, out, files, t_start) -> int:
     mesh = parallel.data_mesh(args.devices)
     batching = {} if args.batching is None else {"batching": args.batching}
     records, stats = task.predict(agent.params, args.split, mode, mesh=mesh, per_device_batch=args.batch_size,
-                                        progress=not args.no_progress, with_stats=True, **batching)
+                                  progress=not args.no_progress, with_stats=True, **batching)
     main_process = parallel.jax.process_index() == 0
     written = {}
     summary = None
@@ -343,7 +343,7 @@ def _predict(args, agent, data, mode, out, files, t_start) -> int:
                 "command": "imaginejax predict", "argv": sys.argv[1:],
                 "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                 "checkpoint": {"path": str(args.checkpoint), "family": agent.family, "model": agent.model,
-                                     "iteration": agent.iteration, "source": agent.source},
+                               "iteration": agent.iteration, "source": agent.source},
                 "data": dataclasses.asdict(data), "imaginations_mode": mode, "split": args.split,
                 "batching": args.batching or ("static" if agent.model == "hamt" else "continuous"),
                 "batch_size": args.batch_size, **stats.as_dict(),
