@@ -14,6 +14,7 @@ import os
 import pathlib
 from typing import Any
 
+import jax
 import numpy as np
 
 from imaginejax import jsonio
@@ -22,6 +23,8 @@ from imaginejax.errors import CheckpointError
 
 
 def _checkpointer():
+    # lazy: importing orbax calls logging.basicConfig() and costs ~0.6 s (train/checkpointing.py); the
+    # callers that only convert trees (tree_to_numpy) or write JSON never pay it
     import orbax.checkpoint as ocp
 
     return ocp.StandardCheckpointer()
@@ -72,6 +75,4 @@ def load_model(directory: str | os.PathLike) -> tuple[Any, Any, dict]:
 
 
 def tree_to_numpy(tree: Any) -> Any:
-    import jax
-
     return jax.tree_util.tree_map(np.asarray, tree)

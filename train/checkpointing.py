@@ -65,6 +65,8 @@ class TrainCheckpoints:
 
     def __init__(self, directory: str | os.PathLike, *, keep_latest: int = 1, keep_best: int = 1,
                  async_save: bool = True):
+        # lazy: importing orbax calls logging.basicConfig() (a root handler on stderr, so later warnings print
+        # differently) and costs ~0.6 s over jax; only a run that writes checkpoints needs it
         import orbax.checkpoint as ocp
         from orbax.checkpoint import checkpoint_managers as cm
 
