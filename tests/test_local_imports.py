@@ -13,9 +13,7 @@ REPO = pathlib.Path(__file__).resolve().parent.parent
 FOLDERS = ("imaginejax", "train", "checkpoints_convert")
 
 # Files with function-local imports that still lack the comment, and why they are not fixed yet.
-KNOWN = {
-    "train/loop.py": "changed elsewhere at the time (the speed options); its two imports are light",
-}
+KNOWN: dict[str, str] = {}
 
 
 def _statement_lists(node):

@@ -58,6 +58,8 @@ import numpy as np
 import optax
 
 from imaginejax import parallel
+from imaginejax.checkpoint import load_model
+from imaginejax.eval.evaluator import parse_predictions
 from imaginejax.errors import CheckpointError, ConfigError, ImagineJaxError
 from imaginejax.optim.three_stage import (
     IMAGINATION_MLP, IMAGINATION_TYPE_EMBEDDING, ThreeStageConfig, effective_learning_rates,
@@ -284,8 +286,6 @@ def initial_params(rng: jax.Array, init_fn: Callable[[jax.Array], Any], pretrain
         return params, parameter_names(params)
     where = "pretrained params"
     if isinstance(pretrained, (str, os.PathLike)):
-        from imaginejax.checkpoint import load_model
-
         where = os.fspath(pretrained)
         pretrained, _, _ = load_model(pretrained)
     flat_init = _flat(params)
@@ -780,8 +780,6 @@ def _jsonish(x):
 def evaluator_eval_fn(predict_fn: Callable[[Any, str], list], evaluators: Mapping[str, Any]) -> Callable:
     """eval_fn from `predict_fn(params, split) -> DUET-format records [{'instr_id', 'trajectory'}]` and
     `{split: R2REvaluator}`: the evaluator's summary (sr, spl, ... x100, as the original prints) per split."""
-    from imaginejax.eval.evaluator import parse_predictions
-
     def eval_fn(params, iteration):
         out = {}
         for split, evaluator in evaluators.items():
