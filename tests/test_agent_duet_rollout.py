@@ -258,7 +258,7 @@ def test_batch_wide_branch_values_stay_unbatched_under_vmap():
     x = jnp.array([[1, 5, 2], [7, 0, 3]], jnp.int32)
     # every vmapped member sees the max / any over all members
     np.testing.assert_array_equal(jax.vmap(A._across_batch_max)(x), [7, 7])
-    np.testing.assert_array_equal(jax.vmap(lambda r: A._across_batch_any(r > 6))(x), [True, True])
+    np.testing.assert_array_equal(jax.vmap(lambda r: A.across_batch_any(r > 6))(x), [True, True])
     assert int(A._across_batch_max(x[0])) == 5
 
     def branchy(r):

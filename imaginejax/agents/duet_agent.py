@@ -597,15 +597,15 @@ _SKIPPED_FILL = {"logits": -jnp.inf, "targets": IGNORE_ID, "obj_targets": IGNORE
 
 
 @jax.custom_batching.custom_vmap
-def _across_batch_any(x):
+def across_batch_any(x):
     """any(x) as one unbatched scalar. Under vmap (the two rollouts of a DAgger iteration) it is the
     any over the vmapped members too, so the lax.cond / lax.switch on it stays a real branch: a
     batched predicate would turn them into selects that compute every branch."""
     return jnp.any(x)
 
 
-@_across_batch_any.def_vmap
-def _across_batch_any_vmap(axis_size, in_batched, x):
+@across_batch_any.def_vmap
+def across_batch_any_vmap(axis_size, in_batched, x):
     return jnp.any(x), False
 
 
@@ -1013,7 +1013,7 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
 
         def step_fn(carry, x):
             t, key = x   # t closed over, not an operand: a Python int stays static in the unrolled loop
-            return jax.lax.cond(_across_batch_any(~carry.env.ended), lambda c, k: step(c, (t, k)),
+            return jax.lax.cond(across_batch_any(~carry.env.ended), lambda c, k: step(c, (t, k)),
                                 lambda c, k: skip(c, None), carry, key)
     else:
         step_fn = step

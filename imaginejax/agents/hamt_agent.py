@@ -67,7 +67,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from imaginejax.agents.batching import AgentBatch, BatchMeta, same_shapes
-from imaginejax.agents.duet_agent import IGNORE_ID, check_token_ids, checked_view_table, cross_entropy_sum, episode_geometry
+from imaginejax.agents.duet_agent import (IGNORE_ID, across_batch_any, check_token_ids, checked_view_table,
+                                         cross_entropy_sum, episode_geometry)
 from imaginejax.env import environment as E
 from imaginejax.env import graphs as G
 from imaginejax.errors import ConfigError, DataError
@@ -404,6 +405,11 @@ def _pad_replay(replay_actions, T: int, B: int):
     return jnp.concatenate([r, jnp.full((T - r.shape[0], B), -1, jnp.int32)], 0)
 
 
+# The outputs of a skipped step (every episode ended): what an ended episode's step outputs, with no logits.
+_SKIPPED_FILL = {"logits": -jnp.inf, "targets": IGNORE_ID, "actions": 0, "env_actions": -1,
+                 "attn_cand_nodes": -1}
+
+
 def _rollout(params, critic_params, batch: AgentBatch, rng, replay, mode_code, train_ml, use_ml, train_rl, *,
              env: HamtEnv, model_config: hamt.HAMTConfig, agent_config: HamtAgentConfig,
              train: bool, attention: bool = False) -> HamtRolloutOutput:
@@ -531,7 +537,25 @@ def _rollout(params, critic_params, batch: AgentBatch, rng, replay, mode_code, t
     if with_rl:
         replay = jnp.concatenate([replay, jnp.full((1, B), -1, jnp.int32)], 0)
     xs = (jnp.arange(n_iter, dtype=jnp.int32), step_keys, replay)
-    (st, history, hist_lens, _, _, _, missing, zero_move), ys = jax.lax.scan(step, carry, xs)
+    if train or with_rl:
+        step_fn = step
+    else:
+        # How it is compiled, not what it computes: the original breaks out of its loop once every
+        # episode has ended, and a step with no active episode changes nothing, so rollouts without a
+        # gradient skip it (lax.cond runs one branch) with "nothing happened" outputs: logits -inf,
+        # targets -100, no move, the agents where they are. Under a gradient the cond would keep both
+        # branches' residuals (as DUET's CompileConfig.skips_ended_steps), so training rollouts run every step.
+        ys_shape = jax.eval_shape(step, carry, jax.tree.map(lambda x: x[0], xs))[1]
+
+        def skip(carry, _):
+            st_, _, hist_lens_ = carry[:3]
+            ys = {k: jnp.full(v.shape, _SKIPPED_FILL.get(k, 0), v.dtype) for k, v in ys_shape.items()}
+            ys.update(nodes=st_.node, view_index=st_.view_index, step_hist_lens=hist_lens_)
+            return carry, ys
+
+        def step_fn(carry, x):
+            return jax.lax.cond(across_batch_any(~carry[0].ended), step, skip, carry, x)
+    (st, history, hist_lens, _, _, _, missing, zero_move), ys = jax.lax.scan(step_fn, carry, xs)
     last_h = ys["states"][T] if with_rl else None
     ys = jax.tree.map(lambda x: x[:T], ys)
     attn = None
