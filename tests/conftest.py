@@ -22,6 +22,12 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 import pytest  # noqa: E402
 
 
+def pytest_configure(config):
+    # which project modules the selected tests import: the fast tier must import every one
+    from module_imports import ModuleImports
+    config.pluginmanager.register(ModuleImports(config), "imaginejax-module-imports")
+
+
 def pytest_sessionfinish(session, exitstatus):
     if _OWN_CACHE is not None:
         shutil.rmtree(_OWN_CACHE, ignore_errors=True)
