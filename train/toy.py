@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from imaginejax.models.layers import dropout as keyed_dropout
 from imaginejax.train.loop import BucketedBatches
 
 FEATURES = 6
@@ -42,8 +43,9 @@ def toy_loss(params, batch, rng, *, dropout: float = 0.1):
     x, mask = batch["x"], batch["mask"]
     pre = x @ params["encoder"]["kernel"] + params["encoder"]["bias"]
     if dropout > 0:
-        keep = jax.random.bernoulli(rng, 1.0 - dropout, pre.shape)
-        pre = jnp.where(keep, pre / (1.0 - dropout), 0.0).astype(pre.dtype)
+        # the models' own dropout (a keyed counter hash): threefry's bits would be most of this
+        # program's compile time
+        pre = keyed_dropout(pre, dropout, rng).astype(pre.dtype)
     m = mask[..., None].astype(pre.dtype)
     h = jnp.sum(jnp.tanh(pre) * m, axis=1) / jnp.maximum(jnp.sum(m, axis=1), 1.0)
     g = batch["z"] @ params["imagination_mlp"]["fc1"]["kernel"] + params["imagination_type_embedding"]["embedding"][0]
