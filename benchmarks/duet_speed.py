@@ -75,7 +75,7 @@ TARGETS = {"full_argmax": 1.68, "full_train": 0.99, "tiny_argmax": 400.0,
 class RunSpec:
     name: str
     size: str   # full | tiny
-    kind: str   # argmax | teacher | train | eval
+    kind: str   # argmax | teacher | train | dagger | eval
     what: str
 
 
@@ -88,6 +88,10 @@ RUNS = {
     "6": RunSpec("full_argmax_15", "full", "argmax", "full config, argmax, STOP masked: every episode 15 steps"),
     "7": RunSpec("tiny_argmax_15", "tiny", "argmax", "tiny config, argmax, STOP masked: every episode 15 steps"),
     "8": RunSpec("tiny_teacher", "tiny", "teacher", "tiny config, teacher forcing, 6 steps, no grad"),
+    "9": RunSpec("full_dagger", "full", "dagger", "full config, a whole DAgger iteration as the train loop runs it: "
+                 "teacher (planned) + sampled rollout (15 steps), backward, AdamW"),
+    "10": RunSpec("tiny_dagger", "tiny", "dagger", "tiny config, a whole DAgger iteration (teacher + 15 sampled "
+                  "steps), backward, AdamW"),
     "eval_full": RunSpec("eval_full", "full", "eval", "full config, evaluate N episodes (argmax, end to end)"),
     "eval_tiny": RunSpec("eval_tiny", "tiny", "eval", "tiny config, evaluate N episodes (argmax, end to end)"),
 }
@@ -315,6 +319,8 @@ class Setup:
             "model_config": dataclasses.asdict(self.cfg),
             "agent_config": dataclasses.asdict(self.agent),
             "compile_config": dataclasses.asdict(self.compile),
+            # what CompileConfig.unrolls_steps chose for the training rollouts here (None: by backend)
+            "training_steps_unrolled": self.compile.unrolls_steps(True),
             "parameters": self.n_params,
             "batch": BATCH,
             "text_len": int(b.txt_ids.shape[1]),
@@ -450,9 +456,10 @@ def rollout_flop_steps(out, su, map_widths, plan) -> list[tuple[int, int]]:
 
 
 def paper_training_compile(su, args):
-    """The run's CompileConfig as the paper experiments train (train/configs.py, duet_imagine_r2r): the
-    unrolled step loop (training rollouts only) and the teacher plan over the run's episodes, as
-    DuetTask.with_teacher_plan plans over the train split; a field set by --agent-set is kept."""
+    """The run's CompileConfig as the paper experiments train (train/configs.py, duet_imagine_r2r): their
+    ``unroll_steps`` (None: by backend, rolled on a CPU, unrolled on an accelerator) and the teacher plan
+    over the run's episodes, as DuetTask.with_teacher_plan plans over the train split; a field set by
+    --agent-set is kept."""
     from imaginejax.agents import duet_agent as A
     from imaginejax.train.configs import duet_imagine_r2r
 
@@ -489,13 +496,17 @@ def make_optimizer(args):
 
 def run_train(spec: RunSpec, args, clock) -> dict:
     """Runs 3, 5: value_and_grad of the teacher rollout's loss (dropout on, as in training) + the optimizer,
-    one jit, params and optimizer state donated."""
+    one jit, params and optimizer state donated. Runs 9, 10 (kind 'dagger'): the same with the train loop's
+    loss, ``duet_agent.dagger_loss`` (the teacher rollout, planned, + a sampled rollout of
+    ``--argmax-steps`` steps, both with dropout)."""
     import jax
     import optax
 
     from imaginejax.agents import duet_agent as A
 
-    su = Setup(spec.size, args, pool=4 * BATCH, path_lengths=(5, 6), max_action_len=args.teacher_steps)
+    dagger = spec.kind == "dagger"
+    steps = args.argmax_steps if dagger else args.teacher_steps
+    su = Setup(spec.size, args, pool=4 * BATCH, path_lengths=(5, 6), max_action_len=steps)
     su.compile = paper_training_compile(su, args)
     nb = len(su.device_batches)
     opt, opt_name = make_optimizer(args)
@@ -510,6 +521,10 @@ def run_train(spec: RunSpec, args, clock) -> dict:
             from imaginejax.train.loop import COMPUTE_DTYPES, cast_floating
 
             params, batch = cast_floating(params, COMPUTE_DTYPES[dtype]), cast_floating(batch, COMPUTE_DTYPES[dtype])
+        if dagger:
+            loss, metrics = A.dagger_loss(params, batch, rng, env=env, model_config=cfg, agent_config=agent,
+                                          compile_config=compiled)
+            return loss.astype("float32"), metrics["IL_loss"]
         out = A.rollout(params, batch, rng, env=env, model_config=cfg, agent_config=agent, mode="teacher",
                         train=True, compile_config=compiled)
         return out.loss.astype("float32"), out.il_loss
@@ -536,7 +551,11 @@ def run_train(spec: RunSpec, args, clock) -> dict:
     record = {"setup": su.describe(), "timing": res, "optimizer": opt_name, "compute_dtype": dtype,
               "losses": [round(x, 5) for x in loss_values],
               "loss_finite": all(math.isfinite(x) for x in loss_values)}
-    record["flops"] = train_flops(step, state, su, key, args)
+    if dagger:   # the sampled rollout's steps depend on the model: no analytic count; XLA's of the program
+        record["flops"] = {"xla": F.compiled_cost(step, state["params"], state["opt"], su.device_batches[0], key,
+                                                  su.env)}
+    else:
+        record["flops"] = train_flops(step, state, su, key, args)
     if args.breakdown:
         record["breakdown"] = train_breakdown(su, state, loss_fn, opt, args, spec, clock, key)
     return record
@@ -656,7 +675,7 @@ def run_one(run_id: str, args) -> dict:
     t0 = time.perf_counter()
     if spec.kind in ("argmax", "teacher"):
         rec = run_rollout(spec, args, clock)
-    elif spec.kind == "train":
+    elif spec.kind in ("train", "dagger"):
         rec = run_train(spec, args, clock)
     else:
         rec = run_eval(spec, args, clock)
@@ -794,9 +813,10 @@ def print_table(records: dict, load_start, load_end) -> None:
         setup = rec.get("setup", {})
         compiled = setup.get("compile_config", setup.get("agent_config", {}))
         plan = compiled.get("teacher_map_widths")
-        if rec.get("kind") == "train" and plan:
+        if rec.get("kind") in ("train", "dagger") and plan:
+            unrolled = setup.get("training_steps_unrolled", compiled.get("unroll_steps"))
             print(f"  {rec['name']}: teacher plan {list(plan)} (steps x GraphMap widths; unrolled loop: "
-                  f"{compiled.get('unroll_steps')})")
+                  f"{unrolled}, unroll_steps={compiled.get('unroll_steps')})")
         if rec.get("kind") == "eval":
             print(f"  {rec['name']}: {rec['episodes']} episodes in {rec['total_s']} s "
                   f"(make_batch {rec['make_batch_s']} s, rollout + decode {rec['rollout_and_decode_s']} s); "
@@ -887,7 +907,7 @@ def parse_args(argv=None):
             if rid not in ids:
                 ids.append(rid)
     args.run_ids = list(dict.fromkeys(ids))
-    if args.dtype != "float32" and any(RUNS[r].kind != "train" for r in args.run_ids):
+    if args.dtype != "float32" and any(RUNS[r].kind not in ("train", "dagger") for r in args.run_ids):
         p.error(f"--dtype {args.dtype}: only the train runs have a dtype switch (the rollouts run in float32)")
     if args.batch < 1:
         p.error("--batch must be >= 1")

@@ -48,11 +48,13 @@ VAL_UNSEEN_EPISODES = 2349
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-CHECKPOINT_SIZES = ("full", "smoke")
+CHECKPOINT_SIZES = ("full", "base", "smoke")
 
 
 def checkpoint_config(size: str = "full"):
-    """full: DuetConfig() (DUET-Imagine, 768); smoke: a plain DUET (no imaginations: the synthetic folder's
+    """full: DuetConfig() (DUET-Imagine, 768); base: the plain DUET of that size (no imagination parts), the
+    stand-in for the released base DUET that ``imaginejax train --config duet_imagine_r2r`` finetunes from
+    (``settings.init_checkpoint``); smoke: a plain DUET (no imaginations: the synthetic folder's
     imaginations are 768-wide, DUET-Imagine's must equal its hidden size) of the tiny fixture's shape
     with one language and one cross-modal layer and the real bert-base vocabulary, which predicts a small synthetic split on a CPU in seconds (4 heads:
     predict needs ``--num-heads 4``)."""
@@ -60,6 +62,8 @@ def checkpoint_config(size: str = "full"):
 
     if size == "full":
         return DuetConfig()
+    if size == "base":
+        return DuetConfig(use_imagination=False)
     if size == "smoke":
         return DuetConfig.tiny(vocab_size=DuetConfig().vocab_size, use_imagination=False, num_l_layers=1, num_x_layers=1)
     raise ValueError(f"checkpoint size must be one of {CHECKPOINT_SIZES}, got {size!r}")

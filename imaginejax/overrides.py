@@ -15,7 +15,7 @@ the field's declared type:
   Any                     a Python literal, else the text
 
 A value that does not read as the field's type is a ConfigError of one line, naming the key, the
-expected type and the value: ``settings.unroll_steps: 'fast' is not True|False``. `check` is the same
+expected type and the value: ``settings.teacher_plan: 'fast' is not True|False``. `check` is the same
 test for a value given in code (the experiment settings run it on every field at construction), so
 the command line and the code refuse a value with the same words.
 """

@@ -254,6 +254,23 @@ def test_compile_config_is_apart_from_the_agent_and_static():
         A._check_static(cfg, AGENT, "argmax", AGENT)
 
 
+def test_unrolled_steps_are_chosen_by_backend_in_one_place(monkeypatch):
+    """CompileConfig.unroll_steps None (the default and the paper experiments'): the training rollouts'
+    step loop unrolled on an accelerator, rolled on a CPU; True / False force it; never without a gradient."""
+    import jax as jax_module
+
+    assert A.CompileConfig().unroll_steps is None
+    for backend, unrolled in (("cpu", False), ("gpu", True), ("tpu", True)):
+        monkeypatch.setattr(jax_module, "default_backend", lambda b=backend: b)
+        auto = A.CompileConfig()
+        assert auto.unrolls_steps(train=True) is unrolled and auto.unrolls_steps(train=False) is False, backend
+        assert A.CompileConfig(unroll_steps=True).unrolls_steps(train=True) is True
+        assert A.CompileConfig(unroll_steps=False).unrolls_steps(train=True) is False
+        assert A.CompileConfig(unroll_steps=True).unrolls_steps(train=False) is False
+        # rolled training loops remat their bucket branches (remats_buckets follows the choice)
+        assert auto.remats_buckets(train=True) is (not unrolled)
+
+
 def test_batch_wide_branch_values_stay_unbatched_under_vmap():
     x = jnp.array([[1, 5, 2], [7, 0, 3]], jnp.int32)
     # every vmapped member sees the max / any over all members
@@ -389,8 +406,8 @@ def test_teacher_plan_changes_nothing(fx, small, plain_train_teacher):
 
 @pytest.mark.slow
 def test_unrolled_training_rollout_matches_the_rolled_scan(fx, small):
-    """CompileConfig.unroll_steps (the paper experiments' setting): the training rollout's step loop as
-    straight-line code, each step's coarse encoder cropped to the GraphMap width it can reach
+    """CompileConfig.unroll_steps (the automatic choice on an accelerator): the training rollout's step
+    loop as straight-line code, each step's coarse encoder cropped to the GraphMap width it can reach
     (map_width_cap), gives the rolled full-width scan's loss and outputs, with dropout on (same keys;
     keyed_bits draws the same masks at the cropped width). The unrolled loop's gradients are checked
     by test_teacher_plan_changes_nothing (the same per-step crops, at the plan's widths). Kept cheap:
@@ -398,7 +415,7 @@ def test_unrolled_training_rollout_matches_the_rolled_scan(fx, small):
     program compiles the step once per step."""
     cfg, params = small["cfg"], small["params"]
     agent = dataclasses.replace(AGENT, max_action_len=3)
-    rolled = PLAIN
+    rolled = dataclasses.replace(PLAIN, unroll_steps=False)
     unrolled = dataclasses.replace(rolled, unroll_steps=True)
     assert unrolled.unrolls_steps(train=True) and not unrolled.unrolls_steps(train=False)
     assert not rolled.unrolls_steps(train=True)

@@ -89,7 +89,7 @@ for name in (D, H):
     ]
 REFUSALS += [
     (D, ["settings.teacher_plan=None"], "settings.teacher_plan: None is not True|False"),
-    (D, ["settings.unroll_steps=fast"], "settings.unroll_steps: 'fast' is not True|False"),
+    (D, ["settings.unroll_steps=fast"], "settings.unroll_steps: 'fast' is not True|False|None"),
     (D, ["settings.imagine_features_type=clip"],
      "settings.imagine_features_type: 'clip' is not one of off-the-shelf-vit|hamt-vit|None"),
 ]
@@ -234,7 +234,7 @@ def test_duet_r2r_ablations_reach_the_task_after_the_data_check(world, recorded,
     assert model_config.use_imagination and kw["imagination_files"] == imaginations
     assert kw["noun_phrase_files"] == noun_phrases and kw["splits"] == ("train", "val_unseen")
     # the speed settings reach the compilation, not the agent: settings.unroll_steps, settings.teacher_plan
-    assert kw["compile_config"] == A.CompileConfig(unroll_steps=True)
+    assert kw["compile_config"] == A.CompileConfig(unroll_steps=None)   # None: by backend (unrolls_steps)
     assert rest == [("teacher_plan", "train"), ("batches", "train", train_mode), ("eval_fn", "val_unseen", eval_mode)]
     assert (setup.data, setup.eval_fn) == ("batches", "eval_fn")
     assert setup.model_meta["config"]["concat_imagine_with"] == model_config.concat_imagine_with
@@ -312,7 +312,7 @@ def test_duet_reverie_modes_reach_the_task_after_one_data_check_per_version(worl
     assert v2 == ("check_data", str(root), dict(common, splits=("train",), reverie_version="v2",
                                                 imaginations={"train": stores["train"]}))
     assert task[0] == "task" and task[3]["versions"] == {"train": "v2"} and task[3]["imagination_files"] == stores
-    assert task[3]["compile_config"] == A.CompileConfig(unroll_steps=True)   # settings.unroll_steps
+    assert task[3]["compile_config"] == A.CompileConfig(unroll_steps=None)   # settings.unroll_steps: by backend
     assert rest == [("batches", "train", train_mode), ("eval_fn", "val_unseen", eval_mode)]
     assert setup.model_meta["task"] == "reverie"
 

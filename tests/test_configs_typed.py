@@ -98,7 +98,7 @@ def test_a_bad_override_is_one_exact_line(config, item, message):
 def test_settings_built_in_code_are_checked_with_the_overrides_words():
     with pytest.raises(ConfigError) as err:
         settings.DuetR2RSettings(unroll_steps="fast")
-    assert str(err.value) == "settings.unroll_steps: 'fast' is not True|False"
+    assert str(err.value) == "settings.unroll_steps: 'fast' is not True|False|None"
     with pytest.raises(ConfigError) as err:
         settings.DuetReverieSettings(train_imaginations="goal")
     assert str(err.value) == ("settings.train_imaginations: 'goal' is not one of normal|none (REVERIE's one "
@@ -158,8 +158,14 @@ def test_resume_compares_typed_settings_with_what_a_checkpoint_recorded():
         return {"train_config": e.train.to_dict(), "sweep": None,
                 "model": {"experiment": e.name, "settings": settings}}
 
+    # such a checkpoint recorded the unrolled loop (unroll_steps True, the default then); the default now
+    # chooses by backend (None), a change a resume names: the recorded value given back resumes it
+    assert loop.resume_changes(meta(RECORDED_R2R_SETTINGS), meta(e.settings.to_dict())) == [
+        "settings.unroll_steps: checkpoint True vs now None"]
+    e = configs.get_experiment("duet_imagine_r2r", ["settings.data_dir=DATA", "settings.init_checkpoint=C",
+                                                    "settings.unroll_steps=True"])
     assert loop.resume_changes(meta(RECORDED_R2R_SETTINGS), meta(e.settings.to_dict())) == []
     changed = configs.get_experiment("duet_imagine_r2r", ["settings.data_dir=DATA", "settings.init_checkpoint=C",
-                                                          "settings.splits=train,val_unseen"])
+                                                          "settings.unroll_steps=True", "settings.splits=train,val_unseen"])
     assert loop.resume_changes(meta(RECORDED_R2R_SETTINGS), meta(changed.settings.to_dict())) == [
         "settings.splits: checkpoint ['train', 'val_seen', 'val_unseen'] vs now ('train', 'val_unseen')"]

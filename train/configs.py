@@ -106,9 +106,11 @@ def duet_imagine_r2r() -> Experiment:
               val_unseen SR + SPL.
     Schedule: the original's 2000-iteration chunks (stage 1 = iterations 1..26,000, stage 2 to 50,000),
               lr 1e-5, AdamW wd 0.01, clip 40, ml_weight 0.2, validation every 2000 iterations.
-    Speed:    settings.unroll_steps=True (CompileConfig.unroll_steps): the training rollouts' 15 steps are
-              compiled unrolled, minutes more compile once for a faster step all run long
-              (benchmarks/README.md); False compiles the rolled loop. settings.teacher_plan=True
+    Speed:    settings.unroll_steps=None (CompileConfig.unrolls_steps chooses by backend): on an
+              accelerator the training rollouts' steps are compiled unrolled, more compile once for a
+              faster step all run long; on a CPU the rolled loop (the unrolled full-size DAgger step
+              compiles for tens of minutes there: benchmarks/README.md); True / False force either.
+              settings.teacher_plan=True
               (DuetTask.with_teacher_plan): the teacher rollouts run only the steps and GraphMap
               widths teacher forcing reaches on the train split, as the original, which pads to the
               batch and stops early: on R2R train 7 steps of 15 / 20 / 25 / 30 / 35 / 39 / 44 slots
@@ -121,7 +123,7 @@ def duet_imagine_r2r() -> Experiment:
         train=TrainConfig(iters=100_000, batch_size=8, optimizer=optimizer, log_every=2000,
                           eval_every=2000, checkpoint_every=2000),
         settings=DuetR2RSettings(ml_weight=0.2, cosine_weight=0.5, feat_dropout=0.4, eval_split="val_unseen",
-                                 imagine_features_type=None, unroll_steps=True, teacher_plan=True,
+                                 imagine_features_type=None, unroll_steps=None, teacher_plan=True,
                                  train_imaginations="normal", eval_imaginations="normal",
                                  sub_instruction_text=False, bypass_imag_encoder=True,
                                  concat_imagine_with="language"),
@@ -256,7 +258,7 @@ def duet_imagine_reverie() -> Experiment:
               0.4, expert spl (targets every goal viewpoint, which is what --multi_endpoints gives the
               expert), dagger sample, batch 8, AdamW lr 1e-5, cosine_weight 0.5 per rollout, the text NOT
               detached in the alignment (no --fix_lang_inside_cosine_model in the REVERIE script);
-              unroll_steps True (speed only, as duet_imagine_r2r).
+              unroll_steps None (speed only, by backend, as duet_imagine_r2r).
     Ablations (settings; defaults = the paper; checked at setup, a bad value is a ConfigError naming it):
               eval_imaginations=normal|null|wrong|none   the validation's test-time imaginations (as
                                           duet_imagine_r2r); no 'goal': the one imagination per
@@ -277,7 +279,7 @@ def duet_imagine_reverie() -> Experiment:
                           eval_every=2000, checkpoint_every=2000),
         settings=DuetReverieSettings(num_heads=12, splits=("train", "val_seen", "val_unseen"), versions={},
                                      max_objects=20, ml_weight=0.2, cosine_weight=0.5, feat_dropout=0.4,
-                                     detach_text=False, eval_split="val_unseen", unroll_steps=True,
+                                     detach_text=False, eval_split="val_unseen", unroll_steps=None,
                                      train_imaginations="normal", eval_imaginations="normal"),
     )
 

@@ -234,7 +234,9 @@ class DuetR2RSettings(R2RImagineSettings):
     imagine_features_type: ImagineFeaturesType | None = setting(
         None, "the store: imagination_dir is then the features folder holding the official store folders "
               "(None: imagination_dir is the store folder itself)")
-    unroll_steps: bool = setting(True, "the training rollouts' steps compiled unrolled (speed only)")
+    unroll_steps: bool | None = setting(None, "the training rollouts' steps compiled unrolled (speed only): "
+                                              "None = by backend, unrolled on an accelerator, rolled on a CPU "
+                                              "(CompileConfig.unrolls_steps); True / False force it")
     teacher_plan: bool = setting(True, "teacher rollouts run only the steps / GraphMap widths teacher forcing "
                                        "reaches on train (speed only)")
 
@@ -300,7 +302,9 @@ class DuetReverieSettings(Settings):
     feat_dropout: float = setting(0.4, "dropout on the view features (training only)")
     detach_text: bool = setting(False, "detach the text in the alignment (the REVERIE script does not)")
     eval_split: str = setting("val_unseen", "the validated split (must be best_split too)")
-    unroll_steps: bool = setting(True, "the training rollouts' steps compiled unrolled (speed only)")
+    unroll_steps: bool | None = setting(None, "the training rollouts' steps compiled unrolled (speed only): "
+                                              "None = by backend, unrolled on an accelerator, rolled on a CPU "
+                                              "(CompileConfig.unrolls_steps); True / False force it")
     train_imaginations: ReverieTrainMode = setting("normal", "the training batches' imaginations",
                                                    why={"goal": _REVERIE_GOAL, "*": _TEST_TIME})
     eval_imaginations: ReverieEvalMode = setting("normal", "the validation's test-time imaginations",

@@ -139,10 +139,10 @@ class CompileConfig:
     rollouts share one branch), so they remain real branches and only the chosen one runs, forward and
     backward.
 
-    Unrolled training loops (``unroll_steps``, on in the paper experiments): the backward then uses each
-    step's residuals in place instead of stacking and slicing them, and each step's coarse encoder runs
-    on the widest GraphMap that step can reach (``map_width_cap``): no branch, and exact under dropout
-    since ``layers.keyed_bits`` keys the masks by coordinates.
+    Unrolled training loops (``unroll_steps``; automatic: on an accelerator, not on a CPU): the backward
+    then uses each step's residuals in place instead of stacking and slicing them, and each step's
+    coarse encoder runs on the widest GraphMap that step can reach (``map_width_cap``): no branch, and
+    exact under dropout since ``layers.keyed_bits`` keys the masks by coordinates.
 
     The teacher plan (``teacher_map_widths``, from the function ``teacher_map_widths`` over the training
     episodes): teacher forcing walks the ground truth, so the GraphMap of every step is known before
@@ -162,9 +162,9 @@ class CompileConfig:
     # Steps after every episode of the batch has ended are skipped. None: automatic, on in rollouts
     # without dropout, off in training (see ``skips_ended_steps``).
     early_exit: bool | None = None
-    # Long training runs: the training rollouts' step loop as straight-line code instead of a rolled
-    # lax.scan (see ``unrolls_steps``); the paper experiments (train/configs.py) turn it on.
-    unroll_steps: bool = False
+    # The training rollouts' step loop as straight-line code instead of a rolled lax.scan. None:
+    # automatic, by backend (unrolled on an accelerator, rolled on a CPU: see ``unrolls_steps``).
+    unroll_steps: bool | None = None
     # Timing / analysis, not a speed option: the argmax policy never picks STOP before the last step
     # (every episode makes max_action_len decisions unless no unvisited node is left), for like-for-like
     # speed comparisons.
@@ -212,19 +212,31 @@ class CompileConfig:
 
     def unrolls_steps(self, train: bool = False) -> bool:
         """Whether the rollout's step loop is unrolled (a Python loop over the steps): training rollouts
-        (dropout on) with ``unroll_steps`` only.
+        (dropout on) only, never without a gradient (nothing to save there). ``unroll_steps`` True /
+        False forces it; None (the default, and the paper experiments' setting) chooses by backend, here
+        and nowhere else: unrolled on an accelerator, rolled (a ``lax.scan``) on a CPU.
 
-        Under a gradient a rolled scan writes every step's residuals into stacked buffers, reads them
-        back one slice per step in the backward loop and accumulates each weight's gradient across the
-        iterations; unrolled, XLA uses the residuals where they were computed. Measured in one process
-        (benchmarks/duet_ab.py, donated train steps, 6 teacher steps, batch 8): full size 15.1 vs 20.0 s,
-        tiny 214 vs 355 ms. Each step is traced with its index as a Python int, so its coarse encoder
-        is cropped to ``map_width_cap`` (no branch): 9.3 -> 8.5 s on top, in one process. The price is
-        compile time (the step is compiled ``max_action_len`` times: tiny 87 vs 38 s), so it pays in
-        long runs, not in short ones (the demo, the tests), and never without a gradient (nothing to
-        save there).
+        What unrolling buys: under a gradient a rolled scan writes every step's residuals into stacked
+        buffers, reads them back one slice per step in the backward loop and accumulates each weight's
+        gradient across the iterations; unrolled, XLA uses the residuals where they were computed, and
+        each step, traced with its index as a Python int, crops its coarse encoder to ``map_width_cap``
+        (no branch). Measured on the 2-core CPU (benchmarks/README.md, batch 8): the full-size teacher
+        half-iteration (6 steps) 15.1 vs 20.0 s in one process, then 9.3 -> 8.5 s with the crop; tiny
+        214 vs 355 ms. What it costs: the step is compiled once per step of the loop. On the CPU that
+        is the whole story for a DAgger iteration (a planned teacher rollout + 15 sampled steps): the
+        full-size unrolled step compiled for 37 minutes and its compile reached 19.7 GB of RSS on the
+        24 GB machine (the real-data journey, benchmarks/results/vm-2026-12-21-030455.json), where the
+        rolled one compiles in minutes; at tiny size the unrolled compile is about twice the rolled.
+        A CPU run never lasts long enough to win that back, so the CPU gets the rolled loop. On an
+        accelerator the per-step kernels are fast and the run long, so the paper experiments keep the
+        unrolled loop there (not yet timed on one: ``benchmarks/device_check.py`` times the train step
+        with the automatic choice; ``--agent-set unroll_steps=False`` for the rolled one).
         """
-        return bool(self.unroll_steps) and train
+        if not train:
+            return False
+        if self.unroll_steps is None:
+            return jax.default_backend() != "cpu"
+        return bool(self.unroll_steps)
 
     def remats_buckets(self, train: bool = False) -> bool:
         """Whether bucket switches (``_cropped``) make each branch a jax.checkpoint. Automatic: in
