@@ -20,6 +20,7 @@ Variants ('+'-joined modifiers of the current defaults):
   no_early_exit    CompileConfig.early_exit=False
   unroll           CompileConfig.unroll_steps=True   no_unroll  CompileConfig.unroll_steps=False
   remat            CompileConfig.bucket_remat=True   no_remat   CompileConfig.bucket_remat=False
+  step_remat       CompileConfig.step_remat=True     no_step_remat  CompileConfig.step_remat=False
   map_buckets      explicit map_buckets=(16, 24, 40) only (the panorama keeps its defaults)
   no_cap           the unrolled loop without the per-step GraphMap width cap (duet_agent.map_width_cap)
   plain_dense      layers.dense as a plain jnp.matmul (autodiff's backward, no optimization barrier)
@@ -41,7 +42,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 MODIFIERS = ("default", "old_width", "no_view_buckets", "no_map_buckets", "train_buckets", "early_exit",
-             "no_early_exit", "threefry", "unroll", "no_unroll", "remat", "no_remat",
+             "no_early_exit", "threefry", "unroll", "no_unroll", "remat", "no_remat", "step_remat", "no_step_remat",
              "map_buckets", "no_cap", "plain_dense", "plan")
 
 
@@ -79,6 +80,7 @@ def build(variant: str, su, kind: str, opt, donate: bool = False):
                               ("early_exit", "early_exit", True), ("no_early_exit", "early_exit", False),
                               ("unroll", "unroll_steps", True), ("no_unroll", "unroll_steps", False),
                               ("remat", "bucket_remat", True), ("no_remat", "bucket_remat", False),
+                              ("step_remat", "step_remat", True), ("no_step_remat", "step_remat", False),
                               ("map_buckets", "map_buckets", (16, 24, 40))):
         if mod in mods:
             compiled = dataclasses.replace(compiled, **{field: value})

@@ -339,23 +339,36 @@ class Setup:
 
 
 def timed(fn, repeats: int, warmup: int, clock: CompileClock) -> dict:
-    """fn(i) -> output (blocked on here). Call 0 compiles (timed by JAX's compile events and wall clock),
-    then ``warmup - 1`` more warm-up calls, then ``repeats`` timed calls."""
+    """fn(i) -> output (blocked on here). Call 0 compiles (timed by JAX's compile events and wall clock,
+    and its process CPU time: ``process_cpu_s``), then ``warmup - 1`` more warm-up calls, then ``repeats``
+    timed calls."""
     import jax
 
     with clock:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), process_cpu_s()
         jax.block_until_ready(fn(0))
-        first = time.perf_counter() - t0
+        first, first_cpu = time.perf_counter() - t0, process_cpu_s() - c0
     comp = clock.summary()
     for i in range(1, max(warmup, 1)):
         jax.block_until_ready(fn(i))
-    samples = []
+    samples, cpu = [], []
     for i in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), process_cpu_s()
         jax.block_until_ready(fn(warmup + i))
         samples.append(time.perf_counter() - t0)
-    return {"first_call_s": round(first, 3), **comp, "samples_ms": [round(s * 1e3, 2) for s in samples]}
+        cpu.append(process_cpu_s() - c0)
+    return {"first_call_s": round(first, 3), "first_call_cpu_s": round(first_cpu, 3), **comp,
+            "samples_ms": [round(s * 1e3, 2) for s in samples],
+            "samples_cpu_ms": [round(c * 1e3, 2) for c in cpu]}
+
+
+def process_cpu_s() -> float:
+    """User + system CPU seconds of this process so far (all its threads). On a loaded machine the compile's
+    wall time stretches with the other jobs' share of the cores, its CPU time much less: XLA compiles a
+    program mostly on one thread, so the first call's CPU time is near what its wall time would be on a
+    quiet machine (plus the call's own run time, on up to every core)."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 def summarise(samples_ms) -> dict:

@@ -197,7 +197,8 @@ def features_size(data_dir: Path, split: str) -> dict:
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data-dir", required=True, help="a folder written by `imaginejax data synthesize`")
+    p.add_argument("--data-dir", help="a folder written by `imaginejax data synthesize` (required unless "
+                                      "--write-checkpoint)")
     p.add_argument("--build-data", action="store_true",
                    help="run `imaginejax data synthesize --out DATA` first when DATA is absent (timed, recorded)")
     p.add_argument("--batch-sizes", default="8,32", help="comma-separated batch sizes, run one after the other")
@@ -221,6 +222,8 @@ def parse_args(argv=None):
                    help="only write the random full-size checkpoint to PATH (+ PATH.json) and exit (the script "
                         "runs itself so to keep JAX out of the measuring process)")
     args = p.parse_args(argv)
+    if args.data_dir is None and not args.write_checkpoint:
+        p.error("--data-dir is required (unless --write-checkpoint)")
     try:
         args.batch_sizes = [int(b) for b in args.batch_sizes.split(",") if b.strip()]
     except ValueError:

@@ -240,7 +240,7 @@ def test_compile_config_is_apart_from_the_agent_and_static():
     agent_fields = {f.name for f in dataclasses.fields(A.AgentConfig)}
     compile_fields = {f.name for f in dataclasses.fields(A.CompileConfig)}
     assert compile_fields == {"map_buckets", "view_buckets", "early_exit", "unroll_steps", "force_max_steps",
-                              "bucket_remat", "teacher_map_widths"}
+                              "bucket_remat", "teacher_map_widths", "step_remat"}
     assert not agent_fields & compile_fields
     c = A.CompileConfig(map_buckets=[8, 20], teacher_map_widths=[3, 5])
     assert hash(c) == hash(A.CompileConfig(map_buckets=(8, 20), teacher_map_widths=(3, 5)))
@@ -256,7 +256,8 @@ def test_compile_config_is_apart_from_the_agent_and_static():
 
 def test_unrolled_steps_are_chosen_by_backend_in_one_place(monkeypatch):
     """CompileConfig.unroll_steps None (the default and the paper experiments'): the training rollouts'
-    step loop unrolled on an accelerator, rolled on a CPU; True / False force it; never without a gradient."""
+    step loop unrolled on an accelerator, rolled on a CPU; True / False force it; never without a gradient.
+    step_remat None: a rolled training loop's steps rematerialized on a CPU for the real-width models."""
     import jax as jax_module
 
     assert A.CompileConfig().unroll_steps is None
@@ -267,8 +268,14 @@ def test_unrolled_steps_are_chosen_by_backend_in_one_place(monkeypatch):
         assert A.CompileConfig(unroll_steps=True).unrolls_steps(train=True) is True
         assert A.CompileConfig(unroll_steps=False).unrolls_steps(train=True) is False
         assert A.CompileConfig(unroll_steps=True).unrolls_steps(train=False) is False
-        # rolled training loops remat their bucket branches (remats_buckets follows the choice)
+        # rolled training loops remat their bucket branches (remats_buckets follows the choice), and on a
+        # CPU the steps of the real-width models (remats_steps)
         assert auto.remats_buckets(train=True) is (not unrolled)
+        wide, tiny = duet.DuetConfig(), duet.DuetConfig.tiny()
+        assert auto.remats_steps(True, wide) is (backend == "cpu") and not auto.remats_steps(True, tiny)
+        assert not auto.remats_steps(False, wide)
+        assert A.CompileConfig(step_remat=True).remats_steps(True, tiny) is (not unrolled)
+        assert not A.CompileConfig(step_remat=False).remats_steps(True, wide)
 
 
 def test_batch_wide_branch_values_stay_unbatched_under_vmap():
@@ -352,6 +359,22 @@ def test_map_buckets_gradients_match_the_full_width(fx, small, plain_train_teach
     assert (~np.asarray(out_plain.active).any(1)).any()
     assert abs(float(l_fast) - float(l_plain)) <= 1e-5
     _assert_same_gradients(g_fast, g_plain)
+
+
+@pytest.mark.slow
+def test_rematerialized_steps_change_nothing(fx, small, plain_train_teacher):
+    """CompileConfig.step_remat: the rolled training loop's step as a jax.checkpoint (the backward
+    recomputes each step's forward from its carry; keyed_bits draws the same dropout masks again) gives
+    the plain rolled loop's loss, outputs and gradients (the ``small`` model)."""
+    remat = dataclasses.replace(PLAIN, unroll_steps=False, step_remat=True)
+    assert remat.remats_steps(train=True) and not remat.remats_steps(train=False)
+    assert not dataclasses.replace(remat, unroll_steps=True).remats_steps(train=True)   # rolled loops only
+    (l_m, out_m), g_m = _train_teacher(fx, small, remat)
+    (l_p, out_p), g_p = plain_train_teacher
+    assert abs(float(l_m) - float(l_p)) <= 1e-5
+    for k in ("active", "actions", "targets", "move_ids", "gmap_vp_ids"):
+        np.testing.assert_array_equal(getattr(out_m, k), getattr(out_p, k), err_msg=k)
+    _assert_same_gradients(g_m, g_p)
 
 
 @pytest.mark.slow

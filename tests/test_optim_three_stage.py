@@ -13,6 +13,7 @@ import torch
 from jax.sharding import AxisType, NamedSharding, PartitionSpec as P
 
 from imaginejax.errors import ConfigError
+from imaginejax.optim import three_stage
 from imaginejax.optim import (
     BASE,
     CRITIC,
@@ -400,8 +401,12 @@ def jit_update():
     return make
 
 
-@pytest.mark.parametrize("chunk, max_grad_norm", [(None, 0.5), (4, 40.0)])
-def test_matches_torch_adamw(jit_step, jit_update, chunk, max_grad_norm):
+@pytest.mark.parametrize("chunk, max_grad_norm, norm", [(None, 0.5, "flat"), (4, 40.0, "flat"), (4, 40.0, "per_leaf")])
+def test_matches_torch_adamw(jit_step, jit_update, chunk, max_grad_norm, norm, monkeypatch):
+    """norm: how the clip norm is compiled (three_stage.FLAT_NORM_MAX_ELEMENTS): one reduction per group
+    over its leaves concatenated (small models, this toy), or one per leaf (large models)."""
+    if norm == "per_leaf":
+        monkeypatch.setattr(three_stage, "FLAT_NORM_MAX_ELEMENTS", 0)
     config = ThreeStageConfig(iters=12, lr=1e-3, chunk=chunk, max_grad_norm=max_grad_norm)
     batches = toy_batches(config.iters)
     ref_history, ref_grads, ref_norms, ref_state = torch_reference(config, chunk or 1, batches)

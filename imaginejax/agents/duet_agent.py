@@ -121,6 +121,11 @@ class AgentConfig:
             raise ConfigError(f"AgentConfig.n_max must be >= 2, got {self.n_max}")
 
 
+# CompileConfig.remats_steps: the hidden size from which a rolled training loop on a CPU rematerializes its
+# steps automatically (the real-width models: 768; the tiny ones, 64, keep the stacked residuals).
+REMAT_MIN_HIDDEN = 256
+
+
 @dataclasses.dataclass(frozen=True)
 class CompileConfig:
     """How a rollout is compiled: the speed options (results unchanged, tested against the plain
@@ -178,6 +183,10 @@ class CompileConfig:
     # rollouts then run only those steps, each coarse encoder on that width, and a batch that needs more
     # is flagged (``RolloutOutput.plan_exceeded``, a ConfigError in check_output). R2R only.
     teacher_map_widths: tuple[int, ...] | None = None
+    # Rolled training loops: each step a jax.checkpoint (the backward recomputes the step's forward from
+    # its carry instead of reading stacked residuals). None: automatic, by backend and model size (on a
+    # CPU for the real-width models), see ``remats_steps``.
+    step_remat: bool | None = None
 
     def __post_init__(self):
         for name in ("map_buckets", "view_buckets"):
@@ -237,6 +246,26 @@ class CompileConfig:
         if self.unroll_steps is None:
             return jax.default_backend() != "cpu"
         return bool(self.unroll_steps)
+
+    def remats_steps(self, train: bool = False, model_config: duet.DuetConfig | None = None) -> bool:
+        """Whether a rolled training loop's step is a jax.checkpoint: its forward is computed again in the
+        backward from the step's carry, so the loop stacks only the carries instead of every step's
+        residuals. Only rolled training loops; ``step_remat`` True / False forces it there.
+
+        Automatic (None): on a CPU for models of hidden size >= ``REMAT_MIN_HIDDEN`` (the real-width
+        ones), the memory a rolled loop would stack being what bounds them there, and nowhere else (the
+        recomputed forward costs time; at tiny size the stack is a few MB). Measured at full size,
+        batch 8 (XLA's memory analysis of the donated DAgger step, a planned teacher rollout + 15
+        sampled steps: benchmarks/README.md): 10.4 GB of temporaries rolled, 2.3 GB rematerialized,
+        beside the 2.0 GB of parameters and AdamW moments; the rolled step without it was stopped at
+        14.2 GB of RSS.
+        """
+        if not train or self.unrolls_steps(train):
+            return False
+        if self.step_remat is None:
+            wide = model_config is not None and model_config.hidden_size >= REMAT_MIN_HIDDEN
+            return wide and jax.default_backend() == "cpu"
+        return bool(self.step_remat)
 
     def remats_buckets(self, train: bool = False) -> bool:
         """Whether bucket switches (``_cropped``) make each branch a jax.checkpoint. Automatic: in
@@ -1040,6 +1069,8 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
             per_step.append(y)
         ys = jax.tree.map(lambda *y: jnp.stack(y), *per_step)
     else:
+        if compile_config.remats_steps(train, model_config):
+            step_fn = jax.checkpoint(step_fn)
         carry, ys = jax.lax.scan(step_fn, carry, xs)
     m, st = carry.graph_map, carry.env
     # the plan: an episode still going after its last step, or a step wider than planned

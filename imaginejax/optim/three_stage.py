@@ -327,6 +327,38 @@ def group_labels(config: ThreeStageConfig, params) -> dict | list | tuple:
 
 
 # ----------------------------------------------------------------------------------------------------
+# The clip norm, compiled by model size.
+
+# Models with at most this many clipped gradient elements get their clip norm from one reduction per
+# parameter group over the group's leaves concatenated; larger ones one reduction per leaf. Both are the
+# same sum of squares in another order (float32 rounding apart). What decides it is compile time against
+# step time (benchmarks/README.md, "The optimizer's clip norm"): XLA:CPU compiles every leaf's reduction
+# as a kernel of its own (203 leaves at tiny size: 455 kernels, ~1.4 s), while a concatenated reduction
+# costs ~7 ns per element in the step (a few ms at tiny size, ~1.8 s at full size, where the per-leaf
+# reductions take ~50 ms).
+FLAT_NORM_MAX_ELEMENTS = 1 << 22
+
+
+def _clip_norm(grads, has_grad, clipped, keys) -> jax.Array:
+    """The total L2 norm of the clipped leaves that have a gradient (``has_grad``: a traced bool per leaf,
+    the same for every leaf of one ``keys`` entry, its group and whether it is never trained)."""
+    picked = [i for i, clip in enumerate(clipped) if clip]
+    if not picked:
+        return jnp.zeros([], jnp.float32)
+    if sum(int(grads[i].size) for i in picked) > FLAT_NORM_MAX_ELEMENTS:
+        sq = [jnp.where(has_grad[i], jnp.sum(jnp.square(grads[i].astype(jnp.float32))), 0.0) for i in picked]
+        return jnp.sqrt(sum(sq))
+    by_key: dict = {}
+    for i in picked:
+        by_key.setdefault(keys[i], []).append(i)
+    sq = []
+    for members in by_key.values():
+        flat = jnp.concatenate([grads[i].astype(jnp.float32).reshape(-1) for i in members])
+        sq.append(jnp.where(has_grad[members[0]], jnp.sum(jnp.square(flat)), 0.0))
+    return jnp.sqrt(sum(sq))
+
+
+# ----------------------------------------------------------------------------------------------------
 # The transformation.
 
 def three_stage_adamw(config: ThreeStageConfig) -> optax.GradientTransformation:
@@ -376,9 +408,8 @@ def three_stage_adamw(config: ThreeStageConfig) -> optax.GradientTransformation:
         clipped = [g != CRITIC for g in groups]
         if config.max_grad_norm is not None:
             # clip_grad_norm_ over the parameters that have a gradient at this step.
-            sq = [jnp.where(h, jnp.sum(jnp.square(g.astype(jnp.float32))), 0.0)
-                  for g, h, clip in zip(grads, has_grad, clipped) if clip]
-            total_norm = jnp.sqrt(sum(sq)) if sq else jnp.zeros([], jnp.float32)
+            keys = [(g, bool(never)) for g, never in zip(groups, never_trained)]
+            total_norm = _clip_norm(grads, has_grad, clipped, keys)
             clip_scale = jnp.minimum(config.max_grad_norm / (total_norm + 1e-6), 1.0)
         else:
             clip_scale = jnp.ones([], jnp.float32)
