@@ -48,11 +48,13 @@ VAL_UNSEEN_EPISODES = 2349
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-CHECKPOINT_SIZES = ("full", "smoke")
+CHECKPOINT_SIZES = ("full", "base", "smoke")
 
 
 def checkpoint_config(size: str = "full"):
-    """full: DuetConfig() (DUET-Imagine, 768); smoke: a plain DUET (no imaginations: the synthetic folder's
+    """full: DuetConfig() (DUET-Imagine, 768); base: the plain DUET of that size (no imagination parts), the
+    stand-in for the released base DUET that ``imaginejax train --config duet_imagine_r2r`` finetunes from
+    (``settings.init_checkpoint``); smoke: a plain DUET (no imaginations: the synthetic folder's
     imaginations are 768-wide, DUET-Imagine's must equal its hidden size) of the tiny fixture's shape
     with one language and one cross-modal layer and the real bert-base vocabulary, which predicts a small synthetic split on a CPU in seconds (4 heads:
     predict needs ``--num-heads 4``)."""
@@ -60,6 +62,8 @@ def checkpoint_config(size: str = "full"):
 
     if size == "full":
         return DuetConfig()
+    if size == "base":
+        return DuetConfig(use_imagination=False)
     if size == "smoke":
         return DuetConfig.tiny(vocab_size=DuetConfig().vocab_size, use_imagination=False, num_l_layers=1, num_x_layers=1)
     raise ValueError(f"checkpoint size must be one of {CHECKPOINT_SIZES}, got {size!r}")
@@ -193,7 +197,8 @@ def features_size(data_dir: Path, split: str) -> dict:
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data-dir", required=True, help="a folder written by `imaginejax data synthesize`")
+    p.add_argument("--data-dir", help="a folder written by `imaginejax data synthesize` (required unless "
+                                      "--write-checkpoint)")
     p.add_argument("--build-data", action="store_true",
                    help="run `imaginejax data synthesize --out DATA` first when DATA is absent (timed, recorded)")
     p.add_argument("--batch-sizes", default="8,32", help="comma-separated batch sizes, run one after the other")
@@ -217,6 +222,8 @@ def parse_args(argv=None):
                    help="only write the random full-size checkpoint to PATH (+ PATH.json) and exit (the script "
                         "runs itself so to keep JAX out of the measuring process)")
     args = p.parse_args(argv)
+    if args.data_dir is None and not args.write_checkpoint:
+        p.error("--data-dir is required (unless --write-checkpoint)")
     try:
         args.batch_sizes = [int(b) for b in args.batch_sizes.split(",") if b.strip()]
     except ValueError:

@@ -240,7 +240,7 @@ def test_compile_config_is_apart_from_the_agent_and_static():
     agent_fields = {f.name for f in dataclasses.fields(A.AgentConfig)}
     compile_fields = {f.name for f in dataclasses.fields(A.CompileConfig)}
     assert compile_fields == {"map_buckets", "view_buckets", "early_exit", "unroll_steps", "force_max_steps",
-                              "bucket_remat", "teacher_map_widths"}
+                              "bucket_remat", "teacher_map_widths", "step_remat"}
     assert not agent_fields & compile_fields
     c = A.CompileConfig(map_buckets=[8, 20], teacher_map_widths=[3, 5])
     assert hash(c) == hash(A.CompileConfig(map_buckets=(8, 20), teacher_map_widths=(3, 5)))
@@ -252,6 +252,30 @@ def test_compile_config_is_apart_from_the_agent_and_static():
         A.CompileConfig(teacher_map_widths=(1,))
     with pytest.raises(ConfigError, match="compile_config must be a CompileConfig"):
         A._check_static(cfg, AGENT, "argmax", AGENT)
+
+
+def test_unrolled_steps_are_chosen_by_backend_in_one_place(monkeypatch):
+    """CompileConfig.unroll_steps None (the default and the paper experiments'): the training rollouts'
+    step loop unrolled on an accelerator, rolled on a CPU; True / False force it; never without a gradient.
+    step_remat None: a rolled training loop's steps rematerialized on a CPU for the real-width models."""
+    import jax as jax_module
+
+    assert A.CompileConfig().unroll_steps is None
+    for backend, unrolled in (("cpu", False), ("gpu", True), ("tpu", True)):
+        monkeypatch.setattr(jax_module, "default_backend", lambda b=backend: b)
+        auto = A.CompileConfig()
+        assert auto.unrolls_steps(train=True) is unrolled and auto.unrolls_steps(train=False) is False, backend
+        assert A.CompileConfig(unroll_steps=True).unrolls_steps(train=True) is True
+        assert A.CompileConfig(unroll_steps=False).unrolls_steps(train=True) is False
+        assert A.CompileConfig(unroll_steps=True).unrolls_steps(train=False) is False
+        # rolled training loops remat their bucket branches (remats_buckets follows the choice), and on a
+        # CPU the steps of the real-width models (remats_steps)
+        assert auto.remats_buckets(train=True) is (not unrolled)
+        wide, tiny = duet.DuetConfig(), duet.DuetConfig.tiny()
+        assert auto.remats_steps(True, wide) is (backend == "cpu") and not auto.remats_steps(True, tiny)
+        assert not auto.remats_steps(False, wide)
+        assert A.CompileConfig(step_remat=True).remats_steps(True, tiny) is (not unrolled)
+        assert not A.CompileConfig(step_remat=False).remats_steps(True, wide)
 
 
 def test_batch_wide_branch_values_stay_unbatched_under_vmap():
@@ -338,6 +362,22 @@ def test_map_buckets_gradients_match_the_full_width(fx, small, plain_train_teach
 
 
 @pytest.mark.slow
+def test_rematerialized_steps_change_nothing(fx, small, plain_train_teacher):
+    """CompileConfig.step_remat: the rolled training loop's step as a jax.checkpoint (the backward
+    recomputes each step's forward from its carry; keyed_bits draws the same dropout masks again) gives
+    the plain rolled loop's loss, outputs and gradients (the ``small`` model)."""
+    remat = dataclasses.replace(PLAIN, unroll_steps=False, step_remat=True)
+    assert remat.remats_steps(train=True) and not remat.remats_steps(train=False)
+    assert not dataclasses.replace(remat, unroll_steps=True).remats_steps(train=True)   # rolled loops only
+    (l_m, out_m), g_m = _train_teacher(fx, small, remat)
+    (l_p, out_p), g_p = plain_train_teacher
+    assert abs(float(l_m) - float(l_p)) <= 1e-5
+    for k in ("active", "actions", "targets", "move_ids", "gmap_vp_ids"):
+        np.testing.assert_array_equal(getattr(out_m, k), getattr(out_p, k), err_msg=k)
+    _assert_same_gradients(g_m, g_p)
+
+
+@pytest.mark.slow
 def test_teacher_plan_changes_nothing(fx, small, plain_train_teacher):
     """CompileConfig.teacher_map_widths (the teacher plan) with the unrolled loop, as the paper experiments
     train: only the steps the longest ground-truth path needs, each coarse encoder on the planned
@@ -389,8 +429,8 @@ def test_teacher_plan_changes_nothing(fx, small, plain_train_teacher):
 
 @pytest.mark.slow
 def test_unrolled_training_rollout_matches_the_rolled_scan(fx, small):
-    """CompileConfig.unroll_steps (the paper experiments' setting): the training rollout's step loop as
-    straight-line code, each step's coarse encoder cropped to the GraphMap width it can reach
+    """CompileConfig.unroll_steps (the automatic choice on an accelerator): the training rollout's step
+    loop as straight-line code, each step's coarse encoder cropped to the GraphMap width it can reach
     (map_width_cap), gives the rolled full-width scan's loss and outputs, with dropout on (same keys;
     keyed_bits draws the same masks at the cropped width). The unrolled loop's gradients are checked
     by test_teacher_plan_changes_nothing (the same per-step crops, at the plan's widths). Kept cheap:
@@ -398,7 +438,7 @@ def test_unrolled_training_rollout_matches_the_rolled_scan(fx, small):
     program compiles the step once per step."""
     cfg, params = small["cfg"], small["params"]
     agent = dataclasses.replace(AGENT, max_action_len=3)
-    rolled = PLAIN
+    rolled = dataclasses.replace(PLAIN, unroll_steps=False)
     unrolled = dataclasses.replace(rolled, unroll_steps=True)
     assert unrolled.unrolls_steps(train=True) and not unrolled.unrolls_steps(train=False)
     assert not rolled.unrolls_steps(train=True)

@@ -121,6 +121,11 @@ class AgentConfig:
             raise ConfigError(f"AgentConfig.n_max must be >= 2, got {self.n_max}")
 
 
+# CompileConfig.remats_steps: the hidden size from which a rolled training loop on a CPU rematerializes its
+# steps automatically (the real-width models: 768; the tiny ones, 64, keep the stacked residuals).
+REMAT_MIN_HIDDEN = 256
+
+
 @dataclasses.dataclass(frozen=True)
 class CompileConfig:
     """How a rollout is compiled: the speed options (results unchanged, tested against the plain
@@ -139,10 +144,10 @@ class CompileConfig:
     rollouts share one branch), so they remain real branches and only the chosen one runs, forward and
     backward.
 
-    Unrolled training loops (``unroll_steps``, on in the paper experiments): the backward then uses each
-    step's residuals in place instead of stacking and slicing them, and each step's coarse encoder runs
-    on the widest GraphMap that step can reach (``map_width_cap``): no branch, and exact under dropout
-    since ``layers.keyed_bits`` keys the masks by coordinates.
+    Unrolled training loops (``unroll_steps``; automatic: on an accelerator, not on a CPU): the backward
+    then uses each step's residuals in place instead of stacking and slicing them, and each step's
+    coarse encoder runs on the widest GraphMap that step can reach (``map_width_cap``): no branch, and
+    exact under dropout since ``layers.keyed_bits`` keys the masks by coordinates.
 
     The teacher plan (``teacher_map_widths``, from the function ``teacher_map_widths`` over the training
     episodes): teacher forcing walks the ground truth, so the GraphMap of every step is known before
@@ -162,9 +167,9 @@ class CompileConfig:
     # Steps after every episode of the batch has ended are skipped. None: automatic, on in rollouts
     # without dropout, off in training (see ``skips_ended_steps``).
     early_exit: bool | None = None
-    # Long training runs: the training rollouts' step loop as straight-line code instead of a rolled
-    # lax.scan (see ``unrolls_steps``); the paper experiments (train/configs.py) turn it on.
-    unroll_steps: bool = False
+    # The training rollouts' step loop as straight-line code instead of a rolled lax.scan. None:
+    # automatic, by backend (unrolled on an accelerator, rolled on a CPU: see ``unrolls_steps``).
+    unroll_steps: bool | None = None
     # Timing / analysis, not a speed option: the argmax policy never picks STOP before the last step
     # (every episode makes max_action_len decisions unless no unvisited node is left), for like-for-like
     # speed comparisons.
@@ -178,6 +183,10 @@ class CompileConfig:
     # rollouts then run only those steps, each coarse encoder on that width, and a batch that needs more
     # is flagged (``RolloutOutput.plan_exceeded``, a ConfigError in check_output). R2R only.
     teacher_map_widths: tuple[int, ...] | None = None
+    # Rolled training loops: each step a jax.checkpoint (the backward recomputes the step's forward from
+    # its carry instead of reading stacked residuals). None: automatic, by backend and model size (on a
+    # CPU for the real-width models), see ``remats_steps``.
+    step_remat: bool | None = None
 
     def __post_init__(self):
         for name in ("map_buckets", "view_buckets"):
@@ -212,19 +221,51 @@ class CompileConfig:
 
     def unrolls_steps(self, train: bool = False) -> bool:
         """Whether the rollout's step loop is unrolled (a Python loop over the steps): training rollouts
-        (dropout on) with ``unroll_steps`` only.
+        (dropout on) only, never without a gradient (nothing to save there). ``unroll_steps`` True /
+        False forces it; None (the default, and the paper experiments' setting) chooses by backend, here
+        and nowhere else: unrolled on an accelerator, rolled (a ``lax.scan``) on a CPU.
 
-        Under a gradient a rolled scan writes every step's residuals into stacked buffers, reads them
-        back one slice per step in the backward loop and accumulates each weight's gradient across the
-        iterations; unrolled, XLA uses the residuals where they were computed. Measured in one process
-        (benchmarks/duet_ab.py, donated train steps, 6 teacher steps, batch 8): full size 15.1 vs 20.0 s,
-        tiny 214 vs 355 ms. Each step is traced with its index as a Python int, so its coarse encoder
-        is cropped to ``map_width_cap`` (no branch): 9.3 -> 8.5 s on top, in one process. The price is
-        compile time (the step is compiled ``max_action_len`` times: tiny 87 vs 38 s), so it pays in
-        long runs, not in short ones (the demo, the tests), and never without a gradient (nothing to
-        save there).
+        What unrolling buys: under a gradient a rolled scan writes every step's residuals into stacked
+        buffers, reads them back one slice per step in the backward loop and accumulates each weight's
+        gradient across the iterations; unrolled, XLA uses the residuals where they were computed, and
+        each step, traced with its index as a Python int, crops its coarse encoder to ``map_width_cap``
+        (no branch). Measured on the 2-core CPU (benchmarks/README.md, batch 8): the full-size teacher
+        half-iteration (6 steps) 15.1 vs 20.0 s in one process, then 9.3 -> 8.5 s with the crop; tiny
+        214 vs 355 ms. What it costs: the step is compiled once per step of the loop. On the CPU that
+        is the whole story for a DAgger iteration (a planned teacher rollout + 15 sampled steps): the
+        full-size unrolled step compiled for 37 minutes and its compile reached 19.7 GB of RSS on the
+        24 GB machine (the real-data journey, benchmarks/results/vm-2026-12-21-030455.json), where the
+        rolled one compiles in minutes; at tiny size the unrolled compile is about twice the rolled.
+        A CPU run never lasts long enough to win that back, so the CPU gets the rolled loop. On an
+        accelerator the per-step kernels are fast and the run long, so the paper experiments keep the
+        unrolled loop there (not yet timed on one: ``benchmarks/device_check.py`` times the train step
+        with the automatic choice; ``--agent-set unroll_steps=False`` for the rolled one).
         """
-        return bool(self.unroll_steps) and train
+        if not train:
+            return False
+        if self.unroll_steps is None:
+            return jax.default_backend() != "cpu"
+        return bool(self.unroll_steps)
+
+    def remats_steps(self, train: bool = False, model_config: duet.DuetConfig | None = None) -> bool:
+        """Whether a rolled training loop's step is a jax.checkpoint: its forward is computed again in the
+        backward from the step's carry, so the loop stacks only the carries instead of every step's
+        residuals. Only rolled training loops; ``step_remat`` True / False forces it there.
+
+        Automatic (None): on a CPU for models of hidden size >= ``REMAT_MIN_HIDDEN`` (the real-width
+        ones), the memory a rolled loop would stack being what bounds them there, and nowhere else (the
+        recomputed forward costs time; at tiny size the stack is a few MB). Measured at full size,
+        batch 8 (XLA's memory analysis of the donated DAgger step, a planned teacher rollout + 15
+        sampled steps: benchmarks/README.md): 10.4 GB of temporaries rolled, 2.3 GB rematerialized,
+        beside the 2.0 GB of parameters and AdamW moments; the rolled step without it was stopped at
+        14.2 GB of RSS.
+        """
+        if not train or self.unrolls_steps(train):
+            return False
+        if self.step_remat is None:
+            wide = model_config is not None and model_config.hidden_size >= REMAT_MIN_HIDDEN
+            return wide and jax.default_backend() == "cpu"
+        return bool(self.step_remat)
 
     def remats_buckets(self, train: bool = False) -> bool:
         """Whether bucket switches (``_cropped``) make each branch a jax.checkpoint. Automatic: in
@@ -1028,6 +1069,8 @@ def _rollout(params, batch: AgentBatch, rng, mode_code, train_ml, *, env: AgentE
             per_step.append(y)
         ys = jax.tree.map(lambda *y: jnp.stack(y), *per_step)
     else:
+        if compile_config.remats_steps(train, model_config):
+            step_fn = jax.checkpoint(step_fn)
         carry, ys = jax.lax.scan(step_fn, carry, xs)
     m, st = carry.graph_map, carry.env
     # the plan: an episode still going after its last step, or a step wider than planned
