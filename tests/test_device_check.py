@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from imaginejax.agents.duet_agent import CompileConfig
+
 REPO = Path(__file__).resolve().parent.parent
 SCRIPT = REPO / "benchmarks" / "device_check.py"
 
@@ -50,8 +52,11 @@ def test_record_has_every_run_with_its_figures(record):
         assert full["setup"]["batch"] == r["batch"] and full["compile_s"] == r["compile_s"]
         assert full["flops"]["matmul_peak"]["dtype"] == r["dtype"]
         assert math.isclose(full["flops"]["per_call"] / 1e9, r["gflop_per_call"], rel_tol=1e-3)
-    # the train step is straight-line code: XLA's count is the FLOPs of a call; the rollouts' loops are not
-    assert record["run_records"]["train_bfloat16_b16"]["flops"]["per_call_source"].startswith("xla")
+    # XLA's count is the FLOPs of a call only for straight-line code: the train step's loop is unrolled on
+    # an accelerator and rolled on a CPU (CompileConfig.unrolls_steps' automatic choice); a rolled loop's
+    # body is counted once, so the record then takes the analytic count, as for the rollouts' loops
+    train_source = record["run_records"]["train_bfloat16_b16"]["flops"]["per_call_source"]
+    assert train_source.startswith("xla" if CompileConfig().unrolls_steps(train=True) else "analytic"), train_source
     assert record["run_records"]["argmax_float32_b8"]["flops"]["per_call_source"].startswith("analytic")
     bf16 = record["run_records"]["train_bfloat16_b16"]
     assert bf16["compute_dtype"] == "bfloat16" and bf16["loss_finite"] is True
