@@ -23,7 +23,7 @@ peak device memory and RSS are per run):
 3. the targets: val_unseen's 2,349 episodes < 15 s, a full-size train half-iteration at batch 8 < 50 ms,
    the bf16 train step within 24 GB of device memory; each met / not met / not measured.
 
-On the lent machine (no network; the image's own JAX / flax / optax / orbax): ``pip install --no-deps -e .``,
+On the lent machine (no network; the image's own JAX / optax / orbax): ``pip install --no-deps -e .``,
 then this script with ``--source DIR`` where DIR holds ``connectivity/``, ``R2R/``, ``FGR2R/`` and
 ``R2R-Imagine/`` of the public data (~34 MB: copy them into an ignored folder of the checkout and carry it;
 default: ``imaginejax data synthesize``'s own default, ``$IMAGINEJAX_DATA`` or ``../shared/data``).
