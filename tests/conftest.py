@@ -37,6 +37,16 @@ DATA_DIR = TESTS_DIR / "data"
 REFERENCE_DIR = DATA_DIR / "reference"
 
 
+@pytest.fixture(scope="module")
+def cheap_xla_compile():
+    """tests/cheap_compile.py's cheap XLA:CPU build for every program a module compiles (opt in with
+    ``pytestmark = pytest.mark.usefixtures("cheap_xla_compile")``; read that module's limits first)."""
+    from cheap_compile import cheap_compile
+
+    with cheap_compile():
+        yield
+
+
 @pytest.fixture(scope="session")
 def reference_dir() -> pathlib.Path:
     return REFERENCE_DIR

@@ -26,6 +26,8 @@ import pytest
 from imaginejax.checkpoints_convert.duet import import_duet_checkpoint
 from imaginejax.testing.duet_fixture import fixture_start_heading
 from fixture_worlds import duet_tiny_episodes, rebuild_view_table
+from cheap_compile import SMALL_JIT
+from numpy_params import duet_params
 from imaginejax.agents import batching as BT
 from imaginejax.data import segmentation as SEG
 from imaginejax.agents import duet_agent as A
@@ -82,21 +84,38 @@ def _run(fx, mode, batch=None, rng=None, train=False, train_ml=1.0, agent=AGENT,
     return jax.tree.map(np.asarray, out)
 
 
-# The small model's programs are compiled with XLA:CPU's LLVM backend optimization off: the same HLO
-# (what is computed), less optimized machine code, ~45% less compile time (measured once, 2 shared
-# cores, on the bucketed training gradient below: 54 -> 30 s CPU, its gradients within 6e-7 of the
-# default build's, max |g| 2.8). Those tests compare two programs built the same way, or check exact
-# properties (moves, flags, targets), so every tolerance keeps its meaning; the fixture replays
-# (parity with the original code) keep the default compilation. SMALL_JIT = {} restores it.
-SMALL_JIT = dict(compiler_options={"xla_backend_optimization_level": 0})
+# The small model's programs and the plain reference programs are compiled with tests/cheap_compile.py's
+# SMALL_JIT (LLVM optimization off: the same HLO, less optimized machine code). Those tests compare two
+# programs built the same way, or check exact properties (moves, flags, targets), so every tolerance keeps
+# its meaning; the fixture replays (parity with the original code) keep the default compilation.
 
 
-def _small_rollout(fx, small, mode, compiled, agent=AGENT, rng=None, train=False, train_ml=1.0):
-    """A rollout of the ``small`` model on the fixture's batch (compiled with SMALL_JIT), as numpy."""
-    f = jax.jit(A.rollout, static_argnames=("model_config", "agent_config", "compile_config", "mode", "train",
-                                            "train_ml"), **SMALL_JIT)
-    out = f(small["params"], fx["batch"], rng, env=fx["env"], model_config=small["cfg"], agent_config=agent,
-            mode=mode, train=train, train_ml=train_ml, compile_config=compiled)
+# one jitted function for the SMALL_JIT rollouts, so that the same program is compiled once: the mode
+# static (each compiles its own mode's code only) ...
+_small_jit_rollout = jax.jit(A.rollout, static_argnames=("model_config", "agent_config", "compile_config", "mode",
+                                                         "train", "train_ml"), **SMALL_JIT)
+# ... or a value (jit_rollout's program: one compilation for the modes)
+_small_jit_modes = jax.jit(A._rollout, static_argnames=("model_config", "agent_config", "compile_config", "train",
+                                                        "plan"), **SMALL_JIT)
+
+
+def _small_rollout(fx, small, mode, compiled, agent=AGENT, rng=None, train=False, train_ml=1.0, batch=None):
+    """A rollout of the ``small`` model (or any {params, cfg}) on the fixture's batch (compiled with
+    SMALL_JIT), as numpy."""
+    out = _small_jit_rollout(small["params"], fx["batch"] if batch is None else batch, rng, env=fx["env"],
+                             model_config=small["cfg"], agent_config=agent, mode=mode, train=train,
+                             train_ml=train_ml, compile_config=compiled)
+    return jax.tree.map(np.asarray, out)
+
+
+def _plain_checkpoint(fx, mode):
+    """The checkpoint's PLAIN rollout (no dropout) as jit_rollout runs it, compiled with SMALL_JIT: the
+    reference that the fixture replays' speed options (default compilation) are compared with; the
+    modes share the compilation."""
+    A._check_static(fx["cfg"], AGENT, mode, PLAIN)
+    out = _small_jit_modes(fx["params"], fx["batch"], jax.random.PRNGKey(0), np.int32(A.MODES.index(mode)),
+                           np.float32(1.0), env=fx["env"], model_config=fx["cfg"], agent_config=AGENT,
+                           compile_config=PLAIN, train=False, plan=None)
     return jax.tree.map(np.asarray, out)
 
 
@@ -106,10 +125,11 @@ def small(fx):
     fixture's feature sizes and dropout rates, for the tests that compare two programs of the same
     model (a speed option changes nothing) or check properties that do not depend on the trained
     weights: compile time grows with the model's layers, and those checks do not need the recorded
-    outputs. The fixture-weight replays stay on the checkpoint."""
+    outputs. The fixture-weight replays stay on the checkpoint. The weights are drawn with numpy at
+    init_duet's shapes and inits (jax.random would compile one program per tensor shape)."""
     cfg = dataclasses.replace(fx["cfg"], num_l_layers=1, num_x_layers=1, num_pano_layers=1)
     assert cfg.hidden_dropout_prob > 0 and cfg.attention_probs_dropout_prob > 0
-    return dict(cfg=cfg, params=duet.init_duet(jax.random.PRNGKey(11), cfg))
+    return dict(cfg=cfg, params=duet_params(cfg, 11))
 
 
 @pytest.fixture(scope="module")
@@ -300,7 +320,8 @@ def test_map_buckets_and_early_exit_change_nothing(fx, teacher, argmax, mode):
     """The bucketed coarse encoder + skipped ended steps give the full-width, every-step rollout's
     results: same decisions and moves, logits equal on active steps, documented fill on skipped ones."""
     fast = teacher if mode == "teacher" else argmax
-    plain = _run(fx, mode, compiled=PLAIN)
+    # the reference program (not a fixture replay) compiled with SMALL_JIT: both modes share it
+    plain = _plain_checkpoint(fx, mode)
     np.testing.assert_array_equal(fast.active, plain.active)
     for k in ("actions", "targets", "move_ids", "jump_ids", "final_node", "stop_node"):
         np.testing.assert_array_equal(getattr(fast, k), getattr(plain, k), err_msg=k)
@@ -347,8 +368,10 @@ def test_map_buckets_gradients_match_the_full_width(fx, small, plain_train_teach
     """Backward through lax.switch (remat'd branches, as in rolled training loops) / lax.cond: the
     gradients of a training rollout's teacher loss (train=True, dropout on: keyed_bits draws the same
     masks at a cropped width) are the full-width every-step program's (the ``small`` model)."""
-    fast = dataclasses.replace(FAST, map_buckets=(16, 24, 40), early_exit=True)
-    assert len(fast.gmap_widths(FULL, train=True)) == 4 and fast.skips_ended_steps(train=True)
+    # one map bucket below the full width: a two-branch switch (the maps never outgrow 16, so wider
+    # buckets would only add branches that are compiled and never run)
+    fast = dataclasses.replace(FAST, map_buckets=(16,), early_exit=True)
+    assert fast.gmap_widths(FULL, train=True) == (16, FULL) and fast.skips_ended_steps(train=True)
     assert fast.remats_buckets(train=True) and not fast.remats_buckets(train=False)
     (l_fast, _), g_fast = _train_teacher(fx, small, fast)
     (l_plain, out_plain), g_plain = plain_train_teacher
@@ -434,17 +457,17 @@ def test_unrolled_training_rollout_matches_the_rolled_scan(fx, small):
     (map_width_cap), gives the rolled full-width scan's loss and outputs, with dropout on (same keys;
     keyed_bits draws the same masks at the cropped width). The unrolled loop's gradients are checked
     by test_teacher_plan_changes_nothing (the same per-step crops, at the plan's widths). Kept cheap:
-    3 steps and a one-layer model (random weights) on the fixture's episodes, since the unrolled
-    program compiles the step once per step."""
+    2 steps (both cropped, the second after a move) and a one-layer model (random weights) on the
+    fixture's episodes, since the unrolled program compiles the step once per step."""
     cfg, params = small["cfg"], small["params"]
-    agent = dataclasses.replace(AGENT, max_action_len=3)
+    agent = dataclasses.replace(AGENT, max_action_len=2)
     rolled = dataclasses.replace(PLAIN, unroll_steps=False)
     unrolled = dataclasses.replace(rolled, unroll_steps=True)
     assert unrolled.unrolls_steps(train=True) and not unrolled.unrolls_steps(train=False)
     assert not rolled.unrolls_steps(train=True)
-    # the crop is exercised: the first two steps run narrower than the map's n_max + 1 slots
+    # the crop is exercised: both steps run narrower than the map's n_max + 1 slots
     max_cands = fx["env"].world.cand_nodes.shape[-1]
-    caps = [A.map_width_cap(t, max_cands, N_MAX + 1) for t in range(3)]
+    caps = [A.map_width_cap(t, max_cands, N_MAX + 1) for t in range(2)]
     assert caps[1] < N_MAX + 1 and caps == sorted(caps), caps
 
     def run(compiled):
@@ -463,9 +486,10 @@ def test_unrolled_training_rollout_matches_the_rolled_scan(fx, small):
 
 @pytest.mark.slow
 def test_force_max_steps_makes_every_episode_decide_each_step(fx, small):
-    """(The ``small`` model: the policy is forced whatever the weights.)"""
+    """(The ``small`` model: the policy is forced whatever the weights; compiled as PLAIN, one width,
+    since the option under test is the forced policy, not the widths.)"""
     agent = A.AgentConfig(n_max=N_MAX, max_action_len=4, start_heading=START)
-    out = _small_rollout(fx, small, "argmax", A.CompileConfig(force_max_steps=True), agent=agent)
+    out = _small_rollout(fx, small, "argmax", dataclasses.replace(PLAIN, force_max_steps=True), agent=agent)
     # the real items act at every one of the 4 steps (these scans always leave an unvisited node)
     assert out.active[:, :3].all() and not out.active[:, 3].any()
     assert (out.actions[:3, :3] > 0).all()  # never STOP before the last step
@@ -486,8 +510,10 @@ def test_start_heading_is_snapped_at_t0(fx, argmax):
     snapped_batch = batch._replace(heading=(step * math.radians(30)).astype(np.float32))
     assert np.abs(snapped_batch.heading[:n] - cont[:n]).min() > 0.05   # the fixture's headings are off the grid
     snap = dataclasses.replace(AGENT, max_action_len=1, start_heading="snapped")   # one cheap step
-    a = _run(fx, "argmax", agent=snap, compiled=PLAIN).logits[0, :n]
-    b = _run(fx, "argmax", batch=snapped_batch, agent=snap, compiled=PLAIN).logits[0, :n]
+    # the one-step programs (one compilation for a and b) with SMALL_JIT: compared, not fixture replays
+    checkpoint = dict(params=fx["params"], cfg=fx["cfg"])
+    a = _small_rollout(fx, checkpoint, "argmax", PLAIN, agent=snap).logits[0, :n]
+    b = _small_rollout(fx, checkpoint, "argmax", PLAIN, agent=snap, batch=snapped_batch).logits[0, :n]
     c = _run(fx, "argmax", batch=snapped_batch).logits[0, :n]   # AGENT: unsnapped, as the replays
     d = argmax.logits[0, :n]                                      # unsnapped, continuous headings
     np.testing.assert_array_equal(a, b)
@@ -585,11 +611,15 @@ def _check_sampled(world, meta, batch, out, stats):
 @pytest.mark.slow  # compiles the gradient of two rollouts
 def test_dagger_loss_gradients(fx, small):
     """The DAgger loss of the ``small`` model (what is checked, the losses' bookkeeping, the expert, the
-    graph, which parts get gradients, the planned pair equal to the vmapped one, holds for any weights)."""
+    graph, which parts get gradients, the planned pair equal to the vmapped one, holds for any weights),
+    compiled as a CPU trains by default (PLAIN: one width, every step, the rolled loop; the bucket
+    switches' gradients are test_map_buckets_gradients_match_the_full_width's)."""
+    assert PLAIN.view_widths(37, train=True) == A.CompileConfig().view_widths(37, train=True)
+    assert PLAIN.gmap_widths(FULL, train=True) == A.CompileConfig().gmap_widths(FULL, train=True)
     f = jax.jit(jax.value_and_grad(A.dagger_loss, has_aux=True),
                 static_argnames=("model_config", "agent_config", "compile_config", "return_rollouts"), **SMALL_JIT)
     (loss, (metrics, (t_out, s_out))), grads = f(small["params"], fx["batch"], jax.random.PRNGKey(0), env=fx["env"],
-                                                 model_config=small["cfg"], agent_config=AGENT, compile_config=FAST,
+                                                 model_config=small["cfg"], agent_config=AGENT, compile_config=PLAIN,
                                                  return_rollouts=True)
     metrics, t_out, s_out = jax.tree.map(np.asarray, (metrics, t_out, s_out))
     assert np.isfinite(float(loss))
@@ -625,7 +655,7 @@ def test_dagger_loss_gradients(fx, small):
     # with a teacher plan the two rollouts run as two programs (the teacher shorter and narrower): the
     # same loss, metrics and rollouts as the vmapped pair (forward only; the planned teacher's gradients
     # are test_teacher_plan_changes_nothing's)
-    planned = dataclasses.replace(FAST, teacher_map_widths=A.teacher_map_widths(fx["world"], fx["eps"],
+    planned = dataclasses.replace(PLAIN, teacher_map_widths=A.teacher_map_widths(fx["world"], fx["eps"],
                                                                                 AGENT.max_action_len))
     p_loss, (p_metrics, (p_t, p_s)) = jax.jit(A.dagger_loss, static_argnames=(
         "model_config", "agent_config", "compile_config", "return_rollouts"), **SMALL_JIT)(

@@ -5,6 +5,7 @@ the fixture's synthetic world; nothing is taken from the recorded calls except, 
 sampled actions (`rl/sampled_actions`). Sizes, runs and flags come from config.json / the arrays.
 """
 import dataclasses
+import functools
 import json
 
 import jax
@@ -18,6 +19,8 @@ from imaginejax.errors import ConfigError, DataError
 from imaginejax.eval.metrics import dtw_scores
 from imaginejax.testing import hamt_fixture as F
 from imaginejax.testing.compare import ATOL
+
+from cheap_compile import CHEAP_COMPILE
 
 
 @pytest.fixture(scope="module")
@@ -278,7 +281,9 @@ def train_step(fx, outs):
     agent_config = dataclasses.replace(agent_config, feedback="sample", imagination=True)
     params = HA.agent_params(fx["params"], fx["critic"])
 
-    @jax.jit
+    # run once and not a replay (its checks compare outputs of this one program, or are exact):
+    # tests/cheap_compile.py's cheap build (the replays above keep the default compilation)
+    @functools.partial(jax.jit, compiler_options=CHEAP_COMPILE)
     def step(p, key):
         return jax.value_and_grad(
             lambda q: HA.hamt_loss(q, fx["batch"], key, env=fx["env"], model_config=fx["config"],

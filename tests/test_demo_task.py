@@ -68,14 +68,26 @@ def test_out_of_vocabulary_ids_are_refused(task):
 
 
 @pytest.mark.slow
-def test_evaluation_in_every_mode(task):
+def test_evaluation_in_every_mode(task, monkeypatch):
     params = duet.init_duet(jax.random.PRNGKey(0), task.model_config)
     eps = task.episodes["val_unseen"]
     graphs = task.evaluators["val_unseen"].graphs
     by_id = {e.instr_id: e for e in eps}
+    # the records each evaluation scored, taken from its own predict call (one argmax pass per mode, not a
+    # second one to get the same records)
+    calls = []
+    real_predict = DuetTask.predict
+
+    def predict(self, *args, **kwargs):
+        calls.append((args, kwargs, real_predict(self, *args, **kwargs)))
+        return calls[-1][2]
+
+    monkeypatch.setattr(DuetTask, "predict", predict)
     for mode in ("normal", "none", "null", "wrong", "goal"):
-        recs = task.predict(params, "val_unseen", mode)
+        calls.clear()
         summary = task.evaluate(params, "val_unseen", mode)
+        ((args, kwargs, recs),) = calls            # one pass, of this split in this mode, on one device
+        assert args[0] is params and args[1:] == ("val_unseen", mode) and kwargs.get("mesh") is None, (args[1:], kwargs)
         # SR and the path length recomputed here from the graphs: success = stopping within 3 m of the goal
         final = [(by_id[r["instr_id"]], r["trajectory"][-1][-1]) for r in recs]
         sr = 100.0 * np.mean([graphs[e.scan].distance(vp, e.path[-1]) < 3.0 for e, vp in final])

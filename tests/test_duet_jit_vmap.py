@@ -5,14 +5,21 @@ import numpy as np
 import pytest
 
 from imaginejax.models import duet, imagination
+from cheap_compile import SMALL_JIT
+from numpy_params import duet_params
 
 CFG = duet.DuetConfig.tiny(num_l_layers=1, num_x_layers=1, obj_feat_size=32)
+# The whole-model programs (compared with the eager reference, which runs op by op) are compiled with
+# tests/cheap_compile.py's SMALL_JIT: what is checked is that the functions trace, jit and vmap to the
+# eager results.
 B, L, K, V, N = 2, 7, 3, 9, 5
 
 
 @pytest.fixture(scope="module")
 def params():
-    return duet.init_duet(jax.random.PRNGKey(0), CFG)
+    # init_duet's shapes and inits drawn with numpy: jax.random would compile one program per tensor
+    # shape, and what is checked here holds for any weights
+    return duet_params(CFG, 0)
 
 
 def inputs(seed):
@@ -69,7 +76,7 @@ def eager(params):
 
 
 def test_jit_equals_eager(params, eager):
-    jitted = jax.jit(episode)(params, inputs(0))
+    jitted = jax.jit(episode, **SMALL_JIT)(params, inputs(0))
     for k, v in eager.items():
         np.testing.assert_allclose(np.asarray(jitted[k]), v, atol=1e-5, rtol=0, err_msg=k)
         assert np.array_equal(np.isneginf(np.asarray(jitted[k])), np.isneginf(v)), k
@@ -78,12 +85,12 @@ def test_jit_equals_eager(params, eager):
 @pytest.mark.slow   # two more vmapped compiles (~20 s)
 def test_vmap_over_batches_and_over_params(params, eager):
     stacked = jax.tree_util.tree_map(lambda a, b: np.stack([a, b]), inputs(0), inputs(1))
-    over_inputs = jax.jit(jax.vmap(episode, in_axes=(None, 0)))(params, stacked)
+    over_inputs = jax.jit(jax.vmap(episode, in_axes=(None, 0)), **SMALL_JIT)(params, stacked)
     for k, v in eager.items():
         np.testing.assert_allclose(np.asarray(over_inputs[k][0]), v, atol=1e-5, rtol=0, err_msg=k)
     # vmap over a leading params axis (seed sweeps): the same params twice give the same outputs twice
     two = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), params)
-    over_params = jax.jit(jax.vmap(episode, in_axes=(0, None)))(two, inputs(0))
+    over_params = jax.jit(jax.vmap(episode, in_axes=(0, None)), **SMALL_JIT)(two, inputs(0))
     np.testing.assert_allclose(np.asarray(over_params["fused_logits"][1]), eager["fused_logits"], atol=1e-5, rtol=0)
 
 
@@ -168,7 +175,7 @@ def test_cached_context_keys_values_give_the_same_step(params, eager):
             "gmap_visited_masks", "vp_pos_fts", "vp_masks", "vp_nav_masks", "vp_cand_gmap_idx", "vp_obj_masks")},
             vp_img_embeds=vp_img, config=CFG)
 
-    cached = jax.jit(step, static_argnums=1)(params, True)
+    cached = jax.jit(step, static_argnums=1, **SMALL_JIT)(params, True)
     for k in ("gmap_embeds", "vp_embeds", "fused_logits", "obj_logits"):
         np.testing.assert_allclose(np.asarray(cached[k]), eager[k], atol=1e-5, rtol=0, err_msg=k)
 
@@ -206,7 +213,7 @@ def test_padded_context_gives_the_same_step(params):
 
 def test_lad_late_fusion_adds_masked_node_logits():
     cfg = duet.DuetConfig.tiny(num_l_layers=1, num_x_layers=1, lad_fusion=True)
-    p = duet.init_duet(jax.random.PRNGKey(2), cfg)
+    p = duet_params(cfg, 2)
     x = inputs(0)
     txt = duet.encode_language(p, x["txt_ids"], x["txt_masks"], cfg)
     imag = imagination.embed_imaginations(p, x["imagine_feats"])

@@ -1,8 +1,10 @@
 """DUET-Imagine parity with the original PyTorch code on the duet_tiny fixture (every call of every run)."""
+import os
 import pathlib
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
@@ -23,7 +25,15 @@ def results(duet_tiny):
     params, _, config = import_duet_checkpoint(duet_tiny / "state_dict.pt", num_heads=heads)
     reverie, _, reverie_config = import_duet_checkpoint(duet_tiny / "state_dict.pt", num_heads=heads,
                                                         og_head_path=duet_tiny / "reverie_og_head.pt")
-    return replay_duet_fixture(duet_tiny, params, config, reverie=(reverie, reverie_config))
+    # the replay's programs go to the run's compilation cache (conftest), the short ones too, while it
+    # runs: the check-fixture commands below replay the same calls in subprocesses and load them
+    key = "jax_persistent_cache_min_compile_time_secs"
+    before = getattr(jax.config, key)
+    jax.config.update(key, 0.0)
+    try:
+        return replay_duet_fixture(duet_tiny, params, config, reverie=(reverie, reverie_config))
+    finally:
+        jax.config.update(key, before)
 
 
 def test_every_recorded_output_is_compared(results, duet_tiny):
@@ -58,8 +68,11 @@ def test_noun_phrase_counts_rebuilt_from_python_inputs(results):
 
 @pytest.mark.slow   # three CLI subprocesses, each importing and compiling (~27 s)
 def test_check_fixture_cli_exit_codes(duet_tiny, tmp_path):
+    # both commands replay the calls of the results fixture: with every program in the run's
+    # compilation cache (conftest), the short ones too, they load them instead of compiling again
+    env = dict(os.environ, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     ok = subprocess.run([sys.executable, "-m", "imaginejax.checkpoints_convert", "check-fixture", str(duet_tiny)],
-                        capture_output=True, text=True, cwd=REPO)
+                        capture_output=True, text=True, cwd=REPO, env=env)
     assert ok.returncode == 0, ok.stdout + ok.stderr
     assert "0 failed" in ok.stdout
     # A corrupted recording must make the check fail (non-zero exit, the array named).
@@ -76,6 +89,6 @@ def test_check_fixture_cli_exit_codes(duet_tiny, tmp_path):
     arrays[key][finite] += 1e-3
     np.savez(bad / "inputs_outputs.npz", **arrays)
     res = subprocess.run([sys.executable, "-m", "imaginejax.checkpoints_convert", "check-fixture", str(bad)],
-                         capture_output=True, text=True, cwd=REPO)
+                         capture_output=True, text=True, cwd=REPO, env=env)
     assert res.returncode == 1
     assert key in res.stdout

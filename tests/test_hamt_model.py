@@ -10,6 +10,8 @@ from imaginejax.checkpoints_convert.hamt import import_hamt_checkpoint
 from imaginejax.errors import ConfigError, DataError
 from imaginejax.models import hamt
 
+from cheap_compile import CHEAP_COMPILE
+
 VISUAL_INPUTS = ("txt_embeds", "txt_masks", "hist_embeds", "hist_lens", "ob_img_feats", "ob_ang_feats",
                  "ob_nav_types", "ob_masks", "imagine_embeds", "imagine_masks")
 
@@ -106,7 +108,8 @@ def test_what_is_trained(model, arrays):
         logits = jnp.where(jnp.isfinite(out["act_logits"]), out["act_logits"], 0.0)
         return jnp.sum(logits) + jnp.sum(hamt.critic(critic, out["states"], config=config))
 
-    g = jax.jit(jax.grad(loss))(params)
+    # run once, and zero or not is all it checks: tests/cheap_compile.py's cheap build
+    g = jax.jit(jax.grad(loss), compiler_options=CHEAP_COMPILE)(params)
     norm = lambda t: float(sum(jnp.sum(jnp.abs(v)) for v in jax.tree_util.tree_leaves(t)))
     assert norm(g["text_encoder"]) == 0.0
     assert norm(g["history_embeddings"]) == 0.0

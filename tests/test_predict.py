@@ -19,12 +19,11 @@ from imaginejax.checkpoints_convert.duet import export_duet_checkpoint
 from imaginejax.checkpoints_convert.hamt import export_hamt_checkpoint
 from imaginejax import cli
 from imaginejax.agents import hamt_agent as H
-from imaginejax.data.features import ImaginationStore, write_h5_atomic
 from imaginejax.data.sample_world import load_sample_world
 from imaginejax.errors import ConfigError
-from imaginejax.models import duet
 from imaginejax.train import hamt_task as HT
 from imaginejax.train.duet_task import DuetTask, tiny_model_config
+from numpy_params import duet_params, hamt_agent_params
 
 
 SPLIT = "val_unseen"
@@ -42,10 +41,13 @@ def _stores(world, split=SPLIT):
 
 @pytest.fixture(scope="module")
 def duet_ckpt(tmp_path_factory, world):
-    cfg = tiny_model_config(world.feat_dim)
-    params = duet.init_duet(jax.random.PRNGKey(3), cfg)
+    # one language and one cross-modal layer (the demo's model has two of each): what is checked here
+    # holds for any weights and depth, and the argmax programs compile in about half the time; the
+    # weights are init_duet's shapes and inits drawn with numpy (jax.random compiles one program per shape)
+    cfg = tiny_model_config(world.feat_dim, num_l_layers=1, num_x_layers=1)
+    params = duet_params(cfg, 3)
     path = tmp_path_factory.mktemp("duet") / "best_val_unseen"
-    export_duet_checkpoint(path, jax.tree.map(np.asarray, params), cfg)
+    export_duet_checkpoint(path, params, cfg)
     return path
 
 
@@ -222,9 +224,10 @@ def test_overwrite_replaces_the_splits_files_together_and_keeps_the_rest(duet_ck
 @pytest.fixture(scope="module")
 def hamt_ckpt(tmp_path_factory, world):
     cfg = HT.tiny_hamt_config(world.feat_dim)
-    vln_bert, critic = H.split_agent_params(HT.init_params(jax.random.PRNGKey(4), cfg))
+    # init_params' layout, shapes and inits drawn with numpy (as duet_ckpt's)
+    vln_bert, critic = H.split_agent_params(hamt_agent_params(cfg, 4))
     path = tmp_path_factory.mktemp("hamt") / "best_val_unseen"
-    export_hamt_checkpoint(jax.tree.map(np.asarray, vln_bert), jax.tree.map(np.asarray, critic), cfg, path)
+    export_hamt_checkpoint(vln_bert, critic, cfg, path)
     return path
 
 
@@ -239,7 +242,7 @@ def test_hamt_imagine_predict_matches_the_task_rollout(hamt_ckpt, world, tmp_pat
     assert log["checkpoint"]["family"] == "hamt_imagine" and log["episodes"] == len(world.episodes(SPLIT))
     cfg = HT.tiny_hamt_config(world.feat_dim)
     task = HT.HamtTask.from_sample_world(world, cfg, splits=(SPLIT,))
-    params = HT.init_params(jax.random.PRNGKey(4), cfg)
+    params = hamt_agent_params(cfg, 4)   # what hamt_ckpt wrote
     want = task.predict(params, SPLIT)
     assert sorted(traj, key=lambda r: r["instr_id"]) == sorted(want, key=lambda r: r["instr_id"])
     _assert_same_metrics(_read(out / f"metrics_{SPLIT}.json"), task.score(want, SPLIT)[0])

@@ -18,6 +18,10 @@ from imaginejax.train import configs, loop, wiring
 
 ITERS = 2  # stage 1 (base frozen) at iteration 1, stage 3 at 2
 
+# training mechanics on noise features (no replay of the original), 4 short iterations and 3-episode
+# validations of a tiny model: tests/cheap_compile.py's cheap build for the whole module
+pytestmark = pytest.mark.usefixtures("cheap_xla_compile")
+
 
 @pytest.fixture(scope="module")
 def experiment(data_dir):

@@ -23,6 +23,8 @@ from imaginejax.train import hamt_task as HT
 from imaginejax.train import wiring
 from imaginejax.train.configs import get_experiment
 
+from cheap_compile import CHEAP_COMPILE
+
 FEAT = 64
 
 
@@ -101,7 +103,9 @@ def test_never_trained_parameters_are_exactly_those_without_a_gradient():
         counts=jnp.asarray(counts), ob_img=jnp.asarray(rng.normal(size=(B, O, FEAT)), jnp.float32),
         ob_ang=jnp.asarray(rng.normal(size=(B, O, 4)), jnp.float32),
         nav=jnp.asarray([[1, 1, 2, 0, 0, 0], [1, 2, 0, 0, 0, 0], [1, 1, 1, 2, 0, 0]]), target=jnp.asarray([1, 0, 3]))
-    grads = jax.jit(jax.grad(_one_step_loss), static_argnums=2)(params, inputs, cfg, jax.random.PRNGKey(2))
+    # run once, and which gradients are zero is what it checks: tests/cheap_compile.py's cheap build
+    grads = jax.jit(jax.grad(_one_step_loss), static_argnums=2, compiler_options=CHEAP_COMPILE)(
+        params, inputs, cfg, jax.random.PRNGKey(2))
     _, never = _labels(HT.hamt_imagine_optimizer(10, 1e-4, cfg), params)
     flat = dict(zip(parameter_names(grads), jax.tree.leaves(grads)))
     # the action head's output bias shifts every logit alike, so its gradient is a sum of softmax
@@ -236,7 +240,8 @@ def test_finetune_killed_and_resumed(sample, uninterrupted, tmp_path):
     assert resumed.losses == {it: uninterrupted.losses[it] for it in resumed.losses}
     for a, b in zip(jax.tree.leaves(resumed.state), jax.tree.leaves(uninterrupted.state)):
         assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
-    _check_improved(sample, resumed, 1)
+    # bit-identical to the uninterrupted run, whose improvement test_finetune_improves_sr_on_one_device
+    # checks: evaluating the same parameters again would check nothing more
 
 
 def test_paper_config_wiring_on_a_data_dir_with_the_official_layout(tmp_path):

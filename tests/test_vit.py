@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from imaginejax.errors import CheckpointError
-from imaginejax.models.vit import (ViTConfig, import_timm_vit, import_transformers_vit, import_vit,
+from imaginejax.models.vit import (ViTConfig, import_transformers_vit, import_vit,
                                    infer_vit_config, init_vit, vit_cls_features, vit_forward_features)
 
 TINY = ViTConfig(image_size=32, patch_size=8, hidden_size=48, num_layers=2, num_heads=4, mlp_dim=96)
