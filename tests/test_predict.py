@@ -233,8 +233,9 @@ def hamt_ckpt(tmp_path_factory, world):
 
 @pytest.mark.slow   # a second model family's compile (~50 s)
 def test_hamt_imagine_predict_matches_the_task_rollout(hamt_ckpt, world, tmp_path):
-    """The command on an original-layout HAMT-Imagine file = the HamtTask's own argmax evaluation of the
-    parameters it was written from (the critic never applied)."""
+    """The command on an original-layout HAMT-Imagine file (continuous batching, the default) = the
+    HamtTask's own argmax evaluation of the parameters it was written from with static batching, the
+    original's schedule (the critic never applied): the same trajectories and metrics."""
     out = tmp_path / "hamt"
     assert _predict(hamt_ckpt, world, out, "--devices", "1") == 0
     traj = _read(out / f"trajectories_{SPLIT}.json")
@@ -243,7 +244,8 @@ def test_hamt_imagine_predict_matches_the_task_rollout(hamt_ckpt, world, tmp_pat
     cfg = HT.tiny_hamt_config(world.feat_dim)
     task = HT.HamtTask.from_sample_world(world, cfg, splits=(SPLIT,))
     params = hamt_agent_params(cfg, 4)   # what hamt_ckpt wrote
-    want = task.predict(params, SPLIT)
+    want = task.predict(params, SPLIT, batching="static")
+    assert log["batching"] == "continuous"
     assert sorted(traj, key=lambda r: r["instr_id"]) == sorted(want, key=lambda r: r["instr_id"])
     _assert_same_metrics(_read(out / f"metrics_{SPLIT}.json"), task.score(want, SPLIT)[0])
 

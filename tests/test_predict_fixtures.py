@@ -113,10 +113,12 @@ def test_hamt_tiny_load_agent_gives_the_fixture_model(hamt):
     assert hamt["agent"].config == config
 
 
-@pytest.mark.parametrize("devices,per_device", CASES)
-def test_hamt_tiny_predict_reproduces_the_argmax_run(hamt, devices, per_device):
+# continuous batching with 2 slots for 3 episodes (the third takes the first free slot) and on 4 devices;
+# static batching (the original's schedule) on one device
+@pytest.mark.parametrize("devices,per_device,batching", [(1, 2, "continuous"), (4, 1, "continuous"), (1, 3, "static")])
+def test_hamt_tiny_predict_reproduces_the_argmax_run(hamt, devices, per_device, batching):
     records, stats = hamt["task"].predict(hamt["agent"].params, SPLIT, "normal", mesh=parallel.data_mesh(devices),
-                                          per_device_batch=per_device, with_stats=True)
+                                          per_device_batch=per_device, with_stats=True, batching=batching)
     _check_stats(stats, devices, per_device)
     assert [r["instr_id"] for r in records] == hamt["ids"] == [r["instr_id"] for r in hamt["recorded"]]
     # HAMT's format: [viewpoint, heading, elevation] per step, the start at the snapped heading

@@ -40,6 +40,7 @@ import imaginejax
 from imaginejax.agents import batching as BT
 from imaginejax.data import segmentation as SEG
 from imaginejax.agents import hamt_agent as H
+from imaginejax.agents.continuous import HamtContinuousArgmax
 from imaginejax.agents.duet_agent import check_token_ids
 from imaginejax.checkpoint import tree_to_numpy
 from imaginejax.checkpoints_convert.hamt import export_hamt_checkpoint, import_hamt_checkpoint
@@ -51,7 +52,7 @@ from imaginejax.errors import CheckpointError, ConfigError
 from imaginejax.eval.evaluator import R2REvaluator
 from imaginejax.models import hamt
 from imaginejax.optim.three_stage import ThreeStageConfig
-from imaginejax.train.duet_task import IMAGINATION_MODES, goal_only, wrong_imaginations
+from imaginejax.train.duet_task import BATCHING, IMAGINATION_MODES, goal_only, wrong_imaginations
 from imaginejax.train.evaluation import first_episodes, has_ground_truth, predict_episodes, reads_flags, score_records
 from imaginejax.train.loop import BucketedBatches, initial_params
 
@@ -338,24 +339,30 @@ class HamtTask:
 
     def predict(self, params, split: str, imaginations: str = "normal", *, mesh=None,
                 per_device_batch: int | None = None, progress: bool = False, with_stats: bool = False,
-                batching: str = "static"):
+                batching: str = "continuous"):
         """Argmax rollouts of ``split`` -> HAMT-format records, data-parallel over ``mesh``
         (train/evaluation.py). ``params``: the agent tree (VLN-BERT + 'critic') or the VLN-BERT params
         alone; the critic is never applied here (a checkpoint's critic need not even fit the model).
-        batching: 'static' only (one rollout per batch; continuous batching is DUET's for now)."""
-        if batching != "static":
-            raise ConfigError(f"batching {batching!r}: HAMT predicts with static batching only (continuous "
-                              "batching is implemented for DUET)")
+        batching: 'continuous' (a finished episode's slot takes the next episode: agents/continuous.py)
+        or 'static' (one rollout per batch, until its longest episode stops, as the original)."""
+        if batching not in BATCHING:
+            raise ConfigError(f"batching must be one of {BATCHING}, got {batching!r}")
         eps, make_batch, rollout, where = self.argmax_pass(split, imaginations)
+        agent_config = self.agent_for(imaginations)
 
         def decode(out, meta):
             H.check_output(out, meta, where=where)
             return H.predictions(out, self.world, meta)
 
+        def continuous(p, batches, env, place, context_width):
+            runner = HamtContinuousArgmax(env=env, model_config=self.model_config, agent_config=agent_config,
+                                          place=place)
+            return runner.run(p, batches, context_width)
+
         records, stats = predict_episodes(
             eps, self.buckets, make_batch=make_batch, rollout=rollout, decode=decode,
             params=self.vln_bert(params), device_inputs=self.env, mesh=mesh, per_device_batch=per_device_batch,
-            progress=progress, desc=f"predict {split}")
+            progress=progress, desc=f"predict {split}", continuous=continuous if batching == "continuous" else None)
         return (records, stats) if with_stats else records
 
     @staticmethod

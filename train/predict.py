@@ -28,8 +28,8 @@ OUTDIR/per_episode_SPLIT.json (as `imaginejax evaluate --per-episode`), for a sp
 (test) OUTDIR/submission_SPLIT.json in leaderboard format, validated as `imaginejax submission validate`
 does, and OUTDIR/predict_log.json (checkpoint, data, timing: wall, compile, episodes/s). The data are
 checked (`imaginejax data check`) before anything is compiled. The split's episodes are sharded over
-every device (--devices N for the first N): global batch = --batch-size x devices. DUET runs them with
-continuous batching (imaginejax/agents/continuous.py: the batch is a pool of slots, and a slot whose
+every device (--devices N for the first N): global batch = --batch-size x devices. DUET and HAMT run them
+with continuous batching (imaginejax/agents/continuous.py: the batch is a pool of slots, and a slot whose
 episode stopped takes the next one, so no step is spent on stopped episodes; the trajectories are those
 of --batching static, the original's schedule).
 """
@@ -87,10 +87,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "imaginations, none for one without)")
     p.add_argument("--batch-size", type=int, default=8, help="episodes per device and batch")
     p.add_argument("--devices", type=int, default=None, help="use the first N devices (default: all)")
-    p.add_argument("--batching", choices=("continuous", "static"), default=None,
-                   help="continuous: a finished episode's slot takes the next episode at once (DUET; the "
-                        "same trajectories, fewer steps); static: one rollout per batch until its longest "
-                        "episode stops, as the original (default: continuous for DUET, static for HAMT)")
+    p.add_argument("--batching", choices=("continuous", "static"), default="continuous",
+                   help="continuous: a finished episode's slot takes the next episode at once (the same "
+                        "trajectories, fewer steps); static: one rollout per batch until its longest "
+                        "episode stops, as the original (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seed of the 'wrong' imaginations' derangement")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--overwrite", action="store_true",
@@ -313,9 +313,8 @@ def _predict(args, agent, data, mode, out, files, t_start) -> int:
     task = build_task(agent, data, batch_size=args.batch_size, seed=args.seed, start_heading=args.start_heading,
                       candidate_order=args.candidate_order, max_action_len=args.max_action_len)
     mesh = parallel.data_mesh(args.devices)
-    batching = {} if args.batching is None else {"batching": args.batching}
     records, stats = task.predict(agent.params, args.split, mode, mesh=mesh, per_device_batch=args.batch_size,
-                                  progress=not args.no_progress, with_stats=True, **batching)
+                                  progress=not args.no_progress, with_stats=True, batching=args.batching)
     main_process = parallel.jax.process_index() == 0
     written = {}
     summary = None
@@ -345,7 +344,7 @@ def _predict(args, agent, data, mode, out, files, t_start) -> int:
                 "checkpoint": {"path": str(args.checkpoint), "family": agent.family, "model": agent.model,
                                "iteration": agent.iteration, "source": agent.source},
                 "data": dataclasses.asdict(data), "imaginations_mode": mode, "split": args.split,
-                "batching": args.batching or ("static" if agent.model == "hamt" else "continuous"),
+                "batching": args.batching,
                 "batch_size": args.batch_size, **stats.as_dict(),
                 "total_wall_s": round(time.perf_counter() - t_start, 3),
                 "machine": {"host": platform.node(), "backend": parallel.jax.default_backend(),

@@ -1,9 +1,17 @@
-"""Continuous batching of DUET-Imagine's argmax rollouts: a finished episode's slot takes the next episode
-at once, so no step is spent on episodes that have already stopped.
+"""Continuous batching of argmax rollouts (DUET-Imagine and HAMT-Imagine): a finished episode's slot takes
+the next episode at once, so no step is spent on episodes that have already stopped.
 
     runner = ContinuousArgmax(env=env, model_config=config, agent_config=agent)   # compile_config=...
     for meta, output in runner.run(params, batches):   # batches: (AgentBatch, BatchMeta) of one shape
         records += duet_agent.predictions(output, world, meta)
+    runner = HamtContinuousArgmax(env=hamt_env, model_config=hamt_config, agent_config=hamt_agent)
+    for meta, output in runner.run(vln_bert_params, batches):
+        records += hamt_agent.predictions(output, world, meta)
+
+The schedule (``SlotPool``) is the same for both models; each model gives its own begin (once per
+episode), step (one step of every slot, each at its own step index) and the decoding of a finished
+slot's outputs. HAMT's language stream changes at every step (its cross-modal layers update the text
+too), so its contexts are never padded to a common width: one pool per run of same-shape batches.
 
 Why: a batched rollout (``duet_agent.rollout``) runs until the longest episode of its batch stops, as
 the original does; an episode takes 1 to 15 decisions (on the full-scale synthetic val_unseen a random
@@ -43,6 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from imaginejax.agents import duet_agent as A
+from imaginejax.agents import hamt_agent as H
 from imaginejax.agents.batching import AgentBatch, BatchMeta
 from imaginejax.errors import ConfigError
 from imaginejax.models import duet, layers
@@ -121,49 +130,61 @@ class _Episode:
 
     batch_meta: BatchMeta
     row: int                     # its row in the batch it was begun in
-    move_ids: list = dataclasses.field(default_factory=list)
-    jump_ids: list = dataclasses.field(default_factory=list)
-    stop_ids: list = dataclasses.field(default_factory=list)
-    stop_og: list = dataclasses.field(default_factory=list)
-    active: list = dataclasses.field(default_factory=list)
+    steps: dict = dataclasses.field(default_factory=dict)   # step field -> list of per-step values
+
+    def meta(self) -> BatchMeta:
+        """The one-episode BatchMeta of this episode."""
+        m = self.batch_meta
+        return BatchMeta(instr_ids=(m.instr_ids[self.row],), scans=(m.scans[self.row],),
+                         start_vps=(m.start_vps[self.row],), text_len=m.text_len,
+                         num_imaginations=m.num_imaginations)
+
+    def padded(self, field: str, T: int, fill) -> np.ndarray:
+        """(T, 1, ...) the field's per-step values, padded with ``fill`` after the episode's last step."""
+        values = self.steps[field]
+        a = np.stack(values)[:, None]
+        return np.concatenate([a, np.full((T - len(values),) + a.shape[1:], fill, a.dtype)])
 
 
-class ContinuousArgmax:
-    """Argmax rollouts of many batches of one shape through a pool of ``batch_size`` slots; the step
-    program compiled as ``compile_config`` says (the encoders' widths, ``force_max_steps``)."""
+class SlotPool:
+    """The schedule of continuous batching, whatever the model: a pool of ``batch_size`` slots, each
+    episode at its own step; between two steps the slots whose episode ended take the next episodes.
 
-    def __init__(self, *, env: A.AgentEnv, model_config: duet.DuetConfig, agent_config: A.AgentConfig,
-                 place: Callable[[AgentBatch], AgentBatch] | None = None,
-                 compile_config: A.CompileConfig = A.CompileConfig()):
-        A._check_static(model_config, agent_config, "argmax", compile_config)
-        self.env, self.model_config, self.agent_config = env, model_config, agent_config
-        self.compile_config = compile_config
+    A model's runner gives: ``max_steps``; ``step_fields`` (the per-step outputs an episode keeps);
+    ``_check(batch)``; ``_begin(params, placed_batch, context_width, sharding) -> (ep, state)`` (device
+    pytrees whose leaves all have the slots first); ``_step(params, ep, state, t) -> (state, out)`` with
+    ``out`` holding ``step_fields`` and ``ended`` per slot; ``_finish(episode, out, slot) -> (meta, host
+    output)``; ``_pads_context()``."""
+
+    step_fields: tuple[str, ...] = ()
+    max_steps: int
+
+    def __init__(self, place: Callable[[AgentBatch], AgentBatch] | None = None):
         self.place = place or (lambda b: b)   # e.g. parallel.shard_batch over a mesh
 
-    def _kw(self):
-        return dict(env=self.env, model_config=self.model_config, agent_config=self.agent_config)
+    def _pads_context(self) -> bool:
+        return False
 
     def run(self, params, batches: Iterable[tuple[AgentBatch, BatchMeta]],
-            context_width: int | None = None) -> Iterator[tuple[BatchMeta, A.RolloutOutput]]:
-        """Yield (meta, output) per finished episode: a one-episode BatchMeta and a host RolloutOutput of
-        shape (T, 1, ...) holding what decoding needs (moves, jumps, stop node, predicted object, the
-        overflow / invalid flags); episodes come out in the order they finish.
+            context_width: int | None = None) -> Iterator[tuple[BatchMeta, object]]:
+        """Yield (meta, output) per finished episode: a one-episode BatchMeta and a host rollout output of
+        shape (T, 1, ...) holding what decoding needs; episodes come out in the order they finish.
 
         context_width: pad every context to this many text + imagination tokens (at least the widest
         batch's), so batches of different text buckets share one pool and its one step program. None, or
-        a model whose contexts cannot be padded (LAD fusion, visual concatenation: ``pads_context``):
-        one pool per run of consecutive batches of the same shapes."""
-        if context_width is not None and pads_context(self.model_config):
+        a model whose contexts cannot be padded (``_pads_context``): one pool per run of consecutive
+        batches of the same shapes."""
+        if context_width is not None and self._pads_context():
             yield from self._run_pool(params, iter(batches), context_width)
             return
         for _, same in itertools.groupby(batches, key=lambda bm: tuple(np.shape(x) for x in bm[0])):
             yield from self._run_pool(params, same, None)
 
     def _run_pool(self, params, batches: Iterator[tuple[AgentBatch, BatchMeta]],
-                  context_width: int | None) -> Iterator[tuple[BatchMeta, A.RolloutOutput]]:
+                  context_width: int | None) -> Iterator[tuple[BatchMeta, object]]:
         """:meth:`run` over one pool: batches of one shape, or with ``context_width`` of one shape apart
         from their text / imagination widths."""
-        T = self.agent_config.max_action_len
+        T = self.max_steps
         shape = None
 
         def shapes(batch):
@@ -178,16 +199,16 @@ class ContinuousArgmax:
                 batch, meta = next(batches)
             except StopIteration:
                 return None
-            A._check_reverie(self.env, batch, self.model_config)
+            self._check(batch)
             this = shapes(batch)
             if shape is not None and this != shape:
-                raise ConfigError("ContinuousArgmax.run: every batch of one pool must have the same shapes "
+                raise ConfigError(f"{type(self).__name__}.run: every batch of one pool must have the same shapes "
                                   f"apart from the padded text / imagination widths (first {shape}, now {this})")
             shape = this
             placed = self.place(batch)
             sharding = getattr(placed.txt_ids, "sharding", None)
             sharding = sharding if isinstance(sharding, jax.sharding.NamedSharding) else None
-            ep, state = _begin_jit(params, placed, context_width=context_width, sharding=sharding, **self._kw())
+            ep, state = self._begin(params, placed, context_width, sharding)
             # [device inputs, device state, rows not yet given a slot, meta]
             return [ep, state, list(range(meta.size)), meta]
 
@@ -218,37 +239,131 @@ class ContinuousArgmax:
                     queue = begin_next()
             if all(s is None for s in slots):
                 return
-            pool_state, out = _step_jit(params, pool_ep, pool_state, jnp.asarray(t), compile_config=self.compile_config,
-                                        **self._kw())
+            pool_state, out = self._step(params, pool_ep, pool_state, jnp.asarray(t))
             out = jax.tree.map(np.asarray, jax.device_get(out))
             for s, e in enumerate(slots):
                 if e is None:
                     continue
-                for k in ("move_ids", "jump_ids", "stop_ids", "stop_og", "active"):
-                    getattr(e, k).append(out[k][s])
+                for k in self.step_fields:
+                    e.steps.setdefault(k, []).append(out[k][s])
                 t[s] += 1
                 if out["ended"][s] or t[s] >= T:
-                    yield self._finish(e, out, s, T)
+                    yield self._finish(e, out, s)
                     slots[s] = None
 
-    @staticmethod
-    def _finish(e: _Episode, out: dict, s: int, T: int) -> tuple[BatchMeta, A.RolloutOutput]:
-        n = len(e.move_ids)
 
-        def steps(values, fill):
-            a = np.stack(values)[:, None]
-            pad = np.full((T - n,) + a.shape[1:], fill, a.dtype)
-            return np.concatenate([a, pad])
+class ContinuousArgmax(SlotPool):
+    """DUET-Imagine's argmax rollouts of many batches through a pool of ``batch_size`` slots; the step
+    program compiled as ``compile_config`` says (the encoders' widths, ``force_max_steps``)."""
 
-        m = e.batch_meta
-        meta = BatchMeta(instr_ids=(m.instr_ids[e.row],), scans=(m.scans[e.row],), start_vps=(m.start_vps[e.row],),
-                         text_len=m.text_len, num_imaginations=m.num_imaginations)
-        stop_ids, stop_og = steps(e.stop_ids, -1), steps(e.stop_og, -1)
+    step_fields = ("move_ids", "jump_ids", "stop_ids", "stop_og", "active")
+
+    def __init__(self, *, env: A.AgentEnv, model_config: duet.DuetConfig, agent_config: A.AgentConfig,
+                 place: Callable[[AgentBatch], AgentBatch] | None = None,
+                 compile_config: A.CompileConfig = A.CompileConfig()):
+        A._check_static(model_config, agent_config, "argmax", compile_config)
+        super().__init__(place)
+        self.env, self.model_config, self.agent_config = env, model_config, agent_config
+        self.compile_config = compile_config
+        self.max_steps = agent_config.max_action_len
+
+    def _kw(self):
+        return dict(env=self.env, model_config=self.model_config, agent_config=self.agent_config)
+
+    def _pads_context(self) -> bool:
+        return pads_context(self.model_config)
+
+    def _check(self, batch):
+        A._check_reverie(self.env, batch, self.model_config)
+
+    def _begin(self, params, batch, context_width, sharding):
+        return _begin_jit(params, batch, context_width=context_width, sharding=sharding, **self._kw())
+
+    def _step(self, params, ep, state, t):
+        return _step_jit(params, ep, state, t, compile_config=self.compile_config, **self._kw())
+
+    def _finish(self, e: _Episode, out: dict, s: int) -> tuple[BatchMeta, A.RolloutOutput]:
+        T = self.max_steps
+        stop_ids, stop_og = e.padded("stop_ids", T, -1), e.padded("stop_og", T, -1)
         output = A.RolloutOutput(
-            logits=None, targets=None, actions=None, active=steps(e.active, False), ce=None,
-            move_ids=steps(e.move_ids, -1), jump_ids=steps(e.jump_ids, -1), gmap_vp_ids=None,
+            logits=None, targets=None, actions=None, active=e.padded("active", T, False), ce=None,
+            move_ids=e.padded("move_ids", T, -1), jump_ids=e.padded("jump_ids", T, -1), gmap_vp_ids=None,
             final_node=out["node"][s:s + 1], stop_node=np.max(stop_ids, 0),
             overflow=out["overflow"][s:s + 1], plan_exceeded=np.zeros((1,), bool), invalid=out["invalid"][s:s + 1],
             obj_targets=None, og_ce=None, pred_objid=np.max(stop_og, 0),
             il_loss=None, og_loss=None, align_loss=None, contrastive_loss=None, loss=None)
-        return meta, output
+        return e.meta(), output
+
+
+# ------------------------------------------------------------------------------------- HAMT-Imagine
+
+H_ARGMAX = H.MODES.index("argmax")
+
+
+def _hamt_begin(params, batch, *, env, model_config, agent_config, sharding=None):
+    cfg = H._run_model_config(model_config, agent_config)
+    ep, state, _, starts = H.begin_episodes(params, batch, None, env=env, cfg=cfg, agent_config=agent_config)
+    ep = (ep, starts)   # the start node / view / turn travel with the slot, for decoding
+    if sharding is not None:   # as _begin: every per-slot leaf split over the batch's devices
+        B = batch.txt_ids.shape[0]
+        ep, state = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, sharding)
+                                 if x.ndim >= 1 and x.shape[0] == B else x, (ep, state))
+    return ep, state
+
+
+def _hamt_step(params, ep, state, t, *, env, model_config, agent_config):
+    cfg = H._run_model_config(model_config, agent_config)
+    episodes, (start_node, start_view, start_turn) = ep
+    B = t.shape[0]
+    # argmax without IL or RL: the key only feeds the unused sample; no replay
+    state, ys = H.navigation_step(params, episodes, state, t, jax.random.PRNGKey(0), jnp.full((B,), -1, jnp.int32),
+                                  H_ARGMAX, False, False, env=env, cfg=cfg, agent_config=agent_config, train=False,
+                                  with_rl=False)
+    out = {k: ys[k] for k in HamtContinuousArgmax.step_fields}
+    out.update(ended=state.env.ended, invalid=state.env.invalid, node=state.env.node, start_node=start_node,
+               start_view=start_view, start_turn=start_turn)
+    return state, out
+
+
+_hamt_begin_jit = jax.jit(_hamt_begin, static_argnames=("model_config", "agent_config", "sharding"))
+_hamt_step_jit = jax.jit(_hamt_step, static_argnames=("model_config", "agent_config"))
+
+
+class HamtContinuousArgmax(SlotPool):
+    """HAMT-Imagine's argmax rollouts (no critic) of many batches through a pool of ``batch_size``
+    slots: ``hamt_agent.begin_episodes`` once per episode, ``hamt_agent.navigation_step`` with one step
+    index per slot (its history position and teacher step), the same functions the batched rollout
+    scans, so an episode's trajectory does not depend on the schedule."""
+
+    step_fields = ("nodes", "view_index", "moved", "active")
+
+    def __init__(self, *, env: H.HamtEnv, model_config, agent_config: H.HamtAgentConfig,
+                 place: Callable[[AgentBatch], AgentBatch] | None = None):
+        H._check_static(model_config, agent_config, "argmax")
+        super().__init__(place)
+        self.env, self.model_config, self.agent_config = env, model_config, agent_config
+        self.max_steps = agent_config.max_action_len
+
+    def _kw(self):
+        return dict(env=self.env, model_config=self.model_config, agent_config=self.agent_config)
+
+    def _check(self, batch):
+        H._check_batch(batch, self.model_config, self.agent_config, None)
+
+    def _begin(self, params, batch, context_width, sharding):
+        return _hamt_begin_jit(params, batch, sharding=sharding, **self._kw())
+
+    def _step(self, params, ep, state, t):
+        return _hamt_step_jit(params, ep, state, t, **self._kw())
+
+    def _finish(self, e: _Episode, out: dict, s: int) -> tuple[BatchMeta, H.HamtRolloutOutput]:
+        T = self.max_steps
+        one = lambda k: out[k][s:s + 1]   # noqa: E731
+        no = np.zeros((1,), bool)
+        fields = dict.fromkeys(H.HamtRolloutOutput._fields)
+        fields.update(nodes=e.padded("nodes", T, one("node")[0]), view_index=e.padded("view_index", T, -1),
+                      moved=e.padded("moved", T, False), active=e.padded("active", T, False),
+                      start_node=one("start_node"), start_view=one("start_view"), start_turn=one("start_turn"),
+                      final_node=one("node"), ended=one("ended"), invalid=one("invalid"), target_missing=no,
+                      zero_move=no)
+        return e.meta(), H.HamtRolloutOutput(**fields)

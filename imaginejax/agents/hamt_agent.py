@@ -28,12 +28,18 @@ Public API (the train loop codes against it):
                               the alignment loss. ``params`` = agent_params(vln_bert, critic). Both
                               rollouts of a 'sample' iteration run as ONE vmapped program when the
                               two batches have the same shapes.
+  begin_episodes(params, batch, keys, *, env, cfg, agent_config) -> (HamtEpisodes, HamtStepState, align_loss, starts)
+  navigation_step(params, episodes, state, t, key, replay_t, mode_code, use_ml, train_rl, *, env, cfg,
+                  agent_config, train, with_rl) -> (state, step outputs)
+                              the two pieces a rollout is made of: once per episode, then one step of
+                              every episode (t shared by the batch, or one per episode: continuous
+                              batching, imaginejax/agents/continuous.py)
   trajectories(output, world, meta) / predictions(output, world, meta)   host-side decoding
   check_output(output, meta)  DataError for impossible moves, teacher targets off the candidates and
                               moves that do not change the distance to the goal (the original raises)
 
-One rollout = language + imagine + align once, the history [CLS], then ``lax.scan`` over
-``max_action_len`` steps of: observe_hamt -> visual pass (navigate; the critic state
+One rollout = language + imagine + align once, the history [CLS] (``begin_episodes``), then ``lax.scan``
+over ``max_action_len`` steps (``navigation_step``) of: observe_hamt -> visual pass (navigate; the critic state
 txt[:, 0] * hist[:, 0]) -> teacher target (``_teacher_action``: the candidate of gt_path[t + 1], STOP
 at the end of the ground-truth path, -100 once ended) -> action (teacher / argmax / categorical sample,
 or ``replay_actions``) -> the history token of the chosen action (position t, the action's angle
@@ -228,11 +234,12 @@ ATTENTION_FIELDS = {
 
 
 def teacher_targets(cands: E.Candidates, node, t, gt_path, gt_len, ended):
-    """``_teacher_action`` with ``_teacher_path_action(t)``: the teacher viewpoint is gt_path[t + 1]
+    """``_teacher_action`` with ``_teacher_path_action(t)`` (t: () or (B,)): the teacher viewpoint is gt_path[t + 1]
     (t < len - 1) or the current viewpoint; its candidate index, ncand (STOP) when it is the current
     viewpoint, -100 once ended. Returns (targets, missing): missing = the teacher viewpoint is neither
     a candidate nor the current viewpoint (the original asserts)."""
-    nxt = gt_path[:, jnp.minimum(t + 1, gt_path.shape[1] - 1)]
+    t = jnp.broadcast_to(t, node.shape)   # () shared by the batch, or (B,) one step per episode
+    nxt = jnp.take_along_axis(gt_path, jnp.minimum(t + 1, gt_path.shape[1] - 1)[:, None], 1)[:, 0]
     teacher_vp = jnp.where(t < gt_len - 1, nxt, node)
     hits = (cands.nodes == teacher_vp[:, None]) & cands.mask
     found = hits.any(-1)
@@ -410,31 +417,43 @@ _SKIPPED_FILL = {"logits": -jnp.inf, "targets": IGNORE_ID, "actions": 0, "env_ac
                  "attn_cand_nodes": -1}
 
 
-def _rollout(params, critic_params, batch: AgentBatch, rng, replay, mode_code, train_ml, use_ml, train_rl, *,
-             env: HamtEnv, model_config: hamt.HAMTConfig, agent_config: HamtAgentConfig,
-             train: bool, attention: bool = False) -> HamtRolloutOutput:
-    """The rollout with the mode (index into MODES), the IL weight, IL on/off and RL on/off as traced
-    scalars. The RL machinery exists when critic_params is not None (static: the pytree structure).
-    attention (static): the output's ``attention`` holds ``ATTENTION_FIELDS`` (None without)."""
-    with_rl = critic_params is not None
-    cfg = _run_model_config(model_config, agent_config)
-    W, view_feats = env.world, env.view_feats
+class HamtEpisodes(NamedTuple):
+    """What a rollout computes once per episode and every step reads: the language output, the aligned
+    imaginations (None without) and the episode's geometry. Every leaf has the batch as its first axis."""
+
+    txt: jax.Array                  # (B, L, H) language output
+    txt_masks: jax.Array            # (B, L) bool
+    imag: jax.Array | None          # (B, K, H) aligned imagination tokens
+    imag_masks: jax.Array | None    # (B, K) bool
+    scan: jax.Array                 # (B,) int32
+    gt_path: jax.Array              # (B, P) int32
+    gt_len: jax.Array               # (B,) int32
+    goal: jax.Array                 # (B,) int32 goal node
+
+
+class HamtStepState(NamedTuple):
+    """What changes from step to step; every leaf has the batch as its first axis."""
+
+    env: E.State
+    history: jax.Array      # (B, T + 1, H) [CLS, h_0, ...]
+    hist_lens: jax.Array    # (B,) int32
+    last_dist: jax.Array    # (B,) reward shaping: the distance to the goal before the step
+    last_ndtw: jax.Array    # (B,) and the nDTW of the trajectory so far
+    dtw_row: jax.Array      # (B, P + 1) the DTW row of the trajectory so far
+    missing: jax.Array      # (B,) bool a teacher target was off the candidates (IL)
+    zero_move: jax.Array    # (B,) bool a move did not change the distance (RL)
+
+
+def begin_episodes(params, batch: AgentBatch, keys, *, env: HamtEnv, cfg: hamt.HAMTConfig,
+                   agent_config: HamtAgentConfig):
+    """Once per episode: language, imaginations + alignment, the history [CLS], the reset environment.
+    keys: (r_lang, r_imag, r_align, r_cls) dropout keys, or None (evaluation). Returns (HamtEpisodes,
+    HamtStepState, align_loss, (start_node, start_view, start_turn))."""
+    r_lang, r_imag, r_align, r_cls = (None,) * 4 if keys is None else keys
+    W = env.world
     T = agent_config.max_action_len
-    A = cfg.angle_feat_size
-    is_teacher, is_argmax = mode_code == 0, mode_code == 1
     item_mask, scan, gt_path, gt_len, goal = episode_geometry(batch)
     B = item_mask.shape[0]
-
-    keys = jax.random.split(rng, 8)
-    r_lang, r_imag, r_align, r_cls, r_critic, r_last_critic, r_steps, _ = keys
-    if not train:
-        r_lang = r_imag = r_align = r_cls = r_critic = r_last_critic = None
-    # With RL the scan runs one extra iteration T whose visual pass is the bootstrap's last_h (one copy
-    # of the model in the program); that iteration takes no action and changes nothing.
-    n_iter = T + 1 if with_rl else T
-    step_keys = jax.random.split(r_steps, n_iter)
-
-    # ---- once per episode: language, imaginations, alignment, history [CLS]
     txt_masks = jnp.asarray(batch.txt_masks, bool)
     txt = hamt.encode_language(params, jnp.asarray(batch.txt_ids, jnp.int32), txt_masks, config=cfg, rng=r_lang)
     align_loss = jnp.zeros((), txt.dtype)
@@ -453,87 +472,137 @@ def _rollout(params, critic_params, batch: AgentBatch, rng, replay, mode_code, t
 
     st = E.reset(W, scan, jnp.asarray(batch.start, jnp.int32), jnp.asarray(batch.heading, jnp.float32))
     st = st._replace(ended=~item_mask)
-    start_node, start_view = st.node, st.view_index
     start_turn = E.start_angles(st, batch.heading, agent_config.start_heading)[0] - E.camera_angles(st)[0]
 
     # reward shaping state: distance to the goal and the DTW row of the trajectory so far
     P = gt_path.shape[1]
     dtw0 = jnp.concatenate([jnp.zeros((B, 1)), jnp.full((B, P), jnp.inf)], 1).astype(jnp.float32)
     dtw_row = _dtw_row(dtw0, _dtw_cost(W, scan, st.node, gt_path))
-    last_dist = W.distances[scan, st.node, goal]
-    last_ndtw = _ndtw(dtw_row, gt_len, agent_config.ndtw_threshold)
+    state = HamtStepState(env=st, history=history, hist_lens=hist_lens, last_dist=W.distances[scan, st.node, goal],
+                          last_ndtw=_ndtw(dtw_row, gt_len, agent_config.ndtw_threshold), dtw_row=dtw_row,
+                          missing=jnp.zeros((B,), bool), zero_move=jnp.zeros((B,), bool))
+    ep = HamtEpisodes(txt=txt, txt_masks=txt_masks, imag=imag, imag_masks=imag_masks, scan=scan, gt_path=gt_path,
+                      gt_len=gt_len, goal=goal)
+    return ep, state, align_loss, (st.node, st.view_index, start_turn)
 
-    def visual(history, hist_lens, o, key):
-        return hamt.navigate(params, txt, txt_masks, history, hist_lens, o.ob_img_feats, o.ob_ang_feats,
-                             o.ob_nav_types, o.ob_masks, imag, imag_masks, config=cfg, rng=key,
-                             return_attention=attention)
+
+def _per_item(flag, leaf):
+    """A (B,) flag broadcast against a (B, ...) leaf."""
+    return flag.reshape(flag.shape + (1,) * (leaf.ndim - 1))
+
+
+def navigation_step(params, ep: HamtEpisodes, state: HamtStepState, t, key, replay_t, mode_code, use_ml, train_rl, *,
+                    env: HamtEnv, cfg: hamt.HAMTConfig, agent_config: HamtAgentConfig, train: bool,
+                    with_rl: bool, attention: bool = False):
+    """One step of every episode: observe -> visual pass -> teacher target -> action -> history token ->
+    move -> (with_rl) reward. t: the step, () shared by the batch or (B,) one per episode (continuous
+    batching); t == max_action_len is the extra RL iteration (visual pass only, nothing changes).
+    key: the step's PRNG key (sampling; dropout when train). Returns (state, per-step outputs)."""
+    W, view_feats = env.world, env.view_feats
+    T = agent_config.max_action_len
+    st, history, hist_lens = state.env, state.history, state.hist_lens
+    B = hist_lens.shape[0]
+    t = jnp.broadcast_to(jnp.asarray(t, jnp.int32), (B,))
+    is_teacher, is_argmax = mode_code == 0, mode_code == 1
+    k_nav, k_hist, k_sample = jax.random.split(key, 3)
+    if not train:
+        k_nav = k_hist = None
+    bootstrap = t == T  # the extra RL iteration: visual pass only
+    lens_before = hist_lens
+    ended = st.ended | bootstrap
+    o = E.observe_hamt(W, view_feats, st, cfg.angle_feat_size)
+    out = hamt.navigate(params, ep.txt, ep.txt_masks, history, hist_lens, o.ob_img_feats, o.ob_ang_feats,
+                        o.ob_nav_types, o.ob_masks, ep.imag, ep.imag_masks, config=cfg, rng=k_nav,
+                        return_attention=attention)
+    logits = out["act_logits"]
+    targets, miss = teacher_targets(o.candidates, st.node, t, ep.gt_path, ep.gt_len, ended)
+    missing = state.missing | (miss & use_ml)
+    ce = cross_entropy_sum(logits, targets)
+
+    frozen = jax.lax.stop_gradient(logits)
+    greedy = jnp.argmax(frozen, -1).astype(jnp.int32)
+    sampled = jax.random.categorical(k_sample, frozen, -1).astype(jnp.int32)
+    sampled = jnp.where(replay_t >= 0, replay_t, sampled)
+    actions = jnp.where(is_teacher, targets, jnp.where(is_argmax, greedy, sampled))
+    count = o.candidates.count
+    env_a = jnp.where((actions == count) | (actions == IGNORE_ID) | ended, -1, actions)
+
+    # the history token of step t: the view faced, the chosen candidate's angle (zeros for STOP)
+    slot = jnp.clip(env_a, 0, o.cand_ang_feats.shape[1] - 1)
+    act_ang = jnp.take_along_axis(o.cand_ang_feats, slot[:, None, None], 1)[:, 0]
+    act_ang = jnp.where((env_a >= 0)[:, None], act_ang, 0.0)
+    position = jnp.minimum(t, T - 1)
+    token = hamt.embed_history_step(params, o.hist_img_feats, act_ang, o.pano_img_feats, o.pano_ang_feats,
+                                    position, config=cfg, rng=k_hist)
+    # the token goes to history slot position + 1 of its own episode
+    at = jnp.arange(history.shape[1])[None, :] == (position + 1)[:, None]
+    updated = jnp.where(at[:, :, None], token[:, None], history)
+    history = jnp.where(_per_item(bootstrap, history), history, updated)
+    hist_lens = hist_lens + (~ended).astype(jnp.int32)  # the stop step's token is counted
+
+    new = E.step(W, st, env_a)
+    new = jax.tree.map(lambda a, b: jnp.where(_per_item(bootstrap, a), a, b), st, new)
+    moved = new.node != st.node
+    stop = env_a < 0
+
+    ys = {"logits": logits, "targets": targets, "actions": actions, "env_actions": env_a,
+          "active": ~ended, "step_hist_lens": lens_before, "ce": ce,
+          "states": out["states"], "nodes": new.node,
+          "view_index": new.view_index, "moved": moved}
+    if attention:
+        ys.update(attn_visn_to_lang=out["attention"]["visn_to_lang"],
+                  attn_lang_to_visn=out["attention"]["lang_to_visn"], attn_ob_masks=o.ob_masks,
+                  attn_cand_nodes=jnp.where(o.candidates.mask, o.candidates.nodes, -1),
+                  attn_cand_count=o.candidates.count)
+    last_dist, last_ndtw, dtw_row, zero_move = state.last_dist, state.last_ndtw, state.dtw_row, state.zero_move
+    if with_rl:
+        dtw_row = jnp.where(moved[:, None], _dtw_row(dtw_row, _dtw_cost(W, ep.scan, new.node, ep.gt_path)), dtw_row)
+        dist = W.distances[ep.scan, new.node, ep.goal]
+        ndtw = _ndtw(dtw_row, ep.gt_len, agent_config.ndtw_threshold)
+        reward, zero = step_rewards(dist, last_dist, ndtw, last_ndtw, stop, ended, agent_config.success_distance)
+        zero_move = zero_move | (zero & train_rl)
+        probs, logp_all = categorical_log_probs(logits)
+        logp = jnp.take_along_axis(logp_all, jnp.clip(actions, 0)[:, None], 1)[:, 0]
+        ent = categorical_entropy(probs, logp_all)
+        # masks are 0 unless RL is on: the A2C terms are then exactly 0, with zero gradient
+        ys.update(rewards=reward * train_rl, masks=(~ended & train_rl).astype(jnp.float32), log_probs=logp,
+                  entropy=ent)
+        last_dist, last_ndtw = dist, ndtw
+    state = HamtStepState(env=new, history=history, hist_lens=hist_lens, last_dist=last_dist, last_ndtw=last_ndtw,
+                          dtw_row=dtw_row, missing=missing, zero_move=zero_move)
+    return state, ys
+
+
+def _rollout(params, critic_params, batch: AgentBatch, rng, replay, mode_code, train_ml, use_ml, train_rl, *,
+             env: HamtEnv, model_config: hamt.HAMTConfig, agent_config: HamtAgentConfig,
+             train: bool, attention: bool = False) -> HamtRolloutOutput:
+    """The rollout with the mode (index into MODES), the IL weight, IL on/off and RL on/off as traced
+    scalars: ``begin_episodes``, then ``navigation_step`` scanned over the steps, then (RL) A2C. The RL
+    machinery exists when critic_params is not None (static: the pytree structure).
+    attention (static): the output's ``attention`` holds ``ATTENTION_FIELDS`` (None without)."""
+    with_rl = critic_params is not None
+    cfg = _run_model_config(model_config, agent_config)
+    T = agent_config.max_action_len
+    item_mask = jnp.asarray(batch.item_mask, bool)
+    B = item_mask.shape[0]
+
+    keys = jax.random.split(rng, 8)
+    r_lang, r_imag, r_align, r_cls, r_critic, r_last_critic, r_steps, _ = keys
+    if not train:
+        r_critic = r_last_critic = None
+    # With RL the scan runs one extra iteration T whose visual pass is the bootstrap's last_h (one copy
+    # of the model in the program); that iteration takes no action and changes nothing.
+    n_iter = T + 1 if with_rl else T
+    step_keys = jax.random.split(r_steps, n_iter)
+    ep, carry, align_loss, (start_node, start_view, start_turn) = begin_episodes(
+        params, batch, (r_lang, r_imag, r_align, r_cls) if train else None, env=env, cfg=cfg,
+        agent_config=agent_config)
 
     def step(carry, xs):
-        st, history, hist_lens, last_dist, last_ndtw, dtw_row, missing, zero_move = carry
         t, key, replay_t = xs
-        k_nav, k_hist, k_sample = jax.random.split(key, 3)
-        if not train:
-            k_nav = k_hist = None
-        bootstrap = t == T  # the extra RL iteration: visual pass only
-        lens_before = hist_lens
-        ended = st.ended | bootstrap
-        o = E.observe_hamt(W, view_feats, st, A)
-        out = visual(history, hist_lens, o, k_nav)
-        logits = out["act_logits"]
-        targets, miss = teacher_targets(o.candidates, st.node, t, gt_path, gt_len, ended)
-        missing = missing | (miss & use_ml)
-        ce = cross_entropy_sum(logits, targets)
+        return navigation_step(params, ep, carry, t, key, replay_t, mode_code, use_ml, train_rl, env=env, cfg=cfg,
+                               agent_config=agent_config, train=train, with_rl=with_rl, attention=attention)
 
-        frozen = jax.lax.stop_gradient(logits)
-        greedy = jnp.argmax(frozen, -1).astype(jnp.int32)
-        sampled = jax.random.categorical(k_sample, frozen, -1).astype(jnp.int32)
-        sampled = jnp.where(replay_t >= 0, replay_t, sampled)
-        actions = jnp.where(is_teacher, targets, jnp.where(is_argmax, greedy, sampled))
-        count = o.candidates.count
-        env_a = jnp.where((actions == count) | (actions == IGNORE_ID) | ended, -1, actions)
-
-        # the history token of step t: the view faced, the chosen candidate's angle (zeros for STOP)
-        slot = jnp.clip(env_a, 0, o.cand_ang_feats.shape[1] - 1)
-        act_ang = jnp.take_along_axis(o.cand_ang_feats, slot[:, None, None], 1)[:, 0]
-        act_ang = jnp.where((env_a >= 0)[:, None], act_ang, 0.0)
-        token = hamt.embed_history_step(params, o.hist_img_feats, act_ang, o.pano_img_feats, o.pano_ang_feats,
-                                        jnp.minimum(t, T - 1), config=cfg, rng=k_hist)
-        updated = jax.lax.dynamic_update_slice_in_dim(history, token[:, None], jnp.minimum(t, T - 1) + 1, axis=1)
-        history = jnp.where(bootstrap, history, updated)
-        hist_lens = hist_lens + (~ended).astype(jnp.int32)  # the stop step's token is counted
-
-        new = E.step(W, st, env_a)
-        new = jax.tree.map(lambda a, b: jnp.where(bootstrap, a, b), st, new)
-        moved = new.node != st.node
-        stop = env_a < 0
-
-        ys = {"logits": logits, "targets": targets, "actions": actions, "env_actions": env_a,
-              "active": ~ended, "step_hist_lens": lens_before, "ce": ce,
-              "states": out["states"], "nodes": new.node,
-              "view_index": new.view_index, "moved": moved}
-        if attention:
-            ys.update(attn_visn_to_lang=out["attention"]["visn_to_lang"],
-                      attn_lang_to_visn=out["attention"]["lang_to_visn"], attn_ob_masks=o.ob_masks,
-                      attn_cand_nodes=jnp.where(o.candidates.mask, o.candidates.nodes, -1),
-                      attn_cand_count=o.candidates.count)
-        if with_rl:
-            dtw_row = jnp.where(moved[:, None], _dtw_row(dtw_row, _dtw_cost(W, scan, new.node, gt_path)), dtw_row)
-            dist = W.distances[scan, new.node, goal]
-            ndtw = _ndtw(dtw_row, gt_len, agent_config.ndtw_threshold)
-            reward, zero = step_rewards(dist, last_dist, ndtw, last_ndtw, stop, ended,
-                                        agent_config.success_distance)
-            zero_move = zero_move | (zero & train_rl)
-            probs, logp_all = categorical_log_probs(logits)
-            logp = jnp.take_along_axis(logp_all, jnp.clip(actions, 0)[:, None], 1)[:, 0]
-            ent = categorical_entropy(probs, logp_all)
-            # masks are 0 unless RL is on: the A2C terms are then exactly 0, with zero gradient
-            ys.update(rewards=reward * train_rl, masks=(~ended & train_rl).astype(jnp.float32), log_probs=logp,
-                      entropy=ent)
-            last_dist, last_ndtw = dist, ndtw
-        carry = (new, history, hist_lens, last_dist, last_ndtw, dtw_row, missing, zero_move)
-        return carry, ys
-
-    carry = (st, history, hist_lens, last_dist, last_ndtw, dtw_row, jnp.zeros((B,), bool), jnp.zeros((B,), bool))
     if with_rl:
         replay = jnp.concatenate([replay, jnp.full((1, B), -1, jnp.int32)], 0)
     xs = (jnp.arange(n_iter, dtype=jnp.int32), step_keys, replay)
@@ -548,20 +617,20 @@ def _rollout(params, critic_params, batch: AgentBatch, rng, replay, mode_code, t
         ys_shape = jax.eval_shape(step, carry, jax.tree.map(lambda x: x[0], xs))[1]
 
         def skip(carry, _):
-            st_, _, hist_lens_ = carry[:3]
             ys = {k: jnp.full(v.shape, _SKIPPED_FILL.get(k, 0), v.dtype) for k, v in ys_shape.items()}
-            ys.update(nodes=st_.node, view_index=st_.view_index, step_hist_lens=hist_lens_)
+            ys.update(nodes=carry.env.node, view_index=carry.env.view_index, step_hist_lens=carry.hist_lens)
             return carry, ys
 
         def step_fn(carry, x):
-            return jax.lax.cond(across_batch_any(~carry[0].ended), step, skip, carry, x)
-    (st, history, hist_lens, _, _, _, missing, zero_move), ys = jax.lax.scan(step_fn, carry, xs)
+            return jax.lax.cond(across_batch_any(~carry.env.ended), step, skip, carry, x)
+    final, ys = jax.lax.scan(step_fn, carry, xs)
+    st, history, hist_lens, missing, zero_move = final.env, final.history, final.hist_lens, final.missing, final.zero_move
     last_h = ys["states"][T] if with_rl else None
     ys = jax.tree.map(lambda x: x[:T], ys)
     attn = None
     if attention:
         attn = {k[len("attn_"):]: ys.pop(k) for k in list(ys) if k.startswith("attn_")}
-        attn.update(txt_embeds=txt, txt_masks=txt_masks, imagine_embeds=imag, imagine_masks=imag_masks)
+        attn.update(txt_embeds=ep.txt, txt_masks=ep.txt_masks, imagine_embeds=ep.imag, imagine_masks=ep.imag_masks)
 
     n_items = jnp.maximum(jnp.sum(item_mask), 1).astype(jnp.float32)
     il_loss = jnp.where(use_ml, jnp.sum(ys["ce"]) * train_ml / n_items, 0.0)
