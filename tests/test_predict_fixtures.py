@@ -114,8 +114,10 @@ def test_hamt_tiny_load_agent_gives_the_fixture_model(hamt):
 
 
 # continuous batching with 2 slots for 3 episodes (the third takes the first free slot) and on 4 devices;
-# static batching (the original's schedule) on one device
-@pytest.mark.parametrize("devices,per_device,batching", [(1, 2, "continuous"), (4, 1, "continuous"), (1, 3, "static")])
+# static batching (the original's schedule) on one device (slow, as tests/test_predict.py's comparison of
+# the two schedules on the sample world)
+@pytest.mark.parametrize("devices,per_device,batching", [
+    (1, 2, "continuous"), (4, 1, "continuous"), pytest.param(1, 3, "static", marks=pytest.mark.slow)])
 def test_hamt_tiny_predict_reproduces_the_argmax_run(hamt, devices, per_device, batching):
     records, stats = hamt["task"].predict(hamt["agent"].params, SPLIT, "normal", mesh=parallel.data_mesh(devices),
                                           per_device_batch=per_device, with_stats=True, batching=batching)
