@@ -30,7 +30,7 @@ step program serves a whole split (one compile instead of one per text bucket). 
 zero key / value under the additive mask's -10000, whose softmax weight is exactly 0, as for the padding
 a bucket already has; only the summation order of the cross-attentions may differ, in the last bits.
 Padding applies to the paper's model (imaginations concatenated to the text); with LAD fusion or
-imaginations in the visual streams each run of same-shape batches gets its own pool. The runner is where
+imaginations in the visual streams each run of same-shape batches gets its own pool. DUET's runner is where
 the step's compilation is chosen (``duet_agent.CompileConfig``, as ``jit_rollout`` chooses it for a
 batched rollout): the bucketed encoders (``map_buckets`` / ``view_buckets``) choose their widths from
 the pool's current slots instead of a fixed batch, as they choose them from a batch in the batched
