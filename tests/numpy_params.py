@@ -14,22 +14,9 @@ def table_params(table, seed: int) -> dict:
     """The params pytree of ``table`` (a model's ``param_table(config)``), float32 numpy leaves."""
     rng = np.random.default_rng(seed)
 
-    def leaf(row):
-        shape, init = row.param_shape, row.init
-        if init.kind == "zeros":
-            return np.zeros(shape, np.float32)
-        if init.kind == "ones":
-            return np.ones(shape, np.float32)
-        if init.kind == "normal":
-            x = init.scale * rng.standard_normal(shape)
-        elif init.kind == "uniform":
-            x = rng.uniform(-init.scale, init.scale, shape)
-        else:
-            raise ValueError(f"{row.name}: unknown init {init.kind!r}")
-        x = x.astype(np.float32)
-        for r in init.zero_rows:
-            x[r] = 0.0
-        return x
+    def leaf(row):   # the table's init (param_table.draw_tensor) with numpy's samplers
+        return PT.draw_tensor(row, rng.standard_normal, lambda shape, low, high: rng.uniform(low, high, shape),
+                              np, np.float32)
 
     PT.check_table(table)
     return PT.build_tree(table, leaf)

@@ -91,20 +91,23 @@ def _begin(params, batch, *, env, model_config, agent_config, context_width=None
                                     agent_config=agent_config, train=False)
     if context_width is not None:
         ep = ep._replace(ctx=pad_context(ep.ctx, context_width))
-    if sharding is not None:
-        # every per-slot leaf split over the batch's devices, as ``_step`` returns them: otherwise the
-        # leaves begun from constants (an empty GraphMap) come out replicated and the first step call
-        # compiles a second program for that input sharding
-        B = batch.txt_ids.shape[0]
-        ep, state = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, sharding)
-                                 if x.ndim >= 1 and x.shape[0] == B else x, (ep, state))
-    return ep, state
+    return _split_over_slots((ep, state), batch.txt_ids.shape[0], sharding)
+
+
+def _split_over_slots(tree, slots: int, sharding):
+    """Every per-slot leaf of a begun pool split over the batch's devices (``sharding``; None: as it is),
+    as the step returns them: otherwise the leaves begun from constants (an empty GraphMap, a fresh
+    history) come out replicated and the first step call compiles a second program for that sharding."""
+    if sharding is None:
+        return tree
+    return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, sharding)
+                        if x.ndim >= 1 and x.shape[0] == slots else x, tree)
 
 
 def _step(params, ep, state, t, *, env, model_config, agent_config, compile_config=A.CompileConfig()):
     state, ys = A.navigation_step(params, ep, state, t, None, ARGMAX, env=env, model_config=model_config,
                                   agent_config=agent_config, train=False, compile_config=compile_config)
-    out = {k: ys[k] for k in ("move_ids", "jump_ids", "stop_ids", "stop_og", "active")}
+    out = {k: ys[k] for k in ContinuousArgmax.step_fields}
     out.update(ended=state.env.ended, overflow=state.graph_map.overflow, invalid=state.env.invalid,
                node=state.env.node)
     return state, out
@@ -304,11 +307,7 @@ def _hamt_begin(params, batch, *, env, model_config, agent_config, sharding=None
     cfg = H._run_model_config(model_config, agent_config)
     ep, state, _, starts = H.begin_episodes(params, batch, None, env=env, cfg=cfg, agent_config=agent_config)
     ep = (ep, starts)   # the start node / view / turn travel with the slot, for decoding
-    if sharding is not None:   # as _begin: every per-slot leaf split over the batch's devices
-        B = batch.txt_ids.shape[0]
-        ep, state = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, sharding)
-                                 if x.ndim >= 1 and x.shape[0] == B else x, (ep, state))
-    return ep, state
+    return _split_over_slots((ep, state), batch.txt_ids.shape[0], sharding)
 
 
 def _hamt_step(params, ep, state, t, *, env, model_config, agent_config):

@@ -260,22 +260,33 @@ def tensor_key(rng: jax.Array, row: Tensor) -> jax.Array:
     return jax.random.fold_in(rng, zlib.crc32(row.name.encode()) & 0x7FFFFFFF)
 
 
-def init_tensor(rng: jax.Array, row: Tensor, dtype=jnp.float32) -> jax.Array:
+def draw_tensor(row: Tensor, normal, uniform, xp=jnp, dtype=jnp.float32):
+    """The row's init with the given samplers: ``normal(shape)`` (standard normal) and ``uniform(shape,
+    low, high)``; ``xp`` the array module (jax.numpy, or numpy for host-side random weights of the same
+    distributions). Zeros / ones draw nothing; the init's ``zero_rows`` are set to 0 after the draw."""
     shape, init = row.param_shape, row.init
     if init.kind == "zeros":
-        return jnp.zeros(shape, dtype)
+        return xp.zeros(shape, dtype)
     if init.kind == "ones":
-        return jnp.ones(shape, dtype)
-    key = tensor_key(rng, row)
+        return xp.ones(shape, dtype)
     if init.kind == "normal":
-        x = init.scale * jax.random.normal(key, shape, dtype)
+        x = init.scale * normal(shape)
     elif init.kind == "uniform":
-        x = jax.random.uniform(key, shape, dtype, -init.scale, init.scale)
+        x = uniform(shape, -init.scale, init.scale)
     else:
         raise ValueError(f"{row.name}: unknown init {init.kind!r}")
-    for r in init.zero_rows:
-        x = x.at[r].set(0.0)
+    x = xp.asarray(x, dtype)
+    if init.zero_rows:
+        zero = xp.isin(xp.arange(shape[0]), xp.asarray(init.zero_rows)).reshape((shape[0],) + (1,) * (len(shape) - 1))
+        x = xp.where(zero, xp.zeros((), dtype), x)
     return x
+
+
+def init_tensor(rng: jax.Array, row: Tensor, dtype=jnp.float32) -> jax.Array:
+    """The row's random init from its own key (``tensor_key``)."""
+    return draw_tensor(row, lambda shape: jax.random.normal(tensor_key(rng, row), shape, dtype),
+                       lambda shape, low, high: jax.random.uniform(tensor_key(rng, row), shape, dtype, low, high),
+                       jnp, dtype)
 
 
 def init_params(rng: jax.Array, table: Table) -> dict:
