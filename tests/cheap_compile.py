@@ -26,11 +26,14 @@ SMALL_JIT = dict(compiler_options={"xla_backend_optimization_level": 0})
 
 @contextlib.contextmanager
 def cheap_compile():
-    """Every program compiled inside (jits inside library code too) gets CHEAP_COMPILE's options. On exit
-    the in-memory caches are cleared, so that no cheap executable serves a later default caller."""
+    """Every program compiled inside (jits inside library code too) gets CHEAP_COMPILE's options. JAX's
+    in-memory caches do not key on the option, so they are cleared on entry (no default executable serves
+    a cheap caller: what a test compares inside is built one way) and on exit (no cheap executable serves
+    a later default caller)."""
     import jax
 
     before = jax.config.read("jax_disable_most_optimizations")
+    jax.clear_caches()
     jax.config.update("jax_disable_most_optimizations", True)
     try:
         yield

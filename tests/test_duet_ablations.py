@@ -29,6 +29,8 @@ from imaginejax.models import duet, hamt
 from imaginejax.train import configs, wiring
 from imaginejax.train.duet_task import DuetTask, tiny_model_config
 
+from cheap_compile import cheap_compile
+
 _context = jax.jit(A.episode_context, static_argnames=("model_config", "agent_config"))
 
 
@@ -368,12 +370,15 @@ class _Stop(Exception):
 def test_new_ablations_train_and_evaluate_from_the_command_line(world, tmp_path, capsys):
     """A few iterations of `imaginejax train --config duet_imagine_sample` with the sub-instruction
     text, the transformer encoder and the visual concatenation together, from another imagination
-    store, validated with null imaginations: finite losses, checkpoints, val_unseen metrics.
+    store, validated with null imaginations: finite losses, checkpoints, val_unseen metrics. The run and
+    the validation it is compared with are compiled by tests/cheap_compile.py's cheap build (training
+    mechanics, not a replay of the original; its DAgger step is most of the test's time).
 
     Measured on the 2-core machine shared with other jobs (load 9-11): 7.3 min and 14.6 min (7.9 min of
     it compiling the DAgger step); losses 20.05, 14.04; val_unseen SR 25.0 / SPL 11.75 with null
     imaginations (the base DUET's decisions)."""
     from imaginejax import cli
+    from imaginejax.train.agent_checkpoint import load_agent
     from imaginejax.train.metrics_log import read_records
 
     variant = _copy_stores(world, tmp_path / "store", 0.5)
@@ -384,17 +389,16 @@ def test_new_ablations_train_and_evaluate_from_the_command_line(world, tmp_path,
     argv = ["train", "--config", "duet_imagine_sample", "--workdir", str(workdir), "--devices", "1", "--override",
             "iters=2", "log_every=1", "eval_every=2", "checkpoint_every=2", "progress=False", "tensorboard=False",
             *settings]
-    assert cli.main(argv) == 0
-    lines = capsys.readouterr().out.splitlines()       # progress lines, then the summary JSON
+    with cheap_compile():
+        assert cli.main(argv) == 0
+        lines = capsys.readouterr().out.splitlines()   # progress lines, then the summary JSON
+        saved = load_agent(workdir, which="latest")
+        direct = wiring.setup(configs.get_experiment("duet_imagine_sample", settings)).eval_fn(saved.params, 2)
     out = json.loads("\n".join(lines[max(i for i, line in enumerate(lines) if line == "{"):]))
     assert out["iteration"] == 2
     val = out["validation"]["val_unseen"]
     # the reported validation is the saved checkpoint's own: its params validated again by the same setup
-    from imaginejax.train.agent_checkpoint import load_agent
-
-    saved = load_agent(workdir, which="latest")
     assert saved.iteration == 2
-    direct = wiring.setup(configs.get_experiment("duet_imagine_sample", settings)).eval_fn(saved.params, 2)
     assert {k: val[k] for k in direct["val_unseen"]} == pytest.approx(direct["val_unseen"], rel=1e-12, abs=1e-12)
     train = [r for r in read_records(workdir / "metrics.jsonl") if r["split"] == "train"]
     assert len(train) == 2 and all(np.isfinite(r["loss"]) and r["loss"] > 0 for r in train)

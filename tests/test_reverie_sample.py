@@ -1,12 +1,12 @@
 """REVERIE on the bundled sample world: the data (real REVERIE records, synthetic object features and goal
 imaginations), the REVERIE alignment (one imagination per instruction, anchored on every valid text
 token), and the `duet_imagine_reverie_sample` config end to end through the CLI (slow: the DAgger train
-step of the base and of the finetune each compile for minutes on the shared 2-core CPU).
+steps of the base and of the finetune each compile for most of a minute on a 2-core CPU).
 
 Measured on the project machine (2 shared cores): the fast tests 75 s (load 7-12); the slow ones: the CLI
-pair 7.2 min (load ~5) to 17.7 min (load 7-12) on 4 devices, 2.3-4.3 min (load 3.7-6.5) on one (`--devices 1`: two
-train steps and one set of argmax programs, which the untrained evaluation reuses), the real-data wiring 40 s.
-The CLI pair's figures (3 base + 2 finetune iterations, val_seen, 56 instructions; the same on 1 and 4
+run 7.2 min (load ~5) to 17.7 min (load 7-12) on 4 devices, 2.3-4.3 min (load 3.7-6.5) on one (`--devices 1`: two
+train steps and one set of argmax programs, which the untrained evaluation reuses), 2.0 min quiet with the
+cheap build it now uses, the real-data wiring 40 s. The CLI run's figures (3 base + 2 finetune iterations, val_seen, 56 instructions; the same on 1 and 4
 devices): untrained SR 0 / SPL 0 / RGS 0 / RGSPL 0 / NE 10.53 / TL 0.53, trained SR 14.29 / SPL 9.29 /
 RGS 3.57 / RGSPL 3.57 / NE 6.70 / TL 15.06 (an earlier version of the code gave SR 30.36 / SPL 25.08 /
 RGS 14.29 / RGSPL 12.27 / NE 5.90 / TL 17.36).
@@ -231,34 +231,13 @@ def test_reverie_task_object_tables(reverie_task, world):
 
 
 # ---- the config through the CLI (slow) -------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def cli_run(tmp_path_factory):
-    """`imaginejax train --config duet_imagine_reverie_sample` with a few iterations (base + finetune).
-
-    On one device (``--devices 1``, which the base training follows too): the validation's argmax programs
-    are then the ones `test_short_training_improves_over_the_untrained_agent` evaluates the untrained agent
-    with (one device, batch 8), so they compile once; the 1 vs 4 device equality of the train loop is
-    tests/test_train_loop.py's, of the evaluation tests/test_predict.py's."""
-    from imaginejax.cli import main
-
-    root = tmp_path_factory.mktemp("reverie_cli")
-    workdir, base = root / "run", root / "base"
-    rc = main(["train", "--config", "duet_imagine_reverie_sample", "--workdir", str(workdir), "--devices", "1",
-               "--override",
-               "iters=2", "log_every=1", "eval_every=2", "checkpoint_every=2", "progress=False",
-               "best_split=val_seen", "settings.base_iters=3", f"settings.base_workdir={base}",
-               "settings.eval_split=val_seen"])
-    assert rc == 0
-    return workdir, base
-
-
 class _BaseReached(Exception):
     pass
 
 
 def test_train_devices_reach_the_base_training(monkeypatch, tmp_path):
     """`--devices 1` holds for the base REVERIE DUET the setup trains too, not only for the finetune (stopped
-    there: nothing compiles; the CLI pair below runs on one device)."""
+    there: nothing compiles; the CLI run below is on one device)."""
     from imaginejax import parallel
     from imaginejax.cli import main
     from imaginejax.models import duet
@@ -275,38 +254,46 @@ def test_train_devices_reach_the_base_training(monkeypatch, tmp_path):
     assert e.value.args == (1,) and jax.device_count() == 4
 
 
-def _val_records(workdir):
+def _records(workdir, split):
     from imaginejax.train.metrics_log import METRICS_FILE, read_records
 
-    return [r for r in read_records(workdir / METRICS_FILE) if r.get("split") == "val_seen"]
+    return [r for r in read_records(workdir / METRICS_FILE) if r.get("split") == split]
 
 
 @pytest.mark.slow
-def test_cli_short_finetune_reports_reverie_metrics(cli_run):
-    workdir, base = cli_run
-    assert (base / "duet_reverie_base.pt").is_file()  # the base REVERIE DUET, original PyTorch layout
-    recs = _val_records(workdir)
-    assert recs and recs[-1]["iteration"] == 2
-    for k in ("sr", "spl", "rgs", "rgspl", "nav_error", "lengths", "oracle_sr"):
-        assert np.isfinite(recs[-1][k]), k
-    assert recs[-1]["rgs"] <= recs[-1]["sr"] and recs[-1]["rgspl"] <= recs[-1]["rgs"]
-    train = _read_train(workdir)
-    assert train and all(np.isfinite(r["OG_loss"]) and np.isfinite(r["contrastive_loss"]) for r in train)
-    assert any(r["contrastive_loss"] > 0 for r in train)  # the goal imagination is aligned
+def test_cli_short_finetune_reports_reverie_metrics_and_beats_the_untrained_agent(tmp_path, cheap_xla_compile,
+                                                                                  reverie_task):
+    """`imaginejax train --config duet_imagine_reverie_sample` with a few iterations (base + finetune), its
+    logged REVERIE metrics, and the saved agent evaluated again outside the run and against the untrained one.
 
-
-def _read_train(workdir):
-    from imaginejax.train.metrics_log import METRICS_FILE, read_records
-
-    return [r for r in read_records(workdir / METRICS_FILE) if r.get("split") == "train" and "OG_loss" in r]
-
-
-@pytest.mark.slow
-def test_short_training_improves_over_the_untrained_agent(cli_run, reverie_task, world):
-    workdir, _ = cli_run
-    trained = _val_records(workdir)[-1]
+    One test (not a fixture shared by several), so that the run is never repeated by a second pytest-xdist
+    worker. Compiled by tests/cheap_compile.py's cheap build, the run and the evaluations it is compared
+    with alike: training mechanics and the REVERIE metrics, not a replay of the original. Measured alone on
+    a quiet 2-core machine: the run 170 s with XLA's default build (111 s of it compiling, the two DAgger
+    steps 42 + 47 s), 118 s cheap (57 s compiling), the same validation figures. On one device
+    (``--devices 1``, which the base training follows too): the validation's argmax programs are then the
+    ones the untrained agent is evaluated with (one device, batch 8), so they compile once; the 1 vs 4
+    device equality of the train loop is tests/test_train_loop.py's, of the evaluation tests/test_predict.py's."""
+    from imaginejax.cli import main
     from imaginejax.models import duet
     from imaginejax.train.agent_checkpoint import load_agent
+
+    workdir, base = tmp_path / "run", tmp_path / "base"
+    assert main(["train", "--config", "duet_imagine_reverie_sample", "--workdir", str(workdir), "--devices", "1",
+                 "--override",
+                 "iters=2", "log_every=1", "eval_every=2", "checkpoint_every=2", "progress=False",
+                 "best_split=val_seen", "settings.base_iters=3", f"settings.base_workdir={base}",
+                 "settings.eval_split=val_seen"]) == 0
+    assert (base / "duet_reverie_base.pt").is_file()  # the base REVERIE DUET, original PyTorch layout
+    recs = _records(workdir, "val_seen")
+    assert recs and recs[-1]["iteration"] == 2
+    trained = recs[-1]
+    for k in ("sr", "spl", "rgs", "rgspl", "nav_error", "lengths", "oracle_sr"):
+        assert np.isfinite(trained[k]), k
+    assert trained["rgs"] <= trained["sr"] and trained["rgspl"] <= trained["rgs"]
+    train = [r for r in _records(workdir, "train") if "OG_loss" in r]
+    assert train and all(np.isfinite(r["OG_loss"]) and np.isfinite(r["contrastive_loss"]) for r in train)
+    assert any(r["contrastive_loss"] > 0 for r in train)  # the goal imagination is aligned
 
     # the logged validation is the saved checkpoint's own: its params evaluated again outside the run
     saved = load_agent(workdir, which="latest")

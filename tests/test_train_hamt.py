@@ -185,29 +185,21 @@ def _check_improved(sample, result, devices):
     return after
 
 
-@pytest.fixture(scope="module")
-def uninterrupted(sample, tmp_path_factory):
-    """The finetune on one device, start to end; the killed-and-resumed run below must end bit-identical to it."""
-    return _finetune(sample, tmp_path_factory.mktemp("hamt_finetune") / "run", 1)
-
-
-@pytest.mark.slow  # compiles the IL + A2C gradient of two rollouts (about 1 min on 2 idle cores, 3+ when shared)
-def test_finetune_improves_sr_on_one_device(sample, uninterrupted):
-    result = uninterrupted
-    _check_improved(sample, result, 1)
-    state = result.state.opt_state
-    assert int(state.count[CRITIC]) == ITERS and int(state.count[BASE]) == ITERS - 3  # stage 1: iterations 1-3
-
-
 class Stop(Exception):
     pass
 
 
-# The same compiled step as the uninterrupted run: one device (the loop's 1 vs 4 device equality is
-# tests/test_train_loop.py::test_four_devices_match_one_device's).
-@pytest.mark.slow
-def test_finetune_killed_and_resumed(sample, uninterrupted, tmp_path):
+# One test, so that the uninterrupted run (most of the module's time) is never repeated by a second
+# worker under pytest-xdist. Both runs are on one device and share one compiled step (the loop's 1 vs 4
+# device equality is tests/test_train_loop.py::test_four_devices_match_one_device's).
+@pytest.mark.slow  # compiles the IL + A2C gradient of two rollouts (about 1 min on 2 idle cores, 3+ when shared)
+def test_finetune_improves_sr_and_a_killed_run_resumes_bit_identical(sample, tmp_path):
     from imaginejax.train.checkpointing import TrainCheckpoints
+
+    uninterrupted = _finetune(sample, tmp_path / "uninterrupted", 1)
+    _check_improved(sample, uninterrupted, 1)
+    state = uninterrupted.state.opt_state
+    assert int(state.count[CRITIC]) == ITERS and int(state.count[BASE]) == ITERS - 3  # stage 1: iterations 1-3
 
     workdir = tmp_path / "run"
     seen = {}
@@ -240,8 +232,8 @@ def test_finetune_killed_and_resumed(sample, uninterrupted, tmp_path):
     assert resumed.losses == {it: uninterrupted.losses[it] for it in resumed.losses}
     for a, b in zip(jax.tree.leaves(resumed.state), jax.tree.leaves(uninterrupted.state)):
         assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
-    # bit-identical to the uninterrupted run, whose improvement test_finetune_improves_sr_on_one_device
-    # checks: evaluating the same parameters again would check nothing more
+    # bit-identical to the uninterrupted run, whose improvement is checked above: evaluating the same
+    # parameters again would check nothing more
 
 
 def test_paper_config_wiring_on_a_data_dir_with_the_official_layout(tmp_path):
