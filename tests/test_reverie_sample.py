@@ -4,12 +4,14 @@ token), and the `duet_imagine_reverie_sample` config end to end through the CLI 
 steps of the base and of the finetune each compile for most of a minute on a 2-core CPU).
 
 Measured on the project machine (2 shared cores): the fast tests 75 s (load 7-12); the slow ones: the CLI
-run 7.2 min (load ~5) to 17.7 min (load 7-12) on 4 devices, 2.3-4.3 min (load 3.7-6.5) on one (`--devices 1`: two
-train steps and one set of argmax programs, which the untrained evaluation reuses), 2.0 min quiet with the
-cheap build it now uses, the real-data wiring 40 s. The CLI run's figures (3 base + 2 finetune iterations, val_seen, 56 instructions; the same on 1 and 4
-devices): untrained SR 0 / SPL 0 / RGS 0 / RGSPL 0 / NE 10.53 / TL 0.53, trained SR 14.29 / SPL 9.29 /
-RGS 3.57 / RGSPL 3.57 / NE 6.70 / TL 15.06 (an earlier version of the code gave SR 30.36 / SPL 25.08 /
-RGS 14.29 / RGSPL 12.27 / NE 5.90 / TL 17.36).
+run 7.2 min (load ~5) to 17.7 min (load 7-12) on 4 devices, 2.3-4.3 min (load 3.7-6.5) on one (`--devices 1`:
+two train steps and one set of argmax programs, which the untrained evaluation reuses), 2.0 min quiet with
+the cheap build it now uses, the real-data wiring 40 s. The CLI run's figures (3 base + 2 finetune
+iterations, val_seen, 56 instructions): untrained SR 0 / SPL 0 / RGS 0 / RGSPL 0 / NE 10.53 / TL 0.53;
+trained, on one device with XLA's default build and with the cheap one alike, SR 14.29 / SPL 9.29 /
+RGS 5.36 / RGSPL 5.36 / NE 6.78 / TL 14.85 (earlier versions of the code gave SR 14.29 / SPL 9.29 / RGS
+3.57 / RGSPL 3.57 / NE 6.70 / TL 15.06 on 1 and 4 devices, and before that SR 30.36 / SPL 25.08 / RGS
+14.29 / RGSPL 12.27 / NE 5.90 / TL 17.36).
 """
 from __future__ import annotations
 
