@@ -667,7 +667,8 @@ def _a2c(critic_params, ys, st, last_h, item_mask, n_items, r_critic, r_last_cri
         R = R * gamma + r
         return R, R
 
-    R0 = jnp.where(st.ended, 0.0, last_value)
+    # the discounted returns in float32 whatever the compute dtype (a bf16 critic under mixed precision)
+    R0 = jnp.where(st.ended, 0.0, last_value.astype(jnp.float32))
     _, returns = jax.lax.scan(back, R0, rewards, reverse=True)
     returns = jax.lax.stop_gradient(returns)
     adv = jax.lax.stop_gradient(returns - values)

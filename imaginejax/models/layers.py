@@ -134,7 +134,11 @@ _matmul.defvjp(_matmul_fwd, _matmul_bwd, symbolic_zeros=True)
 
 def dense(p: Params, x: jax.Array) -> jax.Array:
     kernel = p["kernel"]
-    # one dtype: the custom backward's cotangents then have the primals' dtypes
+    # the matmul runs in the weights' dtype (mixed precision: bf16 weights multiply a float32 activation
+    # in bf16 instead of promoting the product to float32); a no-op when they agree, as in float32 runs.
+    # One dtype is also what the custom backward needs: its cotangents then have the primals' dtypes
+    if x.dtype != kernel.dtype and jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(kernel.dtype)
     custom = x.ndim >= 2 and kernel.ndim == 2 and x.dtype == kernel.dtype
     y = _matmul(x, kernel) if custom else jnp.matmul(x, kernel)
     if "bias" in p:
@@ -217,7 +221,9 @@ def multi_head_context(
         kv = attention_kv(p, context, num_heads)
     k, v = kv
     probs = attention_probs(q, k, additive_mask)
-    out = merge_heads(jnp.einsum("bnqk,bnkd->bnqd", dropout(probs, attn_dropout, rng), v))
+    # the probabilities in the values' dtype (a float32 mask promotes the scores; no-op in float32 runs)
+    weights = dropout(probs, attn_dropout, rng).astype(v.dtype)
+    out = merge_heads(jnp.einsum("bnqk,bnkd->bnqd", weights, v))
     return (out, probs) if return_probs else out
 
 
