@@ -374,9 +374,10 @@ def test_new_ablations_train_and_evaluate_from_the_command_line(world, tmp_path,
     the validation it is compared with are compiled by tests/cheap_compile.py's cheap build (training
     mechanics, not a replay of the original; its DAgger step is most of the test's time).
 
-    Measured on the 2-core machine shared with other jobs (load 9-11): 7.3 min and 14.6 min (7.9 min of
-    it compiling the DAgger step); losses 20.05, 14.04; val_unseen SR 25.0 / SPL 11.75 with null
-    imaginations (the base DUET's decisions)."""
+    Measured on the 2-core machine: 87 s inside the whole suite (two xdist workers, quiet) with the cheap
+    build; before it, shared with other jobs (load 9-11), 7.3 and 14.6 min (7.9 min of it compiling the
+    DAgger step); losses 20.05, 14.04; val_unseen SR 25.0 / SPL 11.75 with null imaginations (the base
+    DUET's decisions)."""
     from imaginejax import cli
     from imaginejax.train.agent_checkpoint import load_agent
     from imaginejax.train.metrics_log import read_records
