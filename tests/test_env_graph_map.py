@@ -410,10 +410,14 @@ def test_long_random_explorations_match_python_reference(fixture):
         probs = rng.choice([0.25, 0.5], B).astype(np.float32)
         state = step_stop(state, t, probs, active)
         actions = np.zeros(B, np.int32)
+        hops, node_ids, num_nodes = (np.asarray(x) for x in (state.hops, state.node_ids, state.num_nodes))
         for b in range(B):
             ref = refs[b]
             want = ref.gmap_vpids()
             assert got_vpids[b] == want, (t, b)
+            # every pair's hop count (iterated from the previous step's counts) = len(FloydGraph.path)
+            vps = [tables.viewpoints[b][int(i)] for i in node_ids[b, : num_nodes[b]]]
+            assert hops[b, : len(vps), : len(vps)].tolist() == [[len(ref.graph.path(x, y)) for y in vps] for x in vps], (t, b)
             n = len(want)
             pd = np.array([[0.0 if 0 in (i, j) or i == j else ref.graph.distance(want[i], want[j]) for j in range(n)] for i in range(n)])
             np.testing.assert_allclose(nav["gmap_pair_dists"][b, :n, :n], pd, atol=FLOAT_TOL, rtol=0)

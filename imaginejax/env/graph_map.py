@@ -170,7 +170,7 @@ def _update_graph_one(state, positions_table, cur_id, cand_ids, active):
         visited=visited,
         dist=dist,
         pivot=pivot,
-        hops=_hops_one(pivot),
+        hops=_hops_one(pivot, state.hops),
         cur=jnp.where(cur_ok, cur_slot, state.cur).astype(jnp.int32),
         cand_slots=cand_slot,
         overflow=overflow | ~cur_ok,
@@ -264,15 +264,20 @@ def record_stop_scores(state: GraphMapState, t, stop_probs, active, og=None) -> 
 # --------------------------------------------------------------------------------- graph paths
 
 
-def _hops_one(pivot):
+def _hops_one(pivot, start):
     """len(FloydGraph.path(x, y)) for every pair: path(x, x) = [], a direct edge (pivot "") gives
-    [y], otherwise path(x, k) + path(k, y) with the *current* pivots. Iterated to the fixed point
-    (the recursion is well founded, so the fixed point is its unique solution)."""
+    [y], otherwise path(x, k) + path(k, y) with the *current* pivots. Iterated to the fixed point from
+    ``start`` (the hop counts before this update).
+
+    The fixed point does not depend on ``start``: the recursion is well founded (the current pivot k of
+    (x, y) has dist(x, k) < dist(x, y), dist only ever decreases and a pivot is only set with
+    dist(x, y) = dist(x, k) + dist(k, y)), so after m sweeps every pair of recursion depth < m holds its
+    final count whatever the start, and a sweep that changes nothing has reached the unique fixed point.
+    Starting from the previous counts only saves sweeps: pairs the update left alone are already right."""
     n = pivot.shape[0]
     eye = jnp.eye(n, dtype=bool)
     direct = pivot < 0
     k = jnp.maximum(pivot, 0)
-    h0 = jnp.where(eye, 0, 1).astype(jnp.int32)
 
     def step(h):
         left = jnp.take_along_axis(h, k, axis=1)  # h[x, k[x, y]]
@@ -288,6 +293,7 @@ def _hops_one(pivot):
         h, _, i = c
         return step(h), h, i + 1
 
+    h0 = start.astype(jnp.int32)
     h1 = step(h0)
     h, _, _ = jax.lax.while_loop(cond, body, (h1, h0, jnp.ones((), jnp.int32)))
     return h
