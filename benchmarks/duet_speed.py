@@ -413,12 +413,20 @@ def run_rollout(spec: RunSpec, args, clock) -> dict:
         su.compile = dataclasses.replace(su.compile, force_max_steps=True)
     if spec.kind == "teacher":
         su.compile = paper_training_compile(su, args)
-    nb = len(su.device_batches)
-    kw = dict(env=su.env, model_config=su.cfg, agent_config=su.agent, compile_config=su.compile, mode=spec.kind,
+    params, env, batches = su.params, su.env, su.device_batches
+    if args.cpu_devices > 1:
+        # the batch split over the CPU's XLA devices, params and the world on each (the data mesh of parallel.py)
+        from imaginejax import parallel
+
+        mesh = parallel.data_mesh(args.cpu_devices)
+        params, env = parallel.replicate(params, mesh), parallel.replicate(env, mesh)
+        batches = [parallel.shard_batch(b, mesh) for b, _ in su.host_batches]
+    nb = len(batches)
+    kw = dict(env=env, model_config=su.cfg, agent_config=su.agent, compile_config=su.compile, mode=spec.kind,
               train=False)
 
     def fn(i):
-        return A.jit_rollout(su.params, su.device_batches[i % nb], None, **kw)
+        return A.jit_rollout(params, batches[i % nb], None, **kw)
 
     res = timed(fn, args.repeats_for(spec), args.warmup, clock)
     with F.LastCall(A, "_rollout_jit") as call:   # the compiled program's arguments, for its cost analysis
@@ -734,7 +742,7 @@ def child_argv(run_id: str, args, out: str) -> list[str]:
             "--argmax-steps", str(args.argmax_steps),
             "--n-max", str(args.n_max), "--optimizer", args.optimizer, "--eval", str(args.eval or 0),
             "--peak-s", str(args.peak_s), "--peak-dtype", args.peak_dtype, "--batch", str(args.batch),
-            "--dtype", args.dtype]
+            "--dtype", args.dtype, "--cpu-devices", str(args.cpu_devices)]
     if args.repeats is not None:
         argv += ["--repeats", str(args.repeats)]
     if args.quick:
@@ -884,6 +892,10 @@ def parse_args(argv=None):
     p.add_argument("--tiny-set", action="append", metavar="KEY=VALUE", help="override a DuetConfig field (tiny size)")
     p.add_argument("--agent-set", action="append", metavar="KEY=VALUE",
                    help="override an AgentConfig or CompileConfig field (all runs)")
+    p.add_argument("--cpu-devices", type=int, default=1,
+                   help="rollout runs on a CPU: split it into N XLA:CPU devices (jax_num_cpu_devices) and the batch "
+                        "over them as a data mesh (parallel.py), so N shards run at once; 1: one device, as the "
+                        "records before had it")
     p.add_argument("--in-process", action="store_true",
                    help="run everything in this process (default: one subprocess per run, so peak RSS is per run)")
     p.add_argument("--out", default=None, help="JSON record path (default: benchmarks/results/<host>-<date>.json)")
@@ -924,6 +936,13 @@ def parse_args(argv=None):
         p.error(f"--dtype {args.dtype}: only the train runs have a dtype switch (the rollouts run in float32)")
     if args.batch < 1:
         p.error("--batch must be >= 1")
+    if args.cpu_devices < 1:
+        p.error("--cpu-devices must be >= 1")
+    if args.cpu_devices > 1:
+        if any(RUNS[r].kind not in ("argmax", "teacher") for r in args.run_ids):
+            p.error("--cpu-devices: only the rollout runs (argmax, teacher) split their batch over devices")
+        if args.batch % args.cpu_devices:
+            p.error(f"--cpu-devices {args.cpu_devices}: --batch {args.batch} is not a multiple of it")
     BATCH = args.batch
     if not args.run_ids:
         p.error("nothing to run (--runs none needs --eval)")
@@ -951,6 +970,13 @@ def main(argv=None) -> int:
     if argv is None:
         reexec_with_jemalloc()   # XLA:CPU on jemalloc when installed (imaginejax/runtime.py); child runs inherit it
     args = parse_args(argv)
+    if args.cpu_devices > 1:
+        import jax
+
+        from imaginejax.runtime import set_cpu_devices
+        set_cpu_devices(args.cpu_devices)
+        if jax.default_backend() != "cpu":
+            raise SystemExit("error: --cpu-devices is for a CPU backend")
     if args.child_out:
         rec = run_one(args.run_ids[0], args)
         write_json_atomic(Path(args.child_out), rec)
@@ -986,7 +1012,7 @@ def main(argv=None) -> int:
                     "teacher_steps": args.teacher_steps, "text_len": args.text_len, "n_max": args.n_max,
                     "split": args.split, "optimizer": args.optimizer, "seed": args.seed,
                     "isolated_processes": isolate, "full_set": args.full_set, "tiny_set": args.tiny_set,
-                    "agent_set": args.agent_set},
+                    "agent_set": args.agent_set, "cpu_devices": args.cpu_devices},
         "original_pytorch": ORIGINAL,
         "targets_episodes_per_s": TARGETS,
         "runs": records,

@@ -12,7 +12,7 @@ import os
 import sys
 
 from imaginejax.errors import ConfigError, ImagineJaxError
-from imaginejax.runtime import reexec_with_jemalloc, use_compile_cache
+from imaginejax.runtime import reexec_with_jemalloc, set_cpu_devices, use_compile_cache
 
 # sub-command name -> module defining `register(subparsers)`; the module's parser sets `func`.
 SUBCOMMANDS = {
@@ -64,6 +64,11 @@ def build_parser() -> argparse.ArgumentParser:
                              "kept in $IMAGINEJAX_CACHE_DIR, else $XDG_CACHE_HOME/imaginejax/jax, else "
                              "~/.cache/imaginejax/jax, or in a set JAX_COMPILATION_CACHE_DIR, so a second run "
                              "of the same config starts warm)")
+    parser.add_argument("--cpu-devices", type=int, default=None, metavar="N",
+                        help="on a CPU: split it into N XLA devices, so a command's data mesh (every device unless "
+                             "--devices) runs N shards of each batch at once: on 2 cores with 2, small models' "
+                             "rollouts ~1.4x faster, full-size ones no faster, and the params and feature table "
+                             "held once per device (default: one CPU device)")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module_name in SUBCOMMANDS.items():
         try:
@@ -95,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
     # before anything compiles: JAX's persistent compilation cache in the per-user folder (runtime.py)
     use_compile_cache(not args.no_compile_cache)
     try:
+        if args.cpu_devices is not None:
+            set_cpu_devices(args.cpu_devices)
         return int(args.func(args) or 0)
     except ImagineJaxError as exc:
         # a project error names the file, key, record or setting: one line is the whole message (a

@@ -218,3 +218,29 @@ def use_compile_cache(enabled: bool = True, environ=os.environ) -> dict:
         if plan["enabled"]:
             jax.config.update("jax_compilation_cache_dir", plan["dir"])
     return plan
+
+
+def set_cpu_devices(n: int) -> int:
+    """Split this process's CPU into ``n`` XLA:CPU devices (``jax_num_cpu_devices``) before JAX starts its
+    backends, so a data mesh over them (``parallel.data_mesh``) runs ``n`` shards of a batch at once.
+
+    Why: XLA:CPU runs a program's kernels one after another on its one device; a small model's kernels are
+    too small to spread over the cores (the tiny DUET-Imagine argmax rollout keeps 1.03 kernels running on
+    average on 2 cores: benchmarks/kernel_profile.py), so a core idles. Two devices on the 2-core VM, batch
+    8 split 4 + 4, one device and two alternated (benchmarks/README.md, round 9): the tiny argmax rollout
+    with 15 decisions 62.6 -> 44.1 ms (medians of 4 runs each); the full-size one no faster (4,031-4,811
+    vs 4,058-4,248 ms) with peak RSS 1.9 -> 2.8 GB (params and feature table on each device); the tiny
+    DAgger train step no faster (0.97 -> 0.93 iterations/s). Returns the number of CPU devices JAX has."""
+    if int(n) < 1:
+        raise ConfigError(f"--cpu-devices must be >= 1, got {n}")
+    import jax
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        have = len(jax.devices("cpu"))
+        if have != int(n):
+            raise ConfigError(f"--cpu-devices {n}: JAX has started with {have} CPU device(s) already "
+                              "(set it before anything runs on a device)")
+        return have
+    jax.config.update("jax_num_cpu_devices", int(n))
+    return len(jax.devices("cpu"))

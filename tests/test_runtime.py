@@ -132,3 +132,39 @@ def test_cli_second_run_is_a_cache_hit_and_no_compile_cache_writes_nothing(tmp_p
     assert out2.read_bytes() == out1.read_bytes()
     assert _finish(off) == 0 and not off_cache.exists()
     assert out_off.read_bytes() == out1.read_bytes()
+
+
+# ------------------------------------------------------------------------------ --cpu-devices
+
+
+def test_cpu_devices_split_the_cpu_and_a_data_mesh_runs_on_them():
+    # XLA_FLAGS of the suite ask for 4 host devices: the setting wins, as it does for the command
+    code = ("import jax, jax.numpy as jnp, numpy as np; from imaginejax.runtime import set_cpu_devices; "
+            "from imaginejax import parallel; n = set_cpu_devices(2); mesh = parallel.data_mesh(); "
+            "x = parallel.shard_batch(np.arange(8.0).reshape(4, 2), mesh); "
+            "y = jax.jit(lambda a: a * 2)(x); "
+            "print(n, jax.device_count(), parallel.data_size(mesh), len(y.sharding.device_set), float(y.sum()), "
+            "set_cpu_devices(2))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu"))
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["2", "2", "2", "2", "56.0", "2"]
+
+
+def test_cpu_devices_refused_once_jax_has_started(tmp_path, capsys):
+    import jax
+
+    from imaginejax import cli
+
+    have = len(jax.devices("cpu"))
+    assert R.set_cpu_devices(have) == have   # what JAX has already: nothing to change
+    with pytest.raises(ConfigError, match=f"JAX has started with {have} CPU device"):
+        R.set_cpu_devices(have + 1)
+    with pytest.raises(ConfigError, match="must be >= 1"):
+        R.set_cpu_devices(0)
+    # the command: one error line naming the option, before the sub-command runs
+    assert cli.main(["--cpu-devices", str(have + 1), "data", "check",
+                     "--data-dir", str(tmp_path / "none")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: --cpu-devices {have + 1}: JAX has started with {have} CPU device(s) already "
+                   "(set it before anything runs on a device)"]
