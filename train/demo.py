@@ -28,9 +28,9 @@
 
 Hardware: runs on the 2-core CPU of the project machines; `--base-iters/--imagine-iters` (and
 `--hamt-imagine-iters`) trade time for agent quality; `--models duet` skips HAMT. Measured (2-core CPU,
-fresh work directory, mostly quiet, jax 0.10.2): both models 5 min 37 s wall (150 DUET-Imagine
-iterations 194 s, 30 HAMT-Imagine iterations 73 s, both incl. compiling); 12.6 min with other jobs on the
-machine (measured before the dropout hash and the panorama width cap). Compiled programs are kept in the
+fresh work directory, empty compilation cache, quiet, jax 0.10.2): both models 4 min 15 s wall (150
+DUET-Imagine iterations 142 s, 30 HAMT-Imagine iterations 71 s, both incl. compiling; 5 min 37 s on a slower
+day); 12.6 min with other jobs on the machine (measured before the dropout hash and the panorama width cap). Compiled programs are kept in the
 `imaginejax` command's per-user compilation cache (imaginejax/runtime.py: $IMAGINEJAX_CACHE_DIR, else
 $XDG_CACHE_HOME/imaginejax/jax, else ~/.cache/imaginejax/jax), so a second run, in any work directory,
 starts warm; `imaginejax --no-compile-cache demo` compiles everything again and writes no cache.
