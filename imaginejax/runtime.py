@@ -233,8 +233,9 @@ def set_cpu_devices(n: int) -> int:
     DAgger train step no faster (0.97 -> 0.93 iterations/s). Returns the number of CPU devices JAX has."""
     if int(n) < 1:
         raise ConfigError(f"--cpu-devices must be >= 1, got {n}")
+    # here, not at the top: this module runs before JAX is imported (the jemalloc re-exec comes first)
     import jax
-    from jax._src import xla_bridge
+    from jax._src import xla_bridge   # (same reason) no public API says whether the backends have started
 
     if xla_bridge.backends_are_initialized():
         have = len(jax.devices("cpu"))
