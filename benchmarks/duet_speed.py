@@ -402,28 +402,34 @@ def rollout_stats(out, n_max: int) -> dict:
     }
 
 
-def run_rollout(spec: RunSpec, args, clock) -> dict:
-    """Runs 1, 2, 4, 6, 7: ``duet_agent.jit_rollout`` (argmax: no dropout; teacher: train=False, no grad)."""
-    from imaginejax.agents import duet_agent as A
-
+def rollout_setup(spec: RunSpec, args):
+    """A rollout run's Setup and the rollout's keyword arguments, its params and device batches: on
+    ``--cpu-devices N`` (N > 1) the batches split over the CPU's N devices, params and the world on each (the
+    data mesh of parallel.py). Returns (su, params, batches, kw) for ``jit_rollout(params, batch, None, **kw)``."""
     T = args.argmax_steps if spec.kind == "argmax" else args.teacher_steps
-    lengths = (5, 6)
-    su = Setup(spec.size, args, pool=4 * BATCH, path_lengths=lengths, max_action_len=T)
+    su = Setup(spec.size, args, pool=4 * BATCH, path_lengths=(5, 6), max_action_len=T)
     if spec.name.endswith("_15"):
         su.compile = dataclasses.replace(su.compile, force_max_steps=True)
     if spec.kind == "teacher":
         su.compile = paper_training_compile(su, args)
     params, env, batches = su.params, su.env, su.device_batches
     if args.cpu_devices > 1:
-        # the batch split over the CPU's XLA devices, params and the world on each (the data mesh of parallel.py)
         from imaginejax import parallel
 
         mesh = parallel.data_mesh(args.cpu_devices)
         params, env = parallel.replicate(params, mesh), parallel.replicate(env, mesh)
         batches = [parallel.shard_batch(b, mesh) for b, _ in su.host_batches]
-    nb = len(batches)
     kw = dict(env=env, model_config=su.cfg, agent_config=su.agent, compile_config=su.compile, mode=spec.kind,
               train=False)
+    return su, params, batches, kw
+
+
+def run_rollout(spec: RunSpec, args, clock) -> dict:
+    """Runs 1, 2, 4, 6, 7: ``duet_agent.jit_rollout`` (argmax: no dropout; teacher: train=False, no grad)."""
+    from imaginejax.agents import duet_agent as A
+
+    su, params, batches, kw = rollout_setup(spec, args)
+    nb = len(batches)
 
     def fn(i):
         return A.jit_rollout(params, batches[i % nb], None, **kw)
@@ -683,6 +689,8 @@ def run_eval(spec: RunSpec, args, clock) -> dict:
 
 def run_one(run_id: str, args) -> dict:
     spec = RUNS[run_id]
+    if args.cpu_devices > 1:
+        use_cpu_devices(args.cpu_devices)
     clock = CompileClock()
     # on a CPU the matmul peak is measured before and after the run (the best of both: a busy phase of a
     # shared machine lowers one of them); on an accelerator after the run only, once its peak device
@@ -723,6 +731,17 @@ def run_one(run_id: str, args) -> dict:
     if "flops" in rec:
         add_roofline(rec, F.matmul_peak(dtype=args.peak_dtype, seconds=args.peak_s, before=peak0))
     return rec
+
+
+def use_cpu_devices(n: int) -> None:
+    """``--cpu-devices``: the CPU as n XLA devices, in the process that runs the rollouts (before JAX starts)."""
+    import jax
+
+    from imaginejax.runtime import set_cpu_devices
+
+    set_cpu_devices(n)
+    if jax.default_backend() != "cpu":
+        raise SystemExit("error: --cpu-devices is for a CPU backend")
 
 
 def add_roofline(rec: dict, peak: dict) -> dict:
@@ -970,13 +989,6 @@ def main(argv=None) -> int:
     if argv is None:
         reexec_with_jemalloc()   # XLA:CPU on jemalloc when installed (imaginejax/runtime.py); child runs inherit it
     args = parse_args(argv)
-    if args.cpu_devices > 1:
-        import jax
-
-        from imaginejax.runtime import set_cpu_devices
-        set_cpu_devices(args.cpu_devices)
-        if jax.default_backend() != "cpu":
-            raise SystemExit("error: --cpu-devices is for a CPU backend")
     if args.child_out:
         rec = run_one(args.run_ids[0], args)
         write_json_atomic(Path(args.child_out), rec)

@@ -188,9 +188,6 @@ def summarise(events, module, calls: int, wall_ms: list[float], top: int) -> dic
         by_label[lab][1] += 1
     sum_us = sum(e["dur"] for e in events)
     busy_us = union_us([(e["ts"], e["ts"] + e["dur"]) for e in events])
-    threads = collections.Counter()
-    for e in events:
-        threads[e["tid"]] += e["dur"]
     rows = sorted(by_label.items(), key=lambda kv: -kv[1][0])
     return {
         "calls_profiled": calls,
@@ -198,7 +195,7 @@ def summarise(events, module, calls: int, wall_ms: list[float], top: int) -> dic
         "busy_ms_per_call": round(busy_us / calls / 1e3, 2),
         "kernel_ms_per_call": round(sum_us / calls / 1e3, 2),
         "kernels_running_at_once": round(sum_us / busy_us, 3) if busy_us else None,
-        "threads_running_kernels": len(threads),
+        "threads_running_kernels": len({e["tid"] for e in events}),
         "kernels_per_call": round(len(events) / calls),
         "kernels_not_in_module": unknown,
         "matmul_kernels_per_call": round(mm_n / calls),
@@ -219,35 +216,17 @@ def main(argv=None) -> int:
     flags += f" --xla_dump_to={dump}/hlo --xla_dump_hlo_as_text --xla_dump_hlo_pass_re=NONE --xla_dump_hlo_module_re=.*_rollout.*"
     os.environ["XLA_FLAGS"] = flags
     sys.path.insert(0, str(HERE))
-    import dataclasses
-
+    # imported here: JAX reads XLA_FLAGS (the dump above) when it starts
     import duet_speed as DS
     import jax
 
-    from imaginejax import parallel
     from imaginejax.agents import duet_agent as A
-    from imaginejax.runtime import set_cpu_devices
-
-    if args.cpu_devices > 1:
-        set_cpu_devices(args.cpu_devices)
 
     spec = DS.RUNS[DS.BY_NAME[args.run]]
-    ds_args = DS.parse_args(["--no-write"])
-    steps = ds_args.argmax_steps if spec.kind == "argmax" else ds_args.teacher_steps
-    su = DS.Setup(spec.size, ds_args, pool=4 * DS.BATCH, path_lengths=(5, 6), max_action_len=steps)
-    if spec.name.endswith("_15"):
-        su.compile = dataclasses.replace(su.compile, force_max_steps=True)
-    if spec.kind == "teacher":
-        su.compile = DS.paper_training_compile(su, ds_args)
-    params, env, batches = su.params, su.env, su.device_batches
+    ds_args = DS.parse_args(["--runs", spec.name, "--no-write", "--cpu-devices", str(args.cpu_devices)])
     if args.cpu_devices > 1:
-        if jax.default_backend() != "cpu":
-            raise SystemExit("error: --cpu-devices is for XLA:CPU only")
-        mesh = parallel.data_mesh(args.cpu_devices)
-        params, env = parallel.replicate(params, mesh), parallel.replicate(env, mesh)
-        batches = [parallel.shard_batch(b, mesh) for b, _ in su.host_batches]
-    kw = dict(env=env, model_config=su.cfg, agent_config=su.agent, compile_config=su.compile, mode=spec.kind,
-              train=False)
+        DS.use_cpu_devices(args.cpu_devices)
+    su, params, batches, kw = DS.rollout_setup(spec, ds_args)
 
     def call(i):
         return jax.block_until_ready(A.jit_rollout(params, batches[i % len(batches)], None, **kw))

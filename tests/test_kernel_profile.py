@@ -57,7 +57,8 @@ def test_module_and_trace_give_each_kernel_its_source_and_flops(tmp_path):
     rec = KP.summarise(events, module, calls=3, wall_ms=[1.0, 2.0, 3.0], top=10)
     assert rec["kernels_not_in_module"] == 0
     assert rec["matmul_kernels_per_call"] == 2
-    assert rec["kernels_per_call"] == round(len(events) / 3)
+    # every call runs the same kernels
+    assert len(events) % 3 == 0 and rec["kernels_per_call"] == len(events) // 3
     assert rec["busy_ms_per_call"] <= rec["kernel_ms_per_call"] + 1e-9
     assert rec["wall_ms_per_call_unprofiled_median"] == 2.0
     assert any(r["what"] == "projection [matmul]" for r in rec["by_function"]), rec["by_function"]

@@ -293,9 +293,7 @@ def _hops_one(pivot, start):
         h, _, i = c
         return step(h), h, i + 1
 
-    h0 = start.astype(jnp.int32)
-    h1 = step(h0)
-    h, _, _ = jax.lax.while_loop(cond, body, (h1, h0, jnp.ones((), jnp.int32)))
+    h, _, _ = jax.lax.while_loop(cond, body, (step(start), start, jnp.ones((), jnp.int32)))
     return h
 
 
